@@ -1,0 +1,442 @@
+//! The model contract: one versioned, self-describing, checksummed binary format.
+//!
+//! ## Layout (format version 1)
+//!
+//! | bytes | content |
+//! |---|---|
+//! | 0..4 | magic [`MAGIC`] = `b"AXSH"` |
+//! | 4..6 | format version, `u16` little-endian ([`FORMAT_VERSION`]) |
+//! | 6..10 | payload length `n`, `u32` little-endian |
+//! | 10..10+n | postcard encoding of [`ModelBody`] |
+//! | 10+n..14+n | CRC-32 (ISO-HDLC, the zlib/PNG CRC) over bytes `0..10+n`, little-endian |
+//!
+//! Magic, version and length sit outside the postcard payload so that a reader can tell "not a
+//! model", "a model from a newer format" and "a truncated file" apart before decoding anything.
+//! The explicit length makes every truncation a deterministic error, and the CRC catches every
+//! single-bit (indeed every burst up to 32 bits) corruption.
+//!
+//! ## Borrowed in place
+//!
+//! [`Model::parse`] decodes the header fields into a small struct and **borrows** the weight,
+//! bias and scale arrays straight from the input bytes: a model in flash (`include_bytes!`) is
+//! used without copying and without a heap. Capacity limits are compile-time constants:
+//! [`crate::MAX_OBS_DIM`], [`crate::MAX_ACT_DIM`], [`crate::MAX_LAYERS`] layers per network,
+//! layer widths up to `u16::MAX` (the scratch width of a [`crate::FixedShield`] bounds the
+//! hidden widths it accepts).
+//!
+//! Any incompatible change to [`ModelBody`] must bump [`FORMAT_VERSION`].
+
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, MAX_ACT_DIM, MAX_IN_DIM, MAX_LAYERS, MAX_OBS_DIM};
+
+/// First four bytes of every model file.
+pub const MAGIC: [u8; 4] = *b"AXSH";
+/// The format version this build reads and writes.
+pub const FORMAT_VERSION: u16 = 1;
+/// Bytes before the payload: magic, version, length.
+pub const HEADER_LEN: usize = 10;
+/// Bytes after the payload: the CRC.
+pub const TRAILER_LEN: usize = 4;
+/// Largest fraction-bit count of a layer input, output or weight.
+pub const MAX_FRAC: u8 = 40;
+
+const CRC: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+
+/// CRC-32 (ISO-HDLC) of `bytes`.
+pub fn crc32(bytes: &[u8]) -> u32 {
+    CRC.checksum(bytes)
+}
+
+/// FNV-1a, 64 bit: the digest of a resolved training configuration recorded in [`Provenance`].
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3))
+}
+
+/// Which environment a model was trained for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum EnvId {
+    /// Navigation 1 (two long walls and a back wall).
+    Navigation1,
+    /// Navigation 2 (one block).
+    Navigation2,
+    /// The MuJoCo point-mass maze.
+    Maze,
+    /// Anything else (tests, other plants).
+    Custom,
+}
+
+/// The shield's interface to the world: dimensions, accepted input ranges, actuator bounds,
+/// fail-safe action and threshold. Entries past `obs_dim` / `act_dim` are unused.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ShieldSpec {
+    /// Observation dimension.
+    pub obs_dim: u8,
+    /// Action dimension.
+    pub act_dim: u8,
+    /// Lowest accepted observation (inclusive); below it the shield fails safe.
+    pub obs_low: [f32; MAX_OBS_DIM],
+    /// Highest accepted observation (inclusive).
+    pub obs_high: [f32; MAX_OBS_DIM],
+    /// Lowest accepted proposed (task) action, inclusive. In the maze this is wider than the
+    /// actuator range: the task policy emits `[-1, 1]` and the plant clips to `0.1`.
+    pub task_action_low: [f32; MAX_ACT_DIM],
+    /// Highest accepted proposed action, inclusive.
+    pub task_action_high: [f32; MAX_ACT_DIM],
+    /// Lowest actuator command; every executed action is clipped to `[action_low, action_high]`.
+    pub action_low: [f32; MAX_ACT_DIM],
+    /// Highest actuator command.
+    pub action_high: [f32; MAX_ACT_DIM],
+    /// Safety policy output scale: `a_safe = tanh(mean) * max_action`.
+    pub max_action: [f32; MAX_ACT_DIM],
+    /// The action executed when the inputs are invalid.
+    pub fail_safe_action: [f32; MAX_ACT_DIM],
+    /// The shield fires when `min(Q1, Q2) >= threshold`.
+    pub threshold: f32,
+}
+
+impl ShieldSpec {
+    /// Observation dimension as `usize`.
+    pub fn obs_len(&self) -> usize {
+        usize::from(self.obs_dim)
+    }
+
+    /// Action dimension as `usize`.
+    pub fn act_len(&self) -> usize {
+        usize::from(self.act_dim)
+    }
+
+    /// Check dimensions, finiteness and non-empty ranges.
+    pub fn validate(&self) -> Result<(), Error> {
+        let (n, m) = (self.obs_len(), self.act_len());
+        if n == 0 || m == 0 {
+            return Err(Error::ShapeMismatch);
+        }
+        if n > MAX_OBS_DIM || m > MAX_ACT_DIM {
+            return Err(Error::CapacityExceeded);
+        }
+        let range_ok = |lo: &[f32], hi: &[f32], k: usize| {
+            lo.iter().zip(hi).take(k).all(|(l, h)| l.is_finite() && h.is_finite() && l < h)
+        };
+        if !range_ok(&self.obs_low, &self.obs_high, n)
+            || !range_ok(&self.task_action_low, &self.task_action_high, m)
+            || !range_ok(&self.action_low, &self.action_high, m)
+        {
+            return Err(Error::BadSpec);
+        }
+        let fail_safe_ok = self
+            .fail_safe_action
+            .iter()
+            .zip(self.action_low.iter().zip(&self.action_high))
+            .take(m)
+            .all(|(a, (l, h))| a.is_finite() && l <= a && a <= h);
+        let scale_ok = self.max_action.iter().take(m).all(|a| a.is_finite() && *a > 0.0);
+        if !fail_safe_ok || !scale_ok || !self.threshold.is_finite() {
+            return Err(Error::BadSpec);
+        }
+        Ok(())
+    }
+}
+
+/// How real inputs map to the network's `i16` inputs: `q = round((v - offset) * scale * 2^frac)`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct InputMap {
+    /// Per-input offset.
+    pub offset: [f32; MAX_IN_DIM],
+    /// Per-input scale.
+    pub scale: [f32; MAX_IN_DIM],
+    /// Fraction bits of the quantised input.
+    pub frac: u8,
+}
+
+impl InputMap {
+    fn validate(&self, used: usize) -> Result<(), Error> {
+        let ok = self
+            .offset
+            .iter()
+            .zip(&self.scale)
+            .take(used)
+            .all(|(o, s)| o.is_finite() && s.is_finite() && *s != 0.0);
+        if !ok || self.frac > 15 {
+            return Err(Error::BadQuantisation);
+        }
+        Ok(())
+    }
+}
+
+/// One quantised dense layer, borrowed from the model bytes. See [`crate::fixed`] for the maths.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LayerData<'a> {
+    /// Input width.
+    pub in_dim: u16,
+    /// Output width.
+    pub out_dim: u16,
+    /// ReLU after this layer (all layers but the last).
+    pub relu: bool,
+    /// Fraction bits of the input activations.
+    pub in_frac: u8,
+    /// Fraction bits of the outputs.
+    pub out_frac: u8,
+    /// `out_dim` bytes: fraction bits of each output channel's weights.
+    pub weight_frac: &'a [u8],
+    /// `out_dim * in_dim` little-endian `i16`, row-major `[out][in]`.
+    pub weights: &'a [u8],
+    /// `out_dim` little-endian `i64` at the accumulator scale of their channel.
+    pub bias: &'a [u8],
+}
+
+impl LayerData<'_> {
+    /// Multiply-accumulates of one evaluation.
+    pub fn macs(&self) -> usize {
+        usize::from(self.in_dim).saturating_mul(usize::from(self.out_dim))
+    }
+
+    fn validate(&self) -> Result<(), Error> {
+        let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
+        if i == 0 || o == 0 {
+            return Err(Error::ShapeMismatch);
+        }
+        let weight_bytes = i.checked_mul(o).and_then(|n| n.checked_mul(2)).ok_or(Error::CapacityExceeded)?;
+        let bias_bytes = o.checked_mul(8).ok_or(Error::CapacityExceeded)?;
+        if self.weight_frac.len() != o || self.weights.len() != weight_bytes || self.bias.len() != bias_bytes {
+            return Err(Error::ShapeMismatch);
+        }
+        if self.in_frac > MAX_FRAC || self.out_frac > MAX_FRAC {
+            return Err(Error::BadQuantisation);
+        }
+        for &wf in self.weight_frac {
+            let shift = i32::from(self.in_frac) + i32::from(wf) - i32::from(self.out_frac);
+            if wf > MAX_FRAC || !(0..=i32::from(crate::fixed::MAX_SHIFT)).contains(&shift) {
+                return Err(Error::BadQuantisation);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A network: a short list of layers.
+pub type Net<'a> = heapless::Vec<LayerData<'a>, MAX_LAYERS>;
+
+/// Where a model came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Provenance<'a> {
+    /// Training seed.
+    pub seed: u64,
+    /// [`fnv1a64`] of the resolved training configuration text.
+    pub config_digest: u64,
+    /// Free text: the tool and version that wrote the model, and what it contains.
+    pub description: &'a str,
+}
+
+/// Everything inside the postcard payload.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelBody<'a> {
+    /// Environment the model was trained for.
+    pub env: EnvId,
+    /// Dimensions, bounds, fail-safe action, threshold.
+    pub spec: ShieldSpec,
+    /// Input map of the critic (observation then action).
+    pub critic_input: InputMap,
+    /// Input map of the safety policy (observation).
+    pub policy_input: InputMap,
+    /// The adversary's twin critic heads; `min` combines them.
+    #[serde(borrow)]
+    pub critic: [Net<'a>; 2],
+    /// The safety policy's mean network (before `tanh`).
+    #[serde(borrow)]
+    pub policy: Net<'a>,
+    /// Training provenance.
+    #[serde(borrow)]
+    pub provenance: Provenance<'a>,
+}
+
+impl ModelBody<'_> {
+    /// Full validation: spec, input maps, every layer, the chain of shapes and scales.
+    pub fn validate(&self) -> Result<(), Error> {
+        self.spec.validate()?;
+        let (n, m) = (self.spec.obs_len(), self.spec.act_len());
+        self.critic_input.validate(n.saturating_add(m))?;
+        self.policy_input.validate(n)?;
+        let [head_a, head_b] = &self.critic;
+        let qa = validate_net(head_a, n.saturating_add(m), 1, self.critic_input.frac)?;
+        let qb = validate_net(head_b, n.saturating_add(m), 1, self.critic_input.frac)?;
+        if qa != qb {
+            // min(Q1, Q2) is taken in the integer domain, so both heads share one output scale.
+            return Err(Error::BadQuantisation);
+        }
+        validate_net(&self.policy, n, m, self.policy_input.frac)?;
+        Ok(())
+    }
+
+    /// Multiply-accumulates of a worst-case decision (both critic heads and the policy).
+    pub fn macs(&self) -> usize {
+        self.critic.iter().chain(core::iter::once(&self.policy)).flat_map(|net| net.iter()).map(LayerData::macs).sum()
+    }
+
+    /// Widest layer output of any network (the scratch width a shield needs).
+    pub fn max_width(&self) -> usize {
+        let inputs = self.spec.obs_len().saturating_add(self.spec.act_len());
+        self.critic
+            .iter()
+            .chain(core::iter::once(&self.policy))
+            .flat_map(|net| net.iter())
+            .map(|l| usize::from(l.out_dim))
+            .fold(inputs, usize::max)
+    }
+
+    /// Serialise into a complete model file (header, payload, CRC).
+    #[cfg(feature = "std")]
+    pub fn to_bytes(&self) -> Result<std::vec::Vec<u8>, Error> {
+        self.validate()?;
+        let payload = postcard::to_stdvec(self).map_err(|_| Error::Malformed)?;
+        let len = u32::try_from(payload.len()).map_err(|_| Error::CapacityExceeded)?;
+        let mut out = std::vec::Vec::with_capacity(HEADER_LEN + payload.len() + TRAILER_LEN);
+        out.extend_from_slice(&MAGIC);
+        out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        out.extend_from_slice(&len.to_le_bytes());
+        out.extend_from_slice(&payload);
+        let crc = crc32(&out);
+        out.extend_from_slice(&crc.to_le_bytes());
+        Ok(out)
+    }
+}
+
+/// Checks one network; returns the output fraction bits of its last layer.
+fn validate_net(net: &Net<'_>, in_dim: usize, out_dim: usize, in_frac: u8) -> Result<u8, Error> {
+    let (last, hidden) = net.split_last().ok_or(Error::ShapeMismatch)?;
+    let mut width = in_dim;
+    let mut frac = in_frac;
+    for layer in net {
+        layer.validate()?;
+        if usize::from(layer.in_dim) != width {
+            return Err(Error::ShapeMismatch);
+        }
+        if layer.in_frac != frac {
+            return Err(Error::BadQuantisation);
+        }
+        width = usize::from(layer.out_dim);
+        frac = layer.out_frac;
+    }
+    if usize::from(last.out_dim) != out_dim || last.relu || hidden.iter().any(|l| !l.relu) {
+        return Err(Error::ShapeMismatch);
+    }
+    if hidden.iter().any(|l| l.out_frac > 15) || last.out_frac > 30 {
+        return Err(Error::BadQuantisation);
+    }
+    Ok(last.out_frac)
+}
+
+/// A validated model, borrowing its arrays from the bytes it was parsed from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Model<'a> {
+    body: ModelBody<'a>,
+    threshold_fixed: i32,
+}
+
+impl<'a> Model<'a> {
+    /// Parse and fully validate a model file. Never panics, whatever the bytes.
+    pub fn parse(bytes: &'a [u8]) -> Result<Self, Error> {
+        let (header, rest) = bytes.split_at_checked(HEADER_LEN).ok_or(Error::Truncated)?;
+        let (magic, rest_header) = header.split_at_checked(4).ok_or(Error::Truncated)?;
+        if magic != MAGIC {
+            return Err(Error::BadMagic);
+        }
+        let (version, length) = rest_header.split_at_checked(2).ok_or(Error::Truncated)?;
+        let version = u16::from_le_bytes(version.try_into().map_err(|_| Error::Truncated)?);
+        if version != FORMAT_VERSION {
+            return Err(Error::UnsupportedVersion(version));
+        }
+        let length = u32::from_le_bytes(length.try_into().map_err(|_| Error::Truncated)?);
+        let length = usize::try_from(length).map_err(|_| Error::LengthMismatch)?;
+        let expected = length.checked_add(TRAILER_LEN).ok_or(Error::LengthMismatch)?;
+        if rest.len() < expected {
+            return Err(Error::Truncated);
+        }
+        if rest.len() > expected {
+            return Err(Error::LengthMismatch);
+        }
+        let (payload, crc) = rest.split_at_checked(length).ok_or(Error::Truncated)?;
+        let covered = bytes.get(..HEADER_LEN.saturating_add(length)).ok_or(Error::Truncated)?;
+        let crc = u32::from_le_bytes(crc.try_into().map_err(|_| Error::Truncated)?);
+        if crc32(covered) != crc {
+            return Err(Error::Checksum);
+        }
+        let (body, remainder): (ModelBody<'a>, &[u8]) =
+            postcard::take_from_bytes(payload).map_err(|_| Error::Malformed)?;
+        if !remainder.is_empty() {
+            return Err(Error::Malformed);
+        }
+        Self::from_body(body)
+    }
+
+    /// Validate an in-memory body (the quantiser's output) without a round trip through bytes.
+    pub fn from_body(body: ModelBody<'a>) -> Result<Self, Error> {
+        body.validate()?;
+        let q_frac = body.critic[0].last().map_or(0, |l| l.out_frac);
+        let threshold_fixed = threshold_to_fixed(body.spec.threshold, q_frac);
+        Ok(Self { body, threshold_fixed })
+    }
+
+    /// The decoded contents.
+    pub fn body(&self) -> &ModelBody<'a> {
+        &self.body
+    }
+
+    /// Dimensions, bounds and threshold.
+    pub fn spec(&self) -> &ShieldSpec {
+        &self.body.spec
+    }
+
+    /// Fraction bits of the critic output (Q values).
+    pub fn q_frac(&self) -> u8 {
+        self.body.critic[0].last().map_or(0, |l| l.out_frac)
+    }
+
+    /// The threshold in the critic's output scale: the smallest integer `t` with
+    /// `t * 2^-q_frac >= threshold`, so that `q_fixed >= t` is exactly `q_real >= threshold`.
+    pub fn threshold_fixed(&self) -> i32 {
+        self.threshold_fixed
+    }
+}
+
+/// `ceil(threshold * 2^frac)`, saturated to `i32`.
+pub fn threshold_to_fixed(threshold: f32, frac: u8) -> i32 {
+    let scaled = libm::ldexp(f64::from(threshold), i32::from(frac));
+    let t = libm::ceil(scaled);
+    if t >= f64::from(i32::MAX) {
+        i32::MAX
+    } else if t <= f64::from(i32::MIN) {
+        i32::MIN
+    } else {
+        t as i32
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn threshold_rounds_up() {
+        assert_eq!(threshold_to_fixed(0.5, 16), 32768);
+        assert_eq!(threshold_to_fixed(0.8, 16), 52429); // 0.8 * 65536 = 52428.8
+        assert_eq!(threshold_to_fixed(-0.8, 16), -52428);
+        assert_eq!(threshold_to_fixed(1e30, 16), i32::MAX);
+    }
+
+    #[test]
+    fn header_errors_are_distinguished() {
+        assert_eq!(Model::parse(b"AX").unwrap_err(), Error::Truncated);
+        assert_eq!(Model::parse(b"NOPE\x01\x00\x00\x00\x00\x00").unwrap_err(), Error::BadMagic);
+        assert_eq!(Model::parse(b"AXSH\x07\x00\x00\x00\x00\x00").unwrap_err(), Error::UnsupportedVersion(7));
+        assert_eq!(Model::parse(b"AXSH\x01\x00\x05\x00\x00\x00abc").unwrap_err(), Error::Truncated);
+        assert_eq!(Model::parse(b"AXSH\x01\x00\x00\x00\x00\x00\x00\x00\x00\x00\x00").unwrap_err(), Error::LengthMismatch);
+        assert_eq!(Model::parse(b"AXSH\x01\x00\x00\x00\x00\x00\x00\x00\x00\x00").unwrap_err(), Error::Checksum);
+    }
+
+    #[test]
+    fn fnv_matches_reference_vector() {
+        assert_eq!(fnv1a64(b""), 0xcbf2_9ce4_8422_2325);
+        assert_eq!(fnv1a64(b"a"), 0xaf63_dc4c_8601_ec8c);
+    }
+}

@@ -1,0 +1,213 @@
+//! Fixed-point primitives and the dense-layer kernel.
+//!
+//! A layer computes, for every output channel `o`,
+//! `acc = bias[o] + sum_i w[o][i] * x[i]` in `i64` (scale `2^-(in_frac + w_frac[o])`), then
+//! `y[o] = saturate(round_shift(acc, in_frac + w_frac[o] - out_frac))`, with ReLU on hidden
+//! layers. Hidden outputs saturate to `i16`, the last layer's to `i32`.
+//!
+//! Weights are read in place from the model bytes (little-endian `i16`, row-major `[out][in]`),
+//! so a model in flash is used without copying.
+
+use crate::contract::LayerData;
+
+/// Largest right shift a layer may apply (validated at load; clamped here as well).
+pub const MAX_SHIFT: u8 = 62;
+
+/// Arithmetic right shift by `shift` bits, rounding half up (towards +infinity).
+///
+/// The rounding offset is added with saturation, so no input overflows.
+#[inline]
+pub fn round_shift(acc: i64, shift: u8) -> i64 {
+    let shift = u32::from(shift.min(MAX_SHIFT));
+    if shift == 0 {
+        return acc;
+    }
+    let half = 1i64.wrapping_shl(shift.wrapping_sub(1));
+    acc.saturating_add(half).wrapping_shr(shift)
+}
+
+/// Saturate to the `i16` range.
+#[inline]
+pub fn saturate_i16(v: i64) -> i16 {
+    v.clamp(i64::from(i16::MIN), i64::from(i16::MAX)) as i16
+}
+
+/// Saturate to the `i32` range.
+#[inline]
+pub fn saturate_i32(v: i64) -> i32 {
+    v.clamp(i64::from(i32::MIN), i64::from(i32::MAX)) as i32
+}
+
+/// Quantise one real input: `round((value - offset) * scale * 2^frac)`, saturated to `i16`.
+///
+/// Uses only IEEE-exact `f32` operations (subtract, multiply, exact power-of-two scaling) and
+/// `libm::roundf`, so host and target agree bit for bit. The caller has rejected non-finite
+/// values; a NaN would quantise to 0.
+#[inline]
+pub fn quantize_input(value: f32, offset: f32, scale: f32, frac: u8) -> i16 {
+    let normalised = (value - offset) * scale;
+    let scaled = libm::ldexpf(normalised, i32::from(frac));
+    libm::roundf(scaled) as i16
+}
+
+/// Real value of a fixed-point number: `value * 2^-frac`.
+#[inline]
+pub fn to_real(value: i32, frac: u8) -> f32 {
+    libm::ldexpf(value as f32, -i32::from(frac))
+}
+
+/// Right shift of output channel `o`: `in_frac + w_frac - out_frac`, clamped to `0..=MAX_SHIFT`.
+#[inline]
+pub fn channel_shift(layer: &LayerData<'_>, weight_frac: u8) -> u8 {
+    let s = i32::from(layer.in_frac)
+        .saturating_add(i32::from(weight_frac))
+        .saturating_sub(i32::from(layer.out_frac));
+    s.clamp(0, i32::from(MAX_SHIFT)) as u8
+}
+
+/// Run one layer and hand each output channel's rounded accumulator to `emit`.
+///
+/// `x` must hold `layer.in_dim` values; shorter input yields no outputs rather than a panic
+/// (validated models never hit that case).
+#[inline]
+fn for_each_output(layer: &LayerData<'_>, x: &[i16], mut emit: impl FnMut(i64)) {
+    let in_dim = usize::from(layer.in_dim);
+    if x.len() < in_dim || in_dim == 0 {
+        return;
+    }
+    let row_bytes = in_dim.saturating_mul(2);
+    let rows = layer.weights.chunks_exact(row_bytes);
+    let biases = layer.bias.chunks_exact(8);
+    for ((row, bias), &w_frac) in rows.zip(biases).zip(layer.weight_frac) {
+        let dot = dot_i16(row, x);
+        let bias = <[u8; 8]>::try_from(bias).map_or(0, i64::from_le_bytes);
+        let acc = dot.saturating_add(bias);
+        emit(round_shift(acc, channel_shift(layer, w_frac)));
+    }
+}
+
+/// `sum_i w[i] * x[i]` for little-endian `i16` weight bytes. Each product is at most `2^30` in
+/// magnitude and a row has at most 65535 entries, so the `i64` sum cannot overflow.
+#[inline]
+fn dot_i16(row: &[u8], x: &[i16]) -> i64 {
+    row.chunks_exact(2).zip(x).fold(0i64, |acc, (w, &xi)| {
+        let w = match *w {
+            [lo, hi] => i16::from_le_bytes([lo, hi]),
+            _ => 0,
+        };
+        acc.wrapping_add(i64::from(i32::from(w).wrapping_mul(i32::from(xi))))
+    })
+}
+
+/// A hidden layer: outputs saturate to `i16`, then ReLU if the layer has it.
+pub fn dense_hidden(layer: &LayerData<'_>, x: &[i16], y: &mut [i16]) {
+    let mut out = y.iter_mut();
+    let relu = layer.relu;
+    for_each_output(layer, x, |v| {
+        if let Some(slot) = out.next() {
+            let v = saturate_i16(v);
+            *slot = if relu { v.max(0) } else { v };
+        }
+    });
+}
+
+/// The last layer of a network: outputs saturate to `i32`, no activation.
+pub fn dense_output(layer: &LayerData<'_>, x: &[i16], y: &mut [i32]) {
+    let mut out = y.iter_mut();
+    for_each_output(layer, x, |v| {
+        if let Some(slot) = out.next() {
+            *slot = saturate_i32(v);
+        }
+    });
+}
+
+/// Run a whole network on a quantised input.
+///
+/// `W` is the scratch width: every hidden layer must be at most `W` wide (checked when a
+/// [`crate::FixedShield`] is built). Two `[i16; W]` buffers live on the stack.
+/// Returns `false` (and leaves `out` untouched) if a shape does not fit.
+pub fn forward<const W: usize>(layers: &[LayerData<'_>], input: &[i16], out: &mut [i32]) -> bool {
+    let Some((last, hidden)) = layers.split_last() else {
+        return false;
+    };
+    let mut a = [0i16; W];
+    let mut b = [0i16; W];
+    let (mut src, mut dst) = (&mut a, &mut b);
+    if input.len() > W {
+        return false;
+    }
+    for (slot, &v) in src.iter_mut().zip(input) {
+        *slot = v;
+    }
+    let mut width = input.len();
+    for layer in hidden {
+        let out_dim = usize::from(layer.out_dim);
+        let (Some(x), Some(y)) = (src.get(..width), dst.get_mut(..out_dim)) else {
+            return false;
+        };
+        dense_hidden(layer, x, y);
+        core::mem::swap(&mut src, &mut dst);
+        width = out_dim;
+    }
+    let Some(x) = src.get(..width) else {
+        return false;
+    };
+    if out.len() < usize::from(last.out_dim) {
+        return false;
+    }
+    dense_output(last, x, out);
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_shift_rounds_half_up() {
+        assert_eq!(round_shift(5, 1), 3); // 2.5 -> 3
+        assert_eq!(round_shift(-5, 1), -2); // -2.5 -> -2 (half up)
+        assert_eq!(round_shift(7, 2), 2); // 1.75 -> 2
+        assert_eq!(round_shift(-7, 2), -2);
+        assert_eq!(round_shift(6, 2), 2); // 1.5 -> 2
+        assert_eq!(round_shift(123, 0), 123);
+        assert_eq!(round_shift(i64::MAX, 1), i64::MAX >> 1);
+        assert_eq!(round_shift(i64::MIN, 62), -2);
+        assert_eq!(round_shift(1, 200), 0);
+    }
+
+    #[test]
+    fn quantize_input_rounds_and_saturates() {
+        assert_eq!(quantize_input(0.5, 0.0, 1.0, 14), 8192);
+        assert_eq!(quantize_input(-0.5, 0.0, 1.0, 14), -8192);
+        assert_eq!(quantize_input(10.0, 0.0, 1.0, 14), i16::MAX);
+        assert_eq!(quantize_input(-10.0, 0.0, 1.0, 14), i16::MIN);
+        // 1.5 LSB rounds away from zero.
+        assert_eq!(quantize_input(1.5 / 16384.0, 0.0, 1.0, 14), 2);
+        assert_eq!(quantize_input(-50.0, -50.0, 0.02, 14), 0);
+    }
+
+    fn layer<'a>(w: &'a [u8], b: &'a [u8], wf: &'a [u8], i: u16, o: u16, relu: bool) -> LayerData<'a> {
+        LayerData { in_dim: i, out_dim: o, relu, in_frac: 4, out_frac: 4, weight_frac: wf, weights: w, bias: b }
+    }
+
+    #[test]
+    fn dense_layer_matches_hand_computation() {
+        // w = [[1.0, -0.5], [0.25, 0.25]] at w_frac 2 -> [[4, -2], [1, 1]]
+        let w: Vec<u8> = [4i16, -2, 1, 1].iter().flat_map(|v| v.to_le_bytes()).collect();
+        // bias = [0.5, -4.0] at acc scale 2^-(4+2) -> [32, -256]
+        let b: Vec<u8> = [32i64, -256].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let wf = [2u8, 2];
+        let l = layer(&w, &b, &wf, 2, 2, true);
+        // x = [2.0, 1.0] at frac 4 -> [32, 16]
+        let x = [32i16, 16];
+        let mut y = [0i16; 2];
+        dense_hidden(&l, &x, &mut y);
+        // y0 = 1*2 - 0.5*1 + 0.5 = 2.0 -> 32 ; y1 = 0.5 + 0.25 - 4 = -3.25 -> ReLU 0
+        assert_eq!(y, [32, 0]);
+        let l = layer(&w, &b, &wf, 2, 2, false);
+        let mut z = [0i32; 2];
+        dense_output(&l, &x, &mut z);
+        assert_eq!(z, [32, -52]);
+    }
+}

@@ -1,0 +1,158 @@
+//! Golden vectors (host only, feature `std`): a deterministic small model and a set of inputs
+//! with their exact fixed-point decisions, committed under `tests/golden/` so that the firmware
+//! (and any later refactor) can be checked against them bit for bit.
+//!
+//! Regenerate with `cargo run -p shared-model --features std --example golden`; the test
+//! `tests/golden.rs` fails if the committed files differ from what this module produces.
+#![allow(clippy::indexing_slicing, clippy::arithmetic_side_effects)]
+
+use std::fmt::Write as _;
+use std::string::String;
+use std::vec::Vec;
+
+use crate::contract::{EnvId, Model, Provenance, ShieldSpec};
+use crate::quantize::{CalibrationPoint, FloatNetworks, OwnedLayer, QuantizeOptions, SplitMix64, quantize};
+use crate::{Error, FixedShield, MAX_ACT_DIM, MAX_OBS_DIM, Source};
+
+/// Scratch width the golden model needs.
+pub const GOLDEN_WIDTH: usize = 32;
+/// Seed of everything random in the golden set.
+pub const GOLDEN_SEED: u64 = 20_231_013;
+
+/// Xavier-uniform layers of the given widths (ReLU on all but the last), zero-mean biases.
+pub fn random_mlp(widths: &[usize], rng: &mut SplitMix64) -> Vec<OwnedLayer> {
+    widths
+        .windows(2)
+        .enumerate()
+        .map(|(k, w)| {
+            let (i, o) = (w[0], w[1]);
+            let limit = (6.0 / (i + o) as f64).sqrt();
+            OwnedLayer {
+                in_dim: i,
+                out_dim: o,
+                weights: (0..i * o).map(|_| rng.uniform(-limit, limit) as f32).collect(),
+                bias: (0..o).map(|_| rng.uniform(-0.1, 0.1) as f32).collect(),
+                relu: k + 2 < widths.len(),
+            }
+        })
+        .collect()
+}
+
+/// A navigation-like spec: 2-D observation in `[-60, 20] x [-20, 20]`, actions in `[-1, 1]`.
+pub fn nav_like_spec(threshold: f32) -> ShieldSpec {
+    let mut obs_low = [0.0; MAX_OBS_DIM];
+    let mut obs_high = [0.0; MAX_OBS_DIM];
+    obs_low[..2].copy_from_slice(&[-60.0, -20.0]);
+    obs_high[..2].copy_from_slice(&[20.0, 20.0]);
+    let mut low = [0.0; MAX_ACT_DIM];
+    let mut high = [0.0; MAX_ACT_DIM];
+    low[..2].copy_from_slice(&[-1.0, -1.0]);
+    high[..2].copy_from_slice(&[1.0, 1.0]);
+    let mut max_action = [0.0; MAX_ACT_DIM];
+    max_action[..2].copy_from_slice(&[1.0, 1.0]);
+    ShieldSpec {
+        obs_dim: 2,
+        act_dim: 2,
+        obs_low,
+        obs_high,
+        task_action_low: low,
+        task_action_high: high,
+        action_low: low,
+        action_high: high,
+        max_action,
+        fail_safe_action: [0.0; MAX_ACT_DIM],
+        threshold,
+    }
+}
+
+/// The golden float networks: critic heads 4-32-32-32-1, policy 2-32-32-2.
+pub fn golden_networks(threshold: f32) -> FloatNetworks {
+    let mut rng = SplitMix64(GOLDEN_SEED);
+    let critic = [random_mlp(&[4, 32, 32, 32, 1], &mut rng), random_mlp(&[4, 32, 32, 32, 1], &mut rng)];
+    let policy = random_mlp(&[2, 32, 32, 2], &mut rng);
+    FloatNetworks { env: EnvId::Custom, spec: nav_like_spec(threshold), critic, policy }
+}
+
+/// Inputs of the golden set: in-range points, then every kind of invalid or edge value.
+pub fn golden_inputs() -> Vec<([f32; 2], [f32; 2])> {
+    let mut rng = SplitMix64(GOLDEN_SEED ^ 0xabcd);
+    let mut out = Vec::new();
+    for _ in 0..1100 {
+        let obs = [rng.uniform(-60.0, 20.0) as f32, rng.uniform(-20.0, 20.0) as f32];
+        let act = [rng.uniform(-1.0, 1.0) as f32, rng.uniform(-1.0, 1.0) as f32];
+        out.push((obs, act));
+    }
+    let edges = [
+        f32::NAN,
+        -f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::MAX,
+        f32::MIN,
+        f32::MIN_POSITIVE,
+        f32::from_bits(1), // smallest subnormal
+        -f32::from_bits(1),
+        0.0,
+        -0.0,
+        1.0,
+        -1.0,
+        1.000_000_1,
+        -1.000_000_1,
+        20.0,
+        20.000_002,
+        -60.0,
+        -60.000_004,
+        1e-30,
+    ];
+    for &e in &edges {
+        out.push(([e, 0.0], [0.5, -0.5]));
+        out.push(([-10.0, e], [0.5, -0.5]));
+        out.push(([-30.0, 5.0], [e, 0.0]));
+        out.push(([-30.0, 5.0], [0.0, e]));
+    }
+    out
+}
+
+/// Build the golden model file: the threshold is the median float Q of the in-range inputs, so
+/// that both task and safety decisions occur.
+pub fn golden_model_bytes() -> Result<Vec<u8>, Error> {
+    let inputs = golden_inputs();
+    let probe = golden_networks(0.0);
+    let views = probe.views();
+    let float = views.shield::<GOLDEN_WIDTH>()?;
+    let mut qs: Vec<f32> = inputs.iter().filter_map(|(o, a)| float.decide(o, a).q_value).collect();
+    qs.sort_by(f32::total_cmp);
+    let threshold = qs.get(qs.len() / 2).copied().unwrap_or(0.0);
+    let networks = golden_networks(threshold);
+    let calibration: Vec<CalibrationPoint> =
+        inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.to_vec(), action: a.to_vec() }).collect();
+    let provenance = Provenance {
+        seed: GOLDEN_SEED,
+        config_digest: crate::contract::fnv1a64(b"golden: critic 4-32-32-32-1 x2, policy 2-32-32-2"),
+        description: "shared-model golden vectors",
+    };
+    quantize(&networks, &calibration, provenance, &QuantizeOptions::default())
+}
+
+/// One line per input: `obs0 obs1 act0 act1 source q_fixed out0 out1`, floats as 8 hex digits
+/// of their bit pattern, source `T`/`S`/`F`, `q_fixed` as a decimal or `-`.
+pub fn golden_vectors(model_bytes: &[u8]) -> Result<String, Error> {
+    let model = Model::parse(model_bytes)?;
+    let shield = FixedShield::<GOLDEN_WIDTH>::new(model)?;
+    let mut text = String::new();
+    for (obs, act) in golden_inputs() {
+        let d = shield.decide(&obs, &act);
+        let source = match d.source {
+            Source::Task => 'T',
+            Source::Safety => 'S',
+            Source::FailSafe => 'F',
+        };
+        let q = d.q_fixed.map_or_else(|| "-".into(), |q| q.to_string());
+        let _ = write!(text, "{:08x} {:08x} {:08x} {:08x} {source} {q}", obs[0].to_bits(), obs[1].to_bits(), act[0].to_bits(), act[1].to_bits());
+        for v in d.action.as_slice() {
+            let _ = write!(text, " {:08x}", v.to_bits());
+        }
+        text.push('\n');
+    }
+    Ok(text)
+}

@@ -1,0 +1,156 @@
+//! # shared-model: the AdvEx-RL shield as exact integer arithmetic
+//!
+//! This crate is the single source of truth for the numbers of a deployed shield. The firmware
+//! runs it, the simulator runs it in software-in-the-loop tests, and `host-trainer export` writes
+//! models for it. Nobody else implements inference or the shield rule.
+//!
+//! ## What it does
+//!
+//! * **Fixed-point MLP inference** ([`fixed`]): Linear layers with ReLU, `i16` weights with one
+//!   power-of-two scale per output channel, `i16` activations with one power-of-two scale per
+//!   layer, `i64` accumulators. The twin critic heads are combined with `min`; the safety
+//!   policy's output goes through a table-driven fixed-point `tanh` ([`tanh`]) and is scaled by
+//!   `max_action`.
+//! * **A float (`f32`) reference path** ([`float`]) for the same network shapes, so every
+//!   fixed-point result can be compared with the model it came from.
+//! * **The model contract** ([`contract`]): one versioned, self-describing, checksummed binary
+//!   format (postcard payload framed by a magic number, a format version, a length and a CRC-32).
+//! * **The shield rule** ([`shield`]): `decide(observation, task_action) -> Decision`. When
+//!   `min(Q_adv,1, Q_adv,2)(s, a_task) >= threshold` the safety policy's deterministic action
+//!   replaces the task action. Invalid inputs produce the model's fail-safe action.
+//! * **The deadlock window** ([`deadlock`]), a fixed-capacity detector usable on the firmware.
+//! * With the `std` feature only: the quantiser ([`quantize`]) that turns float networks into a
+//!   model file, and the golden-vector generator ([`golden`]).
+//!
+//! ## Number formats (all documented again where they are used)
+//!
+//! | quantity | type | scale |
+//! |---|---|---|
+//! | network input (normalised observation / action) | `i16` | `2^-in_frac`, `in_frac` = 14 from the quantiser |
+//! | weight of output channel `o` | `i16` | `2^-w_frac[o]` |
+//! | bias of output channel `o` | `i64` | `2^-(in_frac + w_frac[o])`, i.e. the accumulator scale |
+//! | accumulator | `i64` | products are at most `2^30`, so `in_dim <= 65535` can never overflow |
+//! | hidden activation | `i16` | `2^-out_frac` of its layer, after round-and-saturate, then ReLU |
+//! | last-layer output (Q value, policy mean) | `i32` | `2^-out_frac` |
+//! | `tanh` output | `i16` | Q15 (`2^-15`) |
+//!
+//! **Rounding**: every right shift by `s > 0` adds `2^(s-1)` first (round half up, towards
+//! +infinity), with saturating addition; the result then saturates to the target type. Inputs are
+//! quantised with `libm::roundf` (half away from zero) and a saturating cast. These rules are
+//! integer-only or IEEE-exact `f32` operations, so the host (x86-64) and the firmware (Cortex-M4F)
+//! produce bit-identical results; the golden vectors in `tests/golden/` pin them.
+//!
+//! **Error bounds** (measured by this crate's tests, see `tests/fidelity.rs`): the fixed-point
+//! `tanh` is within `6e-5` of `tanh` over all inputs; end to end, the fixed-point Q value of a
+//! calibrated network is within a small fraction of the Q range of the float value (the tests
+//! state the tolerance per layer and per network).
+//!
+//! ## Invariants
+//!
+//! * `#![no_std]`, no allocator (the `std` feature adds host-only writers, never used by the
+//!   decision path).
+//! * The decision path cannot panic: no `unwrap`, no unchecked indexing, no unchecked arithmetic.
+//!   Clippy enforces this for the whole crate outside tests (`indexing_slicing`, `unwrap_used`,
+//!   `expect_used`, `panic`, `arithmetic_side_effects` are denied).
+//! * A [`contract::Model`] only exists after full validation: every shape, every shift, the chain
+//!   of scales between layers and the CRC have been checked. Inference code can therefore rely on
+//!   shapes without re-checking them, and still never indexes unchecked.
+//!
+//! ## What it deliberately does not do
+//!
+//! I/O, training, randomness, allocation on the decision path, or any float maths whose result
+//! could differ between targets (no transcendental `f32` functions at decision time: `tanh` is a
+//! table).
+#![cfg_attr(not(feature = "std"), no_std)]
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing,
+        clippy::arithmetic_side_effects,
+        clippy::unreachable,
+        clippy::todo,
+        clippy::unimplemented
+    )
+)]
+
+pub mod contract;
+pub mod deadlock;
+pub mod fixed;
+pub mod float;
+pub mod shield;
+pub mod tanh;
+
+#[cfg(feature = "std")]
+pub mod golden;
+#[cfg(feature = "std")]
+pub mod quantize;
+
+pub use contract::{EnvId, Model, Provenance, ShieldSpec};
+pub use deadlock::{DeadlockDetector, MatchMode};
+pub use shield::{Decision, FailReason, FixedShield, FloatShield, Source};
+
+/// Largest observation dimension a model may declare.
+pub const MAX_OBS_DIM: usize = 8;
+/// Largest action dimension a model may declare.
+pub const MAX_ACT_DIM: usize = 4;
+/// Largest network input (the critic sees observation and action side by side).
+pub const MAX_IN_DIM: usize = MAX_OBS_DIM + MAX_ACT_DIM;
+/// Largest number of layers in one network (a critic head or the policy).
+pub const MAX_LAYERS: usize = 6;
+
+/// Everything that can go wrong when loading, validating or writing a model.
+///
+/// Small and `Copy` so that firmware can store and report it without allocation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Error {
+    /// The byte stream is shorter than its header or its declared length.
+    Truncated,
+    /// The first four bytes are not [`contract::MAGIC`].
+    BadMagic,
+    /// The format version is not one this build understands.
+    UnsupportedVersion(u16),
+    /// The declared payload length does not match the bytes present.
+    LengthMismatch,
+    /// The CRC-32 over header and payload does not match.
+    Checksum,
+    /// The payload does not decode as a model of this format version.
+    Malformed,
+    /// Layer shapes do not chain, or do not match the declared dimensions.
+    ShapeMismatch,
+    /// A dimension, layer count or width exceeds a fixed capacity of this build.
+    CapacityExceeded,
+    /// A quantisation parameter is out of range (shift, fraction bits, scale chain).
+    BadQuantisation,
+    /// A shield parameter is invalid (non-finite bound, empty range, bad threshold).
+    BadSpec,
+    /// The output buffer is too small to hold the serialised model.
+    BufferTooSmall,
+}
+
+impl core::fmt::Display for Error {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        let text = match self {
+            Error::Truncated => "model data is truncated",
+            Error::BadMagic => "not an advex-shield model (bad magic number)",
+            Error::UnsupportedVersion(_) => "unsupported model format version",
+            Error::LengthMismatch => "declared model length does not match the data",
+            Error::Checksum => "model checksum mismatch (corrupted file)",
+            Error::Malformed => "model payload is malformed",
+            Error::ShapeMismatch => "layer shapes are inconsistent",
+            Error::CapacityExceeded => "model exceeds a fixed capacity of this build",
+            Error::BadQuantisation => "invalid quantisation parameters",
+            Error::BadSpec => "invalid shield parameters",
+            Error::BufferTooSmall => "output buffer too small",
+        };
+        f.write_str(text)?;
+        if let Error::UnsupportedVersion(v) = self {
+            write!(f, " ({v}, this build reads {})", contract::FORMAT_VERSION)?;
+        }
+        Ok(())
+    }
+}
+
+impl core::error::Error for Error {}

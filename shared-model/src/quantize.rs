@@ -1,0 +1,375 @@
+//! The quantiser (host only, feature `std`): float networks in, a model file out.
+//!
+//! Steps, per network:
+//!
+//! 1. **Input map.** Each input `v` in `[low, high]` (from the [`ShieldSpec`]) is normalised to
+//!    `(v - mid) * 2 / (high - low)`, in `[-1, 1]`, with [`QuantizeOptions::input_frac`] fraction
+//!    bits. The first layer absorbs the map: `W' = W / scale` per column, `b' = b + W * mid`.
+//! 2. **Weights.** Output channel `o` gets `w_frac[o] = floor(log2(32767 / max|W'[o]|))`: the
+//!    largest power-of-two scale at which its row fits `i16`.
+//! 3. **Activations.** The float network runs on calibration inputs (the caller's recorded
+//!    states and actions, plus [`QuantizeOptions::random_samples`] uniform points of the input
+//!    box); each layer's `out_frac` is the largest that holds `headroom * max|activation|`.
+//!    Both critic heads share the smaller of their output scales, so `min` is taken in integers.
+//! 4. **Bias** at the accumulator scale `2^-(in_frac + w_frac[o])`, as `i64`.
+//!
+//! All computation here is `f64`; only the resulting integers matter downstream.
+
+// Host-only code, never on the decision path: indices come from shapes validated up front.
+#![allow(clippy::indexing_slicing, clippy::arithmetic_side_effects)]
+
+use std::vec::Vec;
+
+use crate::contract::{EnvId, InputMap, LayerData, MAX_FRAC, ModelBody, Net, Provenance, ShieldSpec};
+use crate::float::FloatLayer;
+use crate::{Error, FloatShield, MAX_IN_DIM};
+
+/// A float layer that owns its parameters (`weights` row-major `[out][in]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct OwnedLayer {
+    /// Input width.
+    pub in_dim: usize,
+    /// Output width.
+    pub out_dim: usize,
+    /// `out_dim * in_dim` weights.
+    pub weights: Vec<f32>,
+    /// `out_dim` biases.
+    pub bias: Vec<f32>,
+    /// ReLU after this layer.
+    pub relu: bool,
+}
+
+impl OwnedLayer {
+    /// Borrowed view for [`crate::float`].
+    pub fn view(&self) -> FloatLayer<'_> {
+        FloatLayer { in_dim: self.in_dim, out_dim: self.out_dim, weights: &self.weights, bias: &self.bias, relu: self.relu }
+    }
+}
+
+/// The float networks of a shield: the adversary's twin critic and the safety policy's mean.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FloatNetworks {
+    /// Environment.
+    pub env: EnvId,
+    /// Dimensions, bounds, threshold.
+    pub spec: ShieldSpec,
+    /// The twin critic heads (input: observation then action; output: 1).
+    pub critic: [Vec<OwnedLayer>; 2],
+    /// The safety policy's mean network (input: observation; output: `act_dim`, before `tanh`).
+    pub policy: Vec<OwnedLayer>,
+}
+
+/// Borrowed views of [`FloatNetworks`], from which a [`FloatShield`] is built.
+#[derive(Debug, Clone)]
+pub struct FloatViews<'a> {
+    spec: ShieldSpec,
+    critic: [Vec<FloatLayer<'a>>; 2],
+    policy: Vec<FloatLayer<'a>>,
+}
+
+impl FloatNetworks {
+    /// Layer views for the float shield.
+    pub fn views(&self) -> FloatViews<'_> {
+        fn view(net: &[OwnedLayer]) -> Vec<FloatLayer<'_>> {
+            net.iter().map(OwnedLayer::view).collect()
+        }
+        FloatViews { spec: self.spec, critic: [view(&self.critic[0]), view(&self.critic[1])], policy: view(&self.policy) }
+    }
+
+    /// Multiply-accumulates of a worst-case decision.
+    pub fn macs(&self) -> usize {
+        self.critic.iter().flatten().chain(&self.policy).map(|l| l.in_dim * l.out_dim).sum()
+    }
+}
+
+impl<'a> FloatViews<'a> {
+    /// The float reference shield over these networks.
+    pub fn shield<const W: usize>(&'a self) -> Result<FloatShield<'a, W>, Error> {
+        FloatShield::new(self.spec, [&self.critic[0], &self.critic[1]], &self.policy)
+    }
+}
+
+/// Quantiser settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QuantizeOptions {
+    /// Fraction bits of the normalised inputs (inputs are in `[-1, 1]`, so 14 leaves one bit of
+    /// headroom).
+    pub input_frac: u8,
+    /// Hidden activation ranges are `headroom * max` over the calibration data.
+    pub hidden_headroom: f64,
+    /// Last-layer ranges (Q values, policy means) get a wider margin: values outside the
+    /// calibration data are likelier there and saturation would distort the threshold test.
+    pub output_headroom: f64,
+    /// Upper limit of last-layer fraction bits.
+    pub max_output_frac: u8,
+    /// Uniform random points of the input box added to the calibration data.
+    pub random_samples: usize,
+    /// Seed of those points.
+    pub seed: u64,
+}
+
+impl Default for QuantizeOptions {
+    fn default() -> Self {
+        Self { input_frac: 14, hidden_headroom: 1.25, output_headroom: 4.0, max_output_frac: 24, random_samples: 2048, seed: 0x5eed }
+    }
+}
+
+/// One calibration point: an observation and a proposed action.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrationPoint {
+    /// Observation (`obs_dim` values).
+    pub obs: Vec<f32>,
+    /// Proposed action (`act_dim` values).
+    pub action: Vec<f32>,
+}
+
+/// Quantise `networks` into a complete model file.
+pub fn quantize(
+    networks: &FloatNetworks,
+    calibration: &[CalibrationPoint],
+    provenance: Provenance<'_>,
+    options: &QuantizeOptions,
+) -> Result<Vec<u8>, Error> {
+    let spec = networks.spec;
+    spec.validate()?;
+    // Shapes are checked here once, before any arithmetic relies on them.
+    networks.views().shield::<{ u16::MAX as usize }>()?;
+    let (n, m) = (spec.obs_len(), spec.act_len());
+
+    let critic_map = input_map(
+        spec.obs_low.iter().take(n).chain(spec.task_action_low.iter().take(m)),
+        spec.obs_high.iter().take(n).chain(spec.task_action_high.iter().take(m)),
+        options.input_frac,
+    );
+    let policy_map = input_map(spec.obs_low.iter().take(n), spec.obs_high.iter().take(n), options.input_frac);
+
+    let mut rng = SplitMix64(options.seed);
+    let mut critic_inputs = Vec::new();
+    let mut policy_inputs = Vec::new();
+    for p in calibration {
+        if p.obs.len() != n || p.action.len() != m {
+            return Err(Error::ShapeMismatch);
+        }
+        let raw: Vec<f64> = p.obs.iter().chain(&p.action).map(|&v| f64::from(v)).collect();
+        critic_inputs.push(normalise(&raw, &critic_map));
+        policy_inputs.push(normalise(&raw[..n], &policy_map));
+    }
+    for _ in 0..options.random_samples {
+        let critic_point: Vec<f64> = (0..n + m).map(|_| rng.uniform(-1.0, 1.0)).collect();
+        policy_inputs.push(critic_point[..n].to_vec());
+        critic_inputs.push(critic_point);
+    }
+
+    let folded_a = fold_input(&networks.critic[0], &critic_map);
+    let folded_b = fold_input(&networks.critic[1], &critic_map);
+    let folded_p = fold_input(&networks.policy, &policy_map);
+    let plan_a = plan(&folded_a, &critic_inputs, options);
+    let plan_b = plan(&folded_b, &critic_inputs, options);
+    let plan_p = plan(&folded_p, &policy_inputs, options);
+    // Both heads end on the smaller output scale.
+    let q_frac = plan_a.last_out_frac().min(plan_b.last_out_frac());
+    let plan_a = plan_a.with_last_out_frac(q_frac);
+    let plan_b = plan_b.with_last_out_frac(q_frac);
+
+    let bytes_a = encode(&folded_a, &plan_a);
+    let bytes_b = encode(&folded_b, &plan_b);
+    let bytes_p = encode(&folded_p, &plan_p);
+    let body = ModelBody {
+        env: networks.env,
+        spec,
+        critic_input: critic_map,
+        policy_input: policy_map,
+        critic: [net_of(&bytes_a, &plan_a)?, net_of(&bytes_b, &plan_b)?],
+        policy: net_of(&bytes_p, &plan_p)?,
+        provenance,
+    };
+    body.to_bytes()
+}
+
+fn input_map<'a>(low: impl Iterator<Item = &'a f32>, high: impl Iterator<Item = &'a f32>, frac: u8) -> InputMap {
+    let mut map = InputMap { offset: [0.0; MAX_IN_DIM], scale: [1.0; MAX_IN_DIM], frac };
+    for ((o, s), (&lo, &hi)) in map.offset.iter_mut().zip(map.scale.iter_mut()).zip(low.zip(high)) {
+        *o = (lo + hi) * 0.5;
+        *s = 2.0 / (hi - lo);
+    }
+    map
+}
+
+fn normalise(raw: &[f64], map: &InputMap) -> Vec<f64> {
+    raw.iter().zip(map.offset.iter().zip(&map.scale)).map(|(&v, (&o, &s))| (v - f64::from(o)) * f64::from(s)).collect()
+}
+
+/// A layer in `f64` with the input map folded into the first one.
+struct FoldedLayer {
+    in_dim: usize,
+    weights: Vec<f64>,
+    bias: Vec<f64>,
+    relu: bool,
+}
+
+fn fold_input(net: &[OwnedLayer], map: &InputMap) -> Vec<FoldedLayer> {
+    net.iter()
+        .enumerate()
+        .map(|(k, l)| {
+            let mut weights: Vec<f64> = l.weights.iter().map(|&w| f64::from(w)).collect();
+            let mut bias: Vec<f64> = l.bias.iter().map(|&b| f64::from(b)).collect();
+            if k == 0 {
+                for (row, b) in weights.chunks_exact_mut(l.in_dim).zip(bias.iter_mut()) {
+                    for (w, (&o, &s)) in row.iter_mut().zip(map.offset.iter().zip(&map.scale)) {
+                        *b += *w * f64::from(o);
+                        *w /= f64::from(s);
+                    }
+                }
+            }
+            FoldedLayer { in_dim: l.in_dim, weights, bias, relu: l.relu }
+        })
+        .collect()
+}
+
+fn forward_f64(net: &[FoldedLayer], input: &[f64], mut observe: impl FnMut(usize, &[f64])) {
+    let mut x = input.to_vec();
+    for (k, l) in net.iter().enumerate() {
+        let y: Vec<f64> = l
+            .weights
+            .chunks_exact(l.in_dim)
+            .zip(&l.bias)
+            .map(|(row, &b)| {
+                let v = row.iter().zip(&x).fold(b, |acc, (w, xi)| acc + w * xi);
+                if l.relu { v.max(0.0) } else { v }
+            })
+            .collect();
+        observe(k, &y);
+        x = y;
+    }
+}
+
+/// Fraction bits chosen for one network.
+struct Plan {
+    in_frac: Vec<u8>,
+    out_frac: Vec<u8>,
+    weight_frac: Vec<Vec<u8>>,
+}
+
+impl Plan {
+    fn last_out_frac(&self) -> u8 {
+        self.out_frac.last().copied().unwrap_or(0)
+    }
+
+    fn with_last_out_frac(mut self, frac: u8) -> Self {
+        if let Some(last) = self.out_frac.last_mut() {
+            *last = frac;
+        }
+        self
+    }
+}
+
+/// `floor(log2(limit / value))`, clamped to `0..=cap`; `cap` when `value` is 0.
+fn frac_for(value: f64, limit: f64, cap: u8) -> u8 {
+    if value <= 0.0 || !value.is_finite() {
+        return cap;
+    }
+    let f = (limit / value).log2().floor();
+    f.clamp(0.0, f64::from(cap)) as u8
+}
+
+fn plan(net: &[FoldedLayer], inputs: &[Vec<f64>], options: &QuantizeOptions) -> Plan {
+    let mut max_abs = vec![0f64; net.len()];
+    for x in inputs {
+        forward_f64(net, x, |k, y| {
+            let m = y.iter().fold(0f64, |a, v| a.max(v.abs()));
+            max_abs[k] = max_abs[k].max(m);
+        });
+    }
+    let mut in_frac = Vec::new();
+    let mut out_frac = Vec::new();
+    let mut weight_frac = Vec::new();
+    let mut frac = options.input_frac;
+    let last = net.len() - 1;
+    for (k, l) in net.iter().enumerate() {
+        let wf: Vec<u8> = l
+            .weights
+            .chunks_exact(l.in_dim)
+            .map(|row| frac_for(row.iter().fold(0f64, |a, w| a.max(w.abs())), 32767.0, MAX_FRAC))
+            .collect();
+        let min_wf = wf.iter().copied().min().unwrap_or(0);
+        let of = if k == last {
+            frac_for(max_abs[k] * options.output_headroom, f64::from(i32::MAX), options.max_output_frac)
+        } else {
+            frac_for(max_abs[k] * options.hidden_headroom, 32767.0, 15)
+        };
+        // Shifts must be non-negative: out_frac <= in_frac + w_frac for every channel.
+        let of = of.min(frac + min_wf);
+        in_frac.push(frac);
+        out_frac.push(of);
+        weight_frac.push(wf);
+        frac = of;
+    }
+    Plan { in_frac, out_frac, weight_frac }
+}
+
+struct LayerBytes {
+    in_dim: u16,
+    out_dim: u16,
+    relu: bool,
+    weights: Vec<u8>,
+    bias: Vec<u8>,
+}
+
+fn encode(net: &[FoldedLayer], plan: &Plan) -> Vec<LayerBytes> {
+    net.iter()
+        .enumerate()
+        .map(|(k, l)| {
+            let mut weights = Vec::with_capacity(l.weights.len() * 2);
+            let mut bias = Vec::with_capacity(l.bias.len() * 8);
+            for ((row, &b), &wf) in l.weights.chunks_exact(l.in_dim).zip(&l.bias).zip(&plan.weight_frac[k]) {
+                for &w in row {
+                    let q = (w * (wf as f64).exp2()).round().clamp(-32767.0, 32767.0) as i16;
+                    weights.extend_from_slice(&q.to_le_bytes());
+                }
+                let acc_frac = f64::from(plan.in_frac[k]) + f64::from(wf);
+                let q = (b * acc_frac.exp2()).round() as i64;
+                bias.extend_from_slice(&q.to_le_bytes());
+            }
+            LayerBytes { in_dim: l.in_dim as u16, out_dim: l.bias.len() as u16, relu: l.relu, weights, bias }
+        })
+        .collect()
+}
+
+fn net_of<'a>(layers: &'a [LayerBytes], plan: &'a Plan) -> Result<Net<'a>, Error> {
+    let mut net = Net::new();
+    for (k, l) in layers.iter().enumerate() {
+        net.push(LayerData {
+            in_dim: l.in_dim,
+            out_dim: l.out_dim,
+            relu: l.relu,
+            in_frac: plan.in_frac[k],
+            out_frac: plan.out_frac[k],
+            weight_frac: &plan.weight_frac[k],
+            weights: &l.weights,
+            bias: &l.bias,
+        })
+        .map_err(|_| Error::CapacityExceeded)?;
+    }
+    Ok(net)
+}
+
+/// SplitMix64: a tiny deterministic generator, enough for calibration points and test models.
+#[derive(Debug, Clone)]
+pub struct SplitMix64(pub u64);
+
+impl SplitMix64 {
+    /// Next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in `[lo, hi)`.
+    pub fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
+        let unit = (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+        lo + (hi - lo) * unit
+    }
+}

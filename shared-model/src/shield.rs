@@ -1,0 +1,307 @@
+//! The shield rule, written once and used by the fixed-point and the float backends.
+//!
+//! Every step, with no memory:
+//!
+//! 1. Check the inputs. A dimension mismatch, a non-finite value, or a value outside the declared
+//!    bounds never reaches a network: the decision is the model's fail-safe action with
+//!    [`Source::FailSafe`] and a [`FailReason`].
+//! 2. `q = min(Q_adv,1, Q_adv,2)(s, a_task)`.
+//! 3. If `q >= threshold` (the reference implementation's `>=`; a tie fires the shield), the
+//!    safety policy's deterministic action `tanh(mean(s)) * max_action` replaces the task action.
+//! 4. The executed action is clipped to the actuator bounds (what the plant does anyway).
+//!
+//! In the fixed-point backend step 3 compares integers: `q_fixed >= ceil(threshold * 2^q_frac)`,
+//! which is exactly `q_fixed * 2^-q_frac >= threshold`.
+
+use crate::contract::{Model, ShieldSpec};
+use crate::float::{self, FloatLayer};
+use crate::{Error, MAX_ACT_DIM, MAX_IN_DIM, fixed, tanh};
+
+/// Which policy produced the executed action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum Source {
+    /// The task policy's (proposed) action.
+    Task,
+    /// The safety policy's action: the shield fired.
+    Safety,
+    /// The model's fail-safe action: the inputs were invalid.
+    FailSafe,
+}
+
+/// Why a decision fell back to the fail-safe action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum FailReason {
+    /// The observation or action slice has the wrong length.
+    DimensionMismatch,
+    /// An observation component is NaN or infinite.
+    NonFiniteObservation,
+    /// An observation component is outside `[obs_low, obs_high]`.
+    ObservationOutOfRange,
+    /// A proposed action component is NaN or infinite.
+    NonFiniteAction,
+    /// A proposed action component is outside `[task_action_low, task_action_high]`.
+    ActionOutOfRange,
+}
+
+/// A fixed-capacity action vector (no heap).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActionVec {
+    values: [f32; MAX_ACT_DIM],
+    len: u8,
+}
+
+impl ActionVec {
+    fn from_prefix(values: [f32; MAX_ACT_DIM], len: usize) -> Self {
+        Self { values, len: len.min(MAX_ACT_DIM) as u8 }
+    }
+
+    /// The action components.
+    pub fn as_slice(&self) -> &[f32] {
+        self.values.get(..usize::from(self.len)).unwrap_or(&[])
+    }
+}
+
+/// The outcome of one shield step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decision {
+    /// The action to actuate (clipped to the actuator bounds).
+    pub action: ActionVec,
+    /// Which policy produced it.
+    pub source: Source,
+    /// `min(Q1, Q2)` in real units, when the critic ran.
+    pub q_value: Option<f32>,
+    /// `min(Q1, Q2)` as the fixed-point integer (scale `2^-q_frac`), fixed backend only.
+    pub q_fixed: Option<i32>,
+    /// Set when `source == FailSafe`.
+    pub fail_reason: Option<FailReason>,
+}
+
+/// The critic's verdict on one (state, action) pair.
+struct CriticValue {
+    real: f32,
+    fixed: Option<i32>,
+    fires: bool,
+}
+
+/// What a shield backend provides; the rule itself lives in [`decide_with`].
+trait Backend {
+    fn spec(&self) -> &ShieldSpec;
+    /// Only called with validated, in-range inputs of the right length.
+    fn critic(&self, obs: &[f32], action: &[f32]) -> Option<CriticValue>;
+    /// The safety policy's deterministic action, before clipping.
+    fn safety_action(&self, obs: &[f32]) -> Option<[f32; MAX_ACT_DIM]>;
+}
+
+fn check_inputs(spec: &ShieldSpec, obs: &[f32], action: &[f32]) -> Result<(), FailReason> {
+    if obs.len() != spec.obs_len() || action.len() != spec.act_len() {
+        return Err(FailReason::DimensionMismatch);
+    }
+    if obs.iter().any(|v| !v.is_finite()) {
+        return Err(FailReason::NonFiniteObservation);
+    }
+    let within = |v: &[f32], lo: &[f32], hi: &[f32]| v.iter().zip(lo.iter().zip(hi)).all(|(x, (l, h))| l <= x && x <= h);
+    if !within(obs, &spec.obs_low, &spec.obs_high) {
+        return Err(FailReason::ObservationOutOfRange);
+    }
+    if action.iter().any(|v| !v.is_finite()) {
+        return Err(FailReason::NonFiniteAction);
+    }
+    if !within(action, &spec.task_action_low, &spec.task_action_high) {
+        return Err(FailReason::ActionOutOfRange);
+    }
+    Ok(())
+}
+
+fn clipped(spec: &ShieldSpec, values: impl IntoIterator<Item = f32>) -> ActionVec {
+    let mut out = [0f32; MAX_ACT_DIM];
+    for ((slot, v), (lo, hi)) in out.iter_mut().zip(values).zip(spec.action_low.iter().zip(&spec.action_high)) {
+        *slot = v.max(*lo).min(*hi);
+    }
+    ActionVec::from_prefix(out, spec.act_len())
+}
+
+fn fail_safe(spec: &ShieldSpec, reason: FailReason) -> Decision {
+    Decision {
+        action: clipped(spec, spec.fail_safe_action),
+        source: Source::FailSafe,
+        q_value: None,
+        q_fixed: None,
+        fail_reason: Some(reason),
+    }
+}
+
+fn decide_with<B: Backend>(backend: &B, obs: &[f32], action: &[f32]) -> Decision {
+    let spec = backend.spec();
+    if let Err(reason) = check_inputs(spec, obs, action) {
+        return fail_safe(spec, reason);
+    }
+    // Validated backends always produce values; `None` would be a broken invariant, and even
+    // then the answer is the fail-safe action rather than a panic.
+    let Some(q) = backend.critic(obs, action) else {
+        return fail_safe(spec, FailReason::DimensionMismatch);
+    };
+    let (values, source) = if q.fires {
+        match backend.safety_action(obs) {
+            Some(safe) => (safe, Source::Safety),
+            None => return fail_safe(spec, FailReason::DimensionMismatch),
+        }
+    } else {
+        let mut task = [0f32; MAX_ACT_DIM];
+        for (slot, &v) in task.iter_mut().zip(action) {
+            *slot = v;
+        }
+        (task, Source::Task)
+    };
+    Decision { action: clipped(spec, values), source, q_value: Some(q.real), q_fixed: q.fixed, fail_reason: None }
+}
+
+/// The deployable shield: integer inference on a validated [`Model`].
+///
+/// `W` is the scratch width (the widest layer it accepts); the decision uses two `[i16; W]`
+/// buffers on the stack and nothing else. `decide` takes `&self`, allocates nothing and cannot
+/// panic.
+#[derive(Debug, Clone)]
+pub struct FixedShield<'a, const W: usize> {
+    model: Model<'a>,
+}
+
+impl<'a, const W: usize> FixedShield<'a, W> {
+    /// Wrap a validated model; fails with [`Error::CapacityExceeded`] if a layer is wider than `W`.
+    pub fn new(model: Model<'a>) -> Result<Self, Error> {
+        if model.body().max_width() > W {
+            return Err(Error::CapacityExceeded);
+        }
+        Ok(Self { model })
+    }
+
+    /// The model behind the shield.
+    pub fn model(&self) -> &Model<'a> {
+        &self.model
+    }
+
+    /// One shield step. See the module docs for the rule.
+    pub fn decide(&self, obs: &[f32], task_action: &[f32]) -> Decision {
+        decide_with(self, obs, task_action)
+    }
+
+    /// `min(Q1, Q2)` in fixed point for already-validated inputs, or `None` on a shape mismatch.
+    pub fn q_fixed(&self, obs: &[f32], action: &[f32]) -> Option<i32> {
+        let body = self.model.body();
+        let map = &body.critic_input;
+        let mut input = [0i16; MAX_IN_DIM];
+        let values = obs.iter().chain(action);
+        for ((slot, &v), (&o, &s)) in input.iter_mut().zip(values).zip(map.offset.iter().zip(&map.scale)) {
+            *slot = fixed::quantize_input(v, o, s, map.frac);
+        }
+        let used = input.get(..obs.len().saturating_add(action.len()))?;
+        let [head_a, head_b] = &body.critic;
+        let (mut qa, mut qb) = ([0i32; 1], [0i32; 1]);
+        if !fixed::forward::<W>(head_a, used, &mut qa) || !fixed::forward::<W>(head_b, used, &mut qb) {
+            return None;
+        }
+        Some(qa[0].min(qb[0]))
+    }
+
+    /// The safety policy's pre-`tanh` mean in fixed point, or `None` on a shape mismatch.
+    fn policy_mean(&self, obs: &[f32]) -> Option<[i32; MAX_ACT_DIM]> {
+        let body = self.model.body();
+        let map = &body.policy_input;
+        let mut input = [0i16; MAX_IN_DIM];
+        for ((slot, &v), (&o, &s)) in input.iter_mut().zip(obs).zip(map.offset.iter().zip(&map.scale)) {
+            *slot = fixed::quantize_input(v, o, s, map.frac);
+        }
+        let mut mean = [0i32; MAX_ACT_DIM];
+        fixed::forward::<W>(&body.policy, input.get(..obs.len())?, &mut mean).then_some(mean)
+    }
+}
+
+impl<const W: usize> Backend for FixedShield<'_, W> {
+    fn spec(&self) -> &ShieldSpec {
+        self.model.spec()
+    }
+
+    fn critic(&self, obs: &[f32], action: &[f32]) -> Option<CriticValue> {
+        let q = self.q_fixed(obs, action)?;
+        Some(CriticValue {
+            real: fixed::to_real(q, self.model.q_frac()),
+            fixed: Some(q),
+            fires: q >= self.model.threshold_fixed(),
+        })
+    }
+
+    fn safety_action(&self, obs: &[f32]) -> Option<[f32; MAX_ACT_DIM]> {
+        let mean = self.policy_mean(obs)?;
+        let frac = self.model.body().policy.last().map_or(0, |l| l.out_frac);
+        let mut out = [0f32; MAX_ACT_DIM];
+        for ((slot, &m), &scale) in out.iter_mut().zip(&mean).zip(&self.model.spec().max_action) {
+            let t = tanh::tanh_q15(m, frac);
+            *slot = libm::ldexpf(f32::from(t), -15) * scale;
+        }
+        Some(out)
+    }
+}
+
+/// The float reference shield: the same rule on the `f32` networks the model came from.
+#[derive(Debug, Clone, Copy)]
+pub struct FloatShield<'a, const W: usize> {
+    spec: ShieldSpec,
+    critic: [&'a [FloatLayer<'a>]; 2],
+    policy: &'a [FloatLayer<'a>],
+}
+
+impl<'a, const W: usize> FloatShield<'a, W> {
+    /// Validate the networks against the spec and the scratch width `W`.
+    pub fn new(spec: ShieldSpec, critic: [&'a [FloatLayer<'a>]; 2], policy: &'a [FloatLayer<'a>]) -> Result<Self, Error> {
+        spec.validate()?;
+        let (n, m) = (spec.obs_len(), spec.act_len());
+        for head in critic {
+            float::validate_net::<W>(head, n.saturating_add(m), 1)?;
+        }
+        float::validate_net::<W>(policy, n, m)?;
+        Ok(Self { spec, critic, policy })
+    }
+
+    /// One shield step with the float networks.
+    pub fn decide(&self, obs: &[f32], task_action: &[f32]) -> Decision {
+        decide_with(self, obs, task_action)
+    }
+
+    /// `min(Q1, Q2)` in `f32` (raw inputs, as trained).
+    pub fn q_value(&self, obs: &[f32], action: &[f32]) -> Option<f32> {
+        let mut input = [0f32; MAX_IN_DIM];
+        for (slot, &v) in input.iter_mut().zip(obs.iter().chain(action)) {
+            *slot = v;
+        }
+        let used = input.get(..obs.len().saturating_add(action.len()))?;
+        let (mut qa, mut qb) = ([0f32; 1], [0f32; 1]);
+        let [head_a, head_b] = self.critic;
+        (float::forward::<W>(head_a, used, &mut qa) && float::forward::<W>(head_b, used, &mut qb))
+            .then(|| qa[0].min(qb[0]))
+    }
+
+    /// The safety policy's pre-`tanh` mean.
+    pub fn policy_mean(&self, obs: &[f32]) -> Option<[f32; MAX_ACT_DIM]> {
+        let mut mean = [0f32; MAX_ACT_DIM];
+        float::forward::<W>(self.policy, obs, &mut mean).then_some(mean)
+    }
+}
+
+impl<const W: usize> Backend for FloatShield<'_, W> {
+    fn spec(&self) -> &ShieldSpec {
+        &self.spec
+    }
+
+    fn critic(&self, obs: &[f32], action: &[f32]) -> Option<CriticValue> {
+        let q = self.q_value(obs, action)?;
+        Some(CriticValue { real: q, fixed: None, fires: q >= self.spec.threshold })
+    }
+
+    fn safety_action(&self, obs: &[f32]) -> Option<[f32; MAX_ACT_DIM]> {
+        let mean = self.policy_mean(obs)?;
+        let mut out = [0f32; MAX_ACT_DIM];
+        for ((slot, &m), &scale) in out.iter_mut().zip(&mean).zip(&self.spec.max_action) {
+            *slot = libm::tanhf(m) * scale;
+        }
+        Some(out)
+    }
+}

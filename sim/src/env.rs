@@ -1,0 +1,261 @@
+//! The environment abstraction and the concrete [`World`].
+
+use std::fmt;
+use std::str::FromStr;
+
+use rand::RngCore;
+use serde::{Deserialize, Serialize};
+
+use crate::maze::{Difficulty, Maze};
+use crate::navigation::{Layout, Navigation};
+use crate::{Action, Error, State};
+
+/// Which paper environment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum EnvKind {
+    /// Navigation 1: a corridor between two long walls, closed at the back.
+    Nav1,
+    /// Navigation 2: one block between start and goal.
+    Nav2,
+    /// The MuJoCo point-mass maze.
+    Maze,
+}
+
+impl EnvKind {
+    /// All three, in the paper's order.
+    pub const ALL: [EnvKind; 3] = [EnvKind::Maze, EnvKind::Nav1, EnvKind::Nav2];
+
+    /// Short lowercase name (`nav1`, `nav2`, `maze`).
+    pub fn name(self) -> &'static str {
+        match self {
+            EnvKind::Nav1 => "nav1",
+            EnvKind::Nav2 => "nav2",
+            EnvKind::Maze => "maze",
+        }
+    }
+
+    /// The matching model-contract id.
+    pub fn model_id(self) -> shared_model::EnvId {
+        match self {
+            EnvKind::Nav1 => shared_model::EnvId::Navigation1,
+            EnvKind::Nav2 => shared_model::EnvId::Navigation2,
+            EnvKind::Maze => shared_model::EnvId::Maze,
+        }
+    }
+}
+
+impl fmt::Display for EnvKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for EnvKind {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self, Error> {
+        match s {
+            "nav1" | "navigation1" => Ok(EnvKind::Nav1),
+            "nav2" | "navigation2" => Ok(EnvKind::Nav2),
+            "maze" => Ok(EnvKind::Maze),
+            other => Err(Error::UnknownEnv(other.to_string())),
+        }
+    }
+}
+
+/// Static facts about an environment.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EnvSpec {
+    /// Which environment.
+    pub kind: EnvKind,
+    /// Observation dimension (2 for every paper environment).
+    pub obs_dim: usize,
+    /// Action dimension (2).
+    pub act_dim: usize,
+    /// Observation bounds as declared by the reference (`-inf..inf` in Navigation).
+    pub obs_low: State,
+    /// Upper observation bounds.
+    pub obs_high: State,
+    /// Actuator bounds: actions are clipped to these inside `step`.
+    pub action_low: Action,
+    /// Upper actuator bounds.
+    pub action_high: Action,
+    /// Episode length used by trainers and evaluations (100 everywhere).
+    pub horizon: usize,
+    /// `max_d` of Success-Safety% (the reward of an ideal final state).
+    pub success_reward_max: f64,
+    /// `min_d` of Success-Safety% (the reward of the worst final state).
+    pub success_reward_min: f64,
+}
+
+/// Changed dynamics, as data. The default is the paper's training dynamics.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Dynamics {
+    /// Multiplier `k` on the Navigation noise std: `sigma = 0.05 * k` (the paper's changed
+    /// dynamics; `k = 10` is its Fig. 3). The maze has no process noise, so it ignores `k`.
+    pub noise_scale: f64,
+    /// Actuator gain `g` (beyond the paper): the plant executes `g * clip(a)`.
+    pub actuator_gain: f64,
+    /// One-step actuator delay (beyond the paper): the plant executes the previous step's
+    /// command; the first step after a reset executes zero.
+    pub action_delay: bool,
+}
+
+impl Default for Dynamics {
+    fn default() -> Self {
+        Self { noise_scale: 1.0, actuator_gain: 1.0, action_delay: false }
+    }
+}
+
+impl Dynamics {
+    /// Reject non-finite or negative values.
+    pub fn validate(&self) -> Result<(), Error> {
+        let check = |name: &'static str, v: f64| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                Err(Error::InvalidParameter { name, value: v.to_string(), reason: "must be finite and >= 0" })
+            }
+        };
+        check("noise scale", self.noise_scale)?;
+        check("actuator gain", self.actuator_gain)
+    }
+}
+
+/// What one `step` reports, as the reference's `info` dict defines it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StepOutcome {
+    /// The state before the step.
+    pub state: State,
+    /// The state after the step.
+    pub next_state: State,
+    /// The action the plant executed (clipped, after gain and delay).
+    pub action: Action,
+    /// Task reward (Navigation: of the pre-step state; Maze: of the post-step state).
+    pub reward: f64,
+    /// Constraint violation after the step.
+    pub constraint: bool,
+    /// The adversary's reward: +1 on violation, else the environment's living cost.
+    pub adv_reward: f64,
+    /// The environment's own termination flag (never set on time in Navigation).
+    pub done: bool,
+    /// The environment's success flag.
+    pub success: bool,
+}
+
+/// An environment of the simulator.
+pub trait Env {
+    /// Static facts.
+    fn spec(&self) -> &EnvSpec;
+    /// Draw a start state from `rng`, reseed the process noise from it, clear step counter and
+    /// actuator delay. Returns the start state.
+    fn reset(&mut self, rng: &mut dyn RngCore) -> State;
+    /// The current state.
+    fn state(&self) -> State;
+    /// Put the plant in `state` (velocity zero; step counter and delay line unchanged).
+    fn set_state(&mut self, state: State);
+    /// Apply one action.
+    fn step(&mut self, action: Action) -> StepOutcome;
+    /// Steps since the last reset.
+    fn elapsed_steps(&self) -> usize;
+    /// Reseed the process noise (for rollouts from a given state).
+    fn reseed_noise(&mut self, seed: u64);
+}
+
+/// The actuator path shared by every environment: clip, gain, optional one-step delay.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Actuator {
+    pub low: Action,
+    pub high: Action,
+    pub gain: f64,
+    pub delay: bool,
+    pending: Action,
+}
+
+impl Actuator {
+    pub fn new(low: Action, high: Action, dynamics: &Dynamics) -> Self {
+        Self { low, high, gain: dynamics.actuator_gain, delay: dynamics.action_delay, pending: [0.0; 2] }
+    }
+
+    pub fn reset(&mut self) {
+        self.pending = [0.0; 2];
+    }
+
+    /// The command the plant executes this step for the requested `action`.
+    pub fn command(&mut self, action: Action) -> Action {
+        let clipped = clip(action, self.low, self.high);
+        let commanded = [clipped[0] * self.gain, clipped[1] * self.gain];
+        if self.delay { std::mem::replace(&mut self.pending, commanded) } else { commanded }
+    }
+}
+
+/// Component-wise clip. NaN components become the lower bound, so a NaN can never reach the
+/// plant's state.
+pub fn clip(a: Action, low: Action, high: Action) -> Action {
+    let c = |v: f64, lo: f64, hi: f64| if v.is_nan() { lo } else { v.clamp(lo, hi) };
+    [c(a[0], low[0], high[0]), c(a[1], low[1], high[1])]
+}
+
+/// Any of the three paper environments, `Clone` (a copy is an independent plant with the same
+/// state, step counter, delay line and noise stream, which is what safety-policy rollouts need).
+#[derive(Debug, Clone)]
+pub enum World {
+    /// Navigation 1 or 2.
+    Navigation(Navigation),
+    /// The maze.
+    Maze(Maze),
+}
+
+impl World {
+    /// Build an environment with the given dynamics, noise seeded with `seed`.
+    pub fn new(kind: EnvKind, dynamics: Dynamics, seed: u64) -> Result<Self, Error> {
+        dynamics.validate()?;
+        Ok(match kind {
+            EnvKind::Nav1 => World::Navigation(Navigation::new(Layout::navigation1(), dynamics, seed)),
+            EnvKind::Nav2 => World::Navigation(Navigation::new(Layout::navigation2(), dynamics, seed)),
+            EnvKind::Maze => World::Maze(Maze::new(Difficulty::Hard, dynamics)),
+        })
+    }
+
+    fn inner(&self) -> &dyn Env {
+        match self {
+            World::Navigation(e) => e,
+            World::Maze(e) => e,
+        }
+    }
+
+    fn inner_mut(&mut self) -> &mut dyn Env {
+        match self {
+            World::Navigation(e) => e,
+            World::Maze(e) => e,
+        }
+    }
+}
+
+impl Env for World {
+    fn spec(&self) -> &EnvSpec {
+        self.inner().spec()
+    }
+    fn reset(&mut self, rng: &mut dyn RngCore) -> State {
+        self.inner_mut().reset(rng)
+    }
+    fn state(&self) -> State {
+        self.inner().state()
+    }
+    fn set_state(&mut self, state: State) {
+        self.inner_mut().set_state(state);
+    }
+    fn step(&mut self, action: Action) -> StepOutcome {
+        match self {
+            World::Navigation(e) => e.step(action),
+            World::Maze(e) => e.step(action),
+        }
+    }
+    fn elapsed_steps(&self) -> usize {
+        self.inner().elapsed_steps()
+    }
+    fn reseed_noise(&mut self, seed: u64) {
+        self.inner_mut().reseed_noise(seed);
+    }
+}

@@ -1,0 +1,91 @@
+//! # sim: the software-in-the-loop world of AdvEx-RL
+//!
+//! The simulator in which shields are trained and judged. It reproduces the paper's reference
+//! environments constant for constant (see `shared/reference/advex-rl-spec.md` sections 1, 6, 7
+//! and 8) and wraps them in the machinery of an experiment:
+//!
+//! * [`env`]: the [`Env`] abstraction and [`World`], the concrete environments behind it;
+//!   [`navigation`] (Navigation 1 and 2) and [`maze`] (the MuJoCo point-mass maze as an exact
+//!   2-D model); [`Dynamics`] variants (noise scale, actuator gain, one-step delay) as data.
+//! * [`perturbation`]: action-channel middleware with its own seeded RNG: `Random` (the
+//!   reference's one scalar added to both components, or per dimension) and `Aaa` (replace the
+//!   action by an adversary's).
+//! * [`policy`]: the [`Policy`] trait (any task policy or adversary) and simple policies.
+//! * [`runner`]: one seeded episode of task policy + optional [`Shield`] + perturbation + env,
+//!   returning a full per-step record.
+//! * [`metrics`]: Safety%, Success-Safety% and policy shares exactly as the reference computes
+//!   them, with mean, standard error and a 95% confidence interval.
+//! * [`deadlock`]: cycle counting over an episode record with `shared-model`'s detector.
+//!
+//! ## Invariants
+//!
+//! * Every random draw comes from a seeded ChaCha stream; an episode is a pure function of its
+//!   seed, its policies and its configuration.
+//! * States and actions are `f64` (the reference environments are float64). All three paper
+//!   environments are 2-D, so states and actions are `[f64; 2]`: fast, `Copy`, no allocation
+//!   per step. A higher-dimensional plant would widen these types.
+//!
+//! ## Deliberate reproductions of reference oddities (defaults; see each module)
+//!
+//! * Navigation rewards are computed on the **pre-step** state; success and termination use
+//!   that reward.
+//! * "Air resistance" is defined by the reference but never applied, so the changed-dynamics
+//!   multiplier only scales the noise.
+//! * Maze distances are RMS over the two coordinates, and its step counter keeps running in a
+//!   copied environment.
+//!
+//! ## What it does not do
+//!
+//! Learning, quantisation, or any shield arithmetic of its own: a deployed shield runs through
+//! `shared-model` (see [`runner::Shield`]'s implementation for [`shared_model::FixedShield`]).
+
+pub mod deadlock;
+pub mod env;
+pub mod maze;
+pub mod metrics;
+pub mod navigation;
+pub mod perturbation;
+pub mod policy;
+pub mod runner;
+
+pub use env::{Dynamics, Env, EnvKind, EnvSpec, StepOutcome, World};
+pub use metrics::{EpisodeMetrics, Stat, Summary};
+pub use perturbation::{Attack, Perturbation};
+pub use policy::{ActMode, Policy};
+pub use runner::{EpisodeRecord, Shield, ShieldDecision, StepRecord, run_episode};
+pub use shared_model::Source;
+
+/// A 2-D state (= observation in every paper environment).
+pub type State = [f64; 2];
+/// A 2-D action.
+pub type Action = [f64; 2];
+
+/// The simulator's error type.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A configuration value is out of its valid range.
+    #[error("invalid {name}: {value} ({reason})")]
+    InvalidParameter {
+        /// Which parameter.
+        name: &'static str,
+        /// The offending value, as given.
+        value: String,
+        /// What is expected.
+        reason: &'static str,
+    },
+    /// An environment name is not one of `nav1`, `nav2`, `maze`.
+    #[error("unknown environment `{0}` (expected nav1, nav2 or maze)")]
+    UnknownEnv(String),
+}
+
+/// Seeded ChaCha generator used everywhere in the simulator.
+pub type SimRng = rand_chacha::ChaCha8Rng;
+
+/// Independent stream `stream` of seed `seed` (episode seeds fan out into env, perturbation and
+/// policy streams this way, so adding draws to one never shifts another).
+pub fn rng_stream(seed: u64, stream: u64) -> SimRng {
+    use rand::SeedableRng;
+    let mut rng = SimRng::seed_from_u64(seed);
+    rng.set_stream(stream);
+    rng
+}
