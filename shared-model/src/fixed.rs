@@ -38,22 +38,64 @@ pub fn saturate_i32(v: i64) -> i32 {
     v.clamp(i64::from(i32::MIN), i64::from(i32::MAX)) as i32
 }
 
-/// Quantise one real input: `round((value - offset) * scale * 2^frac)`, saturated to `i16`.
+/// Largest magnitude of a quantised network input (`2^30`): inputs are `i32`, so that the first
+/// layer, which is tiny (`in_dim <= 12`), keeps the full precision of an `f32` observation.
+pub const INPUT_LIMIT: i32 = 1 << 30;
+
+/// Quantise one real input: `round((value - offset) * scale * 2^frac)`, saturated to
+/// `+-INPUT_LIMIT`.
 ///
 /// Uses only IEEE-exact `f32` operations (subtract, multiply, exact power-of-two scaling) and
 /// `libm::roundf`, so host and target agree bit for bit. The caller has rejected non-finite
 /// values; a NaN would quantise to 0.
 #[inline]
-pub fn quantize_input(value: f32, offset: f32, scale: f32, frac: u8) -> i16 {
+pub fn quantize_input(value: f32, offset: f32, scale: f32, frac: u8) -> i32 {
     let normalised = (value - offset) * scale;
     let scaled = libm::ldexpf(normalised, i32::from(frac));
-    libm::roundf(scaled) as i16
+    (libm::roundf(scaled) as i32).clamp(INPUT_LIMIT.wrapping_neg(), INPUT_LIMIT)
+}
+
+/// Largest magnitude of a 4-byte weight; larger stored values are clamped when read.
+pub const WIDE_WEIGHT_LIMIT: i32 = 1 << 24;
+
+/// An activation type a layer can consume: `i16` between hidden layers, `i32` at the input.
+///
+/// Overflow analysis of the `i64` accumulator: `i16 x i16 <= 2^30`, `i16 x wide <= 2^39`,
+/// `i32 x i16 <= 2^45`, `i32 x wide <= 2^54`. Hidden layers have at most 65535 inputs (`< 2^16`,
+/// sums below `2^55`) and input layers at most 12 (`< 2^4`, sums below `2^58`): no overflow.
+pub trait Activation: Copy {
+    /// `self * w` for an `i16` weight.
+    fn times(self, w: i16) -> i64;
+    /// `self * w` for a wide weight (already clamped to [`WIDE_WEIGHT_LIMIT`]).
+    fn times_wide(self, w: i32) -> i64;
+}
+
+impl Activation for i16 {
+    #[inline]
+    fn times(self, w: i16) -> i64 {
+        i64::from(i32::from(w).wrapping_mul(i32::from(self)))
+    }
+    #[inline]
+    fn times_wide(self, w: i32) -> i64 {
+        i64::from(w).wrapping_mul(i64::from(self))
+    }
+}
+
+impl Activation for i32 {
+    #[inline]
+    fn times(self, w: i16) -> i64 {
+        i64::from(w).wrapping_mul(i64::from(self))
+    }
+    #[inline]
+    fn times_wide(self, w: i32) -> i64 {
+        i64::from(w).wrapping_mul(i64::from(self))
+    }
 }
 
 /// Real value of a fixed-point number: `value * 2^-frac`.
 #[inline]
 pub fn to_real(value: i32, frac: u8) -> f32 {
-    libm::ldexpf(value as f32, -i32::from(frac))
+    libm::ldexpf(value as f32, i32::from(frac).wrapping_neg())
 }
 
 /// Right shift of output channel `o`: `in_frac + w_frac - out_frac`, clamped to `0..=MAX_SHIFT`.
@@ -70,37 +112,52 @@ pub fn channel_shift(layer: &LayerData<'_>, weight_frac: u8) -> u8 {
 /// `x` must hold `layer.in_dim` values; shorter input yields no outputs rather than a panic
 /// (validated models never hit that case).
 #[inline]
-fn for_each_output(layer: &LayerData<'_>, x: &[i16], mut emit: impl FnMut(i64)) {
+fn for_each_output<X: Activation>(layer: &LayerData<'_>, x: &[X], mut emit: impl FnMut(i64)) {
     let in_dim = usize::from(layer.in_dim);
     if x.len() < in_dim || in_dim == 0 {
         return;
     }
-    let row_bytes = in_dim.saturating_mul(2);
+    let wide = layer.weight_bytes == 4;
+    let row_bytes = in_dim.saturating_mul(if wide { 4 } else { 2 });
     let rows = layer.weights.chunks_exact(row_bytes);
     let biases = layer.bias.chunks_exact(8);
     for ((row, bias), &w_frac) in rows.zip(biases).zip(layer.weight_frac) {
-        let dot = dot_i16(row, x);
+        let dot = if wide {
+            dot_wide(row, x)
+        } else {
+            dot_i16(row, x)
+        };
         let bias = <[u8; 8]>::try_from(bias).map_or(0, i64::from_le_bytes);
         let acc = dot.saturating_add(bias);
         emit(round_shift(acc, channel_shift(layer, w_frac)));
     }
 }
 
-/// `sum_i w[i] * x[i]` for little-endian `i16` weight bytes. Each product is at most `2^30` in
-/// magnitude and a row has at most 65535 entries, so the `i64` sum cannot overflow.
+/// `sum_i w[i] * x[i]` for little-endian `i16` weight bytes (see [`Activation::times`] for why
+/// the `i64` sum cannot overflow).
 #[inline]
-fn dot_i16(row: &[u8], x: &[i16]) -> i64 {
+fn dot_i16<X: Activation>(row: &[u8], x: &[X]) -> i64 {
     row.chunks_exact(2).zip(x).fold(0i64, |acc, (w, &xi)| {
         let w = match *w {
             [lo, hi] => i16::from_le_bytes([lo, hi]),
             _ => 0,
         };
-        acc.wrapping_add(i64::from(i32::from(w).wrapping_mul(i32::from(xi))))
+        acc.wrapping_add(xi.times(w))
+    })
+}
+
+/// As [`dot_i16`] for 4-byte weights, each clamped to `+-WIDE_WEIGHT_LIMIT`.
+#[inline]
+fn dot_wide<X: Activation>(row: &[u8], x: &[X]) -> i64 {
+    row.chunks_exact(4).zip(x).fold(0i64, |acc, (w, &xi)| {
+        let w = <[u8; 4]>::try_from(w).map_or(0, i32::from_le_bytes);
+        let w = w.clamp(WIDE_WEIGHT_LIMIT.wrapping_neg(), WIDE_WEIGHT_LIMIT);
+        acc.wrapping_add(xi.times_wide(w))
     })
 }
 
 /// A hidden layer: outputs saturate to `i16`, then ReLU if the layer has it.
-pub fn dense_hidden(layer: &LayerData<'_>, x: &[i16], y: &mut [i16]) {
+pub fn dense_hidden<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i16]) {
     let mut out = y.iter_mut();
     let relu = layer.relu;
     for_each_output(layer, x, |v| {
@@ -112,7 +169,7 @@ pub fn dense_hidden(layer: &LayerData<'_>, x: &[i16], y: &mut [i16]) {
 }
 
 /// The last layer of a network: outputs saturate to `i32`, no activation.
-pub fn dense_output(layer: &LayerData<'_>, x: &[i16], y: &mut [i32]) {
+pub fn dense_output<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i32]) {
     let mut out = y.iter_mut();
     for_each_output(layer, x, |v| {
         if let Some(slot) = out.next() {
@@ -121,42 +178,53 @@ pub fn dense_output(layer: &LayerData<'_>, x: &[i16], y: &mut [i32]) {
     });
 }
 
-/// Run a whole network on a quantised input.
+/// Run a whole network on a quantised input (`i32`, see [`INPUT_LIMIT`]).
 ///
 /// `W` is the scratch width: every hidden layer must be at most `W` wide (checked when a
 /// [`crate::FixedShield`] is built). Two `[i16; W]` buffers live on the stack.
 /// Returns `false` (and leaves `out` untouched) if a shape does not fit.
-pub fn forward<const W: usize>(layers: &[LayerData<'_>], input: &[i16], out: &mut [i32]) -> bool {
-    let Some((last, hidden)) = layers.split_last() else {
+pub fn forward<const W: usize>(layers: &[LayerData<'_>], input: &[i32], out: &mut [i32]) -> bool {
+    let Some(last) = layers.last() else {
         return false;
     };
+    if out.len() < usize::from(last.out_dim) {
+        return false;
+    }
+    let Some((first, rest)) = layers.split_first() else {
+        return false;
+    };
+    let Some(x) = input.get(..usize::from(first.in_dim)) else {
+        return false;
+    };
+    if rest.is_empty() {
+        dense_output(first, x, out);
+        return true;
+    }
     let mut a = [0i16; W];
     let mut b = [0i16; W];
     let (mut src, mut dst) = (&mut a, &mut b);
-    if input.len() > W {
+    let mut width = usize::from(first.out_dim);
+    let Some(y) = src.get_mut(..width) else {
         return false;
-    }
-    for (slot, &v) in src.iter_mut().zip(input) {
-        *slot = v;
-    }
-    let mut width = input.len();
-    for layer in hidden {
+    };
+    dense_hidden(first, x, y);
+    for layer in rest {
+        let Some(x) = src.get(..width) else {
+            return false;
+        };
+        if core::ptr::eq(layer, last) {
+            dense_output(layer, x, out);
+            return true;
+        }
         let out_dim = usize::from(layer.out_dim);
-        let (Some(x), Some(y)) = (src.get(..width), dst.get_mut(..out_dim)) else {
+        let Some(y) = dst.get_mut(..out_dim) else {
             return false;
         };
         dense_hidden(layer, x, y);
         core::mem::swap(&mut src, &mut dst);
         width = out_dim;
     }
-    let Some(x) = src.get(..width) else {
-        return false;
-    };
-    if out.len() < usize::from(last.out_dim) {
-        return false;
-    }
-    dense_output(last, x, out);
-    true
+    false
 }
 
 #[cfg(test)]
@@ -180,21 +248,41 @@ mod tests {
     fn quantize_input_rounds_and_saturates() {
         assert_eq!(quantize_input(0.5, 0.0, 1.0, 14), 8192);
         assert_eq!(quantize_input(-0.5, 0.0, 1.0, 14), -8192);
-        assert_eq!(quantize_input(10.0, 0.0, 1.0, 14), i16::MAX);
-        assert_eq!(quantize_input(-10.0, 0.0, 1.0, 14), i16::MIN);
+        assert_eq!(quantize_input(1e30, 0.0, 1.0, 24), INPUT_LIMIT);
+        assert_eq!(quantize_input(-1e30, 0.0, 1.0, 24), -INPUT_LIMIT);
         // 1.5 LSB rounds away from zero.
         assert_eq!(quantize_input(1.5 / 16384.0, 0.0, 1.0, 14), 2);
         assert_eq!(quantize_input(-50.0, -50.0, 0.02, 14), 0);
     }
 
-    fn layer<'a>(w: &'a [u8], b: &'a [u8], wf: &'a [u8], i: u16, o: u16, relu: bool) -> LayerData<'a> {
-        LayerData { in_dim: i, out_dim: o, relu, in_frac: 4, out_frac: 4, weight_frac: wf, weights: w, bias: b }
+    fn layer<'a>(
+        w: &'a [u8],
+        b: &'a [u8],
+        wf: &'a [u8],
+        i: u16,
+        o: u16,
+        relu: bool,
+    ) -> LayerData<'a> {
+        LayerData {
+            in_dim: i,
+            out_dim: o,
+            relu,
+            in_frac: 4,
+            out_frac: 4,
+            weight_frac: wf,
+            weight_bytes: 2,
+            weights: w,
+            bias: b,
+        }
     }
 
     #[test]
     fn dense_layer_matches_hand_computation() {
         // w = [[1.0, -0.5], [0.25, 0.25]] at w_frac 2 -> [[4, -2], [1, 1]]
-        let w: Vec<u8> = [4i16, -2, 1, 1].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let w: Vec<u8> = [4i16, -2, 1, 1]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
         // bias = [0.5, -4.0] at acc scale 2^-(4+2) -> [32, -256]
         let b: Vec<u8> = [32i64, -256].iter().flat_map(|v| v.to_le_bytes()).collect();
         let wf = [2u8, 2];

@@ -26,10 +26,10 @@
 //!
 //! | quantity | type | scale |
 //! |---|---|---|
-//! | network input (normalised observation / action) | `i16` | `2^-in_frac`, `in_frac` = 14 from the quantiser |
-//! | weight of output channel `o` | `i16` | `2^-w_frac[o]` |
+//! | network input (normalised observation / action) | `i32` (at most `2^30`) | `2^-in_frac`, `in_frac` = 24 from the quantiser |
+//! | weight of output channel `o` | `i16`; input layer `i32` clamped to `+-2^24` | `2^-w_frac[o]` |
 //! | bias of output channel `o` | `i64` | `2^-(in_frac + w_frac[o])`, i.e. the accumulator scale |
-//! | accumulator | `i64` | products are at most `2^30`, so `in_dim <= 65535` can never overflow |
+//! | accumulator | `i64` | products are at most `2^30` (`i16 x i16`) or `2^46` (`i16 x i32`, first layer, `in_dim <= 12`): no overflow |
 //! | hidden activation | `i16` | `2^-out_frac` of its layer, after round-and-saturate, then ReLU |
 //! | last-layer output (Q value, policy mean) | `i32` | `2^-out_frac` |
 //! | `tanh` output | `i16` | Q15 (`2^-15`) |
@@ -40,10 +40,12 @@
 //! integer-only or IEEE-exact `f32` operations, so the host (x86-64) and the firmware (Cortex-M4F)
 //! produce bit-identical results; the golden vectors in `tests/golden/` pin them.
 //!
-//! **Error bounds** (measured by this crate's tests, see `tests/fidelity.rs`): the fixed-point
-//! `tanh` is within `6e-5` of `tanh` over all inputs; end to end, the fixed-point Q value of a
-//! calibrated network is within a small fraction of the Q range of the float value (the tests
-//! state the tolerance per layer and per network).
+//! **Error bounds** (stated and checked by `tests/fidelity.rs` and [`tanh`]): the fixed-point
+//! `tanh` is within `6e-5` of `tanh` over all inputs. End to end on calibrated random networks
+//! (widths 32 to 512) the fixed-point Q value is within `1e-3` of the Q spread of the float value
+//! (measured `9.6e-5` to `4.6e-4`), the safety action within `3e-3 * max_action` (measured up to
+//! `1.6e-3`), and at least 99.9% of shield decisions agree with a threshold at the median Q.
+//! The limit is the `i16` hidden activations: `2^-15..2^-14` of each layer's largest value.
 //!
 //! ## Invariants
 //!

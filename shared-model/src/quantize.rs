@@ -20,7 +20,9 @@
 
 use std::vec::Vec;
 
-use crate::contract::{EnvId, InputMap, LayerData, MAX_FRAC, ModelBody, Net, Provenance, ShieldSpec};
+use crate::contract::{
+    EnvId, InputMap, LayerData, MAX_FRAC, ModelBody, Net, Provenance, ShieldSpec,
+};
 use crate::float::FloatLayer;
 use crate::{Error, FloatShield, MAX_IN_DIM};
 
@@ -42,7 +44,13 @@ pub struct OwnedLayer {
 impl OwnedLayer {
     /// Borrowed view for [`crate::float`].
     pub fn view(&self) -> FloatLayer<'_> {
-        FloatLayer { in_dim: self.in_dim, out_dim: self.out_dim, weights: &self.weights, bias: &self.bias, relu: self.relu }
+        FloatLayer {
+            in_dim: self.in_dim,
+            out_dim: self.out_dim,
+            weights: &self.weights,
+            bias: &self.bias,
+            relu: self.relu,
+        }
     }
 }
 
@@ -73,12 +81,21 @@ impl FloatNetworks {
         fn view(net: &[OwnedLayer]) -> Vec<FloatLayer<'_>> {
             net.iter().map(OwnedLayer::view).collect()
         }
-        FloatViews { spec: self.spec, critic: [view(&self.critic[0]), view(&self.critic[1])], policy: view(&self.policy) }
+        FloatViews {
+            spec: self.spec,
+            critic: [view(&self.critic[0]), view(&self.critic[1])],
+            policy: view(&self.policy),
+        }
     }
 
     /// Multiply-accumulates of a worst-case decision.
     pub fn macs(&self) -> usize {
-        self.critic.iter().flatten().chain(&self.policy).map(|l| l.in_dim * l.out_dim).sum()
+        self.critic
+            .iter()
+            .flatten()
+            .chain(&self.policy)
+            .map(|l| l.in_dim * l.out_dim)
+            .sum()
     }
 }
 
@@ -92,8 +109,8 @@ impl<'a> FloatViews<'a> {
 /// Quantiser settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct QuantizeOptions {
-    /// Fraction bits of the normalised inputs (inputs are in `[-1, 1]`, so 14 leaves one bit of
-    /// headroom).
+    /// Fraction bits of the normalised inputs (`i32`; inputs are in `[-1, 1]`, 24 bits keep the
+    /// full precision of an `f32` observation).
     pub input_frac: u8,
     /// Hidden activation ranges are `headroom * max` over the calibration data.
     pub hidden_headroom: f64,
@@ -110,7 +127,14 @@ pub struct QuantizeOptions {
 
 impl Default for QuantizeOptions {
     fn default() -> Self {
-        Self { input_frac: 14, hidden_headroom: 1.25, output_headroom: 4.0, max_output_frac: 24, random_samples: 2048, seed: 0x5eed }
+        Self {
+            input_frac: 24,
+            hidden_headroom: 1.25,
+            output_headroom: 4.0,
+            max_output_frac: 24,
+            random_samples: 2048,
+            seed: 0x5eed,
+        }
     }
 }
 
@@ -137,11 +161,21 @@ pub fn quantize(
     let (n, m) = (spec.obs_len(), spec.act_len());
 
     let critic_map = input_map(
-        spec.obs_low.iter().take(n).chain(spec.task_action_low.iter().take(m)),
-        spec.obs_high.iter().take(n).chain(spec.task_action_high.iter().take(m)),
+        spec.obs_low
+            .iter()
+            .take(n)
+            .chain(spec.task_action_low.iter().take(m)),
+        spec.obs_high
+            .iter()
+            .take(n)
+            .chain(spec.task_action_high.iter().take(m)),
         options.input_frac,
     );
-    let policy_map = input_map(spec.obs_low.iter().take(n), spec.obs_high.iter().take(n), options.input_frac);
+    let policy_map = input_map(
+        spec.obs_low.iter().take(n),
+        spec.obs_high.iter().take(n),
+        options.input_frac,
+    );
 
     let mut rng = SplitMix64(options.seed);
     let mut critic_inputs = Vec::new();
@@ -150,7 +184,12 @@ pub fn quantize(
         if p.obs.len() != n || p.action.len() != m {
             return Err(Error::ShapeMismatch);
         }
-        let raw: Vec<f64> = p.obs.iter().chain(&p.action).map(|&v| f64::from(v)).collect();
+        let raw: Vec<f64> = p
+            .obs
+            .iter()
+            .chain(&p.action)
+            .map(|&v| f64::from(v))
+            .collect();
         critic_inputs.push(normalise(&raw, &critic_map));
         policy_inputs.push(normalise(&raw[..n], &policy_map));
     }
@@ -186,9 +225,22 @@ pub fn quantize(
     body.to_bytes()
 }
 
-fn input_map<'a>(low: impl Iterator<Item = &'a f32>, high: impl Iterator<Item = &'a f32>, frac: u8) -> InputMap {
-    let mut map = InputMap { offset: [0.0; MAX_IN_DIM], scale: [1.0; MAX_IN_DIM], frac };
-    for ((o, s), (&lo, &hi)) in map.offset.iter_mut().zip(map.scale.iter_mut()).zip(low.zip(high)) {
+fn input_map<'a>(
+    low: impl Iterator<Item = &'a f32>,
+    high: impl Iterator<Item = &'a f32>,
+    frac: u8,
+) -> InputMap {
+    let mut map = InputMap {
+        offset: [0.0; MAX_IN_DIM],
+        scale: [1.0; MAX_IN_DIM],
+        frac,
+    };
+    for ((o, s), (&lo, &hi)) in map
+        .offset
+        .iter_mut()
+        .zip(map.scale.iter_mut())
+        .zip(low.zip(high))
+    {
         *o = (lo + hi) * 0.5;
         *s = 2.0 / (hi - lo);
     }
@@ -196,7 +248,10 @@ fn input_map<'a>(low: impl Iterator<Item = &'a f32>, high: impl Iterator<Item = 
 }
 
 fn normalise(raw: &[f64], map: &InputMap) -> Vec<f64> {
-    raw.iter().zip(map.offset.iter().zip(&map.scale)).map(|(&v, (&o, &s))| (v - f64::from(o)) * f64::from(s)).collect()
+    raw.iter()
+        .zip(map.offset.iter().zip(&map.scale))
+        .map(|(&v, (&o, &s))| (v - f64::from(o)) * f64::from(s))
+        .collect()
 }
 
 /// A layer in `f64` with the input map folded into the first one.
@@ -221,7 +276,12 @@ fn fold_input(net: &[OwnedLayer], map: &InputMap) -> Vec<FoldedLayer> {
                     }
                 }
             }
-            FoldedLayer { in_dim: l.in_dim, weights, bias, relu: l.relu }
+            FoldedLayer {
+                in_dim: l.in_dim,
+                weights,
+                bias,
+                relu: l.relu,
+            }
         })
         .collect()
 }
@@ -263,6 +323,20 @@ impl Plan {
     }
 }
 
+/// The input layer (index 0) is tiny and sees the widest raw ranges: it gets 4-byte weights with
+/// 23 significant bits; every other layer gets `i16`.
+fn weight_limit(layer: usize) -> f64 {
+    if layer == 0 {
+        f64::from(1u32 << 23)
+    } else {
+        32767.0
+    }
+}
+
+fn weight_bytes(layer: usize) -> u8 {
+    if layer == 0 { 4 } else { 2 }
+}
+
 /// `floor(log2(limit / value))`, clamped to `0..=cap`; `cap` when `value` is 0.
 fn frac_for(value: f64, limit: f64, cap: u8) -> u8 {
     if value <= 0.0 || !value.is_finite() {
@@ -289,11 +363,22 @@ fn plan(net: &[FoldedLayer], inputs: &[Vec<f64>], options: &QuantizeOptions) -> 
         let wf: Vec<u8> = l
             .weights
             .chunks_exact(l.in_dim)
-            .map(|row| frac_for(row.iter().fold(0f64, |a, w| a.max(w.abs())), 32767.0, MAX_FRAC))
+            // The accumulator scale in_frac + w_frac stays <= 48 so that biases up to 2^15 fit i64.
+            .map(|row| {
+                frac_for(
+                    row.iter().fold(0f64, |a, w| a.max(w.abs())),
+                    weight_limit(k),
+                    MAX_FRAC.min(48 - frac),
+                )
+            })
             .collect();
         let min_wf = wf.iter().copied().min().unwrap_or(0);
         let of = if k == last {
-            frac_for(max_abs[k] * options.output_headroom, f64::from(i32::MAX), options.max_output_frac)
+            frac_for(
+                max_abs[k] * options.output_headroom,
+                f64::from(i32::MAX),
+                options.max_output_frac,
+            )
         } else {
             frac_for(max_abs[k] * options.hidden_headroom, 32767.0, 15)
         };
@@ -304,7 +389,11 @@ fn plan(net: &[FoldedLayer], inputs: &[Vec<f64>], options: &QuantizeOptions) -> 
         weight_frac.push(wf);
         frac = of;
     }
-    Plan { in_frac, out_frac, weight_frac }
+    Plan {
+        in_frac,
+        out_frac,
+        weight_frac,
+    }
 }
 
 struct LayerBytes {
@@ -319,18 +408,35 @@ fn encode(net: &[FoldedLayer], plan: &Plan) -> Vec<LayerBytes> {
     net.iter()
         .enumerate()
         .map(|(k, l)| {
-            let mut weights = Vec::with_capacity(l.weights.len() * 2);
+            let mut weights = Vec::with_capacity(l.weights.len() * usize::from(weight_bytes(k)));
             let mut bias = Vec::with_capacity(l.bias.len() * 8);
-            for ((row, &b), &wf) in l.weights.chunks_exact(l.in_dim).zip(&l.bias).zip(&plan.weight_frac[k]) {
+            for ((row, &b), &wf) in l
+                .weights
+                .chunks_exact(l.in_dim)
+                .zip(&l.bias)
+                .zip(&plan.weight_frac[k])
+            {
                 for &w in row {
-                    let q = (w * (wf as f64).exp2()).round().clamp(-32767.0, 32767.0) as i16;
-                    weights.extend_from_slice(&q.to_le_bytes());
+                    let q = (w * f64::from(wf).exp2())
+                        .round()
+                        .clamp(-weight_limit(k), weight_limit(k));
+                    if weight_bytes(k) == 4 {
+                        weights.extend_from_slice(&(q as i32).to_le_bytes());
+                    } else {
+                        weights.extend_from_slice(&(q as i16).to_le_bytes());
+                    }
                 }
                 let acc_frac = f64::from(plan.in_frac[k]) + f64::from(wf);
                 let q = (b * acc_frac.exp2()).round() as i64;
                 bias.extend_from_slice(&q.to_le_bytes());
             }
-            LayerBytes { in_dim: l.in_dim as u16, out_dim: l.bias.len() as u16, relu: l.relu, weights, bias }
+            LayerBytes {
+                in_dim: l.in_dim as u16,
+                out_dim: l.bias.len() as u16,
+                relu: l.relu,
+                weights,
+                bias,
+            }
         })
         .collect()
 }
@@ -345,6 +451,7 @@ fn net_of<'a>(layers: &'a [LayerBytes], plan: &'a Plan) -> Result<Net<'a>, Error
             in_frac: plan.in_frac[k],
             out_frac: plan.out_frac[k],
             weight_frac: &plan.weight_frac[k],
+            weight_bytes: weight_bytes(k),
             weights: &l.weights,
             bias: &l.bias,
         })
