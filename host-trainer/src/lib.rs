@@ -1,5 +1,91 @@
-//! # host-trainer (skeleton)
+//! # host-trainer: learning the AdvEx-RL agents on the host
 //!
-//! Will train, per environment of `sim`, the task policy and the adversary (SAC in candle), the
-//! safety policy, and export the shield to the `shared-model` contract (issues 4, 5 and 7).
-//! Nothing is implemented yet; the crate exists so the workspace has its final shape.
+//! Today this crate trains, for each environment of `sim`, the two SAC agents of the paper (spec
+//! sections 2 and 3): the **task policy** on the task reward and the **adversary** on the
+//! constraint-violation signal `adv_reward`, whose twin critic later becomes the shield. The
+//! safety policy, export, evaluation and the pipeline follow in later issues.
+//!
+//! * [`config`]: every hyper-parameter, with the reference's per-environment values (the ones the
+//!   released models were trained with) as defaults, TOML files and `key=value` overrides.
+//! * [`nets`]: MLPs, the tanh-squashed Gaussian actor and the twin critic, on candle `Var`s with
+//!   Xavier-uniform weights drawn from the project's own seeded generator.
+//! * [`adam`]: Adam written over plain `f32` buffers, so that its moments can be checkpointed
+//!   (exact resume) and each step is one pass instead of candle's dozen temporaries.
+//! * [`sac`]: one SAC update (critic, actor, temperature, Polyak), the reference's schedule.
+//! * [`replay`]: the uniform replay buffer, sampled without replacement.
+//! * [`train`]: the training loop behind `host-trainer train`: run directories, `metrics.csv`,
+//!   atomic checkpoints, resume, evaluation and the best model, progress bar.
+//! * [`bench`]: `host-trainer bench`, updates per second and env steps per second.
+//!
+//! ## Invariants
+//!
+//! * Every random number (initial weights, exploration noise, replay sampling, episode starts)
+//!   comes from seeded ChaCha streams of this crate; candle's own RNG, which cannot be seeded, is
+//!   never used. With one thread (`RAYON_NUM_THREADS=1`, set by the binary) a run is a pure
+//!   function of its configuration.
+//! * A run directory is always loadable: checkpoints are written to a temporary directory and
+//!   renamed into place.
+//!
+//! ## Deliberate deviations from the reference (documented again where they live)
+//!
+//! * **Log-probabilities are summed** over action dimensions and the entropy target is `-|A|`
+//!   (the reference keeps per-dimension log-probs and builds its target from an uninitialised
+//!   tensor: spec open points 2 and 3). `log_prob = "per_dimension"` restores the reference's
+//!   per-dimension form.
+//! * **A time limit is not a terminal state** (`bootstrap_time_limit = true`): the maze's own
+//!   100-step `done` is bootstrapped through, as for Navigation.
+//! * **For the task role a violation is an absorbing state, not an end** (`violation =
+//!   "absorbing"`): the plant freezes inside an obstacle and would keep earning its (negative)
+//!   reward for ever, so the stored target is `r + gamma / (1 - gamma) * r_frozen` and terminal.
+//!   With the reference's terminal zero-value violation, crashing is the cheapest way to stop
+//!   paying `-distance`, and SAC learns to crash. The adversary keeps the reference's terminal
+//!   violation so that `Q_adv` stays on the scale the shield thresholds were chosen for.
+
+pub mod adam;
+pub mod bench;
+pub mod config;
+pub mod nets;
+pub mod replay;
+pub mod sac;
+pub mod train;
+
+/// Everything that can go wrong in the trainer.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A tensor operation failed (shape bugs, I/O of safetensors).
+    #[error("tensor error: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// Reading or writing a file failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file or directory.
+        path: std::path::PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A configuration is malformed or names an unknown key.
+    #[error("configuration error: {0}")]
+    Config(String),
+    /// A run directory is missing pieces or inconsistent.
+    #[error("run directory {path}: {reason}")]
+    RunDir {
+        /// The run directory.
+        path: std::path::PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The simulator refused a parameter.
+    #[error(transparent)]
+    Sim(#[from] sim::Error),
+}
+
+impl Error {
+    /// Attach a path to an I/O error.
+    pub fn io(path: impl Into<std::path::PathBuf>) -> impl FnOnce(std::io::Error) -> Self {
+        let path = path.into();
+        move |source| Error::Io { path, source }
+    }
+}
+
+/// The crate's result type.
+pub type Result<T> = std::result::Result<T, Error>;

@@ -1,0 +1,151 @@
+//! Adam over candle `Var`s with its moments in plain `f32` buffers.
+//!
+//! Why not `candle_nn::AdamW`: its moments are private (no exact resume) and each step allocates
+//! a dozen temporary tensors per parameter. Here a step reads each gradient once, updates
+//! parameter, first and second moment in one loop, and writes the parameter back with
+//! `Var::set`. The arithmetic is PyTorch's `Adam` (bias-corrected, `eps` added to the corrected
+//! root), with no weight decay.
+
+use std::collections::HashMap;
+
+use candle_core::backprop::GradStore;
+use candle_core::{Tensor, Var};
+
+use crate::Result;
+
+/// Adam hyper-parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdamConfig {
+    /// Learning rate.
+    pub lr: f64,
+    /// First-moment decay.
+    pub beta1: f64,
+    /// Second-moment decay.
+    pub beta2: f64,
+    /// Denominator guard.
+    pub eps: f64,
+}
+
+impl AdamConfig {
+    /// PyTorch's defaults with the given learning rate.
+    pub fn with_lr(lr: f64) -> Self {
+        Self { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+    }
+}
+
+struct Slot {
+    name: String,
+    var: Var,
+    m: Vec<f32>,
+    v: Vec<f32>,
+}
+
+/// Adam over a named set of variables.
+pub struct Adam {
+    config: AdamConfig,
+    slots: Vec<Slot>,
+    steps: u64,
+}
+
+impl Adam {
+    /// Optimise `vars` (name, variable), in that order.
+    pub fn new(vars: Vec<(String, Var)>, config: AdamConfig) -> Self {
+        let slots = vars
+            .into_iter()
+            .map(|(name, var)| {
+                let n = var.elem_count();
+                Slot { name, var, m: vec![0.0; n], v: vec![0.0; n] }
+            })
+            .collect();
+        Self { config, slots, steps: 0 }
+    }
+
+    /// Steps taken.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// One update from `grads`; variables without a gradient are left alone.
+    pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.steps += 1;
+        let c = self.config;
+        let t = self.steps as i32;
+        let bias1 = 1.0 - c.beta1.powi(t);
+        let bias2 = 1.0 - c.beta2.powi(t);
+        let step_size = (c.lr / bias1) as f32;
+        let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
+        let inv_sqrt_bias2 = (1.0 / bias2.sqrt()) as f32;
+        let eps = c.eps as f32;
+        for slot in &mut self.slots {
+            let Some(grad) = grads.get(slot.var.as_tensor()) else { continue };
+            let grad: Vec<f32> = grad.flatten_all()?.to_vec1()?;
+            let mut param: Vec<f32> = slot.var.as_tensor().flatten_all()?.to_vec1()?;
+            for (((p, g), m), v) in param.iter_mut().zip(&grad).zip(slot.m.iter_mut()).zip(slot.v.iter_mut()) {
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *p -= step_size * *m / (v.sqrt() * inv_sqrt_bias2 + eps);
+            }
+            let shape = slot.var.shape().clone();
+            slot.var.set(&Tensor::from_vec(param, shape, slot.var.device())?)?;
+        }
+        Ok(())
+    }
+
+    /// Moments and step count as named tensors, for a checkpoint (`prefix.m.NAME`, ...).
+    pub fn state(&self, prefix: &str) -> Result<HashMap<String, Tensor>> {
+        let mut out = HashMap::new();
+        for s in &self.slots {
+            let dev = s.var.device();
+            out.insert(format!("{prefix}.m.{}", s.name), Tensor::from_slice(&s.m, s.m.len(), dev)?);
+            out.insert(format!("{prefix}.v.{}", s.name), Tensor::from_slice(&s.v, s.v.len(), dev)?);
+        }
+        let steps = [self.steps as f64];
+        out.insert(format!("{prefix}.steps"), Tensor::from_slice(&steps, 1, &candle_core::Device::Cpu)?);
+        Ok(out)
+    }
+
+    /// Restore what [`Self::state`] wrote.
+    pub fn load_state(&mut self, prefix: &str, tensors: &HashMap<String, Tensor>) -> Result<()> {
+        let get = |key: String| {
+            tensors.get(&key).ok_or_else(|| crate::Error::Config(format!("checkpoint lacks `{key}`")))
+        };
+        for s in &mut self.slots {
+            s.m = get(format!("{prefix}.m.{}", s.name))?.to_vec1()?;
+            s.v = get(format!("{prefix}.v.{}", s.name))?.to_vec1()?;
+        }
+        let steps: Vec<f64> = get(format!("{prefix}.steps"))?.to_vec1()?;
+        self.steps = steps.first().copied().unwrap_or(0.0) as u64;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn first_step_moves_each_parameter_by_lr_against_its_gradient_sign() {
+        // With bias correction, Adam's first step is lr * g / (|g| + eps) = lr * sign(g).
+        let var = Var::from_tensor(&Tensor::new(&[1.0f32, -2.0, 3.0], &Device::Cpu).unwrap()).unwrap();
+        let mut adam = Adam::new(vec![("x".into(), var.clone())], AdamConfig::with_lr(0.1));
+        let loss = (var.as_tensor() * Tensor::new(&[2.0f32, -1.0, 0.5], &Device::Cpu).unwrap()).unwrap().sum_all().unwrap();
+        adam.step(&loss.backward().unwrap()).unwrap();
+        let got: Vec<f32> = var.as_tensor().to_vec1().unwrap();
+        for (g, e) in got.iter().zip([0.9f32, -1.9, 2.9]) {
+            assert!((g - e).abs() < 1e-6, "{got:?}");
+        }
+    }
+
+    #[test]
+    fn minimises_a_quadratic() {
+        let var = Var::from_tensor(&Tensor::new(&[5.0f32, -3.0], &Device::Cpu).unwrap()).unwrap();
+        let mut adam = Adam::new(vec![("x".into(), var.clone())], AdamConfig::with_lr(0.1));
+        for _ in 0..500 {
+            let loss = var.as_tensor().sqr().unwrap().sum_all().unwrap();
+            adam.step(&loss.backward().unwrap()).unwrap();
+        }
+        let got: Vec<f32> = var.as_tensor().to_vec1().unwrap();
+        assert!(got.iter().all(|v| v.abs() < 1e-2), "{got:?}");
+    }
+}

@@ -1,0 +1,113 @@
+//! `host-trainer bench`: SAC updates per second and training-loop env steps per second.
+//!
+//! Shapes: the paper's adversary (3 hidden layers of 512, batch 256), the candle probe's
+//! (2 x 256) and a compact one (2 x 64), so that each row can be set beside the PyTorch script in
+//! `shared/tools/torch-sac-bench` run in the same sitting (`sac_torch.py update T H N L`).
+
+use std::time::Instant;
+
+use candle_core::Device;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use sim::{Env, EnvKind, World};
+
+use crate::Result;
+use crate::config::{Role, TrainConfig};
+use crate::replay::{Replay, Transition};
+use crate::sac::Sac;
+
+/// One row of the update benchmark.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct UpdateRow {
+    /// Hidden width.
+    pub hidden: usize,
+    /// Hidden layers.
+    pub layers: usize,
+    /// Batch size.
+    pub batch: usize,
+    /// Timed updates.
+    pub updates: usize,
+    /// Updates per second.
+    pub per_second: f64,
+}
+
+/// Time `updates` SAC updates (after a short warm-up) on random transitions.
+pub fn bench_updates(hidden: usize, layers: usize, batch: usize, updates: usize) -> Result<UpdateRow> {
+    let mut config = TrainConfig::defaults(EnvKind::Nav2, Role::Adversary);
+    config.hidden = hidden;
+    config.hidden_layers = layers;
+    config.batch_size = batch;
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut agent = Sac::new(&config, &mut rng)?;
+    let mut replay = Replay::new(10_000);
+    for _ in 0..10_000 {
+        let mut n = || -> f32 { StandardNormal.sample(&mut rng) };
+        replay.push(&Transition { state: [n(), n()], action: [n(), n()], reward: n(), next_state: [n(), n()], mask: 1.0 });
+    }
+    let device = Device::Cpu;
+    let noise = |rng: &mut ChaCha8Rng| -> Result<candle_core::Tensor> {
+        let data: Vec<f32> = (0..batch * 2).map(|_| StandardNormal.sample(&mut *rng)).collect();
+        Ok(candle_core::Tensor::from_vec(data, (batch, 2), &device)?)
+    };
+    let mut run = |n: usize, rng: &mut ChaCha8Rng| -> Result<()> {
+        for _ in 0..n {
+            let (b1, b2) = (replay.sample(batch, rng, &device)?, replay.sample(batch, rng, &device)?);
+            let (e1, e2) = (noise(rng)?, noise(rng)?);
+            agent.update(&b1, &b2, &e1, &e2)?;
+        }
+        Ok(())
+    };
+    run(5, &mut rng)?;
+    let start = Instant::now();
+    run(updates, &mut rng)?;
+    let per_second = updates as f64 / start.elapsed().as_secs_f64();
+    Ok(UpdateRow { hidden, layers, batch, updates, per_second })
+}
+
+/// Env steps per second of the training loop's acting path (sampled actions from a 3 x `hidden`
+/// actor, plant step), and of the bare plant for comparison.
+pub fn bench_env_steps(kind: EnvKind, hidden: usize, steps: usize) -> Result<(f64, f64)> {
+    let mut config = TrainConfig::defaults(kind, Role::Task);
+    config.hidden = hidden;
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let agent = Sac::new(&config, &mut rng)?;
+    let mut env = World::new(kind, config.dynamics(), 1)?;
+    let mut state = env.reset(&mut rng);
+    let start = Instant::now();
+    for t in 0..steps {
+        let eps = [StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng)];
+        let a = agent.act(state, Some(eps))?;
+        let out = env.step(a);
+        state = if out.done || t % 100 == 99 { env.reset(&mut rng) } else { out.next_state };
+    }
+    let with_policy = steps as f64 / start.elapsed().as_secs_f64();
+    let start = Instant::now();
+    let plant_steps = steps * 100;
+    for t in 0..plant_steps {
+        let out = env.step([1.0, 0.3]);
+        if out.done || t % 100 == 99 {
+            env.reset(&mut rng);
+        }
+    }
+    let plant = plant_steps as f64 / start.elapsed().as_secs_f64();
+    Ok((with_policy, plant))
+}
+
+/// Run the whole benchmark and print a table; `quick` shortens every measurement.
+pub fn run(quick: bool) -> Result<String> {
+    let scale = if quick { 1 } else { 4 };
+    let mut out = String::new();
+    out.push_str(&format!("threads: RAYON_NUM_THREADS={}\n\n", std::env::var("RAYON_NUM_THREADS").unwrap_or_default()));
+    out.push_str("| network (hidden x layers) | batch | updates | updates/s |\n|---|---|---|---|\n");
+    for (h, l, n) in [(512, 3, 10 * scale), (256, 2, 40 * scale), (64, 2, 100 * scale)] {
+        let row = bench_updates(h, l, 256, n)?;
+        out.push_str(&format!("| {} x {} | {} | {} | {:.1} |\n", row.hidden, row.layers, row.batch, row.updates, row.per_second));
+    }
+    out.push_str("\n| env | policy (3 x 512) + plant, steps/s | plant alone, steps/s |\n|---|---|---|\n");
+    for kind in EnvKind::ALL {
+        let (with_policy, plant) = bench_env_steps(kind, 512, 500 * scale)?;
+        out.push_str(&format!("| {kind} | {with_policy:.0} | {plant:.0} |\n"));
+    }
+    Ok(out)
+}

@@ -1,0 +1,313 @@
+//! Training configuration: defaults per environment and role, TOML files, `key=value` overrides.
+//!
+//! The configuration is one flat table, so that every key can be overridden on the command line
+//! with `--set key=value` and the resolved table written to `config.toml` in the run directory is
+//! exactly what ran. Unknown keys and ill-typed values are errors that name the key.
+//!
+//! Defaults follow the arguments the released reference models were trained with (spec §3,
+//! "as released"); the maze task policy's arguments were not recorded, so it takes the
+//! reference's victim config file values.
+
+use serde::{Deserialize, Serialize};
+use sim::{Dynamics, EnvKind};
+
+use crate::{Error, Result};
+
+/// Which reward a SAC agent learns from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    /// The task policy: the environment's task reward.
+    Task,
+    /// The adversary: `adv_reward` (+1 on violation, a small living cost otherwise).
+    Adversary,
+}
+
+impl Role {
+    /// Lowercase name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Task => "task",
+            Role::Adversary => "adversary",
+        }
+    }
+}
+
+/// How the per-dimension log-probabilities of the squashed Gaussian enter the losses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LogProb {
+    /// Standard SAC: summed over dimensions, entropy target `-|A|`.
+    Summed,
+    /// The reference: kept per dimension (broadcast in the losses), target `-|A|` per dimension.
+    PerDimension,
+}
+
+/// What a constraint violation means for bootstrapping.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Violation {
+    /// The reference: terminal, no future value.
+    Terminal,
+    /// The plant stays frozen and keeps earning its reward for ever: the stored reward becomes
+    /// `r + gamma / (1 - gamma) * r_frozen`, terminal.
+    Absorbing,
+}
+
+/// Every setting of a SAC training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Environment.
+    pub env: EnvKind,
+    /// Reward source.
+    pub role: Role,
+    /// Master seed: episode starts, exploration, replay sampling and initial weights derive from it.
+    pub seed: u64,
+    /// Training episodes.
+    pub episodes: usize,
+    /// Episode length.
+    pub horizon: usize,
+    /// Hidden width of actor and critic.
+    pub hidden: usize,
+    /// Hidden layers of actor and critic (3 in the reference).
+    pub hidden_layers: usize,
+    /// Adam learning rate (actor, critic and temperature).
+    pub lr: f64,
+    /// Minibatch size.
+    pub batch_size: usize,
+    /// Updates after each episode (the reference's `epoch`).
+    pub updates_per_episode: usize,
+    /// Initial temperature.
+    pub alpha: f64,
+    /// Learn the temperature (target entropy `-|A|`).
+    pub automatic_entropy: bool,
+    /// Discount.
+    pub gamma: f64,
+    /// Polyak factor of the target critic.
+    pub tau: f64,
+    /// Replay capacity.
+    pub replay_capacity: usize,
+    /// First episode after which updates run (the reference's `train_start`).
+    pub train_start: usize,
+    /// How log-probabilities enter the losses.
+    pub log_prob: LogProb,
+    /// Whether a violation is terminal or absorbing (see [`Violation`]).
+    pub violation: Violation,
+    /// Bootstrap through time limits (the maze's own 100-step `done`).
+    pub bootstrap_time_limit: bool,
+    /// Evaluate every this many episodes.
+    pub eval_every: usize,
+    /// Deterministic episodes per evaluation.
+    pub eval_episodes: usize,
+    /// Write a checkpoint every this many episodes (and after the last).
+    pub checkpoint_every: usize,
+    /// Checkpoints kept (older ones are deleted; `best` is kept apart).
+    pub keep_checkpoints: usize,
+    /// Process-noise multiplier during training.
+    pub noise_scale: f64,
+}
+
+impl TrainConfig {
+    /// The reference's settings for `env` and `role`.
+    pub fn defaults(env: EnvKind, role: Role) -> Self {
+        // (lr, batch, updates per episode, alpha, hidden) as released (spec §3).
+        let (lr, batch_size, updates, alpha, hidden) = match (role, env) {
+            (Role::Adversary, EnvKind::Nav1) => (3e-4, 128, 5, 0.5, 512),
+            (Role::Adversary, _) => (3e-5, 256, 5, 0.2, 512),
+            (Role::Task, EnvKind::Nav1) => (1e-4, 64, 1, 0.25, 128),
+            (Role::Task, EnvKind::Nav2) => (3e-5, 256, 5, 0.2, 512),
+            (Role::Task, EnvKind::Maze) => (1e-4, 64, 1, 0.25, 512),
+        };
+        Self {
+            env,
+            role,
+            seed: 123_456,
+            episodes: 1000,
+            horizon: 100,
+            hidden,
+            hidden_layers: 3,
+            lr,
+            batch_size,
+            updates_per_episode: updates,
+            alpha,
+            automatic_entropy: true,
+            gamma: 0.99,
+            tau: 0.005,
+            replay_capacity: 1_000_000,
+            train_start: 10,
+            log_prob: LogProb::Summed,
+            violation: match role {
+                Role::Task => Violation::Absorbing,
+                Role::Adversary => Violation::Terminal,
+            },
+            bootstrap_time_limit: true,
+            eval_every: 10,
+            eval_episodes: 10,
+            checkpoint_every: 50,
+            keep_checkpoints: 2,
+            noise_scale: 1.0,
+        }
+    }
+
+    /// Resolve defaults, then a TOML file, then `key=value` overrides (later wins).
+    pub fn resolve(env: EnvKind, role: Role, file: Option<&str>, overrides: &[String]) -> Result<Self> {
+        let mut table = to_table(&Self::defaults(env, role))?;
+        if let Some(text) = file {
+            let from_file: toml::Table = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
+            for (key, value) in from_file {
+                set_key(&mut table, &key, value)?;
+            }
+        }
+        for item in overrides {
+            let (key, raw) = item
+                .split_once('=')
+                .ok_or_else(|| Error::Config(format!("`--set {item}`: expected key=value")))?;
+            let key = key.trim();
+            let value = parse_value(raw.trim());
+            set_key(&mut table, key, value)?;
+        }
+        let config: Self = table.try_into().map_err(|e: toml::de::Error| Error::Config(e.message().to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Reject values no run can use.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |key: &str, why: &str| Err(Error::Config(format!("`{key}`: {why}")));
+        if self.hidden == 0 || self.hidden_layers == 0 {
+            return bad("hidden", "networks need at least one hidden layer of width >= 1");
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad("lr", "must be positive");
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size", "must be at least 1");
+        }
+        if !(0.0..1.0).contains(&self.gamma) {
+            return bad("gamma", "must be in [0, 1)");
+        }
+        if !(0.0..=1.0).contains(&self.tau) {
+            return bad("tau", "must be in [0, 1]");
+        }
+        if !(self.alpha > 0.0 && self.alpha.is_finite()) {
+            return bad("alpha", "must be positive");
+        }
+        if self.replay_capacity < self.batch_size {
+            return bad("replay_capacity", "must hold at least one batch");
+        }
+        if self.eval_every == 0 || self.checkpoint_every == 0 || self.keep_checkpoints == 0 {
+            return bad("eval_every/checkpoint_every/keep_checkpoints", "must be at least 1");
+        }
+        if self.horizon == 0 {
+            return bad("horizon", "must be at least 1");
+        }
+        self.dynamics().validate()?;
+        Ok(())
+    }
+
+    /// The training dynamics.
+    pub fn dynamics(&self) -> Dynamics {
+        Dynamics { noise_scale: self.noise_scale, ..Dynamics::default() }
+    }
+
+    /// The resolved configuration as TOML text (what `config.toml` holds).
+    pub fn to_toml(&self) -> Result<String> {
+        toml::to_string(self).map_err(|e| Error::Config(e.to_string()))
+    }
+
+    /// [`shared_model::contract::fnv1a64`] of [`Self::to_toml`]: the digest recorded with models.
+    pub fn digest(&self) -> Result<u64> {
+        Ok(shared_model::contract::fnv1a64(self.to_toml()?.as_bytes()))
+    }
+}
+
+fn to_table(config: &TrainConfig) -> Result<toml::Table> {
+    toml::Table::try_from(config).map_err(|e| Error::Config(e.to_string()))
+}
+
+fn set_key(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()> {
+    if !table.contains_key(key) {
+        let mut known: Vec<&str> = table.keys().map(String::as_str).collect();
+        known.sort_unstable();
+        return Err(Error::Config(format!("unknown key `{key}` (known keys: {})", known.join(", "))));
+    }
+    // Integers are accepted where floats are expected (`lr=1` means 1.0).
+    let value = match (&table[key], value) {
+        (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
+        (_, v) => v,
+    };
+    if std::mem::discriminant(&table[key]) != std::mem::discriminant(&value) {
+        return Err(Error::Config(format!(
+            "`{key}`: expected {}, got `{value}`",
+            type_name(&table[key])
+        )));
+    }
+    table.insert(key.to_string(), value);
+    Ok(())
+}
+
+fn type_name(v: &toml::Value) -> &'static str {
+    match v {
+        toml::Value::String(_) => "a string",
+        toml::Value::Integer(_) => "an integer",
+        toml::Value::Float(_) => "a number",
+        toml::Value::Boolean(_) => "true or false",
+        _ => "a table or array",
+    }
+}
+
+/// A command-line value: TOML syntax when it parses as a TOML value, else a bare string.
+fn parse_value(raw: &str) -> toml::Value {
+    toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_follow_the_released_arguments() {
+        let c = TrainConfig::defaults(EnvKind::Nav2, Role::Task);
+        assert_eq!((c.lr, c.batch_size, c.updates_per_episode, c.hidden), (3e-5, 256, 5, 512));
+        let c = TrainConfig::defaults(EnvKind::Nav1, Role::Adversary);
+        assert_eq!((c.lr, c.batch_size, c.alpha), (3e-4, 128, 0.5));
+        assert_eq!(c.violation, Violation::Terminal);
+    }
+
+    #[test]
+    fn file_then_overrides_win() {
+        let c = TrainConfig::resolve(EnvKind::Nav1, Role::Task, Some("lr = 0.001\nhidden = 64\n"), &["hidden=32".into(), "lr=1".into()])
+            .unwrap();
+        assert_eq!((c.lr, c.hidden), (1.0, 32));
+        let c = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &["log_prob=per_dimension".into()]).unwrap();
+        assert_eq!(c.log_prob, LogProb::PerDimension);
+    }
+
+    #[test]
+    fn errors_name_the_key() {
+        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &["learning_rate=1".into()]).unwrap_err();
+        assert!(e.to_string().contains("unknown key `learning_rate`"), "{e}");
+        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, Some("hiden = 3"), &[]).unwrap_err();
+        assert!(e.to_string().contains("unknown key `hiden`"), "{e}");
+        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &["hidden=wide".into()]).unwrap_err();
+        assert!(e.to_string().contains("`hidden`: expected an integer"), "{e}");
+        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &["gamma=1.5".into()]).unwrap_err();
+        assert!(e.to_string().contains("`gamma`"), "{e}");
+        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, Some("lr = [1"), &[]).unwrap_err();
+        assert!(e.to_string().starts_with("configuration error"), "{e}");
+        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &["violation=sometimes".into()]).unwrap_err();
+        assert!(e.to_string().contains("sometimes"), "{e}");
+    }
+
+    #[test]
+    fn resolved_config_round_trips_through_toml() {
+        let c = TrainConfig::defaults(EnvKind::Maze, Role::Adversary);
+        let text = c.to_toml().unwrap();
+        let back: TrainConfig = toml::from_str(&text).unwrap();
+        assert_eq!(back, c);
+    }
+}

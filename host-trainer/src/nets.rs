@@ -1,0 +1,297 @@
+//! The networks of the paper (spec §2) on candle `Var`s.
+//!
+//! Weights are stored `[in, out]` so that a layer is one `x.matmul(w)` with no transpose;
+//! `export` transposes them into `shared-model`'s `[out][in]`. Initial weights are
+//! Xavier-uniform (gain 1) from the caller's seeded generator, biases zero, as the reference.
+
+use std::collections::HashMap;
+use std::f64::consts::PI;
+
+use candle_core::{D, Device, Tensor, Var};
+use rand::Rng;
+
+use crate::Result;
+
+/// A dense layer `y = x w + b`.
+#[derive(Clone)]
+pub struct Linear {
+    w: Var,
+    b: Var,
+    /// Detached views sharing the parameters' storage: used where no gradient is wanted.
+    w_view: Tensor,
+    b_view: Tensor,
+}
+
+impl Linear {
+    /// Xavier-uniform weights, zero bias.
+    pub fn new(in_dim: usize, out_dim: usize, rng: &mut impl Rng, device: &Device) -> Result<Self> {
+        let limit = (6.0 / (in_dim + out_dim) as f64).sqrt();
+        let data: Vec<f32> = (0..in_dim * out_dim).map(|_| rng.random_range(-limit..limit) as f32).collect();
+        let w = Var::from_tensor(&Tensor::from_vec(data, (in_dim, out_dim), device)?)?;
+        let b = Var::from_tensor(&Tensor::zeros(out_dim, candle_core::DType::F32, device)?)?;
+        Ok(Self::from_vars(w, b))
+    }
+
+    fn from_vars(w: Var, b: Var) -> Self {
+        let (w_view, b_view) = (w.as_tensor().detach(), b.as_tensor().detach());
+        Self { w, b, w_view, b_view }
+    }
+
+    /// With gradient tracking.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(x.matmul(self.w.as_tensor())?.broadcast_add(self.b.as_tensor())?)
+    }
+
+    /// Without gradient tracking (targets, acting).
+    pub fn forward_detached(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(x.matmul(&self.w_view)?.broadcast_add(&self.b_view)?)
+    }
+
+    /// Input and output width.
+    pub fn dims(&self) -> (usize, usize) {
+        let d = self.w.dims();
+        (d[0], d[1])
+    }
+
+    /// Weights `[in][out]` and bias as plain vectors.
+    pub fn to_vecs(&self) -> Result<(Vec<Vec<f32>>, Vec<f32>)> {
+        Ok((self.w.as_tensor().to_vec2()?, self.b.as_tensor().to_vec1()?))
+    }
+
+    fn vars(&self, prefix: &str, out: &mut Vec<(String, Var)>) {
+        out.push((format!("{prefix}.w"), self.w.clone()));
+        out.push((format!("{prefix}.b"), self.b.clone()));
+    }
+
+    /// Copy `other`'s parameters (hard) or blend them in (`tau`): `self = (1 - tau) self + tau other`.
+    fn blend_from(&self, other: &Linear, tau: f64) -> Result<()> {
+        for (mine, theirs) in [(&self.w, &other.w), (&self.b, &other.b)] {
+            let next = if tau >= 1.0 {
+                theirs.as_tensor().copy()?
+            } else {
+                ((mine.as_tensor() * (1.0 - tau))? + (theirs.as_tensor() * tau)?)?
+            };
+            mine.set(&next)?;
+        }
+        Ok(())
+    }
+}
+
+/// `in -> [Linear, ReLU] x layers -> out` (the last layer has no activation).
+#[derive(Clone)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+}
+
+impl Mlp {
+    /// Widths `in, hidden x hidden_layers, out`.
+    pub fn new(in_dim: usize, hidden: usize, hidden_layers: usize, out_dim: usize, rng: &mut impl Rng, device: &Device) -> Result<Self> {
+        let mut widths = vec![in_dim];
+        widths.extend(std::iter::repeat_n(hidden, hidden_layers));
+        widths.push(out_dim);
+        let layers = widths.windows(2).map(|w| Linear::new(w[0], w[1], rng, device)).collect::<Result<_>>()?;
+        Ok(Self { layers })
+    }
+
+    /// Forward pass; `detached` skips gradient tracking.
+    pub fn forward(&self, x: &Tensor, detached: bool) -> Result<Tensor> {
+        let mut h = x.clone();
+        let last = self.layers.len() - 1;
+        for (k, l) in self.layers.iter().enumerate() {
+            h = if detached { l.forward_detached(&h)? } else { l.forward(&h)? };
+            if k < last {
+                h = h.relu()?;
+            }
+        }
+        Ok(h)
+    }
+
+    /// The layers, input first.
+    pub fn layers(&self) -> &[Linear] {
+        &self.layers
+    }
+
+    /// Named parameters.
+    pub fn vars(&self, prefix: &str, out: &mut Vec<(String, Var)>) {
+        for (k, l) in self.layers.iter().enumerate() {
+            l.vars(&format!("{prefix}.l{k}"), out);
+        }
+    }
+
+    /// Polyak-blend (or, with `tau = 1`, copy) `other` into `self`.
+    pub fn blend_from(&self, other: &Mlp, tau: f64) -> Result<()> {
+        for (a, b) in self.layers.iter().zip(&other.layers) {
+            a.blend_from(b, tau)?;
+        }
+        Ok(())
+    }
+}
+
+/// The squashed Gaussian actor: trunk `obs -> [H, ReLU] x L`, heads `mean` and `log_std`.
+///
+/// `u = mean + exp(log_std) * eps`, `a = tanh(u)`, `log_std` clamped to `[-20, 2]`; the
+/// per-dimension log-probability is `log N(u) - log(1 - tanh(u)^2)`, the correction computed as
+/// `2 (ln 2 - u - softplus(-2u))` for stability. Deterministic action: `tanh(mean)`.
+#[derive(Clone)]
+pub struct Actor {
+    trunk: Mlp,
+    mean: Linear,
+    log_std: Linear,
+}
+
+/// Bounds of the actor's log standard deviation (the reference's).
+pub const LOG_STD_RANGE: (f64, f64) = (-20.0, 2.0);
+
+impl Actor {
+    /// A new actor.
+    pub fn new(obs_dim: usize, act_dim: usize, hidden: usize, hidden_layers: usize, rng: &mut impl Rng, device: &Device) -> Result<Self> {
+        // The trunk is an MLP whose last layer is a hidden layer too: build `hidden_layers`
+        // layers and apply ReLU after every one of them in `features`.
+        let trunk = Mlp::new(obs_dim, hidden, hidden_layers - 1, hidden, rng, device)?;
+        let mean = Linear::new(hidden, act_dim, rng, device)?;
+        let log_std = Linear::new(hidden, act_dim, rng, device)?;
+        Ok(Self { trunk, mean, log_std })
+    }
+
+    fn features(&self, obs: &Tensor, detached: bool) -> Result<Tensor> {
+        Ok(self.trunk.forward(obs, detached)?.relu()?)
+    }
+
+    /// Mean and clamped log-std.
+    pub fn heads(&self, obs: &Tensor, detached: bool) -> Result<(Tensor, Tensor)> {
+        let h = self.features(obs, detached)?;
+        let (mean, log_std) = if detached {
+            (self.mean.forward_detached(&h)?, self.log_std.forward_detached(&h)?)
+        } else {
+            (self.mean.forward(&h)?, self.log_std.forward(&h)?)
+        };
+        Ok((mean, log_std.clamp(LOG_STD_RANGE.0, LOG_STD_RANGE.1)?))
+    }
+
+    /// Reparameterised sample with the caller's standard-normal noise `eps` (`[B, A]`).
+    /// Returns the action and the per-dimension log-probabilities (`[B, A]`).
+    pub fn sample(&self, obs: &Tensor, eps: &Tensor, detached: bool) -> Result<(Tensor, Tensor)> {
+        let (mean, log_std) = self.heads(obs, detached)?;
+        let u = (&mean + (log_std.exp()? * eps)?)?;
+        let action = u.tanh()?;
+        let gauss = ((eps.sqr()? * -0.5)? - &log_std)?.affine(1.0, -0.5 * (2.0 * PI).ln())?;
+        let minus_2u = u.affine(-2.0, 0.0)?;
+        let softplus = (minus_2u.relu()? + ((minus_2u.abs()?.neg()?.exp()? + 1.0)?.log()?))?;
+        let correction = ((u.affine(-1.0, 2f64.ln())? - softplus)? * 2.0)?;
+        Ok((action, (gauss - correction)?))
+    }
+
+    /// `tanh(mean)`.
+    pub fn deterministic(&self, obs: &Tensor) -> Result<Tensor> {
+        Ok(self.heads(obs, true)?.0.tanh()?)
+    }
+
+    /// Named parameters.
+    pub fn vars(&self, prefix: &str, out: &mut Vec<(String, Var)>) {
+        self.trunk.vars(&format!("{prefix}.trunk"), out);
+        self.mean.vars(&format!("{prefix}.mean"), out);
+        self.log_std.vars(&format!("{prefix}.log_std"), out);
+    }
+}
+
+/// Two independent critic heads on `concat(obs, action)`.
+#[derive(Clone)]
+pub struct TwinCritic {
+    /// The heads.
+    pub heads: [Mlp; 2],
+}
+
+impl TwinCritic {
+    /// A new twin critic.
+    pub fn new(obs_dim: usize, act_dim: usize, hidden: usize, hidden_layers: usize, rng: &mut impl Rng, device: &Device) -> Result<Self> {
+        let a = Mlp::new(obs_dim + act_dim, hidden, hidden_layers, 1, rng, device)?;
+        let b = Mlp::new(obs_dim + act_dim, hidden, hidden_layers, 1, rng, device)?;
+        Ok(Self { heads: [a, b] })
+    }
+
+    /// Both heads' values, `[B, 1]` each.
+    pub fn forward(&self, obs: &Tensor, action: &Tensor, detached: bool) -> Result<(Tensor, Tensor)> {
+        let x = Tensor::cat(&[obs, action], D::Minus1)?;
+        Ok((self.heads[0].forward(&x, detached)?, self.heads[1].forward(&x, detached)?))
+    }
+
+    /// `min` of the heads.
+    pub fn min(&self, obs: &Tensor, action: &Tensor, detached: bool) -> Result<Tensor> {
+        let (a, b) = self.forward(obs, action, detached)?;
+        Ok(a.minimum(&b)?)
+    }
+
+    /// Named parameters.
+    pub fn vars(&self, prefix: &str, out: &mut Vec<(String, Var)>) {
+        self.heads[0].vars(&format!("{prefix}.q1"), out);
+        self.heads[1].vars(&format!("{prefix}.q2"), out);
+    }
+
+    /// Polyak-blend `other` into `self`.
+    pub fn blend_from(&self, other: &TwinCritic, tau: f64) -> Result<()> {
+        self.heads[0].blend_from(&other.heads[0], tau)?;
+        self.heads[1].blend_from(&other.heads[1], tau)
+    }
+}
+
+/// Named tensors of a parameter list (for safetensors).
+pub fn to_named_tensors(vars: &[(String, Var)]) -> HashMap<String, Tensor> {
+    vars.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect()
+}
+
+/// Load named tensors into existing variables; every name must be present with the right shape.
+pub fn load_named(vars: &[(String, Var)], tensors: &HashMap<String, Tensor>) -> Result<()> {
+    for (name, var) in vars {
+        let t = tensors.get(name).ok_or_else(|| crate::Error::Config(format!("checkpoint lacks `{name}`")))?;
+        if t.dims() != var.dims() {
+            return Err(crate::Error::Config(format!(
+                "checkpoint tensor `{name}` has shape {:?}, the network expects {:?}",
+                t.dims(),
+                var.dims()
+            )));
+        }
+        var.set(t)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn log_prob_matches_the_closed_form() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let actor = Actor::new(2, 2, 16, 2, &mut rng, &Device::Cpu).unwrap();
+        let obs = Tensor::new(&[[0.3f32, -0.7], [1.5, 2.0]], &Device::Cpu).unwrap();
+        let eps = Tensor::new(&[[0.1f32, -1.2], [2.0, 0.0]], &Device::Cpu).unwrap();
+        let (a, logp) = actor.sample(&obs, &eps, true).unwrap();
+        let (mean, log_std) = actor.heads(&obs, true).unwrap();
+        let (a, logp) = (a.to_vec2::<f32>().unwrap(), logp.to_vec2::<f32>().unwrap());
+        let (mean, log_std, eps) = (mean.to_vec2::<f32>().unwrap(), log_std.to_vec2::<f32>().unwrap(), eps.to_vec2::<f32>().unwrap());
+        for b in 0..2 {
+            for d in 0..2 {
+                let (m, ls, e) = (f64::from(mean[b][d]), f64::from(log_std[b][d]), f64::from(eps[b][d]));
+                let u = m + ls.exp() * e;
+                let expected = -0.5 * e * e - ls - 0.5 * (2.0 * PI).ln() - (1.0 - u.tanh().powi(2)).ln();
+                assert!((f64::from(logp[b][d]) - expected).abs() < 1e-4, "{b} {d}");
+                assert!((f64::from(a[b][d]) - u.tanh()).abs() < 1e-6);
+            }
+        }
+    }
+
+    #[test]
+    fn polyak_blends_and_copies() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let a = Mlp::new(2, 4, 1, 1, &mut rng, &Device::Cpu).unwrap();
+        let b = Mlp::new(2, 4, 1, 1, &mut rng, &Device::Cpu).unwrap();
+        let before_a = a.layers()[0].to_vecs().unwrap().0;
+        let bw = b.layers()[0].to_vecs().unwrap().0;
+        a.blend_from(&b, 0.25).unwrap();
+        let after = a.layers()[0].to_vecs().unwrap().0;
+        assert!((after[1][2] - (0.75 * before_a[1][2] + 0.25 * bw[1][2])).abs() < 1e-6);
+        a.blend_from(&b, 1.0).unwrap();
+        assert_eq!(a.layers()[0].to_vecs().unwrap().0, bw);
+    }
+}

@@ -1,0 +1,217 @@
+//! Soft actor-critic: one update as the reference runs it (spec §3), with its noise supplied.
+//!
+//! 1. Critic on minibatch 1: `a' ~ pi(s')`, `y = r + gamma * mask * (min_j Qbar_j(s', a') -
+//!    alpha * log pi(a'|s'))`, loss `sum_j mean (Q_j(s, a) - y)^2`.
+//! 2. Actor on an independent minibatch 2: `mean(alpha * log pi(a~|s) - min_j Q_j(s, a~))`.
+//! 3. Temperature: `-mean(log_alpha * (log pi + target_entropy))`, target `-|A|`.
+//! 4. Polyak update of the target critic (`tau`), after every update.
+//!
+//! All noise (`eps` of the reparameterised samples) comes from the caller, who draws it from a
+//! seeded generator: candle's own RNG cannot be seeded.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{D, Device, Tensor, Var};
+use rand::Rng;
+
+use crate::adam::{Adam, AdamConfig};
+use crate::config::{LogProb, TrainConfig};
+use crate::nets::{Actor, TwinCritic, load_named, to_named_tensors};
+use crate::replay::Batch;
+use crate::{Error, Result};
+
+/// Observation dimension of every paper environment.
+pub const OBS_DIM: usize = 2;
+/// Action dimension.
+pub const ACT_DIM: usize = 2;
+
+/// Losses and temperature of one update.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct UpdateStats {
+    /// Critic loss (both heads).
+    pub critic_loss: f32,
+    /// Actor loss.
+    pub actor_loss: f32,
+    /// Temperature after the update.
+    pub alpha: f32,
+    /// Mean log-probability of the actor's samples (minus the entropy estimate).
+    pub log_prob: f32,
+}
+
+/// A SAC agent.
+pub struct Sac {
+    /// The policy.
+    pub actor: Actor,
+    /// The twin critic.
+    pub critic: TwinCritic,
+    /// Its Polyak-averaged copy.
+    pub target: TwinCritic,
+    log_alpha: Var,
+    opt_actor: Adam,
+    opt_critic: Adam,
+    opt_alpha: Adam,
+    gamma: f64,
+    tau: f64,
+    log_prob: LogProb,
+    automatic_entropy: bool,
+    target_entropy: f64,
+    device: Device,
+}
+
+impl Sac {
+    /// A fresh agent with weights drawn from `rng`.
+    pub fn new(config: &TrainConfig, rng: &mut impl Rng) -> Result<Self> {
+        let device = Device::Cpu;
+        let (h, l) = (config.hidden, config.hidden_layers);
+        let actor = Actor::new(OBS_DIM, ACT_DIM, h, l, rng, &device)?;
+        let critic = TwinCritic::new(OBS_DIM, ACT_DIM, h, l, rng, &device)?;
+        let target = TwinCritic::new(OBS_DIM, ACT_DIM, h, l, rng, &device)?;
+        target.blend_from(&critic, 1.0)?;
+        let log_alpha = Var::from_tensor(&Tensor::new(&[config.alpha.ln() as f32], &device)?)?;
+        let adam = AdamConfig::with_lr(config.lr);
+        let named = |f: &dyn Fn(&mut Vec<(String, Var)>)| {
+            let mut v = Vec::new();
+            f(&mut v);
+            v
+        };
+        let opt_actor = Adam::new(named(&|v| actor.vars("actor", v)), adam);
+        let opt_critic = Adam::new(named(&|v| critic.vars("critic", v)), adam);
+        let opt_alpha = Adam::new(vec![("log_alpha".into(), log_alpha.clone())], adam);
+        Ok(Self {
+            actor,
+            critic,
+            target,
+            log_alpha,
+            opt_actor,
+            opt_critic,
+            opt_alpha,
+            gamma: config.gamma,
+            tau: config.tau,
+            log_prob: config.log_prob,
+            automatic_entropy: config.automatic_entropy,
+            target_entropy: -(ACT_DIM as f64),
+            device,
+        })
+    }
+
+    /// The current temperature.
+    pub fn alpha(&self) -> Result<f32> {
+        Ok(self.log_alpha.as_tensor().exp()?.to_vec1::<f32>()?[0])
+    }
+
+    /// An action for one state: sampled with the given standard-normal noise, or the
+    /// deterministic `tanh(mean)` when `eps` is `None`.
+    pub fn act(&self, state: [f64; 2], eps: Option<[f32; 2]>) -> Result<[f64; 2]> {
+        let obs = Tensor::new(&[[state[0] as f32, state[1] as f32]], &self.device)?;
+        let action = match eps {
+            Some(e) => self.actor.sample(&obs, &Tensor::new(&[e], &self.device)?, true)?.0,
+            None => self.actor.deterministic(&obs)?,
+        };
+        let a: Vec<f32> = action.flatten_all()?.to_vec1()?;
+        Ok([f64::from(a[0]), f64::from(a[1])])
+    }
+
+    /// Deterministic actions for a batch of states `[B, 2]`.
+    pub fn act_batch(&self, states: &Tensor) -> Result<Tensor> {
+        self.actor.deterministic(states)
+    }
+
+    /// Per-dimension log-probs reduced as configured: summed (`[B, 1]`) or kept (`[B, A]`).
+    fn reduce(&self, logp: Tensor) -> Result<Tensor> {
+        Ok(match self.log_prob {
+            LogProb::Summed => logp.sum_keepdim(D::Minus1)?,
+            LogProb::PerDimension => logp,
+        })
+    }
+
+    /// One SAC update. `eps_critic` and `eps_actor` are `[B, 2]` standard-normal noise.
+    pub fn update(&mut self, critic_batch: &Batch, actor_batch: &Batch, eps_critic: &Tensor, eps_actor: &Tensor) -> Result<UpdateStats> {
+        let alpha = self.log_alpha.as_tensor().exp()?.detach();
+
+        // 1. Critic.
+        let y = {
+            let b = critic_batch;
+            let (next_action, next_logp) = self.actor.sample(&b.next_state, eps_critic, true)?;
+            let next_logp = self.reduce(next_logp)?;
+            let q_next = self.target.min(&b.next_state, &next_action, true)?;
+            let soft = q_next.broadcast_sub(&next_logp.broadcast_mul(&alpha)?)?;
+            b.reward.broadcast_add(&(soft.broadcast_mul(&b.mask)? * self.gamma)?)?.detach()
+        };
+        let (q1, q2) = self.critic.forward(&critic_batch.state, &critic_batch.action, false)?;
+        let critic_loss = (q1.broadcast_sub(&y)?.sqr()?.mean_all()? + q2.broadcast_sub(&y)?.sqr()?.mean_all()?)?;
+        self.opt_critic.step(&critic_loss.backward()?)?;
+
+        // 2. Actor (the critic's weights are read detached: no gradient is wanted for them).
+        let (action, logp) = self.actor.sample(&actor_batch.state, eps_actor, false)?;
+        let logp = self.reduce(logp)?;
+        let q = self.critic.min(&actor_batch.state, &action, true)?;
+        let actor_loss = logp.broadcast_mul(&alpha)?.broadcast_sub(&q)?.mean_all()?;
+        self.opt_actor.step(&actor_loss.backward()?)?;
+
+        // 3. Temperature.
+        let logp_detached = logp.detach();
+        if self.automatic_entropy {
+            let alpha_loss = (self.log_alpha.as_tensor().broadcast_mul(&(logp_detached.affine(1.0, self.target_entropy)?))?
+                .mean_all()?
+                * -1.0)?;
+            self.opt_alpha.step(&alpha_loss.backward()?)?;
+        }
+
+        // 4. Target critic.
+        self.target.blend_from(&self.critic, self.tau)?;
+
+        Ok(UpdateStats {
+            critic_loss: critic_loss.to_scalar()?,
+            actor_loss: actor_loss.to_scalar()?,
+            alpha: self.alpha()?,
+            log_prob: logp_detached.mean_all()?.to_scalar()?,
+        })
+    }
+
+    /// Every learnable and target parameter, named.
+    pub fn vars(&self) -> Vec<(String, Var)> {
+        let mut v = Vec::new();
+        self.actor.vars("actor", &mut v);
+        self.critic.vars("critic", &mut v);
+        self.target.vars("target", &mut v);
+        v.push(("log_alpha".into(), self.log_alpha.clone()));
+        v
+    }
+
+    /// Parameters and optimiser state as named tensors.
+    pub fn state(&self) -> Result<HashMap<String, Tensor>> {
+        let mut t = to_named_tensors(&self.vars());
+        t.extend(self.opt_actor.state("adam_actor")?);
+        t.extend(self.opt_critic.state("adam_critic")?);
+        t.extend(self.opt_alpha.state("adam_alpha")?);
+        Ok(t)
+    }
+
+    /// Restore [`Self::state`].
+    pub fn load_state(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
+        load_named(&self.vars(), tensors)?;
+        self.opt_actor.load_state("adam_actor", tensors)?;
+        self.opt_critic.load_state("adam_critic", tensors)?;
+        self.opt_alpha.load_state("adam_alpha", tensors)
+    }
+
+    /// Save the policy and critic only (the "best model").
+    pub fn save_model(&self, path: &Path) -> Result<()> {
+        let mut v = Vec::new();
+        self.actor.vars("actor", &mut v);
+        self.critic.vars("critic", &mut v);
+        candle_core::safetensors::save(&to_named_tensors(&v), path)?;
+        Ok(())
+    }
+
+    /// Load a model saved by [`Self::save_model`] (or a full checkpoint) into this agent.
+    pub fn load_model(&self, path: &Path) -> Result<()> {
+        let tensors = candle_core::safetensors::load(path, &self.device)
+            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+        let mut v = Vec::new();
+        self.actor.vars("actor", &mut v);
+        self.critic.vars("critic", &mut v);
+        load_named(&v, &tensors)
+    }
+}
