@@ -67,6 +67,12 @@ impl Adam {
 
     /// One update from `grads`; variables without a gradient are left alone.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.step_from(&[grads])
+    }
+
+    /// One update from gradients spread over several stores (e.g. one per critic head computed
+    /// on its own thread); each variable takes its gradient from the first store that has it.
+    pub fn step_from(&mut self, stores: &[&GradStore]) -> Result<()> {
         self.steps += 1;
         let c = self.config;
         let t = self.steps as i32;
@@ -77,7 +83,7 @@ impl Adam {
         let inv_sqrt_bias2 = (1.0 / bias2.sqrt()) as f32;
         let eps = c.eps as f32;
         for slot in &mut self.slots {
-            let Some(grad) = grads.get(slot.var.as_tensor()) else { continue };
+            let Some(grad) = stores.iter().find_map(|g| g.get(slot.var.as_tensor())) else { continue };
             let grad: Vec<f32> = grad.flatten_all()?.to_vec1()?;
             let mut param: Vec<f32> = slot.var.as_tensor().flatten_all()?.to_vec1()?;
             for (((p, g), m), v) in param.iter_mut().zip(&grad).zip(slot.m.iter_mut()).zip(slot.v.iter_mut()) {

@@ -59,10 +59,17 @@ pub fn bench_updates(hidden: usize, layers: usize, batch: usize, updates: usize)
         Ok(())
     };
     run(5, &mut rng)?;
-    let start = Instant::now();
-    run(updates, &mut rng)?;
-    let per_second = updates as f64 / start.elapsed().as_secs_f64();
-    Ok(UpdateRow { hidden, layers, batch, updates, per_second })
+    // This machine is a noisy VM: time several blocks and report the median block.
+    let blocks = 5;
+    let per_block = updates.div_ceil(blocks).max(1);
+    let mut rates: Vec<f64> = (0..blocks)
+        .map(|_| {
+            let start = Instant::now();
+            run(per_block, &mut rng).map(|()| per_block as f64 / start.elapsed().as_secs_f64())
+        })
+        .collect::<Result<_>>()?;
+    rates.sort_by(f64::total_cmp);
+    Ok(UpdateRow { hidden, layers, batch, updates: per_block * blocks, per_second: rates[blocks / 2] })
 }
 
 /// Env steps per second of the training loop's acting path (sampled actions from a 3 x `hidden`
@@ -99,8 +106,8 @@ pub fn run(quick: bool) -> Result<String> {
     let scale = if quick { 1 } else { 4 };
     let mut out = String::new();
     out.push_str(&format!("threads: RAYON_NUM_THREADS={}\n\n", std::env::var("RAYON_NUM_THREADS").unwrap_or_default()));
-    out.push_str("| network (hidden x layers) | batch | updates | updates/s |\n|---|---|---|---|\n");
-    for (h, l, n) in [(512, 3, 10 * scale), (256, 2, 40 * scale), (64, 2, 100 * scale)] {
+    out.push_str("| network (hidden x layers) | batch | updates | updates/s (median of 5 blocks) |\n|---|---|---|---|\n");
+    for (h, l, n) in [(512, 3, 10 * scale), (256, 2, 25 * scale), (64, 2, 100 * scale)] {
         let row = bench_updates(h, l, 256, n)?;
         out.push_str(&format!("| {} x {} | {} | {} | {:.1} |\n", row.hidden, row.layers, row.batch, row.updates, row.per_second));
     }

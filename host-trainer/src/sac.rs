@@ -39,6 +39,17 @@ pub struct UpdateStats {
     pub log_prob: f32,
 }
 
+/// Run two independent computations on two threads (the critic heads); the first runs on the
+/// calling thread.
+fn both<A: Send, B: Send>(a: impl FnOnce() -> Result<A> + Send, b: impl FnOnce() -> Result<B> + Send) -> Result<(A, B)> {
+    std::thread::scope(|scope| {
+        let handle = scope.spawn(b);
+        let ra = a();
+        let rb = handle.join().map_err(|_| Error::Config("critic worker thread panicked".into()))?;
+        Ok((ra?, rb?))
+    })
+}
+
 /// A SAC agent.
 pub struct Sac {
     /// The policy.
@@ -126,28 +137,60 @@ impl Sac {
     }
 
     /// One SAC update. `eps_critic` and `eps_actor` are `[B, 2]` standard-normal noise.
+    ///
+    /// The two critic heads are independent, so their forward and backward passes run on two
+    /// threads (scoped; candle tensors are `Send + Sync`). For the actor, the gradient of
+    /// `min(Q1, Q2)` is taken with respect to the action only (each head on its own thread, the
+    /// weights read detached) and chained into the actor with the surrogate
+    /// `-sum(a * dQ/da) / B`, whose gradient equals that of `-mean(min Q)`. The arithmetic is
+    /// the same as one fused graph, minus the critic weight gradients nobody uses.
     pub fn update(&mut self, critic_batch: &Batch, actor_batch: &Batch, eps_critic: &Tensor, eps_actor: &Tensor) -> Result<UpdateStats> {
         let alpha = self.log_alpha.as_tensor().exp()?.detach();
+        let [head1, head2] = &self.critic.heads;
+        let [target1, target2] = &self.target.heads;
 
         // 1. Critic.
-        let y = {
-            let b = critic_batch;
-            let (next_action, next_logp) = self.actor.sample(&b.next_state, eps_critic, true)?;
-            let next_logp = self.reduce(next_logp)?;
-            let q_next = self.target.min(&b.next_state, &next_action, true)?;
-            let soft = q_next.broadcast_sub(&next_logp.broadcast_mul(&alpha)?)?;
-            b.reward.broadcast_add(&(soft.broadcast_mul(&b.mask)? * self.gamma)?)?.detach()
+        let b = critic_batch;
+        let (next_action, next_logp) = self.actor.sample(&b.next_state, eps_critic, true)?;
+        let next_logp = self.reduce(next_logp)?;
+        let next_input = Tensor::cat(&[&b.next_state, &next_action], D::Minus1)?;
+        let (qt1, qt2) = both(|| target1.forward(&next_input, true), || target2.forward(&next_input, true))?;
+        let soft = qt1.minimum(&qt2)?.broadcast_sub(&next_logp.broadcast_mul(&alpha)?)?;
+        let y = b.reward.broadcast_add(&(soft.broadcast_mul(&b.mask)? * self.gamma)?)?.detach();
+        let input = Tensor::cat(&[&b.state, &b.action], D::Minus1)?;
+        let head_loss = |head: &crate::nets::Mlp| -> Result<(Tensor, candle_core::backprop::GradStore)> {
+            let loss = head.forward(&input, false)?.broadcast_sub(&y)?.sqr()?.mean_all()?;
+            let grads = loss.backward()?;
+            Ok((loss, grads))
         };
-        let (q1, q2) = self.critic.forward(&critic_batch.state, &critic_batch.action, false)?;
-        let critic_loss = (q1.broadcast_sub(&y)?.sqr()?.mean_all()? + q2.broadcast_sub(&y)?.sqr()?.mean_all()?)?;
-        self.opt_critic.step(&critic_loss.backward()?)?;
+        let ((loss1, grads1), (loss2, grads2)) = both(|| head_loss(head1), || head_loss(head2))?;
+        self.opt_critic.step_from(&[&grads1, &grads2])?;
+        let critic_loss = (loss1 + loss2)?;
 
-        // 2. Actor (the critic's weights are read detached: no gradient is wanted for them).
+        // 2. Actor.
         let (action, logp) = self.actor.sample(&actor_batch.state, eps_actor, false)?;
         let logp = self.reduce(logp)?;
-        let q = self.critic.min(&actor_batch.state, &action, true)?;
-        let actor_loss = logp.broadcast_mul(&alpha)?.broadcast_sub(&q)?.mean_all()?;
-        self.opt_actor.step(&actor_loss.backward()?)?;
+        let action_leaf = Var::from_tensor(&action.detach())?;
+        let actor_input = Tensor::cat(&[&actor_batch.state, action_leaf.as_tensor()], D::Minus1)?;
+        let (q1, q2) = both(|| head1.forward(&actor_input, true), || head2.forward(&actor_input, true))?;
+        // Rows where head 1 is the minimum take its gradient, the others head 2's.
+        let first = q1.le(&q2)?.to_dtype(q1.dtype())?;
+        let second = first.affine(-1.0, 1.0)?;
+        let action_grad = |q: &Tensor, pick: &Tensor| -> Result<Tensor> {
+            let grads = (q * pick)?.sum_all()?.backward()?;
+            match grads.get(action_leaf.as_tensor()) {
+                Some(g) => Ok(g.clone()),
+                None => Ok(action_leaf.as_tensor().zeros_like()?),
+            }
+        };
+        let (g1, g2) = both(|| action_grad(&q1, &first), || action_grad(&q2, &second))?;
+        let dq_da = (g1 + g2)?.detach();
+        let batch = actor_batch.state.dim(0)? as f64;
+        let entropy_term = logp.broadcast_mul(&alpha)?.mean_all()?;
+        let surrogate = (&entropy_term - ((&action * &dq_da)?.sum_all()? / batch)?)?;
+        self.opt_actor.step(&surrogate.backward()?)?;
+        let q_min = q1.minimum(&q2)?;
+        let actor_loss = logp.broadcast_mul(&alpha)?.broadcast_sub(&q_min)?.mean_all()?;
 
         // 3. Temperature.
         let logp_detached = logp.detach();
@@ -158,8 +201,8 @@ impl Sac {
             self.opt_alpha.step(&alpha_loss.backward()?)?;
         }
 
-        // 4. Target critic.
-        self.target.blend_from(&self.critic, self.tau)?;
+        // 4. Target critic, one head per thread.
+        both(|| target1.blend_from(head1, self.tau), || target2.blend_from(head2, self.tau))?;
 
         Ok(UpdateStats {
             critic_loss: critic_loss.to_scalar()?,
