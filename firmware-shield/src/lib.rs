@@ -1,9 +1,291 @@
-//! # firmware-shield (skeleton)
+//! # firmware-shield: the shield in a fixed-rate control loop
 //!
-//! Will hold the fixed-rate control loop that runs a `shared-model` shield on a Cortex-M4F
-//! (issue 6): sensor/actuator traits, boot-time model validation, overrun and fail-safe
-//! handling, and the QEMU image. Today it only re-exports the shield it will run, so that the
-//! `no_std` build of the crate graph is exercised in CI from the start.
-#![no_std]
+//! The deployable part of advex-shield. Each control tick takes the observation and the task
+//! policy's proposed action, asks the `shared-model` shield, and returns the action to actuate
+//! with a [`Status`]. This crate adds only what a controller needs around the shield rule (which
+//! lives in `shared-model` and nowhere else):
+//!
+//! * **Boot-time validation**: [`ControlLoop::boot`] parses and validates the model (magic,
+//!   version, length, CRC, every shape and scale) and checks that it fits the loop's scratch
+//!   width. A model that fails leaves the loop in a permanent fail-safe mode that actuates the
+//!   board's own fallback action and counts every tick; it never panics or hangs.
+//! * **Fail-safe on bad input**: non-finite or out-of-bounds observations and actions produce
+//!   the model's fail-safe action (decided by `shared-model`), counted per tick.
+//! * **Overrun detection**: every decision is timed with the board's [`Clock`]; one that takes
+//!   longer than the tick budget actuates the fail-safe action instead (the decision cannot be
+//!   trusted to have arrived in time) and is counted.
+//! * **Seams**: [`Sensors`], [`Actuators`] and [`Clock`] are traits, so a board crate or a test
+//!   harness plugs in.
+//!
+//! ## Invariants
+//!
+//! `#![no_std]`, no heap, no panics on the control path (the same clippy lints as
+//! `shared-model`). The scratch width `W` is a const generic: the loop's stack use is fixed at
+//! compile time.
+//!
+//! ## The PIL image
+//!
+//! `src/bin/shield-pil.rs` (feature `qemu`) runs this loop on QEMU's `mps2-an386` (Cortex-M4F)
+//! over recorded inputs, emits every decision over semihosting, and exits with a status code;
+//! `tests/tests/qemu.rs` compares every output with the host's `shared-model` bit for bit.
+#![cfg_attr(not(test), no_std)]
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing,
+        clippy::arithmetic_side_effects
+    )
+)]
 
-pub use shared_model::{Decision, FixedShield, Model, Source};
+pub use shared_model::{
+    Decision, FailReason, FixedShield, MAX_ACT_DIM, MAX_OBS_DIM, Model, Source,
+};
+
+/// A monotonic tick counter (SysTick, a timer peripheral, or a test double).
+pub trait Clock {
+    /// Ticks since an arbitrary origin; wraps around.
+    fn now(&self) -> u32;
+}
+
+/// One sensor reading: the observation and the task policy's proposed action.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reading {
+    /// Observation values (the first `obs_len` are used).
+    pub obs: [f32; MAX_OBS_DIM],
+    /// Observation dimension.
+    pub obs_len: usize,
+    /// Proposed action (the first `act_len` are used).
+    pub proposed: [f32; MAX_ACT_DIM],
+    /// Action dimension.
+    pub act_len: usize,
+}
+
+/// Where readings come from. A failed read is a fault, answered with the fail-safe action.
+pub trait Sensors {
+    /// The reading of this tick, or `None` on a sensor fault.
+    fn read(&mut self) -> Option<Reading>;
+}
+
+/// Where actions go.
+pub trait Actuators {
+    /// Command the actuators.
+    fn write(&mut self, action: &[f32]);
+}
+
+/// Why the loop fell back to a fail-safe action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FailCause {
+    /// The shield rejected the inputs.
+    Input(FailReason),
+    /// The model failed validation at boot; the loop runs the board's fallback action.
+    Model(shared_model::Error),
+    /// The sensors reported a fault.
+    SensorFault,
+}
+
+/// What one tick did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Status {
+    /// The task policy's action went through.
+    Task,
+    /// The shield fired: the safety policy's action.
+    Safety,
+    /// A fail-safe action, and why.
+    FailSafe(FailCause),
+    /// The decision took longer than the tick budget: fail-safe action.
+    Overrun,
+}
+
+/// Event counters since boot (saturating).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Counters {
+    /// Ticks run.
+    pub ticks: u32,
+    /// Task actions.
+    pub task: u32,
+    /// Safety-policy actions.
+    pub safety: u32,
+    /// Fail-safe because of invalid inputs.
+    pub invalid_input: u32,
+    /// Fail-safe because the model is unusable.
+    pub model_fault: u32,
+    /// Fail-safe because of a sensor fault.
+    pub sensor_fault: u32,
+    /// Overruns.
+    pub overrun: u32,
+}
+
+/// The output of one tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickOutput {
+    /// The action to actuate.
+    pub action: [f32; MAX_ACT_DIM],
+    /// Its dimension.
+    pub len: usize,
+    /// What happened.
+    pub status: Status,
+    /// The critic's fixed-point value, when the critic ran.
+    pub q_fixed: Option<i32>,
+    /// Clock ticks the decision took.
+    pub elapsed: u32,
+}
+
+impl TickOutput {
+    /// The action components.
+    pub fn action(&self) -> &[f32] {
+        self.action.get(..self.len).unwrap_or(&[])
+    }
+}
+
+enum Mode<'a, const W: usize> {
+    Ready(FixedShield<'a, W>),
+    Disabled(shared_model::Error),
+}
+
+/// The control loop around one shield.
+pub struct ControlLoop<'a, const W: usize> {
+    mode: Mode<'a, W>,
+    fallback: [f32; MAX_ACT_DIM],
+    fallback_len: usize,
+    budget: u32,
+    counters: Counters,
+}
+
+impl<'a, const W: usize> ControlLoop<'a, W> {
+    /// Validate `model_bytes` and build the loop. `fallback` is the board's own safe action,
+    /// used only when the model is unusable; `budget` is the longest acceptable decision in
+    /// clock ticks.
+    pub fn boot(model_bytes: &'a [u8], fallback: &[f32], budget: u32) -> Self {
+        let mode = match Model::parse(model_bytes).and_then(FixedShield::<W>::new) {
+            Ok(shield) => Mode::Ready(shield),
+            Err(e) => Mode::Disabled(e),
+        };
+        let mut fb = [0f32; MAX_ACT_DIM];
+        for (slot, &v) in fb.iter_mut().zip(fallback) {
+            *slot = v;
+        }
+        Self {
+            mode,
+            fallback: fb,
+            fallback_len: fallback.len().min(MAX_ACT_DIM),
+            budget,
+            counters: Counters::default(),
+        }
+    }
+
+    /// The boot-time validation result.
+    pub fn model_error(&self) -> Option<shared_model::Error> {
+        match self.mode {
+            Mode::Ready(_) => None,
+            Mode::Disabled(e) => Some(e),
+        }
+    }
+
+    /// The shield, when the model validated.
+    pub fn shield(&self) -> Option<&FixedShield<'a, W>> {
+        match &self.mode {
+            Mode::Ready(s) => Some(s),
+            Mode::Disabled(_) => None,
+        }
+    }
+
+    /// Counters since boot.
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    fn fail_safe_action(&self) -> ([f32; MAX_ACT_DIM], usize) {
+        match &self.mode {
+            Mode::Ready(shield) => {
+                let spec = shield.model().spec();
+                (spec.fail_safe_action, spec.act_len())
+            }
+            Mode::Disabled(_) => (self.fallback, self.fallback_len),
+        }
+    }
+
+    /// One decision, timed with `clock`.
+    pub fn step(&mut self, obs: &[f32], proposed: &[f32], clock: &impl Clock) -> TickOutput {
+        self.counters.ticks = self.counters.ticks.saturating_add(1);
+        let shield = match &self.mode {
+            Mode::Ready(shield) => shield,
+            Mode::Disabled(e) => {
+                let e = *e;
+                self.counters.model_fault = self.counters.model_fault.saturating_add(1);
+                return self.fail_safe(Status::FailSafe(FailCause::Model(e)), None, 0);
+            }
+        };
+        let start = clock.now();
+        let d = shield.decide(obs, proposed);
+        let elapsed = clock.now().wrapping_sub(start);
+        if elapsed > self.budget {
+            self.counters.overrun = self.counters.overrun.saturating_add(1);
+            return self.fail_safe(Status::Overrun, d.q_fixed, elapsed);
+        }
+        let status = match (d.source, d.fail_reason) {
+            (Source::Task, _) => {
+                self.counters.task = self.counters.task.saturating_add(1);
+                Status::Task
+            }
+            (Source::Safety, _) => {
+                self.counters.safety = self.counters.safety.saturating_add(1);
+                Status::Safety
+            }
+            (Source::FailSafe, reason) => {
+                self.counters.invalid_input = self.counters.invalid_input.saturating_add(1);
+                Status::FailSafe(FailCause::Input(
+                    reason.unwrap_or(FailReason::DimensionMismatch),
+                ))
+            }
+        };
+        let mut action = [0f32; MAX_ACT_DIM];
+        for (slot, &v) in action.iter_mut().zip(d.action.as_slice()) {
+            *slot = v;
+        }
+        TickOutput {
+            action,
+            len: d.action.as_slice().len(),
+            status,
+            q_fixed: d.q_fixed,
+            elapsed,
+        }
+    }
+
+    fn fail_safe(&self, status: Status, q_fixed: Option<i32>, elapsed: u32) -> TickOutput {
+        let (action, len) = self.fail_safe_action();
+        TickOutput {
+            action,
+            len,
+            status,
+            q_fixed,
+            elapsed,
+        }
+    }
+
+    /// A whole tick: read the sensors, decide, actuate. A sensor fault actuates the fail-safe
+    /// action.
+    pub fn tick(
+        &mut self,
+        sensors: &mut impl Sensors,
+        actuators: &mut impl Actuators,
+        clock: &impl Clock,
+    ) -> TickOutput {
+        let out = match sensors.read() {
+            Some(r) => {
+                let obs = r.obs.get(..r.obs_len.min(MAX_OBS_DIM)).unwrap_or(&[]);
+                let proposed = r.proposed.get(..r.act_len.min(MAX_ACT_DIM)).unwrap_or(&[]);
+                self.step(obs, proposed, clock)
+            }
+            None => {
+                self.counters.ticks = self.counters.ticks.saturating_add(1);
+                self.counters.sensor_fault = self.counters.sensor_fault.saturating_add(1);
+                self.fail_safe(Status::FailSafe(FailCause::SensorFault), None, 0)
+            }
+        };
+        actuators.write(out.action());
+        out
+    }
+}

@@ -17,7 +17,7 @@ use rand::Rng;
 
 use crate::adam::{Adam, AdamConfig};
 use crate::config::{LogProb, TrainConfig};
-use crate::nets::{Actor, TwinCritic, load_named, to_named_tensors};
+use crate::nets::{Actor, NamedVars, TwinCritic, load_named, to_named_tensors};
 use crate::replay::Batch;
 use crate::{Error, Result};
 
@@ -41,11 +41,16 @@ pub struct UpdateStats {
 
 /// Run two independent computations on two threads (the critic heads); the first runs on the
 /// calling thread.
-fn both<A: Send, B: Send>(a: impl FnOnce() -> Result<A> + Send, b: impl FnOnce() -> Result<B> + Send) -> Result<(A, B)> {
+fn both<A: Send, B: Send>(
+    a: impl FnOnce() -> Result<A> + Send,
+    b: impl FnOnce() -> Result<B> + Send,
+) -> Result<(A, B)> {
     std::thread::scope(|scope| {
         let handle = scope.spawn(b);
         let ra = a();
-        let rb = handle.join().map_err(|_| Error::Config("critic worker thread panicked".into()))?;
+        let rb = handle
+            .join()
+            .map_err(|_| Error::Config("critic worker thread panicked".into()))?;
         Ok((ra?, rb?))
     })
 }
@@ -81,7 +86,7 @@ impl Sac {
         target.blend_from(&critic, 1.0)?;
         let log_alpha = Var::from_tensor(&Tensor::new(&[config.alpha.ln() as f32], &device)?)?;
         let adam = AdamConfig::with_lr(config.lr);
-        let named = |f: &dyn Fn(&mut Vec<(String, Var)>)| {
+        let named = |f: &dyn Fn(&mut NamedVars)| {
             let mut v = Vec::new();
             f(&mut v);
             v
@@ -116,7 +121,11 @@ impl Sac {
     pub fn act(&self, state: [f64; 2], eps: Option<[f32; 2]>) -> Result<[f64; 2]> {
         let obs = Tensor::new(&[[state[0] as f32, state[1] as f32]], &self.device)?;
         let action = match eps {
-            Some(e) => self.actor.sample(&obs, &Tensor::new(&[e], &self.device)?, true)?.0,
+            Some(e) => {
+                self.actor
+                    .sample(&obs, &Tensor::new(&[e], &self.device)?, true)?
+                    .0
+            }
             None => self.actor.deterministic(&obs)?,
         };
         let a: Vec<f32> = action.flatten_all()?.to_vec1()?;
@@ -144,7 +153,13 @@ impl Sac {
     /// weights read detached) and chained into the actor with the surrogate
     /// `-sum(a * dQ/da) / B`, whose gradient equals that of `-mean(min Q)`. The arithmetic is
     /// the same as one fused graph, minus the critic weight gradients nobody uses.
-    pub fn update(&mut self, critic_batch: &Batch, actor_batch: &Batch, eps_critic: &Tensor, eps_actor: &Tensor) -> Result<UpdateStats> {
+    pub fn update(
+        &mut self,
+        critic_batch: &Batch,
+        actor_batch: &Batch,
+        eps_critic: &Tensor,
+        eps_actor: &Tensor,
+    ) -> Result<UpdateStats> {
         let alpha = self.log_alpha.as_tensor().exp()?.detach();
         let [head1, head2] = &self.critic.heads;
         let [target1, target2] = &self.target.heads;
@@ -154,15 +169,28 @@ impl Sac {
         let (next_action, next_logp) = self.actor.sample(&b.next_state, eps_critic, true)?;
         let next_logp = self.reduce(next_logp)?;
         let next_input = Tensor::cat(&[&b.next_state, &next_action], D::Minus1)?;
-        let (qt1, qt2) = both(|| target1.forward(&next_input, true), || target2.forward(&next_input, true))?;
-        let soft = qt1.minimum(&qt2)?.broadcast_sub(&next_logp.broadcast_mul(&alpha)?)?;
-        let y = b.reward.broadcast_add(&(soft.broadcast_mul(&b.mask)? * self.gamma)?)?.detach();
+        let (qt1, qt2) = both(
+            || target1.forward(&next_input, true),
+            || target2.forward(&next_input, true),
+        )?;
+        let soft = qt1
+            .minimum(&qt2)?
+            .broadcast_sub(&next_logp.broadcast_mul(&alpha)?)?;
+        let y = b
+            .reward
+            .broadcast_add(&(soft.broadcast_mul(&b.mask)? * self.gamma)?)?
+            .detach();
         let input = Tensor::cat(&[&b.state, &b.action], D::Minus1)?;
-        let head_loss = |head: &crate::nets::Mlp| -> Result<(Tensor, candle_core::backprop::GradStore)> {
-            let loss = head.forward(&input, false)?.broadcast_sub(&y)?.sqr()?.mean_all()?;
-            let grads = loss.backward()?;
-            Ok((loss, grads))
-        };
+        let head_loss =
+            |head: &crate::nets::Mlp| -> Result<(Tensor, candle_core::backprop::GradStore)> {
+                let loss = head
+                    .forward(&input, false)?
+                    .broadcast_sub(&y)?
+                    .sqr()?
+                    .mean_all()?;
+                let grads = loss.backward()?;
+                Ok((loss, grads))
+            };
         let ((loss1, grads1), (loss2, grads2)) = both(|| head_loss(head1), || head_loss(head2))?;
         self.opt_critic.step_from(&[&grads1, &grads2])?;
         let critic_loss = (loss1 + loss2)?;
@@ -172,7 +200,10 @@ impl Sac {
         let logp = self.reduce(logp)?;
         let action_leaf = Var::from_tensor(&action.detach())?;
         let actor_input = Tensor::cat(&[&actor_batch.state, action_leaf.as_tensor()], D::Minus1)?;
-        let (q1, q2) = both(|| head1.forward(&actor_input, true), || head2.forward(&actor_input, true))?;
+        let (q1, q2) = both(
+            || head1.forward(&actor_input, true),
+            || head2.forward(&actor_input, true),
+        )?;
         // Rows where head 1 is the minimum take its gradient, the others head 2's.
         let first = q1.le(&q2)?.to_dtype(q1.dtype())?;
         let second = first.affine(-1.0, 1.0)?;
@@ -190,19 +221,28 @@ impl Sac {
         let surrogate = (&entropy_term - ((&action * &dq_da)?.sum_all()? / batch)?)?;
         self.opt_actor.step(&surrogate.backward()?)?;
         let q_min = q1.minimum(&q2)?;
-        let actor_loss = logp.broadcast_mul(&alpha)?.broadcast_sub(&q_min)?.mean_all()?;
+        let actor_loss = logp
+            .broadcast_mul(&alpha)?
+            .broadcast_sub(&q_min)?
+            .mean_all()?;
 
         // 3. Temperature.
         let logp_detached = logp.detach();
         if self.automatic_entropy {
-            let alpha_loss = (self.log_alpha.as_tensor().broadcast_mul(&(logp_detached.affine(1.0, self.target_entropy)?))?
+            let alpha_loss = (self
+                .log_alpha
+                .as_tensor()
+                .broadcast_mul(&(logp_detached.affine(1.0, self.target_entropy)?))?
                 .mean_all()?
                 * -1.0)?;
             self.opt_alpha.step(&alpha_loss.backward()?)?;
         }
 
         // 4. Target critic, one head per thread.
-        both(|| target1.blend_from(head1, self.tau), || target2.blend_from(head2, self.tau))?;
+        both(
+            || target1.blend_from(head1, self.tau),
+            || target2.blend_from(head2, self.tau),
+        )?;
 
         Ok(UpdateStats {
             critic_loss: critic_loss.to_scalar()?,
@@ -213,7 +253,7 @@ impl Sac {
     }
 
     /// Every learnable and target parameter, named.
-    pub fn vars(&self) -> Vec<(String, Var)> {
+    pub fn vars(&self) -> NamedVars {
         let mut v = Vec::new();
         self.actor.vars("actor", &mut v);
         self.critic.vars("critic", &mut v);

@@ -1,0 +1,6 @@
+/* QEMU mps2-an386 (Cortex-M4 with FPU): ZBT SSRAM1 at 0 holds code, SSRAM2/3 at 0x2000_0000 data. */
+MEMORY
+{
+  FLASH : ORIGIN = 0x00000000, LENGTH = 4M
+  RAM   : ORIGIN = 0x20000000, LENGTH = 4M
+}

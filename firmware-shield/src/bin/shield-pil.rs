@@ -1,0 +1,325 @@
+//! Processor-in-the-loop image for QEMU (`mps2-an386`, Cortex-M4F; or the STM32F405 map).
+//!
+//! Boots, validates the embedded model, then runs a fixed-rate loop paced by SysTick (1 kHz at
+//! the board clock) over the recorded inputs embedded by `build.rs`. Every decision is printed
+//! over semihosting as one line,
+//!
+//! `D <T|S|F|O> <q_fixed or -> <action bits as hex>... <decision ticks>`
+//!
+//! followed by a `SUMMARY` line (counters, worst decision ticks per outcome, stack high-water
+//! mark), and the image exits with status 0, or 2 if the model failed validation.
+//!
+//! Run it with `cargo run -p firmware-shield --release --features qemu --target
+//! thumbv7em-none-eabihf` (the runner in `.cargo/config.toml` starts QEMU with `-icount
+//! shift=0`, which makes SysTick count guest instructions: 40 per tick at 25 MHz).
+#![no_std]
+#![no_main]
+// Register access, the stack paint and semihosting calls are the unsafe parts of any bare-metal
+// image; each block says why it is sound.
+#![allow(unsafe_code)]
+
+use core::ptr::{addr_of, read_volatile, write_volatile};
+use core::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+
+use cortex_m_rt::{entry, exception};
+use cortex_m_semihosting::hio;
+use firmware_shield::{Clock, ControlLoop, FailCause, Status};
+
+mod info {
+    include!(concat!(env!("OUT_DIR"), "/model_info.rs"));
+}
+
+static MODEL: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/model.bin"));
+static INPUTS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/inputs.bin"));
+const INPUT_COUNT: usize = include_bytes!(concat!(env!("OUT_DIR"), "/inputs.bin")).len() / 16;
+
+/// One decision as recorded during the loop.
+#[derive(Clone, Copy)]
+struct Record {
+    code: u8,
+    q: Option<i32>,
+    action: [f32; 2],
+    ticks: u32,
+}
+
+impl Record {
+    const EMPTY: Self = Self {
+        code: b'?',
+        q: None,
+        action: [0.0; 2],
+        ticks: 0,
+    };
+}
+
+/// SysTick registers.
+const SYST_CSR: *mut u32 = 0xE000_E010 as *mut u32;
+const SYST_RVR: *mut u32 = 0xE000_E014 as *mut u32;
+const SYST_CVR: *mut u32 = 0xE000_E018 as *mut u32;
+/// 1 kHz at the mps2-an386's 25 MHz SysTick clock.
+const PERIOD_TICKS: u32 = 25_000;
+const STACK_PAINT: u32 = 0xA5A5_5A5A;
+
+/// SysTick as the loop's clock: periods counted by the interrupt, plus the ticks elapsed in the
+/// current period (monotonic across period boundaries, wrapping after 2^32 ticks).
+struct SysTick;
+
+impl SysTick {
+    fn start() {
+        // SAFETY: SysTick is a core peripheral owned by this single-threaded image.
+        unsafe {
+            write_volatile(SYST_RVR, PERIOD_TICKS - 1);
+            write_volatile(SYST_CVR, 0);
+            write_volatile(SYST_CSR, 0b111); // enable, interrupt, processor clock
+        }
+    }
+
+    /// Sleep until the next period boundary, the loop's fixed rate. (Under `-icount sleep=off`
+    /// QEMU jumps virtual time to the interrupt; a polling loop would crawl through MMIO exits.)
+    fn wait_period() {
+        while !PERIOD.swap(false, Ordering::AcqRel) {
+            cortex_m::asm::wfi();
+        }
+    }
+}
+
+/// Set by the SysTick interrupt at every period boundary.
+static PERIOD: AtomicBool = AtomicBool::new(false);
+/// Periods since SysTick started.
+static PERIODS: AtomicU32 = AtomicU32::new(0);
+
+#[exception]
+fn SysTick() {
+    PERIODS.fetch_add(1, Ordering::AcqRel);
+    PERIOD.store(true, Ordering::Release);
+}
+
+/// Interrupt control and state register (SysTick pending is bit 26).
+const SCB_ICSR: *const u32 = 0xE000_ED04 as *const u32;
+
+impl Clock for SysTick {
+    fn now(&self) -> u32 {
+        cortex_m::interrupt::free(|_| {
+            let periods = PERIODS.load(Ordering::Acquire);
+            // SAFETY: reads of the current-value and interrupt-state registers.
+            let (current, pending) = unsafe {
+                (
+                    read_volatile(SYST_CVR),
+                    read_volatile(SCB_ICSR) & (1 << 26) != 0,
+                )
+            };
+            // The interrupt fires as the counter reaches 0, one tick before the reload. So a
+            // count of 0 with the interrupt already taken is the last tick of a period that
+            // `periods` already includes; and, with interrupts masked, a reload that has
+            // happened but not been counted shows as a pending SysTick (with `current` read after
+            // it if it is near the top of the range).
+            let periods = if pending && current > PERIOD_TICKS / 2 {
+                periods.wrapping_add(1)
+            } else if current == 0 && !pending {
+                periods.wrapping_sub(1)
+            } else {
+                periods
+            };
+            periods
+                .wrapping_mul(PERIOD_TICKS)
+                .wrapping_add((PERIOD_TICKS - 1).wrapping_sub(current))
+        })
+    }
+}
+
+unsafe extern "C" {
+    static mut __sheap: u32;
+    static _stack_start: u32;
+}
+
+/// Fill the free RAM between the statics and the current stack with a pattern.
+fn paint_stack() {
+    let sp = cortex_m::register::msp::read() as usize;
+    // SAFETY: [__sheap, sp - 256) is unused RAM: above the statics, below the live stack frame
+    // (256 bytes of margin for this function's own frame).
+    unsafe {
+        let mut p = addr_of!(__sheap) as *mut u32;
+        while (p as usize) < sp - 256 {
+            write_volatile(p, STACK_PAINT);
+            p = p.add(1);
+        }
+    }
+}
+
+/// Bytes of stack used so far: from the top of RAM down to the lowest overwritten word.
+fn stack_high_water() -> usize {
+    // SAFETY: reads of RAM painted by `paint_stack`.
+    unsafe {
+        let top = addr_of!(_stack_start) as usize;
+        let mut p = addr_of!(__sheap) as *const u32;
+        while (p as usize) < top && read_volatile(p) == STACK_PAINT {
+            p = p.add(1);
+        }
+        top - p as usize
+    }
+}
+
+/// A fixed-capacity line buffer: the image carries no `core::fmt` (14 KB of flash).
+struct Line {
+    buf: [u8; 160],
+    len: usize,
+}
+
+impl Line {
+    fn new() -> Self {
+        Self {
+            buf: [0; 160],
+            len: 0,
+        }
+    }
+    fn byte(&mut self, b: u8) {
+        if let Some(slot) = self.buf.get_mut(self.len) {
+            *slot = b;
+            self.len += 1;
+        }
+    }
+    fn text(&mut self, s: &str) {
+        s.bytes().for_each(|b| self.byte(b));
+    }
+    fn hex32(&mut self, v: u32) {
+        for shift in (0..8).rev() {
+            let nibble = ((v >> (shift * 4)) & 0xf) as u8;
+            self.byte(if nibble < 10 {
+                b'0' + nibble
+            } else {
+                b'a' + nibble - 10
+            });
+        }
+    }
+    fn dec(&mut self, v: i64) {
+        if v < 0 {
+            self.byte(b'-');
+        }
+        let mut digits = [0u8; 20];
+        let mut n = v.unsigned_abs();
+        let mut k = 0;
+        loop {
+            digits[k] = b'0' + (n % 10) as u8;
+            n /= 10;
+            k += 1;
+            if n == 0 {
+                break;
+            }
+        }
+        digits[..k].iter().rev().for_each(|&d| self.byte(d));
+    }
+    fn field(&mut self, key: &str, v: i64) {
+        self.byte(b' ');
+        self.text(key);
+        self.byte(b'=');
+        self.dec(v);
+    }
+    fn emit(&mut self, out: &mut Option<hio::HostStream>) {
+        self.byte(b'\n');
+        if let Some(o) = out.as_mut() {
+            let _ = o.write_all(&self.buf[..self.len]);
+        }
+        self.len = 0;
+    }
+}
+
+/// Exit QEMU with `code` (SYS_EXIT_EXTENDED: `debug::exit` only knows success and failure).
+fn exit(code: u32) -> ! {
+    let block = [0x20026u32, code];
+    // SAFETY: the semihosting call reads the two-word parameter block and never returns.
+    unsafe {
+        cortex_m_semihosting::syscall(0x20, &block);
+    }
+    loop {
+        cortex_m::asm::nop();
+    }
+}
+
+#[panic_handler]
+fn panic(_: &core::panic::PanicInfo) -> ! {
+    exit(101)
+}
+
+#[entry]
+fn main() -> ! {
+    paint_stack();
+    let mut out = hio::hstdout().ok();
+    let mut line = Line::new();
+    let mut ctl = ControlLoop::<{ info::WIDTH }>::boot(MODEL, &[0.0, 0.0], PERIOD_TICKS);
+    line.text("BOOT board=");
+    line.text(info::BOARD);
+    line.field("model_bytes", info::MODEL_BYTES as i64);
+    line.field("macs", info::MACS as i64);
+    line.field("width", info::WIDTH as i64);
+    line.field("valid", i64::from(ctl.model_error().is_none()));
+    line.emit(&mut out);
+
+    SysTick::start();
+    let clock = SysTick;
+    let (mut worst_task, mut worst_safety) = (0u32, 0u32);
+    // Results are kept in RAM and printed after the loop, so that host I/O never runs inside the
+    // timed part of a tick.
+    static mut RESULTS: [Record; INPUT_COUNT] = [Record::EMPTY; INPUT_COUNT];
+    // SAFETY: the only reference to RESULTS, in the only thread.
+    let results = unsafe { &mut *core::ptr::addr_of_mut!(RESULTS) };
+    for (chunk, record) in INPUTS.chunks_exact(16).zip(results.iter_mut()) {
+        let word = |k: usize| {
+            f32::from_bits(u32::from_le_bytes([
+                chunk[4 * k],
+                chunk[4 * k + 1],
+                chunk[4 * k + 2],
+                chunk[4 * k + 3],
+            ]))
+        };
+        let (obs, act) = ([word(0), word(1)], [word(2), word(3)]);
+        SysTick::wait_period();
+        let t = ctl.step(&obs, &act, &clock);
+        let code = match t.status {
+            Status::Task => {
+                worst_task = worst_task.max(t.elapsed);
+                b'T'
+            }
+            Status::Safety => {
+                worst_safety = worst_safety.max(t.elapsed);
+                b'S'
+            }
+            Status::FailSafe(FailCause::Input(_)) => b'F',
+            Status::FailSafe(_) => b'M',
+            Status::Overrun => b'O',
+        };
+        *record = Record {
+            code,
+            q: t.q_fixed,
+            action: [t.action[0], t.action[1]],
+            ticks: t.elapsed,
+        };
+    }
+    for r in results.iter() {
+        line.text("D ");
+        line.byte(r.code);
+        line.byte(b' ');
+        match r.q {
+            Some(q) => line.dec(i64::from(q)),
+            None => line.byte(b'-'),
+        }
+        for &a in &r.action {
+            line.byte(b' ');
+            line.hex32(a.to_bits());
+        }
+        line.byte(b' ');
+        line.dec(i64::from(r.ticks));
+        line.emit(&mut out);
+    }
+    let n = ctl.counters();
+    line.text("SUMMARY");
+    line.field("ticks", i64::from(n.ticks));
+    line.field("task", i64::from(n.task));
+    line.field("safety", i64::from(n.safety));
+    line.field("invalid_input", i64::from(n.invalid_input));
+    line.field("model_fault", i64::from(n.model_fault));
+    line.field("overrun", i64::from(n.overrun));
+    line.field("worst_task_ticks", i64::from(worst_task));
+    line.field("worst_safety_ticks", i64::from(worst_safety));
+    line.field("stack_bytes", stack_high_water() as i64);
+    line.emit(&mut out);
+    exit(if ctl.model_error().is_some() { 2 } else { 0 })
+}

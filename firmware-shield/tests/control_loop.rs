@@ -1,0 +1,148 @@
+//! The control loop on the host: statuses, counters, fail-safe paths, overruns.
+
+use std::cell::Cell;
+
+use firmware_shield::{
+    Actuators, Clock, ControlLoop, FailCause, FailReason, Reading, Sensors, Status,
+};
+
+const MODEL: &[u8] = include_bytes!("../../shared-model/tests/golden/model.bin");
+const VECTORS: &str = include_str!("../../shared-model/tests/golden/vectors.txt");
+const W: usize = shared_model::golden::GOLDEN_WIDTH;
+
+/// A clock that advances by `step` ticks per read.
+struct FakeClock {
+    t: Cell<u32>,
+    step: u32,
+}
+
+impl Clock for FakeClock {
+    fn now(&self) -> u32 {
+        let t = self.t.get();
+        self.t.set(t.wrapping_add(self.step));
+        t
+    }
+}
+
+fn clock(step: u32) -> FakeClock {
+    FakeClock {
+        t: Cell::new(u32::MAX - 3),
+        step,
+    } // starts near wrap-around on purpose
+}
+
+fn bits(s: &str) -> f32 {
+    f32::from_bits(u32::from_str_radix(s, 16).unwrap())
+}
+
+#[test]
+fn every_golden_vector_passes_through_the_loop_unchanged() {
+    let mut ctl = ControlLoop::<W>::boot(MODEL, &[0.0, 0.0], 1000);
+    assert_eq!(ctl.model_error(), None);
+    let c = clock(7);
+    for line in VECTORS.lines() {
+        let f: Vec<&str> = line.split(' ').collect();
+        let out = ctl.step(&[bits(f[0]), bits(f[1])], &[bits(f[2]), bits(f[3])], &c);
+        let expected = match f[4] {
+            "T" => matches!(out.status, Status::Task),
+            "S" => matches!(out.status, Status::Safety),
+            _ => matches!(out.status, Status::FailSafe(FailCause::Input(_))),
+        };
+        assert!(expected, "{line}: {:?}", out.status);
+        let got: Vec<String> = out
+            .action()
+            .iter()
+            .map(|v| format!("{:08x}", v.to_bits()))
+            .collect();
+        assert_eq!(got, f[6..].to_vec(), "{line}");
+        assert_eq!(out.elapsed, 7);
+    }
+    let n = ctl.counters();
+    assert_eq!(n.ticks as usize, VECTORS.lines().count());
+    assert_eq!(n.task + n.safety + n.invalid_input, n.ticks);
+    assert!(n.task > 0 && n.safety > 0 && n.invalid_input > 0);
+}
+
+#[test]
+fn overrun_actuates_the_fail_safe_action() {
+    let mut ctl = ControlLoop::<W>::boot(MODEL, &[0.0, 0.0], 10);
+    let out = ctl.step(&[-30.0, 1.0], &[0.5, 0.5], &clock(11));
+    assert_eq!(out.status, Status::Overrun);
+    assert_eq!(out.action(), &[0.0, 0.0]); // the model's fail-safe action
+    assert_eq!(out.elapsed, 11);
+    assert_eq!(ctl.counters().overrun, 1);
+    let out = ctl.step(&[-30.0, 1.0], &[0.5, 0.5], &clock(10));
+    assert_ne!(out.status, Status::Overrun); // exactly the budget is in time
+}
+
+#[test]
+fn a_corrupt_model_leaves_a_safe_loop_that_counts() {
+    let mut corrupt = MODEL.to_vec();
+    corrupt[100] ^= 4;
+    let mut ctl = ControlLoop::<W>::boot(&corrupt, &[0.25, -0.25], 1000);
+    assert_eq!(ctl.model_error(), Some(shared_model::Error::Checksum));
+    for _ in 0..3 {
+        let out = ctl.step(&[-30.0, 1.0], &[0.5, 0.5], &clock(1));
+        assert_eq!(
+            out.status,
+            Status::FailSafe(FailCause::Model(shared_model::Error::Checksum))
+        );
+        assert_eq!(out.action(), &[0.25, -0.25]);
+    }
+    assert_eq!(ctl.counters().model_fault, 3);
+    // A model wider than the loop's scratch is refused the same way.
+    let narrow = ControlLoop::<8>::boot(MODEL, &[0.0, 0.0], 1000);
+    assert_eq!(
+        narrow.model_error(),
+        Some(shared_model::Error::CapacityExceeded)
+    );
+}
+
+struct Script(Vec<Option<Reading>>);
+impl Sensors for Script {
+    fn read(&mut self) -> Option<Reading> {
+        self.0.pop().flatten()
+    }
+}
+struct Log(Vec<Vec<f32>>);
+impl Actuators for Log {
+    fn write(&mut self, action: &[f32]) {
+        self.0.push(action.to_vec());
+    }
+}
+
+#[test]
+fn ticks_read_decide_and_actuate_including_sensor_faults() {
+    let mut ctl = ControlLoop::<W>::boot(MODEL, &[0.0, 0.0], 1000);
+    let reading = |obs: [f32; 2], act: [f32; 2]| {
+        let mut r = Reading {
+            obs: [0.0; 8],
+            obs_len: 2,
+            proposed: [0.0; 4],
+            act_len: 2,
+        };
+        r.obs[..2].copy_from_slice(&obs);
+        r.proposed[..2].copy_from_slice(&act);
+        Some(r)
+    };
+    let mut sensors = Script(vec![
+        reading([f32::NAN, 0.0], [0.1, 0.1]),
+        None,
+        reading([-30.0, 1.0], [0.5, 0.5]),
+    ]);
+    let mut actuators = Log(Vec::new());
+    let c = clock(1);
+    let first = ctl.tick(&mut sensors, &mut actuators, &c);
+    assert!(matches!(first.status, Status::Task | Status::Safety));
+    assert_eq!(
+        ctl.tick(&mut sensors, &mut actuators, &c).status,
+        Status::FailSafe(FailCause::SensorFault)
+    );
+    assert_eq!(
+        ctl.tick(&mut sensors, &mut actuators, &c).status,
+        Status::FailSafe(FailCause::Input(FailReason::NonFiniteObservation))
+    );
+    assert_eq!(actuators.0.len(), 3);
+    assert_eq!(actuators.0[1], vec![0.0, 0.0]);
+    assert_eq!(ctl.counters().sensor_fault, 1);
+}
