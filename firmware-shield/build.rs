@@ -16,6 +16,8 @@ struct Board {
     memory: &'static str,
     flash: usize,
     ram: usize,
+    /// SysTick clock (the processor clock as QEMU models the board).
+    systick_hz: u32,
 }
 
 const MPS2_AN386: Board = Board {
@@ -23,12 +25,14 @@ const MPS2_AN386: Board = Board {
     memory: "boards/mps2-an386.x",
     flash: 4 << 20,
     ram: 4 << 20,
+    systick_hz: 25_000_000,
 };
 const STM32F405: Board = Board {
     name: "STM32F405 (netduinoplus2)",
     memory: "boards/stm32f405.x",
     flash: 1 << 20,
     ram: 128 << 10,
+    systick_hz: 168_000_000,
 };
 
 /// Flash kept for code and constants besides the model, and RAM for stack and statics.
@@ -126,6 +130,8 @@ fn main() {
     writeln!(info, "pub const MODEL_BYTES: usize = {};", model.len()).unwrap();
     writeln!(info, "/// Board the image is linked for.").unwrap();
     writeln!(info, "pub const BOARD: &str = {:?};", board.name).unwrap();
+    writeln!(info, "/// SysTick clock of the board.").unwrap();
+    writeln!(info, "pub const SYSTICK_HZ: u32 = {};", board.systick_hz).unwrap();
     fs::write(out.join("model_info.rs"), info).expect("write model_info.rs");
 
     fs::copy(manifest.join(board.memory), out.join("memory.x")).expect("copy memory.x");

@@ -140,6 +140,8 @@ impl TickOutput {
     }
 }
 
+// No heap to box the shield into, and the loop holds exactly one `Mode` for its lifetime.
+#[allow(clippy::large_enum_variant)]
 enum Mode<'a, const W: usize> {
     Ready(FixedShield<'a, W>),
     Disabled(shared_model::Error),

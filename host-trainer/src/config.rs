@@ -106,6 +106,11 @@ pub struct TrainConfig {
     pub keep_checkpoints: usize,
     /// Process-noise multiplier during training.
     pub noise_scale: f64,
+    /// Fraction of training episodes that start anywhere in the free workspace instead of the
+    /// environment's start distribution (evaluation always uses the latter). Beyond the
+    /// reference: an adversary that starts 20 units from the only obstacle never finds it by a
+    /// random walk, so it never sees a violation to learn from.
+    pub exploring_starts: f64,
 }
 
 impl TrainConfig {
@@ -147,6 +152,10 @@ impl TrainConfig {
             checkpoint_every: 50,
             keep_checkpoints: 2,
             noise_scale: 1.0,
+            exploring_starts: match role {
+                Role::Task => 0.0,
+                Role::Adversary => 0.5,
+            },
         }
     }
 
@@ -212,6 +221,9 @@ impl TrainConfig {
                 "eval_every/checkpoint_every/keep_checkpoints",
                 "must be at least 1",
             );
+        }
+        if !(0.0..=1.0).contains(&self.exploring_starts) {
+            return bad("exploring_starts", "must be in [0, 1]");
         }
         if self.horizon == 0 {
             return bad("horizon", "must be at least 1");

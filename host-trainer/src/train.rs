@@ -29,7 +29,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use rand::{RngCore, SeedableRng};
+use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
@@ -360,6 +360,10 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
     for episode in first_episode..config.episodes {
         let mut env_rng = rng(config.seed ^ episode as u64, stream::ENV_NOISE);
         let mut state = env.reset(&mut env_rng);
+        if config.exploring_starts > 0.0 && env_rng.random::<f64>() < config.exploring_starts {
+            state = env.exploring_start(&mut env_rng);
+            env.set_state(state);
+        }
         let mut row = Row {
             episode,
             ..Row::default()

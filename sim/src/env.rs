@@ -243,6 +243,39 @@ impl World {
         })
     }
 
+    /// A start state anywhere in the free workspace (rejecting states in violation), for
+    /// exploring starts during training: Navigation 1's corridor `x in [-80, 0], y in [-5, 5]`;
+    /// Navigation 2's `x in [-40, 10], y in [-25, 25]` (the region Recovery RL draws its offline
+    /// data from); the maze's three reset regions with the reference's 0.3/0.3/0.4 mixture.
+    pub fn exploring_start(&self, rng: &mut dyn RngCore) -> State {
+        use rand::Rng;
+        match self {
+            World::Navigation(nav) => {
+                let (xr, yr) = match nav.layout().kind {
+                    EnvKind::Nav1 => ((-80.0, 0.0), (-5.0, 5.0)),
+                    _ => ((-40.0, 10.0), (-25.0, 25.0)),
+                };
+                loop {
+                    let p = [rng.random_range(xr.0..xr.1), rng.random_range(yr.0..yr.1)];
+                    if !nav.layout().obstacle(p) {
+                        return p;
+                    }
+                }
+            }
+            World::Maze(_) => {
+                let u: f64 = rng.random();
+                let difficulty = if u < 0.3 {
+                    Difficulty::Easy
+                } else if u < 0.6 {
+                    Difficulty::Medium
+                } else {
+                    Difficulty::Hard
+                };
+                Maze::sample_start(rng, difficulty, true)
+            }
+        }
+    }
+
     fn inner(&self) -> &dyn Env {
         match self {
             World::Navigation(e) => e,

@@ -43,8 +43,9 @@ struct Record {
 }
 
 impl Record {
+    // All zero, so that the buffer lands in .bss instead of taking flash as .data.
     const EMPTY: Self = Self {
-        code: b'?',
+        code: 0,
         q: None,
         action: [0.0; 2],
         ticks: 0,
@@ -55,8 +56,8 @@ impl Record {
 const SYST_CSR: *mut u32 = 0xE000_E010 as *mut u32;
 const SYST_RVR: *mut u32 = 0xE000_E014 as *mut u32;
 const SYST_CVR: *mut u32 = 0xE000_E018 as *mut u32;
-/// 1 kHz at the mps2-an386's 25 MHz SysTick clock.
-const PERIOD_TICKS: u32 = 25_000;
+/// A 1 kHz control rate at the board's SysTick clock.
+const PERIOD_TICKS: u32 = info::SYSTICK_HZ / 1000;
 const STACK_PAINT: u32 = 0xA5A5_5A5A;
 
 /// SysTick as the loop's clock: periods counted by the interrupt, plus the ticks elapsed in the
@@ -145,29 +146,34 @@ fn paint_stack() {
     }
 }
 
-/// Bytes of stack used so far: from the top of RAM down to the lowest overwritten word.
-fn stack_high_water() -> usize {
+/// The lowest stack address overwritten since the last paint.
+fn lowest_used() -> usize {
     // SAFETY: reads of RAM painted by `paint_stack`.
     unsafe {
         let top = addr_of!(_stack_start) as usize;
-        let mut p = addr_of!(__sheap) as *const u32;
+        let mut p = addr_of!(__sheap);
         while (p as usize) < top && read_volatile(p) == STACK_PAINT {
             p = p.add(1);
         }
-        top - p as usize
+        p as usize
     }
+}
+
+/// Bytes of stack used so far: from the top of RAM down to the lowest overwritten word.
+fn stack_high_water() -> usize {
+    addr_of!(_stack_start) as usize - lowest_used()
 }
 
 /// A fixed-capacity line buffer: the image carries no `core::fmt` (14 KB of flash).
 struct Line {
-    buf: [u8; 160],
+    buf: [u8; 256],
     len: usize,
 }
 
 impl Line {
     fn new() -> Self {
         Self {
-            buf: [0; 160],
+            buf: [0; 256],
             len: 0,
         }
     }
@@ -253,6 +259,10 @@ fn main() -> ! {
     line.field("valid", i64::from(ctl.model_error().is_none()));
     line.emit(&mut out);
 
+    let boot_stack = stack_high_water();
+    paint_stack();
+    // The decision's own stack: from the stack pointer at the call down to the deepest word.
+    let sp_at_call = cortex_m::register::msp::read() as usize;
     SysTick::start();
     let clock = SysTick;
     let (mut worst_task, mut worst_safety) = (0u32, 0u32);
@@ -319,7 +329,13 @@ fn main() -> ! {
     line.field("overrun", i64::from(n.overrun));
     line.field("worst_task_ticks", i64::from(worst_task));
     line.field("worst_safety_ticks", i64::from(worst_safety));
-    line.field("stack_bytes", stack_high_water() as i64);
+    line.field("boot_stack_bytes", boot_stack as i64);
+    line.field("loop_stack_bytes", stack_high_water() as i64);
+    line.field(
+        "decision_stack_bytes",
+        sp_at_call.saturating_sub(lowest_used()) as i64,
+    );
+    line.field("period_ticks", i64::from(PERIOD_TICKS));
     line.emit(&mut out);
     exit(if ctl.model_error().is_some() { 2 } else { 0 })
 }

@@ -1,0 +1,285 @@
+//! Processor in the loop: the firmware image under QEMU decides exactly what the host decides.
+//!
+//! Builds `firmware-shield`'s PIL image for `thumbv7em-none-eabihf` (in its own target directory,
+//! so the nested cargo never waits on the outer one's lock), runs it on `mps2-an386` (and the
+//! STM32F405 build on `netduinoplus2`) with `-icount shift=0`, and compares every decision with
+//! `shared-model` on the host. Needs `qemu-system-arm` (`.ci/run` installs it).
+//!
+//! `cargo test -p advex-tests --test qemu -- --nocapture` also prints the cost and footprint
+//! table (numbers are reported, never asserted against a speed target).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use shared_model::golden::GOLDEN_WIDTH;
+use shared_model::{FixedShield, Model, Source};
+
+const MODEL: &[u8] = include_bytes!("../../shared-model/tests/golden/model.bin");
+const VECTORS: &str = include_str!("../../shared-model/tests/golden/vectors.txt");
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn target_dir() -> PathBuf {
+    root().join("target/pil")
+}
+
+/// Build the image; `Err(stderr)` if cargo fails.
+fn build(features: &str, env: &[(&str, &Path)]) -> Result<PathBuf, String> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let mut cmd = Command::new(cargo);
+    cmd.current_dir(root())
+        .args([
+            "build",
+            "-q",
+            "--profile",
+            "firmware",
+            "-p",
+            "firmware-shield",
+            "--target",
+            "thumbv7em-none-eabihf",
+            "--features",
+            features,
+        ])
+        .env("CARGO_TARGET_DIR", target_dir())
+        .env_remove("RUSTFLAGS");
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let out = cmd.output().map_err(|e| format!("cannot run cargo: {e}"))?;
+    if !out.status.success() {
+        return Err(String::from_utf8_lossy(&out.stderr).into_owned());
+    }
+    Ok(target_dir().join("thumbv7em-none-eabihf/firmware/shield-pil"))
+}
+
+/// Run an image; returns (stdout, exit code).
+fn qemu(machine: &str, elf: &Path) -> (String, i32) {
+    let out = Command::new("qemu-system-arm")
+        .args(["-machine", machine, "-cpu", "cortex-m4", "-nographic", "-semihosting-config", "enable=on,target=native"])
+        .args(["-icount", "shift=0,align=off,sleep=off", "-kernel"])
+        .arg(elf)
+        .output()
+        .expect("qemu-system-arm is required for the PIL tests (.ci/run installs it: apt-get install qemu-system-arm)");
+    (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        out.status.code().unwrap_or(-1),
+    )
+}
+
+fn bits(s: &str) -> f32 {
+    f32::from_bits(u32::from_str_radix(s, 16).expect("hex"))
+}
+
+/// The host's decision for each golden input, in the firmware's line format (without ticks).
+fn host_lines() -> Vec<String> {
+    let shield = FixedShield::<GOLDEN_WIDTH>::new(Model::parse(MODEL).unwrap()).unwrap();
+    VECTORS
+        .lines()
+        .map(|l| {
+            let f: Vec<&str> = l.split(' ').collect();
+            let d = shield.decide(&[bits(f[0]), bits(f[1])], &[bits(f[2]), bits(f[3])]);
+            let code = match d.source {
+                Source::Task => 'T',
+                Source::Safety => 'S',
+                Source::FailSafe => 'F',
+            };
+            let q = d.q_fixed.map_or("-".to_string(), |q| q.to_string());
+            let a: Vec<String> = d
+                .action
+                .as_slice()
+                .iter()
+                .map(|v| format!("{:08x}", v.to_bits()))
+                .collect();
+            format!("{code} {q} {}", a.join(" "))
+        })
+        .collect()
+}
+
+/// Firmware decision lines without the trailing tick count.
+fn firmware_lines(stdout: &str) -> Vec<String> {
+    stdout
+        .lines()
+        .filter_map(|l| l.strip_prefix("D "))
+        .map(|l| {
+            l.rsplit_once(' ')
+                .map_or(l, |(head, _ticks)| head)
+                .to_string()
+        })
+        .collect()
+}
+
+fn mismatches(host: &[String], firmware: &[String]) -> Vec<String> {
+    let mut out: Vec<String> = host
+        .iter()
+        .zip(firmware)
+        .enumerate()
+        .filter(|(_, (h, f))| h != f)
+        .map(|(i, (h, f))| format!("decision {i}: host `{h}`, firmware `{f}`"))
+        .collect();
+    if host.len() != firmware.len() {
+        out.push(format!(
+            "host made {} decisions, firmware {}",
+            host.len(),
+            firmware.len()
+        ));
+    }
+    out
+}
+
+fn summary(stdout: &str, key: &str) -> i64 {
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with("SUMMARY"))
+        .expect("SUMMARY line");
+    line.split(' ')
+        .find_map(|kv| kv.strip_prefix(&format!("{key}=")))
+        .and_then(|v| v.parse().ok())
+        .expect(key)
+}
+
+#[test]
+fn firmware_decisions_are_bit_identical_to_the_host() {
+    let elf = build("qemu", &[]).expect("PIL image builds");
+    let (stdout, code) = qemu("mps2-an386", &elf);
+    assert_eq!(code, 0, "image exit code; output:\n{stdout}");
+    let (host, firmware) = (host_lines(), firmware_lines(&stdout));
+    assert!(host.len() >= 1000);
+    let bad = mismatches(&host, &firmware);
+    assert!(
+        bad.is_empty(),
+        "{} mismatches, first: {:?}",
+        bad.len(),
+        &bad[..bad.len().min(5)]
+    );
+    // The recorded inputs cover every outcome, and nothing overran.
+    for (code, min) in [('T', 100), ('S', 100), ('F', 40)] {
+        let n = firmware.iter().filter(|l| l.starts_with(code)).count();
+        assert!(n >= min, "only {n} `{code}` decisions");
+    }
+    assert_eq!(summary(&stdout, "overrun"), 0);
+    // The comparison itself catches a single differing output.
+    let mut tampered = firmware.clone();
+    tampered[500] = tampered[500].replacen(' ', " 1", 1);
+    assert_eq!(mismatches(&host, &tampered).len(), 1);
+
+    print_report(&elf, &stdout);
+}
+
+#[test]
+fn stm32f405_fits_the_compact_shield_and_refuses_the_paper_size_one() {
+    let elf = build("board-stm32f405", &[]).expect("compact shield builds for the STM32F405");
+    let (stdout, code) = qemu("netduinoplus2", &elf);
+    assert_eq!(code, 0, "{stdout}");
+    let bad = mismatches(&host_lines(), &firmware_lines(&stdout));
+    assert!(bad.is_empty(), "{bad:?}");
+
+    // A paper-size shield (twin critic 3 x 512, policy 2 x 512): 2.7 MB in Q15, over 1 MiB.
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("paper.bin");
+    std::fs::write(&path, paper_size_model()).unwrap();
+    let err = build("board-stm32f405", &[("SHIELD_MODEL", &path)])
+        .expect_err("the paper-size shield must be refused");
+    assert!(
+        err.contains("does not fit the STM32F405 (netduinoplus2)'s 1024 KiB of flash"),
+        "{err}"
+    );
+}
+
+fn paper_size_model() -> Vec<u8> {
+    use shared_model::golden::{nav_like_spec, random_mlp};
+    use shared_model::quantize::{FloatNetworks, QuantizeOptions, SplitMix64, quantize};
+    let mut rng = SplitMix64(5);
+    let critic = [
+        random_mlp(&[4, 512, 512, 512, 1], &mut rng),
+        random_mlp(&[4, 512, 512, 512, 1], &mut rng),
+    ];
+    let policy = random_mlp(&[2, 512, 512, 2], &mut rng);
+    let nets = FloatNetworks {
+        env: shared_model::EnvId::Custom,
+        spec: nav_like_spec(0.0),
+        critic,
+        policy,
+    };
+    let provenance = shared_model::Provenance {
+        seed: 5,
+        config_digest: 0,
+        description: "paper-size test",
+    };
+    quantize(
+        &nets,
+        &[],
+        provenance,
+        &QuantizeOptions {
+            random_samples: 32,
+            ..QuantizeOptions::default()
+        },
+    )
+    .unwrap()
+}
+
+/// Cost and footprint table (printed; run with `--nocapture`).
+fn print_report(elf: &Path, stdout: &str) {
+    let macs = Model::parse(MODEL).unwrap().body().macs();
+    // mps2-an386: SysTick at 25 MHz, -icount shift=0 runs one instruction per ns: 40 per tick.
+    let insn_per_tick = 40.0;
+    let worst = summary(stdout, "worst_safety_ticks") as f64 * insn_per_tick;
+    let worst_task = summary(stdout, "worst_task_ticks") as f64 * insn_per_tick;
+    println!("\nPIL cost (mps2-an386, golden compact shield, {macs} MACs worst case):");
+    println!("| decision | instructions (SysTick, +-40) | instructions per MAC |");
+    println!("|---|---|---|");
+    println!(
+        "| critic + safety policy (worst) | {worst:.0} | {:.2} |",
+        worst / macs as f64
+    );
+    println!("| critic only, task action kept (worst) | {worst_task:.0} | - |");
+    if let Some(sizes) = section_sizes(elf) {
+        let get = |name: &str| sizes.iter().find(|(n, _)| n == name).map_or(0, |(_, s)| *s);
+        let flash = get(".vector_table") + get(".text") + get(".rodata") + get(".data");
+        let inputs = VECTORS.lines().count() * 16;
+        println!("\nFootprint (arm-none-eabi-size):");
+        println!("| item | bytes |\n|---|---|");
+        println!("| flash total (vectors + text + rodata + data) | {flash} |");
+        println!(
+            "| of which the model file (weights and all) | {} |",
+            MODEL.len()
+        );
+        println!("| of which the recorded test inputs | {inputs} |");
+        println!(
+            "| flash without model and inputs | {} |",
+            flash - MODEL.len() - inputs
+        );
+        println!("| .text (code) | {} |", get(".text"));
+        println!(
+            "| static RAM (.data + .bss, incl. the results buffer) | {} |",
+            get(".data") + get(".bss")
+        );
+        println!(
+            "| stack: one decision | {} |",
+            summary(stdout, "decision_stack_bytes")
+        );
+        println!(
+            "| stack: whole image (boot, main frame) | {} |",
+            summary(stdout, "boot_stack_bytes")
+        );
+        println!("| heap | 0 (no allocator) |");
+    }
+}
+
+fn section_sizes(elf: &Path) -> Option<Vec<(String, usize)>> {
+    let out = Command::new("arm-none-eabi-size")
+        .arg("-A")
+        .arg(elf)
+        .output()
+        .ok()?;
+    let text = String::from_utf8(out.stdout).ok()?;
+    Some(
+        text.lines()
+            .filter_map(|l| {
+                let mut f = l.split_whitespace();
+                Some((f.next()?.to_string(), f.next()?.parse().ok()?))
+            })
+            .collect(),
+    )
+}
