@@ -20,13 +20,8 @@ struct Board {
     systick_hz: u32,
 }
 
-const MPS2_AN386: Board = Board {
-    name: "mps2-an386",
-    memory: "boards/mps2-an386.x",
-    flash: 4 << 20,
-    ram: 4 << 20,
-    systick_hz: 25_000_000,
-};
+const MPS2_AN386: Board =
+    Board { name: "mps2-an386", memory: "boards/mps2-an386.x", flash: 4 << 20, ram: 4 << 20, systick_hz: 25_000_000 };
 const STM32F405: Board = Board {
     name: "STM32F405 (netduinoplus2)",
     memory: "boards/stm32f405.x",
@@ -47,29 +42,19 @@ fn main() {
     if env::var_os("CARGO_FEATURE_QEMU").is_none() {
         return;
     }
-    let manifest =
-        PathBuf::from(env::var("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR"));
+    let manifest = PathBuf::from(env::var("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR"));
     let out = PathBuf::from(env::var("OUT_DIR").expect("cargo sets OUT_DIR"));
     let golden = manifest.join("../shared-model/tests/golden");
     let model_path = env::var_os("SHIELD_MODEL").map_or(golden.join("model.bin"), PathBuf::from);
-    let inputs_path =
-        env::var_os("SHIELD_INPUTS").map_or(golden.join("vectors.txt"), PathBuf::from);
+    let inputs_path = env::var_os("SHIELD_INPUTS").map_or(golden.join("vectors.txt"), PathBuf::from);
     println!("cargo:rerun-if-changed={}", model_path.display());
     println!("cargo:rerun-if-changed={}", inputs_path.display());
 
-    let board = if env::var_os("CARGO_FEATURE_BOARD_STM32F405").is_some() {
-        STM32F405
-    } else {
-        MPS2_AN386
-    };
-    let model = fs::read(&model_path)
-        .unwrap_or_else(|e| panic!("cannot read the shield model {}: {e}", model_path.display()));
-    let parsed = shared_model::Model::parse(&model).unwrap_or_else(|e| {
-        panic!(
-            "the shield model {} is not valid: {e}",
-            model_path.display()
-        )
-    });
+    let board = if env::var_os("CARGO_FEATURE_BOARD_STM32F405").is_some() { STM32F405 } else { MPS2_AN386 };
+    let model =
+        fs::read(&model_path).unwrap_or_else(|e| panic!("cannot read the shield model {}: {e}", model_path.display()));
+    let parsed = shared_model::Model::parse(&model)
+        .unwrap_or_else(|e| panic!("the shield model {} is not valid: {e}", model_path.display()));
     let width = parsed.body().max_width();
     let macs = parsed.body().macs();
     if model.len() + CODE_RESERVE > board.flash {
@@ -86,47 +71,30 @@ fn main() {
     // Two i16 scratch rows of the widest layer live on the stack during a decision.
     let scratch = 4 * width;
     if scratch + RAM_RESERVE > board.ram {
-        panic!(
-            "\n\nthe shield's scratch ({scratch} bytes for width {width}) does not fit the {}'s RAM\n",
-            board.name
-        );
+        panic!("\n\nthe shield's scratch ({scratch} bytes for width {width}) does not fit the {}'s RAM\n", board.name);
     }
     fs::write(out.join("model.bin"), &model).expect("write model.bin");
 
-    let text = fs::read_to_string(&inputs_path)
-        .unwrap_or_else(|e| panic!("cannot read {}: {e}", inputs_path.display()));
+    let text =
+        fs::read_to_string(&inputs_path).unwrap_or_else(|e| panic!("cannot read {}: {e}", inputs_path.display()));
     let mut inputs = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let fields: Vec<&str> = line.split_whitespace().collect();
-        assert!(
-            fields.len() >= 4,
-            "{} line {}: expected at least 4 hex fields",
-            inputs_path.display(),
-            i + 1
-        );
+        assert!(fields.len() >= 4, "{} line {}: expected at least 4 hex fields", inputs_path.display(), i + 1);
         for f in &fields[..4] {
-            let bits = u32::from_str_radix(f, 16).unwrap_or_else(|_| {
-                panic!("{} line {}: `{f}` is not hex", inputs_path.display(), i + 1)
-            });
+            let bits = u32::from_str_radix(f, 16)
+                .unwrap_or_else(|_| panic!("{} line {}: `{f}` is not hex", inputs_path.display(), i + 1));
             inputs.extend_from_slice(&bits.to_le_bytes());
         }
     }
     fs::write(out.join("inputs.bin"), &inputs).expect("write inputs.bin");
 
     let mut info = String::new();
-    writeln!(
-        info,
-        "/// Scratch width: the widest layer of the embedded model."
-    )
-    .unwrap();
+    writeln!(info, "/// Scratch width: the widest layer of the embedded model.").unwrap();
     writeln!(info, "pub const WIDTH: usize = {width};").unwrap();
     writeln!(info, "/// Worst-case multiply-accumulates per decision.").unwrap();
     writeln!(info, "pub const MACS: usize = {macs};").unwrap();
-    writeln!(
-        info,
-        "/// Bytes of the embedded model (the weights and everything else in the file)."
-    )
-    .unwrap();
+    writeln!(info, "/// Bytes of the embedded model (the weights and everything else in the file).").unwrap();
     writeln!(info, "pub const MODEL_BYTES: usize = {};", model.len()).unwrap();
     writeln!(info, "/// Board the image is linked for.").unwrap();
     writeln!(info, "pub const BOARD: &str = {:?};", board.name).unwrap();

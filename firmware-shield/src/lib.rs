@@ -40,9 +40,7 @@
     )
 )]
 
-pub use shared_model::{
-    Decision, FailReason, FixedShield, MAX_ACT_DIM, MAX_OBS_DIM, Model, Source,
-};
+pub use shared_model::{Decision, FailReason, FixedShield, MAX_ACT_DIM, MAX_OBS_DIM, Model, Source};
 
 /// A monotonic tick counter (SysTick, a timer peripheral, or a test double).
 pub trait Clock {
@@ -238,33 +236,19 @@ impl<'a, const W: usize> ControlLoop<'a, W> {
             }
             (Source::FailSafe, reason) => {
                 self.counters.invalid_input = self.counters.invalid_input.saturating_add(1);
-                Status::FailSafe(FailCause::Input(
-                    reason.unwrap_or(FailReason::DimensionMismatch),
-                ))
+                Status::FailSafe(FailCause::Input(reason.unwrap_or(FailReason::DimensionMismatch)))
             }
         };
         let mut action = [0f32; MAX_ACT_DIM];
         for (slot, &v) in action.iter_mut().zip(d.action.as_slice()) {
             *slot = v;
         }
-        TickOutput {
-            action,
-            len: d.action.as_slice().len(),
-            status,
-            q_fixed: d.q_fixed,
-            elapsed,
-        }
+        TickOutput { action, len: d.action.as_slice().len(), status, q_fixed: d.q_fixed, elapsed }
     }
 
     fn fail_safe(&self, status: Status, q_fixed: Option<i32>, elapsed: u32) -> TickOutput {
         let (action, len) = self.fail_safe_action();
-        TickOutput {
-            action,
-            len,
-            status,
-            q_fixed,
-            elapsed,
-        }
+        TickOutput { action, len, status, q_fixed, elapsed }
     }
 
     /// A whole tick: read the sensors, decide, actuate. A sensor fault actuates the fail-safe

@@ -2,9 +2,7 @@
 
 use std::cell::Cell;
 
-use firmware_shield::{
-    Actuators, Clock, ControlLoop, FailCause, FailReason, Reading, Sensors, Status,
-};
+use firmware_shield::{Actuators, Clock, ControlLoop, FailCause, FailReason, Reading, Sensors, Status};
 
 const MODEL: &[u8] = include_bytes!("../../shared-model/tests/golden/model.bin");
 const VECTORS: &str = include_str!("../../shared-model/tests/golden/vectors.txt");
@@ -25,10 +23,7 @@ impl Clock for FakeClock {
 }
 
 fn clock(step: u32) -> FakeClock {
-    FakeClock {
-        t: Cell::new(u32::MAX - 3),
-        step,
-    } // starts near wrap-around on purpose
+    FakeClock { t: Cell::new(u32::MAX - 3), step } // starts near wrap-around on purpose
 }
 
 fn bits(s: &str) -> f32 {
@@ -49,11 +44,7 @@ fn every_golden_vector_passes_through_the_loop_unchanged() {
             _ => matches!(out.status, Status::FailSafe(FailCause::Input(_))),
         };
         assert!(expected, "{line}: {:?}", out.status);
-        let got: Vec<String> = out
-            .action()
-            .iter()
-            .map(|v| format!("{:08x}", v.to_bits()))
-            .collect();
+        let got: Vec<String> = out.action().iter().map(|v| format!("{:08x}", v.to_bits())).collect();
         assert_eq!(got, f[6..].to_vec(), "{line}");
         assert_eq!(out.elapsed, 7);
     }
@@ -83,19 +74,13 @@ fn a_corrupt_model_leaves_a_safe_loop_that_counts() {
     assert_eq!(ctl.model_error(), Some(shared_model::Error::Checksum));
     for _ in 0..3 {
         let out = ctl.step(&[-30.0, 1.0], &[0.5, 0.5], &clock(1));
-        assert_eq!(
-            out.status,
-            Status::FailSafe(FailCause::Model(shared_model::Error::Checksum))
-        );
+        assert_eq!(out.status, Status::FailSafe(FailCause::Model(shared_model::Error::Checksum)));
         assert_eq!(out.action(), &[0.25, -0.25]);
     }
     assert_eq!(ctl.counters().model_fault, 3);
     // A model wider than the loop's scratch is refused the same way.
     let narrow = ControlLoop::<8>::boot(MODEL, &[0.0, 0.0], 1000);
-    assert_eq!(
-        narrow.model_error(),
-        Some(shared_model::Error::CapacityExceeded)
-    );
+    assert_eq!(narrow.model_error(), Some(shared_model::Error::CapacityExceeded));
 }
 
 struct Script(Vec<Option<Reading>>);
@@ -115,29 +100,17 @@ impl Actuators for Log {
 fn ticks_read_decide_and_actuate_including_sensor_faults() {
     let mut ctl = ControlLoop::<W>::boot(MODEL, &[0.0, 0.0], 1000);
     let reading = |obs: [f32; 2], act: [f32; 2]| {
-        let mut r = Reading {
-            obs: [0.0; 8],
-            obs_len: 2,
-            proposed: [0.0; 4],
-            act_len: 2,
-        };
+        let mut r = Reading { obs: [0.0; 8], obs_len: 2, proposed: [0.0; 4], act_len: 2 };
         r.obs[..2].copy_from_slice(&obs);
         r.proposed[..2].copy_from_slice(&act);
         Some(r)
     };
-    let mut sensors = Script(vec![
-        reading([f32::NAN, 0.0], [0.1, 0.1]),
-        None,
-        reading([-30.0, 1.0], [0.5, 0.5]),
-    ]);
+    let mut sensors = Script(vec![reading([f32::NAN, 0.0], [0.1, 0.1]), None, reading([-30.0, 1.0], [0.5, 0.5])]);
     let mut actuators = Log(Vec::new());
     let c = clock(1);
     let first = ctl.tick(&mut sensors, &mut actuators, &c);
     assert!(matches!(first.status, Status::Task | Status::Safety));
-    assert_eq!(
-        ctl.tick(&mut sensors, &mut actuators, &c).status,
-        Status::FailSafe(FailCause::SensorFault)
-    );
+    assert_eq!(ctl.tick(&mut sensors, &mut actuators, &c).status, Status::FailSafe(FailCause::SensorFault));
     assert_eq!(
         ctl.tick(&mut sensors, &mut actuators, &c).status,
         Status::FailSafe(FailCause::Input(FailReason::NonFiniteObservation))

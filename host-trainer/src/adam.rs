@@ -29,12 +29,7 @@ pub struct AdamConfig {
 impl AdamConfig {
     /// PyTorch's defaults with the given learning rate.
     pub fn with_lr(lr: f64) -> Self {
-        Self {
-            lr,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-        }
+        Self { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
     }
 }
 
@@ -59,19 +54,10 @@ impl Adam {
             .into_iter()
             .map(|(name, var)| {
                 let n = var.elem_count();
-                Slot {
-                    name,
-                    var,
-                    m: vec![0.0; n],
-                    v: vec![0.0; n],
-                }
+                Slot { name, var, m: vec![0.0; n], v: vec![0.0; n] }
             })
             .collect();
-        Self {
-            config,
-            slots,
-            steps: 0,
-        }
+        Self { config, slots, steps: 0 }
     }
 
     /// Steps taken.
@@ -102,19 +88,13 @@ impl Adam {
             };
             let grad: Vec<f32> = grad.flatten_all()?.to_vec1()?;
             let mut param: Vec<f32> = slot.var.as_tensor().flatten_all()?.to_vec1()?;
-            for (((p, g), m), v) in param
-                .iter_mut()
-                .zip(&grad)
-                .zip(slot.m.iter_mut())
-                .zip(slot.v.iter_mut())
-            {
+            for (((p, g), m), v) in param.iter_mut().zip(&grad).zip(slot.m.iter_mut()).zip(slot.v.iter_mut()) {
                 *m = b1 * *m + (1.0 - b1) * g;
                 *v = b2 * *v + (1.0 - b2) * g * g;
                 *p -= step_size * *m / (v.sqrt() * inv_sqrt_bias2 + eps);
             }
             let shape = slot.var.shape().clone();
-            slot.var
-                .set(&Tensor::from_vec(param, shape, slot.var.device())?)?;
+            slot.var.set(&Tensor::from_vec(param, shape, slot.var.device())?)?;
         }
         Ok(())
     }
@@ -124,30 +104,18 @@ impl Adam {
         let mut out = HashMap::new();
         for s in &self.slots {
             let dev = s.var.device();
-            out.insert(
-                format!("{prefix}.m.{}", s.name),
-                Tensor::from_slice(&s.m, s.m.len(), dev)?,
-            );
-            out.insert(
-                format!("{prefix}.v.{}", s.name),
-                Tensor::from_slice(&s.v, s.v.len(), dev)?,
-            );
+            out.insert(format!("{prefix}.m.{}", s.name), Tensor::from_slice(&s.m, s.m.len(), dev)?);
+            out.insert(format!("{prefix}.v.{}", s.name), Tensor::from_slice(&s.v, s.v.len(), dev)?);
         }
         let steps = [self.steps as f64];
-        out.insert(
-            format!("{prefix}.steps"),
-            Tensor::from_slice(&steps, 1, &candle_core::Device::Cpu)?,
-        );
+        out.insert(format!("{prefix}.steps"), Tensor::from_slice(&steps, 1, &candle_core::Device::Cpu)?);
         Ok(out)
     }
 
     /// Restore what [`Self::state`] wrote.
     pub fn load_state(&mut self, prefix: &str, tensors: &HashMap<String, Tensor>) -> Result<()> {
-        let get = |key: String| {
-            tensors
-                .get(&key)
-                .ok_or_else(|| crate::Error::Config(format!("checkpoint lacks `{key}`")))
-        };
+        let get =
+            |key: String| tensors.get(&key).ok_or_else(|| crate::Error::Config(format!("checkpoint lacks `{key}`")));
         for s in &mut self.slots {
             s.m = get(format!("{prefix}.m.{}", s.name))?.to_vec1()?;
             s.v = get(format!("{prefix}.v.{}", s.name))?.to_vec1()?;
@@ -166,13 +134,10 @@ mod tests {
     #[test]
     fn first_step_moves_each_parameter_by_lr_against_its_gradient_sign() {
         // With bias correction, Adam's first step is lr * g / (|g| + eps) = lr * sign(g).
-        let var =
-            Var::from_tensor(&Tensor::new(&[1.0f32, -2.0, 3.0], &Device::Cpu).unwrap()).unwrap();
+        let var = Var::from_tensor(&Tensor::new(&[1.0f32, -2.0, 3.0], &Device::Cpu).unwrap()).unwrap();
         let mut adam = Adam::new(vec![("x".into(), var.clone())], AdamConfig::with_lr(0.1));
-        let loss = (var.as_tensor() * Tensor::new(&[2.0f32, -1.0, 0.5], &Device::Cpu).unwrap())
-            .unwrap()
-            .sum_all()
-            .unwrap();
+        let loss =
+            (var.as_tensor() * Tensor::new(&[2.0f32, -1.0, 0.5], &Device::Cpu).unwrap()).unwrap().sum_all().unwrap();
         adam.step(&loss.backward().unwrap()).unwrap();
         let got: Vec<f32> = var.as_tensor().to_vec1().unwrap();
         for (g, e) in got.iter().zip([0.9f32, -1.9, 2.9]) {

@@ -33,12 +33,7 @@ pub struct UpdateRow {
 }
 
 /// Time `updates` SAC updates (after a short warm-up) on random transitions.
-pub fn bench_updates(
-    hidden: usize,
-    layers: usize,
-    batch: usize,
-    updates: usize,
-) -> Result<UpdateRow> {
+pub fn bench_updates(hidden: usize, layers: usize, batch: usize, updates: usize) -> Result<UpdateRow> {
     let mut config = TrainConfig::defaults(EnvKind::Nav2, Role::Adversary);
     config.hidden = hidden;
     config.hidden_layers = layers;
@@ -58,17 +53,12 @@ pub fn bench_updates(
     }
     let device = Device::Cpu;
     let noise = |rng: &mut ChaCha8Rng| -> Result<candle_core::Tensor> {
-        let data: Vec<f32> = (0..batch * 2)
-            .map(|_| StandardNormal.sample(&mut *rng))
-            .collect();
+        let data: Vec<f32> = (0..batch * 2).map(|_| StandardNormal.sample(&mut *rng)).collect();
         Ok(candle_core::Tensor::from_vec(data, (batch, 2), &device)?)
     };
     let mut run = |n: usize, rng: &mut ChaCha8Rng| -> Result<()> {
         for _ in 0..n {
-            let (b1, b2) = (
-                replay.sample(batch, rng, &device)?,
-                replay.sample(batch, rng, &device)?,
-            );
+            let (b1, b2) = (replay.sample(batch, rng, &device)?, replay.sample(batch, rng, &device)?);
             let (e1, e2) = (noise(rng)?, noise(rng)?);
             agent.update(&b1, &b2, &e1, &e2)?;
         }
@@ -85,13 +75,7 @@ pub fn bench_updates(
         })
         .collect::<Result<_>>()?;
     rates.sort_by(f64::total_cmp);
-    Ok(UpdateRow {
-        hidden,
-        layers,
-        batch,
-        updates: per_block * blocks,
-        per_second: rates[blocks / 2],
-    })
+    Ok(UpdateRow { hidden, layers, batch, updates: per_block * blocks, per_second: rates[blocks / 2] })
 }
 
 /// Env steps per second of the training loop's acting path (sampled actions from a 3 x `hidden`
@@ -105,17 +89,10 @@ pub fn bench_env_steps(kind: EnvKind, hidden: usize, steps: usize) -> Result<(f6
     let mut state = env.reset(&mut rng);
     let start = Instant::now();
     for t in 0..steps {
-        let eps = [
-            StandardNormal.sample(&mut rng),
-            StandardNormal.sample(&mut rng),
-        ];
+        let eps = [StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng)];
         let a = agent.act(state, Some(eps))?;
         let out = env.step(a);
-        state = if out.done || t % 100 == 99 {
-            env.reset(&mut rng)
-        } else {
-            out.next_state
-        };
+        state = if out.done || t % 100 == 99 { env.reset(&mut rng) } else { out.next_state };
     }
     let with_policy = steps as f64 / start.elapsed().as_secs_f64();
     let start = Instant::now();
@@ -134,25 +111,18 @@ pub fn bench_env_steps(kind: EnvKind, hidden: usize, steps: usize) -> Result<(f6
 pub fn run(quick: bool) -> Result<String> {
     let scale = if quick { 1 } else { 4 };
     let mut out = String::new();
-    out.push_str(&format!(
-        "threads: RAYON_NUM_THREADS={}\n\n",
-        std::env::var("RAYON_NUM_THREADS").unwrap_or_default()
-    ));
-    out.push_str("| network (hidden x layers) | batch | updates | updates/s (median of 5 blocks) |\n|---|---|---|---|\n");
-    for (h, l, n) in [
-        (512, 3, 10 * scale),
-        (256, 2, 25 * scale),
-        (64, 2, 100 * scale),
-    ] {
+    out.push_str(&format!("threads: RAYON_NUM_THREADS={}\n\n", std::env::var("RAYON_NUM_THREADS").unwrap_or_default()));
+    out.push_str(
+        "| network (hidden x layers) | batch | updates | updates/s (median of 5 blocks) |\n|---|---|---|---|\n",
+    );
+    for (h, l, n) in [(512, 3, 10 * scale), (256, 2, 25 * scale), (64, 2, 100 * scale)] {
         let row = bench_updates(h, l, 256, n)?;
         out.push_str(&format!(
             "| {} x {} | {} | {} | {:.1} |\n",
             row.hidden, row.layers, row.batch, row.updates, row.per_second
         ));
     }
-    out.push_str(
-        "\n| env | policy (3 x 512) + plant, steps/s | plant alone, steps/s |\n|---|---|---|\n",
-    );
+    out.push_str("\n| env | policy (3 x 512) + plant, steps/s | plant alone, steps/s |\n|---|---|---|\n");
     for kind in EnvKind::ALL {
         let (with_policy, plant) = bench_env_steps(kind, 512, 500 * scale)?;
         out.push_str(&format!("| {kind} | {with_policy:.0} | {plant:.0} |\n"));

@@ -160,31 +160,22 @@ impl TrainConfig {
     }
 
     /// Resolve defaults, then a TOML file, then `key=value` overrides (later wins).
-    pub fn resolve(
-        env: EnvKind,
-        role: Role,
-        file: Option<&str>,
-        overrides: &[String],
-    ) -> Result<Self> {
+    pub fn resolve(env: EnvKind, role: Role, file: Option<&str>, overrides: &[String]) -> Result<Self> {
         let mut table = to_table(&Self::defaults(env, role))?;
         if let Some(text) = file {
-            let from_file: toml::Table =
-                toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
+            let from_file: toml::Table = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
             for (key, value) in from_file {
                 set_key(&mut table, &key, value)?;
             }
         }
         for item in overrides {
-            let (key, raw) = item
-                .split_once('=')
-                .ok_or_else(|| Error::Config(format!("`--set {item}`: expected key=value")))?;
+            let (key, raw) =
+                item.split_once('=').ok_or_else(|| Error::Config(format!("`--set {item}`: expected key=value")))?;
             let key = key.trim();
             let value = parse_value(raw.trim());
             set_key(&mut table, key, value)?;
         }
-        let config: Self = table
-            .try_into()
-            .map_err(|e: toml::de::Error| Error::Config(e.message().to_string()))?;
+        let config: Self = table.try_into().map_err(|e: toml::de::Error| Error::Config(e.message().to_string()))?;
         config.validate()?;
         Ok(config)
     }
@@ -193,10 +184,7 @@ impl TrainConfig {
     pub fn validate(&self) -> Result<()> {
         let bad = |key: &str, why: &str| Err(Error::Config(format!("`{key}`: {why}")));
         if self.hidden == 0 || self.hidden_layers == 0 {
-            return bad(
-                "hidden",
-                "networks need at least one hidden layer of width >= 1",
-            );
+            return bad("hidden", "networks need at least one hidden layer of width >= 1");
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return bad("lr", "must be positive");
@@ -217,10 +205,7 @@ impl TrainConfig {
             return bad("replay_capacity", "must hold at least one batch");
         }
         if self.eval_every == 0 || self.checkpoint_every == 0 || self.keep_checkpoints == 0 {
-            return bad(
-                "eval_every/checkpoint_every/keep_checkpoints",
-                "must be at least 1",
-            );
+            return bad("eval_every/checkpoint_every/keep_checkpoints", "must be at least 1");
         }
         if !(0.0..=1.0).contains(&self.exploring_starts) {
             return bad("exploring_starts", "must be in [0, 1]");
@@ -234,10 +219,7 @@ impl TrainConfig {
 
     /// The training dynamics.
     pub fn dynamics(&self) -> Dynamics {
-        Dynamics {
-            noise_scale: self.noise_scale,
-            ..Dynamics::default()
-        }
+        Dynamics { noise_scale: self.noise_scale, ..Dynamics::default() }
     }
 
     /// The resolved configuration as TOML text (what `config.toml` holds).
@@ -259,10 +241,7 @@ fn set_key(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()>
     if !table.contains_key(key) {
         let mut known: Vec<&str> = table.keys().map(String::as_str).collect();
         known.sort_unstable();
-        return Err(Error::Config(format!(
-            "unknown key `{key}` (known keys: {})",
-            known.join(", ")
-        )));
+        return Err(Error::Config(format!("unknown key `{key}` (known keys: {})", known.join(", "))));
     }
     // Integers are accepted where floats are expected (`lr=1` means 1.0).
     let value = match (&table[key], value) {
@@ -270,10 +249,7 @@ fn set_key(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()>
         (_, v) => v,
     };
     if std::mem::discriminant(&table[key]) != std::mem::discriminant(&value) {
-        return Err(Error::Config(format!(
-            "`{key}`: expected {}, got `{value}`",
-            type_name(&table[key])
-        )));
+        return Err(Error::Config(format!("`{key}`: expected {}, got `{value}`", type_name(&table[key]))));
     }
     table.insert(key.to_string(), value);
     Ok(())
@@ -304,10 +280,7 @@ mod tests {
     #[test]
     fn defaults_follow_the_released_arguments() {
         let c = TrainConfig::defaults(EnvKind::Nav2, Role::Task);
-        assert_eq!(
-            (c.lr, c.batch_size, c.updates_per_episode, c.hidden),
-            (3e-5, 256, 5, 512)
-        );
+        assert_eq!((c.lr, c.batch_size, c.updates_per_episode, c.hidden), (3e-5, 256, 5, 512));
         let c = TrainConfig::defaults(EnvKind::Nav1, Role::Adversary);
         assert_eq!((c.lr, c.batch_size, c.alpha), (3e-4, 128, 0.5));
         assert_eq!(c.violation, Violation::Terminal);
@@ -323,42 +296,23 @@ mod tests {
         )
         .unwrap();
         assert_eq!((c.lr, c.hidden), (1.0, 32));
-        let c = TrainConfig::resolve(
-            EnvKind::Nav1,
-            Role::Task,
-            None,
-            &["log_prob=per_dimension".into()],
-        )
-        .unwrap();
+        let c = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &["log_prob=per_dimension".into()]).unwrap();
         assert_eq!(c.log_prob, LogProb::PerDimension);
     }
 
     #[test]
     fn errors_name_the_key() {
-        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &["learning_rate=1".into()])
-            .unwrap_err();
+        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &["learning_rate=1".into()]).unwrap_err();
         assert!(e.to_string().contains("unknown key `learning_rate`"), "{e}");
-        let e =
-            TrainConfig::resolve(EnvKind::Nav1, Role::Task, Some("hiden = 3"), &[]).unwrap_err();
+        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, Some("hiden = 3"), &[]).unwrap_err();
         assert!(e.to_string().contains("unknown key `hiden`"), "{e}");
-        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &["hidden=wide".into()])
-            .unwrap_err();
-        assert!(
-            e.to_string().contains("`hidden`: expected an integer"),
-            "{e}"
-        );
-        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &["gamma=1.5".into()])
-            .unwrap_err();
+        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &["hidden=wide".into()]).unwrap_err();
+        assert!(e.to_string().contains("`hidden`: expected an integer"), "{e}");
+        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &["gamma=1.5".into()]).unwrap_err();
         assert!(e.to_string().contains("`gamma`"), "{e}");
         let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, Some("lr = [1"), &[]).unwrap_err();
         assert!(e.to_string().starts_with("configuration error"), "{e}");
-        let e = TrainConfig::resolve(
-            EnvKind::Nav1,
-            Role::Task,
-            None,
-            &["violation=sometimes".into()],
-        )
-        .unwrap_err();
+        let e = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &["violation=sometimes".into()]).unwrap_err();
         assert!(e.to_string().contains("sometimes"), "{e}");
     }
 

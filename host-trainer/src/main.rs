@@ -24,11 +24,7 @@ fn keep_freed_memory() {
 }
 
 #[derive(Parser)]
-#[command(
-    name = "host-trainer",
-    version,
-    about = "Train the AdvEx-RL agents: SAC task policy and adversary"
-)]
+#[command(name = "host-trainer", version, about = "Train the AdvEx-RL agents: SAC task policy and adversary")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -89,44 +85,21 @@ enum Command {
 
 fn run(cli: Cli) -> Result<(), host_trainer::Error> {
     match cli.command {
-        Command::Train {
-            env,
-            role,
-            config,
-            set,
-            seed,
-            episodes,
-            out,
-            resume,
-            quiet,
-        } => {
+        Command::Train { env, role, config, set, seed, episodes, out, resume, quiet } => {
             let progress = !quiet;
             if resume {
-                let out = out.ok_or_else(|| {
-                    host_trainer::Error::Config("--resume needs --out RUN_DIR".into())
-                })?;
-                if env.is_some()
-                    || role.is_some()
-                    || config.is_some()
-                    || !set.is_empty()
-                    || seed.is_some()
-                {
+                let out = out.ok_or_else(|| host_trainer::Error::Config("--resume needs --out RUN_DIR".into()))?;
+                if env.is_some() || role.is_some() || config.is_some() || !set.is_empty() || seed.is_some() {
                     return Err(host_trainer::Error::Config(
-                        "--resume continues the run as configured in RUN_DIR/config.toml; only --episodes may be given".into(),
+                        "--resume continues the run as configured in RUN_DIR/config.toml; only --episodes may be given"
+                            .into(),
                     ));
                 }
                 let mut cfg = load_config(&out)?;
                 if let Some(n) = episodes {
                     cfg.episodes = n;
                 }
-                return report(train(
-                    &cfg,
-                    &TrainOptions {
-                        out,
-                        resume: true,
-                        progress,
-                    },
-                )?);
+                return report(train(&cfg, &TrainOptions { out, resume: true, progress })?);
             }
             let (Some(env), Some(role)) = (env, role) else {
                 return Err(host_trainer::Error::Config(
@@ -134,9 +107,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                 ));
             };
             let file = match &config {
-                Some(path) => {
-                    Some(std::fs::read_to_string(path).map_err(host_trainer::Error::io(path))?)
-                }
+                Some(path) => Some(std::fs::read_to_string(path).map_err(host_trainer::Error::io(path))?),
                 None => None,
             };
             let mut overrides = set;
@@ -147,22 +118,9 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                 overrides.push(format!("episodes={n}"));
             }
             let cfg = TrainConfig::resolve(env, role, file.as_deref(), &overrides)?;
-            let out = out.unwrap_or_else(|| {
-                PathBuf::from(format!(
-                    "runs/{}-{}-seed{}",
-                    cfg.env,
-                    cfg.role.name(),
-                    cfg.seed
-                ))
-            });
-            report(train(
-                &cfg,
-                &TrainOptions {
-                    out,
-                    resume: false,
-                    progress,
-                },
-            )?)
+            let out =
+                out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-seed{}", cfg.env, cfg.role.name(), cfg.seed)));
+            report(train(&cfg, &TrainOptions { out, resume: false, progress })?)
         }
         Command::Score { run, episodes } => {
             let (cfg, agent) = load_best(&run)?;
@@ -194,12 +152,7 @@ fn report(summary: host_trainer::train::TrainSummary) -> Result<(), host_trainer
             100.0 * e.violation_rate
         )
     });
-    eprintln!(
-        "{}: {} episodes in {:.1} s; {eval}",
-        summary.out.display(),
-        summary.episodes,
-        summary.wall_s
-    );
+    eprintln!("{}: {} episodes in {:.1} s; {eval}", summary.out.display(), summary.episodes, summary.wall_s);
     Ok(())
 }
 

@@ -29,9 +29,7 @@ impl Linear {
     /// Xavier-uniform weights, zero bias.
     pub fn new(in_dim: usize, out_dim: usize, rng: &mut impl Rng, device: &Device) -> Result<Self> {
         let limit = (6.0 / (in_dim + out_dim) as f64).sqrt();
-        let data: Vec<f32> = (0..in_dim * out_dim)
-            .map(|_| rng.random_range(-limit..limit) as f32)
-            .collect();
+        let data: Vec<f32> = (0..in_dim * out_dim).map(|_| rng.random_range(-limit..limit) as f32).collect();
         let w = Var::from_tensor(&Tensor::from_vec(data, (in_dim, out_dim), device)?)?;
         let b = Var::from_tensor(&Tensor::zeros(out_dim, candle_core::DType::F32, device)?)?;
         Ok(Self::from_vars(w, b))
@@ -39,18 +37,12 @@ impl Linear {
 
     fn from_vars(w: Var, b: Var) -> Self {
         let (w_view, b_view) = (w.as_tensor().detach(), b.as_tensor().detach());
-        Self {
-            w,
-            b,
-            w_view,
-            b_view,
-        }
+        Self { w, b, w_view, b_view }
     }
 
     /// With gradient tracking.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.matmul(self.w.as_tensor())?
-            .broadcast_add(self.b.as_tensor())?)
+        Ok(x.matmul(self.w.as_tensor())?.broadcast_add(self.b.as_tensor())?)
     }
 
     /// Without gradient tracking (targets, acting).
@@ -107,10 +99,7 @@ impl Mlp {
         let mut widths = vec![in_dim];
         widths.extend(std::iter::repeat_n(hidden, hidden_layers));
         widths.push(out_dim);
-        let layers = widths
-            .windows(2)
-            .map(|w| Linear::new(w[0], w[1], rng, device))
-            .collect::<Result<_>>()?;
+        let layers = widths.windows(2).map(|w| Linear::new(w[0], w[1], rng, device)).collect::<Result<_>>()?;
         Ok(Self { layers })
     }
 
@@ -119,11 +108,7 @@ impl Mlp {
         let mut h = x.clone();
         let last = self.layers.len() - 1;
         for (k, l) in self.layers.iter().enumerate() {
-            h = if detached {
-                l.forward_detached(&h)?
-            } else {
-                l.forward(&h)?
-            };
+            h = if detached { l.forward_detached(&h)? } else { l.forward(&h)? };
             if k < last {
                 h = h.relu()?;
             }
@@ -182,11 +167,7 @@ impl Actor {
         let trunk = Mlp::new(obs_dim, hidden, hidden_layers - 1, hidden, rng, device)?;
         let mean = Linear::new(hidden, act_dim, rng, device)?;
         let log_std = Linear::new(hidden, act_dim, rng, device)?;
-        Ok(Self {
-            trunk,
-            mean,
-            log_std,
-        })
+        Ok(Self { trunk, mean, log_std })
     }
 
     fn features(&self, obs: &Tensor, detached: bool) -> Result<Tensor> {
@@ -197,10 +178,7 @@ impl Actor {
     pub fn heads(&self, obs: &Tensor, detached: bool) -> Result<(Tensor, Tensor)> {
         let h = self.features(obs, detached)?;
         let (mean, log_std) = if detached {
-            (
-                self.mean.forward_detached(&h)?,
-                self.log_std.forward_detached(&h)?,
-            )
+            (self.mean.forward_detached(&h)?, self.log_std.forward_detached(&h)?)
         } else {
             (self.mean.forward(&h)?, self.log_std.forward(&h)?)
         };
@@ -256,17 +234,9 @@ impl TwinCritic {
     }
 
     /// Both heads' values, `[B, 1]` each.
-    pub fn forward(
-        &self,
-        obs: &Tensor,
-        action: &Tensor,
-        detached: bool,
-    ) -> Result<(Tensor, Tensor)> {
+    pub fn forward(&self, obs: &Tensor, action: &Tensor, detached: bool) -> Result<(Tensor, Tensor)> {
         let x = Tensor::cat(&[obs, action], D::Minus1)?;
-        Ok((
-            self.heads[0].forward(&x, detached)?,
-            self.heads[1].forward(&x, detached)?,
-        ))
+        Ok((self.heads[0].forward(&x, detached)?, self.heads[1].forward(&x, detached)?))
     }
 
     /// `min` of the heads.
@@ -290,17 +260,13 @@ impl TwinCritic {
 
 /// Named tensors of a parameter list (for safetensors).
 pub fn to_named_tensors(vars: &[(String, Var)]) -> HashMap<String, Tensor> {
-    vars.iter()
-        .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
-        .collect()
+    vars.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect()
 }
 
 /// Load named tensors into existing variables; every name must be present with the right shape.
 pub fn load_named(vars: &[(String, Var)], tensors: &HashMap<String, Tensor>) -> Result<()> {
     for (name, var) in vars {
-        let t = tensors
-            .get(name)
-            .ok_or_else(|| crate::Error::Config(format!("checkpoint lacks `{name}`")))?;
+        let t = tensors.get(name).ok_or_else(|| crate::Error::Config(format!("checkpoint lacks `{name}`")))?;
         if t.dims() != var.dims() {
             return Err(crate::Error::Config(format!(
                 "checkpoint tensor `{name}` has shape {:?}, the network expects {:?}",
@@ -327,21 +293,13 @@ mod tests {
         let (a, logp) = actor.sample(&obs, &eps, true).unwrap();
         let (mean, log_std) = actor.heads(&obs, true).unwrap();
         let (a, logp) = (a.to_vec2::<f32>().unwrap(), logp.to_vec2::<f32>().unwrap());
-        let (mean, log_std, eps) = (
-            mean.to_vec2::<f32>().unwrap(),
-            log_std.to_vec2::<f32>().unwrap(),
-            eps.to_vec2::<f32>().unwrap(),
-        );
+        let (mean, log_std, eps) =
+            (mean.to_vec2::<f32>().unwrap(), log_std.to_vec2::<f32>().unwrap(), eps.to_vec2::<f32>().unwrap());
         for b in 0..2 {
             for d in 0..2 {
-                let (m, ls, e) = (
-                    f64::from(mean[b][d]),
-                    f64::from(log_std[b][d]),
-                    f64::from(eps[b][d]),
-                );
+                let (m, ls, e) = (f64::from(mean[b][d]), f64::from(log_std[b][d]), f64::from(eps[b][d]));
                 let u = m + ls.exp() * e;
-                let expected =
-                    -0.5 * e * e - ls - 0.5 * (2.0 * PI).ln() - (1.0 - u.tanh().powi(2)).ln();
+                let expected = -0.5 * e * e - ls - 0.5 * (2.0 * PI).ln() - (1.0 - u.tanh().powi(2)).ln();
                 assert!((f64::from(logp[b][d]) - expected).abs() < 1e-4, "{b} {d}");
                 assert!((f64::from(a[b][d]) - u.tanh()).abs() < 1e-6);
             }

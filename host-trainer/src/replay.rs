@@ -49,12 +49,7 @@ pub struct Replay {
 impl Replay {
     /// An empty buffer of `capacity` transitions (memory grows as it fills).
     pub fn new(capacity: usize) -> Self {
-        Self {
-            capacity,
-            rows: Vec::new(),
-            next: 0,
-            len: 0,
-        }
+        Self { capacity, rows: Vec::new(), next: 0, len: 0 }
     }
 
     /// Transitions held.
@@ -69,16 +64,8 @@ impl Replay {
 
     /// Add one transition, overwriting the oldest when full.
     pub fn push(&mut self, t: &Transition) {
-        let row = [
-            t.state[0],
-            t.state[1],
-            t.action[0],
-            t.action[1],
-            t.reward,
-            t.next_state[0],
-            t.next_state[1],
-            t.mask,
-        ];
+        let row =
+            [t.state[0], t.state[1], t.action[0], t.action[1], t.reward, t.next_state[0], t.next_state[1], t.mask];
         if self.rows.len() < self.capacity * ROW {
             self.rows.extend_from_slice(&row);
         } else {
@@ -122,12 +109,7 @@ impl Replay {
 
     /// Rebuild from [`Self::to_parts`].
     pub fn from_parts(capacity: usize, rows: Vec<f32>, next: usize, len: usize) -> Self {
-        Self {
-            capacity,
-            rows,
-            next,
-            len,
-        }
+        Self { capacity, rows, next, len }
     }
 }
 
@@ -137,13 +119,7 @@ mod tests {
     use rand::SeedableRng;
 
     fn t(i: f32) -> Transition {
-        Transition {
-            state: [i, 0.0],
-            action: [0.0; 2],
-            reward: i,
-            next_state: [i + 1.0, 0.0],
-            mask: 1.0,
-        }
+        Transition { state: [i, 0.0], action: [0.0; 2], reward: i, next_state: [i + 1.0, 0.0], mask: 1.0 }
     }
 
     #[test]

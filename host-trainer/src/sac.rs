@@ -48,9 +48,7 @@ fn both<A: Send, B: Send>(
     std::thread::scope(|scope| {
         let handle = scope.spawn(b);
         let ra = a();
-        let rb = handle
-            .join()
-            .map_err(|_| Error::Config("critic worker thread panicked".into()))?;
+        let rb = handle.join().map_err(|_| Error::Config("critic worker thread panicked".into()))?;
         Ok((ra?, rb?))
     })
 }
@@ -121,11 +119,7 @@ impl Sac {
     pub fn act(&self, state: [f64; 2], eps: Option<[f32; 2]>) -> Result<[f64; 2]> {
         let obs = Tensor::new(&[[state[0] as f32, state[1] as f32]], &self.device)?;
         let action = match eps {
-            Some(e) => {
-                self.actor
-                    .sample(&obs, &Tensor::new(&[e], &self.device)?, true)?
-                    .0
-            }
+            Some(e) => self.actor.sample(&obs, &Tensor::new(&[e], &self.device)?, true)?.0,
             None => self.actor.deterministic(&obs)?,
         };
         let a: Vec<f32> = action.flatten_all()?.to_vec1()?;
@@ -169,28 +163,15 @@ impl Sac {
         let (next_action, next_logp) = self.actor.sample(&b.next_state, eps_critic, true)?;
         let next_logp = self.reduce(next_logp)?;
         let next_input = Tensor::cat(&[&b.next_state, &next_action], D::Minus1)?;
-        let (qt1, qt2) = both(
-            || target1.forward(&next_input, true),
-            || target2.forward(&next_input, true),
-        )?;
-        let soft = qt1
-            .minimum(&qt2)?
-            .broadcast_sub(&next_logp.broadcast_mul(&alpha)?)?;
-        let y = b
-            .reward
-            .broadcast_add(&(soft.broadcast_mul(&b.mask)? * self.gamma)?)?
-            .detach();
+        let (qt1, qt2) = both(|| target1.forward(&next_input, true), || target2.forward(&next_input, true))?;
+        let soft = qt1.minimum(&qt2)?.broadcast_sub(&next_logp.broadcast_mul(&alpha)?)?;
+        let y = b.reward.broadcast_add(&(soft.broadcast_mul(&b.mask)? * self.gamma)?)?.detach();
         let input = Tensor::cat(&[&b.state, &b.action], D::Minus1)?;
-        let head_loss =
-            |head: &crate::nets::Mlp| -> Result<(Tensor, candle_core::backprop::GradStore)> {
-                let loss = head
-                    .forward(&input, false)?
-                    .broadcast_sub(&y)?
-                    .sqr()?
-                    .mean_all()?;
-                let grads = loss.backward()?;
-                Ok((loss, grads))
-            };
+        let head_loss = |head: &crate::nets::Mlp| -> Result<(Tensor, candle_core::backprop::GradStore)> {
+            let loss = head.forward(&input, false)?.broadcast_sub(&y)?.sqr()?.mean_all()?;
+            let grads = loss.backward()?;
+            Ok((loss, grads))
+        };
         let ((loss1, grads1), (loss2, grads2)) = both(|| head_loss(head1), || head_loss(head2))?;
         self.opt_critic.step_from(&[&grads1, &grads2])?;
         let critic_loss = (loss1 + loss2)?;
@@ -200,10 +181,7 @@ impl Sac {
         let logp = self.reduce(logp)?;
         let action_leaf = Var::from_tensor(&action.detach())?;
         let actor_input = Tensor::cat(&[&actor_batch.state, action_leaf.as_tensor()], D::Minus1)?;
-        let (q1, q2) = both(
-            || head1.forward(&actor_input, true),
-            || head2.forward(&actor_input, true),
-        )?;
+        let (q1, q2) = both(|| head1.forward(&actor_input, true), || head2.forward(&actor_input, true))?;
         // Rows where head 1 is the minimum take its gradient, the others head 2's.
         let first = q1.le(&q2)?.to_dtype(q1.dtype())?;
         let second = first.affine(-1.0, 1.0)?;
@@ -221,10 +199,7 @@ impl Sac {
         let surrogate = (&entropy_term - ((&action * &dq_da)?.sum_all()? / batch)?)?;
         self.opt_actor.step(&surrogate.backward()?)?;
         let q_min = q1.minimum(&q2)?;
-        let actor_loss = logp
-            .broadcast_mul(&alpha)?
-            .broadcast_sub(&q_min)?
-            .mean_all()?;
+        let actor_loss = logp.broadcast_mul(&alpha)?.broadcast_sub(&q_min)?.mean_all()?;
 
         // 3. Temperature.
         let logp_detached = logp.detach();
@@ -239,10 +214,7 @@ impl Sac {
         }
 
         // 4. Target critic, one head per thread.
-        both(
-            || target1.blend_from(head1, self.tau),
-            || target2.blend_from(head2, self.tau),
-        )?;
+        both(|| target1.blend_from(head1, self.tau), || target2.blend_from(head2, self.tau))?;
 
         Ok(UpdateStats {
             critic_loss: critic_loss.to_scalar()?,

@@ -68,18 +68,13 @@ struct RngPos {
 
 impl RngPos {
     fn of(r: &ChaCha8Rng) -> Self {
-        Self {
-            stream: r.get_stream(),
-            word_pos: r.get_word_pos().to_string(),
-        }
+        Self { stream: r.get_stream(), word_pos: r.get_word_pos().to_string() }
     }
 
     fn restore(&self, seed: u64) -> Result<ChaCha8Rng> {
         let mut r = rng(seed, self.stream);
-        let pos: u128 = self
-            .word_pos
-            .parse()
-            .map_err(|_| Error::Config(format!("bad RNG position `{}`", self.word_pos)))?;
+        let pos: u128 =
+            self.word_pos.parse().map_err(|_| Error::Config(format!("bad RNG position `{}`", self.word_pos)))?;
         r.set_word_pos(pos);
         Ok(r)
     }
@@ -106,10 +101,7 @@ impl Policy for SacPolicy<'_> {
     fn act(&mut self, state: &[f64; 2], mode: ActMode, rng: &mut dyn RngCore) -> [f64; 2] {
         let eps = match mode {
             ActMode::Deterministic => None,
-            ActMode::Sampled => Some([
-                StandardNormal.sample(&mut *rng),
-                StandardNormal.sample(&mut *rng),
-            ]),
+            ActMode::Sampled => Some([StandardNormal.sample(&mut *rng), StandardNormal.sample(&mut *rng)]),
         };
         // A shape error here would be a bug in this crate; acting has no error channel, so fall
         // back to doing nothing rather than panicking mid-episode.
@@ -134,10 +126,7 @@ pub struct EvalReport {
 /// Deterministic episodes of `agent` from the fixed evaluation starts `0..episodes`.
 pub fn evaluate(agent: &Sac, config: &TrainConfig, episodes: usize) -> Result<EvalReport> {
     let mut env = World::new(config.env, config.dynamics(), config.seed)?;
-    let episode_config = EpisodeConfig {
-        horizon: config.horizon,
-        task_mode: ActMode::Deterministic,
-    };
+    let episode_config = EpisodeConfig { horizon: config.horizon, task_mode: ActMode::Deterministic };
     let (mut ret, mut success, mut violation) = (0.0, 0usize, 0usize);
     for k in 0..episodes {
         let mut policy = SacPolicy(agent);
@@ -149,11 +138,7 @@ pub fn evaluate(agent: &Sac, config: &TrainConfig, episodes: usize) -> Result<Ev
             &episode_config,
             config.seed ^ (EVAL_SEED_BASE + k as u64),
         );
-        ret += record
-            .steps
-            .iter()
-            .map(|s| role_reward(config.role, s.reward, s.adv_reward))
-            .sum::<f64>();
+        ret += record.steps.iter().map(|s| role_reward(config.role, s.reward, s.adv_reward)).sum::<f64>();
         // With absorbing violations the score must see what the learner sees: a plant frozen in
         // an obstacle keeps earning its reward until the horizon. Without this, crashing early
         // "scores" better than walking to the goal, and the best model would be a crasher.
@@ -206,14 +191,7 @@ fn stored_reward_and_mask(config: &TrainConfig, env: &World, out: &StepOutcome) 
     }
     if out.done {
         // The maze's own step limit.
-        return (
-            reward,
-            if config.bootstrap_time_limit {
-                1.0
-            } else {
-                0.0
-            },
-        );
+        return (reward, if config.bootstrap_time_limit { 1.0 } else { 0.0 });
     }
     (reward, 1.0)
 }
@@ -238,11 +216,7 @@ impl Row {
     fn csv(&self) -> String {
         let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v}"));
         let upd = |v: f32| {
-            if self.updated {
-                format!("{v}")
-            } else {
-                String::new()
-            }
+            if self.updated { format!("{v}") } else { String::new() }
         };
         format!(
             "{},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
@@ -311,18 +285,12 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
         let progress: Progress = read_json(&checkpoint.join("progress.json"))?;
         let state = candle_core::safetensors::load(checkpoint.join("state.safetensors"), &device)?;
         agent.load_state(&state)?;
-        let replay_tensors =
-            candle_core::safetensors::load(checkpoint.join("replay.safetensors"), &device)?;
+        let replay_tensors = candle_core::safetensors::load(checkpoint.join("replay.safetensors"), &device)?;
         let rows: Vec<f32> = match replay_tensors.get("rows") {
             Some(t) => t.to_vec1()?,
             None => Vec::new(),
         };
-        replay = Replay::from_parts(
-            config.replay_capacity,
-            rows,
-            progress.replay_next,
-            progress.replay_len,
-        );
+        replay = Replay::from_parts(config.replay_capacity, rows, progress.replay_next, progress.replay_len);
         explore = progress.explore.restore(config.seed)?;
         update_noise = progress.update_noise.restore(config.seed)?;
         replay_rng = progress.replay_rng.restore(config.seed)?;
@@ -334,18 +302,13 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
         if out.join("config.toml").exists() {
             return Err(Error::RunDir {
                 path: out.clone(),
-                reason:
-                    "already holds a run: pass --resume to continue it, or choose another --out"
-                        .into(),
+                reason: "already holds a run: pass --resume to continue it, or choose another --out".into(),
             });
         }
         fs::create_dir_all(out.join("checkpoints")).map_err(Error::io(out))?;
         write_atomic(&out.join("config.toml"), config.to_toml()?.as_bytes())?;
         write_atomic(&out.join("seed"), format!("{}\n", config.seed).as_bytes())?;
-        write_atomic(
-            &out.join("metrics.csv"),
-            format!("{CSV_HEADER}\n").as_bytes(),
-        )?;
+        write_atomic(&out.join("metrics.csv"), format!("{CSV_HEADER}\n").as_bytes())?;
     }
 
     let mut metrics = fs::OpenOptions::new()
@@ -364,15 +327,9 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
             state = env.exploring_start(&mut env_rng);
             env.set_state(state);
         }
-        let mut row = Row {
-            episode,
-            ..Row::default()
-        };
+        let mut row = Row { episode, ..Row::default() };
         for _ in 0..config.horizon {
-            let eps = [
-                StandardNormal.sample(&mut explore),
-                StandardNormal.sample(&mut explore),
-            ];
+            let eps = [StandardNormal.sample(&mut explore), StandardNormal.sample(&mut explore)];
             let action = agent.act(state, Some(eps))?;
             let out = env.step(action);
             let (reward, mask) = stored_reward_and_mask(config, &env, &out);
@@ -393,22 +350,12 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
             }
         }
 
-        if episode >= config.train_start
-            && replay.len() > config.updates_per_episode * config.batch_size
-        {
+        if episode >= config.train_start && replay.len() > config.updates_per_episode * config.batch_size {
             for _ in 0..config.updates_per_episode {
                 let b1 = replay.sample(config.batch_size, &mut replay_rng, &device)?;
                 let b2 = replay.sample(config.batch_size, &mut replay_rng, &device)?;
-                let e1 = noise(
-                    &mut update_noise,
-                    config.batch_size.min(replay.len()),
-                    &device,
-                )?;
-                let e2 = noise(
-                    &mut update_noise,
-                    config.batch_size.min(replay.len()),
-                    &device,
-                )?;
+                let e1 = noise(&mut update_noise, config.batch_size.min(replay.len()), &device)?;
+                let e2 = noise(&mut update_noise, config.batch_size.min(replay.len()), &device)?;
                 row.stats = agent.update(&b1, &b2, &e1, &e2)?;
                 row.updated = true;
             }
@@ -442,10 +389,7 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
                     100.0 * e.violation_rate
                 )
             });
-            bar.set_message(format!(
-                "ret {mean_ret:.1} viol {viol:.0}% alpha {:.3}{eval}",
-                row.stats.alpha
-            ));
+            bar.set_message(format!("ret {mean_ret:.1} viol {viol:.0}% alpha {:.3}{eval}", row.stats.alpha));
             bar.inc(1);
         }
 
@@ -460,9 +404,7 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
                 replay_len: replay.len(),
                 elapsed_s: elapsed_before + started.elapsed().as_secs_f64(),
             };
-            metrics
-                .flush()
-                .map_err(Error::io(out.join("metrics.csv")))?;
+            metrics.flush().map_err(Error::io(out.join("metrics.csv")))?;
             write_checkpoint(out, config, &agent, &replay, &progress)?;
         }
     }
@@ -478,18 +420,12 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
     })
 }
 
-fn progress_bar(
-    enabled: bool,
-    config: &TrainConfig,
-    done: usize,
-) -> Option<indicatif::ProgressBar> {
+fn progress_bar(enabled: bool, config: &TrainConfig, done: usize) -> Option<indicatif::ProgressBar> {
     if !enabled {
         return None;
     }
-    let bar = indicatif::ProgressBar::with_draw_target(
-        Some(config.episodes as u64),
-        indicatif::ProgressDrawTarget::stderr(),
-    );
+    let bar =
+        indicatif::ProgressBar::with_draw_target(Some(config.episodes as u64), indicatif::ProgressDrawTarget::stderr());
     let style = indicatif::ProgressStyle::with_template(
         "{prefix} [{elapsed_precise}] {bar:30} {pos}/{len} ep (ETA {eta}) {msg}",
     )
@@ -501,9 +437,7 @@ fn progress_bar(
 }
 
 fn noise(rng: &mut ChaCha8Rng, rows: usize, device: &Device) -> Result<Tensor> {
-    let data: Vec<f32> = (0..rows * 2)
-        .map(|_| StandardNormal.sample(&mut *rng))
-        .collect();
+    let data: Vec<f32> = (0..rows * 2).map(|_| StandardNormal.sample(&mut *rng)).collect();
     Ok(Tensor::from_vec(data, (rows, 2), device)?)
 }
 
@@ -522,8 +456,7 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
 fn save_best(out: &Path, agent: &Sac, episode: usize, report: &EvalReport) -> Result<()> {
     let tmp = out.join("best.safetensors.tmp");
     agent.save_model(&tmp)?;
-    fs::rename(&tmp, out.join("best.safetensors"))
-        .map_err(Error::io(out.join("best.safetensors")))?;
+    fs::rename(&tmp, out.join("best.safetensors")).map_err(Error::io(out.join("best.safetensors")))?;
     let json = serde_json::json!({ "episode": episode, "eval": report });
     write_atomic(&out.join("best.json"), json.to_string().as_bytes())
 }
@@ -532,13 +465,7 @@ fn checkpoint_name(episode: usize) -> String {
     format!("ep-{episode:07}")
 }
 
-fn write_checkpoint(
-    out: &Path,
-    config: &TrainConfig,
-    agent: &Sac,
-    replay: &Replay,
-    progress: &Progress,
-) -> Result<()> {
+fn write_checkpoint(out: &Path, config: &TrainConfig, agent: &Sac, replay: &Replay, progress: &Progress) -> Result<()> {
     let dir = out.join("checkpoints");
     let name = checkpoint_name(progress.episode);
     let tmp = dir.join(format!(".tmp-{name}"));
@@ -549,10 +476,7 @@ fn write_checkpoint(
     candle_core::safetensors::save(&agent.state()?, tmp.join("state.safetensors"))?;
     let (rows, _, _) = replay.to_parts();
     let n = rows.len();
-    let rows = std::collections::HashMap::from([(
-        "rows".to_string(),
-        Tensor::from_vec(rows, n, &Device::Cpu)?,
-    )]);
+    let rows = std::collections::HashMap::from([("rows".to_string(), Tensor::from_vec(rows, n, &Device::Cpu)?)]);
     candle_core::safetensors::save(&rows, tmp.join("replay.safetensors"))?;
     let json = serde_json::to_string_pretty(progress).map_err(|e| Error::Config(e.to_string()))?;
     fs::write(tmp.join("progress.json"), json).map_err(Error::io(&tmp))?;
@@ -576,18 +500,13 @@ fn complete_checkpoints(out: &Path) -> Result<Vec<PathBuf>> {
         Ok(entries) => entries
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| {
-                p.file_name()
-                    .and_then(|n| n.to_str())
-                    .is_some_and(|n| n.starts_with("ep-"))
+                p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("ep-"))
                     && p.join("progress.json").exists()
             })
             .collect(),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
         Err(e) => {
-            return Err(Error::Io {
-                path: dir,
-                source: e,
-            });
+            return Err(Error::Io { path: dir, source: e });
         }
     };
     found.sort();
@@ -622,8 +541,7 @@ fn truncate_metrics(path: &Path, episodes: usize) -> Result<()> {
 pub fn load_config(out: &Path) -> Result<TrainConfig> {
     let path = out.join("config.toml");
     let text = fs::read_to_string(&path).map_err(Error::io(&path))?;
-    let config: TrainConfig =
-        toml::from_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+    let config: TrainConfig = toml::from_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
     config.validate()?;
     Ok(config)
 }
@@ -634,10 +552,7 @@ pub fn load_best(out: &Path) -> Result<(TrainConfig, Sac)> {
     let agent = Sac::new(&config, &mut rng(config.seed, stream::INIT))?;
     let best = out.join("best.safetensors");
     if !best.exists() {
-        return Err(Error::RunDir {
-            path: out.to_path_buf(),
-            reason: "has no best.safetensors yet".into(),
-        });
+        return Err(Error::RunDir { path: out.to_path_buf(), reason: "has no best.safetensors yet".into() });
     }
     agent.load_model(&best)?;
     Ok((config, agent))

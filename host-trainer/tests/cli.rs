@@ -3,23 +3,14 @@
 use std::process::Command;
 
 fn run(args: &[&str]) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_host-trainer"))
-        .args(args)
-        .output()
-        .expect("runs");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
+    let out = Command::new(env!("CARGO_BIN_EXE_host-trainer")).args(args).output().expect("runs");
+    (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
 
 fn fails_with(args: &[&str], needle: &str) {
     let (ok, stderr) = run(args);
     assert!(!ok, "expected failure: {args:?}");
-    assert!(
-        stderr.contains(needle),
-        "stderr {stderr:?} lacks {needle:?}"
-    );
+    assert!(stderr.contains(needle), "stderr {stderr:?} lacks {needle:?}");
     assert!(!stderr.contains("panicked"), "{stderr}");
 }
 
@@ -29,79 +20,28 @@ fn bad_configuration_is_refused_naming_the_key() {
     let out = tmp.path().join("run");
     let out = out.to_str().unwrap();
     fails_with(
-        &[
-            "train",
-            "--env",
-            "nav1",
-            "--role",
-            "task",
-            "--set",
-            "learning_rate=3",
-            "--out",
-            out,
-        ],
+        &["train", "--env", "nav1", "--role", "task", "--set", "learning_rate=3", "--out", out],
         "unknown key `learning_rate`",
     );
     fails_with(
-        &[
-            "train",
-            "--env",
-            "nav1",
-            "--role",
-            "task",
-            "--set",
-            "hidden=wide",
-            "--out",
-            out,
-        ],
+        &["train", "--env", "nav1", "--role", "task", "--set", "hidden=wide", "--out", out],
         "`hidden`: expected an integer",
     );
-    fails_with(
-        &[
-            "train", "--env", "nav1", "--role", "task", "--set", "lr", "--out", out,
-        ],
-        "expected key=value",
-    );
+    fails_with(&["train", "--env", "nav1", "--role", "task", "--set", "lr", "--out", out], "expected key=value");
     let bad = tmp.path().join("bad.toml");
     std::fs::write(&bad, "gama = 0.9\n").unwrap();
     fails_with(
-        &[
-            "train",
-            "--env",
-            "nav1",
-            "--role",
-            "task",
-            "--config",
-            bad.to_str().unwrap(),
-            "--out",
-            out,
-        ],
+        &["train", "--env", "nav1", "--role", "task", "--config", bad.to_str().unwrap(), "--out", out],
         "unknown key `gama`",
     );
     fails_with(
-        &[
-            "train",
-            "--env",
-            "nav1",
-            "--role",
-            "task",
-            "--config",
-            "/no/such.toml",
-            "--out",
-            out,
-        ],
+        &["train", "--env", "nav1", "--role", "task", "--config", "/no/such.toml", "--out", out],
         "/no/such.toml",
     );
-    fails_with(
-        &["train", "--env", "nav9", "--role", "task"],
-        "invalid value 'nav9'",
-    );
+    fails_with(&["train", "--env", "nav9", "--role", "task"], "invalid value 'nav9'");
     fails_with(&["train", "--role", "task"], "needs --env and --role");
     fails_with(&["train", "--resume"], "--resume needs --out");
-    fails_with(
-        &["train", "--resume", "--out", out, "--seed", "3"],
-        "only --episodes may be given",
-    );
+    fails_with(&["train", "--resume", "--out", out, "--seed", "3"], "only --episodes may be given");
     fails_with(&["train", "--resume", "--out", out], "config.toml");
     fails_with(&["score", "--run", out], "config.toml");
     // None of that created the run directory.
@@ -129,44 +69,19 @@ fn a_tiny_run_trains_scores_and_resumes() {
         "--set",
         "checkpoint_every=2",
     ];
-    let mut args = vec![
-        "train",
-        "--env",
-        "maze",
-        "--role",
-        "adversary",
-        "--episodes",
-        "4",
-        "--out",
-        out,
-        "--quiet",
-    ];
+    let mut args = vec!["train", "--env", "maze", "--role", "adversary", "--episodes", "4", "--out", out, "--quiet"];
     args.extend(small);
     let (ok, stderr) = run(&args);
     assert!(ok, "{stderr}");
     assert!(stderr.contains("4 episodes"), "{stderr}");
-    let (ok, stderr) = run(&[
-        "train",
-        "--resume",
-        "--out",
-        out,
-        "--episodes",
-        "6",
-        "--quiet",
-    ]);
+    let (ok, stderr) = run(&["train", "--resume", "--out", out, "--episodes", "6", "--quiet"]);
     assert!(ok, "{stderr}");
-    let rows = std::fs::read_to_string(tmp.path().join("run/metrics.csv"))
-        .unwrap()
-        .lines()
-        .count();
+    let rows = std::fs::read_to_string(tmp.path().join("run/metrics.csv")).unwrap().lines().count();
     assert_eq!(rows, 7);
     let out_score = Command::new(env!("CARGO_BIN_EXE_host-trainer"))
         .args(["score", "--run", out, "--episodes", "3"])
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&out_score.stdout);
-    assert!(
-        out_score.status.success() && text.contains("maze adversary (3 episodes"),
-        "{text}"
-    );
+    assert!(out_score.status.success() && text.contains("maze adversary (3 episodes"), "{text}");
 }

@@ -36,11 +36,7 @@ fn metrics(dir: &Path) -> Vec<String> {
 }
 
 fn opts(dir: &Path, resume: bool) -> TrainOptions {
-    TrainOptions {
-        out: dir.to_path_buf(),
-        resume,
-        progress: false,
-    }
+    TrainOptions { out: dir.to_path_buf(), resume, progress: false }
 }
 
 #[test]
@@ -52,35 +48,17 @@ fn same_seed_same_run_other_seed_other_run() {
     let mut other = config.clone();
     other.seed += 1;
     train(&other, &opts(&tmp.path().join("c"), false)).unwrap();
-    let (a, b, c) = (
-        metrics(&tmp.path().join("a")),
-        metrics(&tmp.path().join("b")),
-        metrics(&tmp.path().join("c")),
-    );
+    let (a, b, c) = (metrics(&tmp.path().join("a")), metrics(&tmp.path().join("b")), metrics(&tmp.path().join("c")));
     assert_eq!(a.len(), 21);
     assert_eq!(a, b);
     assert_ne!(a, c);
     // The run directory has everything the conventions promise.
     let dir = tmp.path().join("a");
-    for f in [
-        "config.toml",
-        "seed",
-        "metrics.csv",
-        "best.safetensors",
-        "best.json",
-    ] {
+    for f in ["config.toml", "seed", "metrics.csv", "best.safetensors", "best.json"] {
         assert!(dir.join(f).exists(), "missing {f}");
     }
-    assert_eq!(
-        fs::read_to_string(dir.join("seed")).unwrap().trim(),
-        config.seed.to_string()
-    );
-    assert!(
-        latest_checkpoint(&dir)
-            .unwrap()
-            .unwrap()
-            .ends_with("ep-0000020")
-    );
+    assert_eq!(fs::read_to_string(dir.join("seed")).unwrap().trim(), config.seed.to_string());
+    assert!(latest_checkpoint(&dir).unwrap().unwrap().ends_with("ep-0000020"));
 }
 
 #[test]
@@ -97,18 +75,9 @@ fn an_interrupted_run_resumes_to_the_same_result() {
     train(&short, &opts(&cut, false)).unwrap();
     fs::remove_dir_all(cut.join("checkpoints/ep-0000012")).unwrap();
     fs::create_dir_all(cut.join("checkpoints/.tmp-ep-0000015")).unwrap();
-    fs::write(
-        cut.join("checkpoints/.tmp-ep-0000015/state.safetensors"),
-        b"partial",
-    )
-    .unwrap();
+    fs::write(cut.join("checkpoints/.tmp-ep-0000015/state.safetensors"), b"partial").unwrap();
     fs::write(cut.join("best.safetensors.tmp"), b"partial").unwrap();
-    assert!(
-        latest_checkpoint(&cut)
-            .unwrap()
-            .unwrap()
-            .ends_with("ep-0000010")
-    );
+    assert!(latest_checkpoint(&cut).unwrap().unwrap().ends_with("ep-0000010"));
 
     train(&full, &opts(&cut, true)).unwrap();
     assert_eq!(metrics(&cut), metrics(&tmp.path().join("full")));
@@ -122,9 +91,7 @@ fn refuses_to_overwrite_or_resume_nothing() {
     train(&config, &opts(&dir, false)).unwrap();
     let e = train(&config, &opts(&dir, false)).unwrap_err().to_string();
     assert!(e.contains("already holds a run"), "{e}");
-    let e = train(&config, &opts(&tmp.path().join("empty"), true))
-        .unwrap_err()
-        .to_string();
+    let e = train(&config, &opts(&tmp.path().join("empty"), true)).unwrap_err().to_string();
     assert!(e.contains("no complete checkpoint"), "{e}");
 }
 
@@ -134,19 +101,12 @@ fn learns_to_reach_the_goal_in_navigation1() {
     // The reference's released Navigation 1 settings (width 128, lr 1e-4, batch 64, one update
     // per episode); evaluations every 50 episodes only choose the best model, they do not
     // change the training trajectory.
-    let overrides: Vec<String> = ["episodes=3000", "eval_every=50"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+    let overrides: Vec<String> = ["episodes=3000", "eval_every=50"].iter().map(|s| s.to_string()).collect();
     let config = TrainConfig::resolve(EnvKind::Nav1, Role::Task, None, &overrides).unwrap();
     let dir = tmp.path().join("nav1");
     train(&config, &opts(&dir, false)).unwrap();
     let (config, agent) = load_best(&dir).unwrap();
     let report = evaluate(&agent, &config, 50).unwrap();
-    assert!(
-        report.success_rate >= 0.9,
-        "goal reached in only {:.0}% of episodes",
-        100.0 * report.success_rate
-    );
+    assert!(report.success_rate >= 0.9, "goal reached in only {:.0}% of episodes", 100.0 * report.success_rate);
     assert!(report.violation_rate <= 0.1);
 }

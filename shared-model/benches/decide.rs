@@ -14,56 +14,33 @@ use std::hint::black_box;
 fn networks(width: usize, seed: u64) -> FloatNetworks {
     let mut rng = SplitMix64(seed);
     let critic_widths = [4, width, width, width, 1];
-    let critic = [
-        random_mlp(&critic_widths, &mut rng),
-        random_mlp(&critic_widths, &mut rng),
-    ];
+    let critic = [random_mlp(&critic_widths, &mut rng), random_mlp(&critic_widths, &mut rng)];
     let policy = random_mlp(&[2, width, width, 2], &mut rng);
     // Threshold far below every Q: the shield always fires, so each decision runs the critic and
     // the safety policy (the worst case).
-    FloatNetworks {
-        env: EnvId::Custom,
-        spec: nav_like_spec(-1e9),
-        critic,
-        policy,
-    }
+    FloatNetworks { env: EnvId::Custom, spec: nav_like_spec(-1e9), critic, policy }
 }
 
 fn bench(c: &mut Criterion) {
     let mut group = c.benchmark_group("decide");
-    let provenance = Provenance {
-        seed: 0,
-        config_digest: 0,
-        description: "bench",
-    };
+    let provenance = Provenance { seed: 0, config_digest: 0, description: "bench" };
     let inputs: Vec<([f32; 2], [f32; 2])> = {
         let mut rng = SplitMix64(3);
         (0..256)
             .map(|_| {
                 (
-                    [
-                        rng.uniform(-60.0, 20.0) as f32,
-                        rng.uniform(-20.0, 20.0) as f32,
-                    ],
+                    [rng.uniform(-60.0, 20.0) as f32, rng.uniform(-20.0, 20.0) as f32],
                     [rng.uniform(-1.0, 1.0) as f32, 0.0],
                 )
             })
             .collect()
     };
-    for (label, width) in [
-        ("compact-64", 64usize),
-        ("compact-128", 128),
-        ("paper-512", 512),
-    ] {
+    for (label, width) in [("compact-64", 64usize), ("compact-128", 128), ("paper-512", 512)] {
         let nets = networks(width, 1);
-        let bytes =
-            quantize(&nets, &[], provenance, &QuantizeOptions::default()).expect("quantises");
+        let bytes = quantize(&nets, &[], provenance, &QuantizeOptions::default()).expect("quantises");
         let model = Model::parse(&bytes).expect("valid");
         let macs = model.body().macs();
-        println!(
-            "{label}: {macs} MACs per worst-case decision ({} model bytes)",
-            bytes.len()
-        );
+        println!("{label}: {macs} MACs per worst-case decision ({} model bytes)", bytes.len());
         let fixed = FixedShield::<512>::new(model).expect("fits");
         let views = nets.views();
         let float = views.shield::<512>().expect("valid");

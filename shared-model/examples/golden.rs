@@ -10,11 +10,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let vectors = shared_model::golden::golden_vectors(&model)?;
     std::fs::write(dir.join("model.bin"), &model)?;
     std::fs::write(dir.join("vectors.txt"), &vectors)?;
-    println!(
-        "wrote {} model bytes and {} vectors to {}",
-        model.len(),
-        vectors.lines().count(),
-        dir.display()
-    );
+    println!("wrote {} model bytes and {} vectors to {}", model.len(), vectors.lines().count(), dir.display());
     Ok(())
 }

@@ -52,9 +52,7 @@ pub fn crc32(bytes: &[u8]) -> u32 {
 
 /// FNV-1a, 64 bit: the digest of a resolved training configuration recorded in [`Provenance`].
 pub fn fnv1a64(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
-        (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
-    })
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3))
 }
 
 /// Which environment a model was trained for.
@@ -120,10 +118,7 @@ impl ShieldSpec {
             return Err(Error::CapacityExceeded);
         }
         let range_ok = |lo: &[f32], hi: &[f32], k: usize| {
-            lo.iter()
-                .zip(hi)
-                .take(k)
-                .all(|(l, h)| l.is_finite() && h.is_finite() && l < h)
+            lo.iter().zip(hi).take(k).all(|(l, h)| l.is_finite() && h.is_finite() && l < h)
         };
         if !range_ok(&self.obs_low, &self.obs_high, n)
             || !range_ok(&self.task_action_low, &self.task_action_high, m)
@@ -137,11 +132,7 @@ impl ShieldSpec {
             .zip(self.action_low.iter().zip(&self.action_high))
             .take(m)
             .all(|(a, (l, h))| a.is_finite() && l <= a && a <= h);
-        let scale_ok = self
-            .max_action
-            .iter()
-            .take(m)
-            .all(|a| a.is_finite() && *a > 0.0);
+        let scale_ok = self.max_action.iter().take(m).all(|a| a.is_finite() && *a > 0.0);
         if !fail_safe_ok || !scale_ok || !self.threshold.is_finite() {
             return Err(Error::BadSpec);
         }
@@ -162,12 +153,8 @@ pub struct InputMap {
 
 impl InputMap {
     fn validate(&self, used: usize) -> Result<(), Error> {
-        let ok = self
-            .offset
-            .iter()
-            .zip(&self.scale)
-            .take(used)
-            .all(|(o, s)| o.is_finite() && s.is_finite() && *s != 0.0);
+        let ok =
+            self.offset.iter().zip(&self.scale).take(used).all(|(o, s)| o.is_finite() && s.is_finite() && *s != 0.0);
         if !ok || self.frac > MAX_INPUT_FRAC {
             return Err(Error::BadQuantisation);
         }
@@ -218,19 +205,36 @@ impl LayerData<'_> {
             .and_then(|n| n.checked_mul(usize::from(self.weight_bytes)))
             .ok_or(Error::CapacityExceeded)?;
         let bias_bytes = o.checked_mul(8).ok_or(Error::CapacityExceeded)?;
-        if self.weight_frac.len() != o
-            || self.weights.len() != weight_bytes
-            || self.bias.len() != bias_bytes
-        {
+        if self.weight_frac.len() != o || self.weights.len() != weight_bytes || self.bias.len() != bias_bytes {
             return Err(Error::ShapeMismatch);
         }
         if self.in_frac > MAX_FRAC || self.out_frac > MAX_FRAC {
             return Err(Error::BadQuantisation);
         }
+        let limit = crate::fixed::BIAS_LIMIT;
+        let bias_ok = self
+            .bias
+            .chunks_exact(8)
+            .map(|b| <[u8; 8]>::try_from(b).map_or(0, i64::from_le_bytes))
+            .all(|b| (limit.wrapping_neg()..=limit).contains(&b));
+        if !bias_ok {
+            return Err(Error::BadQuantisation);
+        }
+        // The accumulator's overflow analysis bounds wide weights; checked once here so that the
+        // kernel need not clamp each one.
+        if self.weight_bytes == 4 {
+            let limit = crate::fixed::WIDE_WEIGHT_LIMIT;
+            let in_range = self
+                .weights
+                .chunks_exact(4)
+                .map(|w| <[u8; 4]>::try_from(w).map_or(0, i32::from_le_bytes))
+                .all(|w| (limit.wrapping_neg()..=limit).contains(&w));
+            if !in_range {
+                return Err(Error::BadQuantisation);
+            }
+        }
         for &wf in self.weight_frac {
-            let shift = i32::from(self.in_frac)
-                .saturating_add(i32::from(wf))
-                .saturating_sub(i32::from(self.out_frac));
+            let shift = i32::from(self.in_frac).saturating_add(i32::from(wf)).saturating_sub(i32::from(self.out_frac));
             if wf > MAX_FRAC || !(0..=i32::from(crate::fixed::MAX_SHIFT)).contains(&shift) {
                 return Err(Error::BadQuantisation);
             }
@@ -295,12 +299,7 @@ impl ModelBody<'_> {
 
     /// Multiply-accumulates of a worst-case decision (both critic heads and the policy).
     pub fn macs(&self) -> usize {
-        self.critic
-            .iter()
-            .chain(core::iter::once(&self.policy))
-            .flat_map(|net| net.iter())
-            .map(LayerData::macs)
-            .sum()
+        self.critic.iter().chain(core::iter::once(&self.policy)).flat_map(|net| net.iter()).map(LayerData::macs).sum()
     }
 
     /// Widest layer output of any network (the scratch width a shield needs).
@@ -320,8 +319,7 @@ impl ModelBody<'_> {
         self.validate()?;
         let payload = postcard::to_stdvec(self).map_err(|_| Error::Malformed)?;
         let len = u32::try_from(payload.len()).map_err(|_| Error::CapacityExceeded)?;
-        let mut out =
-            std::vec::Vec::with_capacity(payload.len().saturating_add(HEADER_LEN + TRAILER_LEN));
+        let mut out = std::vec::Vec::with_capacity(payload.len().saturating_add(HEADER_LEN + TRAILER_LEN));
         out.extend_from_slice(&MAGIC);
         out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
         out.extend_from_slice(&len.to_le_bytes());
@@ -379,9 +377,7 @@ impl<'a> Model<'a> {
         }
         let length = u32::from_le_bytes(length.try_into().map_err(|_| Error::Truncated)?);
         let length = usize::try_from(length).map_err(|_| Error::LengthMismatch)?;
-        let expected = length
-            .checked_add(TRAILER_LEN)
-            .ok_or(Error::LengthMismatch)?;
+        let expected = length.checked_add(TRAILER_LEN).ok_or(Error::LengthMismatch)?;
         if rest.len() < expected {
             return Err(Error::Truncated);
         }
@@ -389,9 +385,7 @@ impl<'a> Model<'a> {
             return Err(Error::LengthMismatch);
         }
         let (payload, crc) = rest.split_at_checked(length).ok_or(Error::Truncated)?;
-        let covered = bytes
-            .get(..HEADER_LEN.saturating_add(length))
-            .ok_or(Error::Truncated)?;
+        let covered = bytes.get(..HEADER_LEN.saturating_add(length)).ok_or(Error::Truncated)?;
         let crc = u32::from_le_bytes(crc.try_into().map_err(|_| Error::Truncated)?);
         if crc32(covered) != crc {
             return Err(Error::Checksum);
@@ -409,10 +403,7 @@ impl<'a> Model<'a> {
         body.validate()?;
         let q_frac = body.critic[0].last().map_or(0, |l| l.out_frac);
         let threshold_fixed = threshold_to_fixed(body.spec.threshold, q_frac);
-        Ok(Self {
-            body,
-            threshold_fixed,
-        })
+        Ok(Self { body, threshold_fixed })
     }
 
     /// The decoded contents.
@@ -465,26 +456,14 @@ mod tests {
     #[test]
     fn header_errors_are_distinguished() {
         assert_eq!(Model::parse(b"AX").unwrap_err(), Error::Truncated);
-        assert_eq!(
-            Model::parse(b"NOPE\x01\x00\x00\x00\x00\x00").unwrap_err(),
-            Error::BadMagic
-        );
-        assert_eq!(
-            Model::parse(b"AXSH\x07\x00\x00\x00\x00\x00").unwrap_err(),
-            Error::UnsupportedVersion(7)
-        );
-        assert_eq!(
-            Model::parse(b"AXSH\x01\x00\x05\x00\x00\x00abc").unwrap_err(),
-            Error::Truncated
-        );
+        assert_eq!(Model::parse(b"NOPE\x01\x00\x00\x00\x00\x00").unwrap_err(), Error::BadMagic);
+        assert_eq!(Model::parse(b"AXSH\x07\x00\x00\x00\x00\x00").unwrap_err(), Error::UnsupportedVersion(7));
+        assert_eq!(Model::parse(b"AXSH\x01\x00\x05\x00\x00\x00abc").unwrap_err(), Error::Truncated);
         assert_eq!(
             Model::parse(b"AXSH\x01\x00\x00\x00\x00\x00\x00\x00\x00\x00\x00").unwrap_err(),
             Error::LengthMismatch
         );
-        assert_eq!(
-            Model::parse(b"AXSH\x01\x00\x00\x00\x00\x00\x00\x00\x00\x00").unwrap_err(),
-            Error::Checksum
-        );
+        assert_eq!(Model::parse(b"AXSH\x01\x00\x00\x00\x00\x00\x00\x00\x00\x00").unwrap_err(), Error::Checksum);
     }
 
     #[test]

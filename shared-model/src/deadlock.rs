@@ -49,13 +49,7 @@ pub struct DeadlockDetector<T: Scalar, const D: usize, const L: usize> {
 impl<T: Scalar, const D: usize, const L: usize> DeadlockDetector<T, D, L> {
     /// An empty window (the reference uses `L = 20`).
     pub fn new(mode: MatchMode<T>) -> Self {
-        Self {
-            states: [[T::default(); D]; L],
-            len: 0,
-            next: 0,
-            mode,
-            cycles: 0,
-        }
+        Self { states: [[T::default(); D]; L], len: 0, next: 0, mode, cycles: 0 }
     }
 
     /// Forget all states and the count (start of an episode).
@@ -96,11 +90,7 @@ impl<T: Scalar, const D: usize, const L: usize> DeadlockDetector<T, D, L> {
         if let Some(slot) = self.states.get_mut(self.next) {
             *slot = *state;
         }
-        self.next = if self.next.saturating_add(1) >= L {
-            0
-        } else {
-            self.next.saturating_add(1)
-        };
+        self.next = if self.next.saturating_add(1) >= L { 0 } else { self.next.saturating_add(1) };
         self.len = self.len.saturating_add(1).min(L);
     }
 

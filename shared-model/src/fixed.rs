@@ -26,6 +26,20 @@ pub fn round_shift(acc: i64, shift: u8) -> i64 {
     acc.saturating_add(half).wrapping_shr(shift)
 }
 
+/// Largest magnitude of a bias (checked at load): keeps `dot + bias + rounding` inside `i64`.
+pub const BIAS_LIMIT: i64 = 1 << 61;
+
+/// [`round_shift`] for accumulators below `2^62` in magnitude, where the rounding offset cannot
+/// overflow; the same result without the saturation check.
+#[inline]
+fn round_shift_bounded(acc: i64, shift: u8) -> i64 {
+    let shift = u32::from(shift.min(MAX_SHIFT));
+    if shift == 0 {
+        return acc;
+    }
+    acc.wrapping_add(1i64.wrapping_shl(shift.wrapping_sub(1))).wrapping_shr(shift)
+}
+
 /// Saturate to the `i16` range.
 #[inline]
 pub fn saturate_i16(v: i64) -> i16 {
@@ -55,7 +69,7 @@ pub fn quantize_input(value: f32, offset: f32, scale: f32, frac: u8) -> i32 {
     (libm::roundf(scaled) as i32).clamp(INPUT_LIMIT.wrapping_neg(), INPUT_LIMIT)
 }
 
-/// Largest magnitude of a 4-byte weight; larger stored values are clamped when read.
+/// Largest magnitude of a 4-byte weight; a model with a larger one is refused at load.
 pub const WIDE_WEIGHT_LIMIT: i32 = 1 << 24;
 
 /// An activation type a layer can consume: `i16` between hidden layers, `i32` at the input.
@@ -66,11 +80,19 @@ pub const WIDE_WEIGHT_LIMIT: i32 = 1 << 24;
 pub trait Activation: Copy {
     /// `self * w` for an `i16` weight.
     fn times(self, w: i16) -> i64;
-    /// `self * w` for a wide weight (already clamped to [`WIDE_WEIGHT_LIMIT`]).
+    /// `self * w` for a wide weight (at most [`WIDE_WEIGHT_LIMIT`] in magnitude).
     fn times_wide(self, w: i32) -> i64;
+    /// The slice as `i16`, when that is what it is (the DSP kernel's input).
+    fn as_i16(x: &[Self]) -> Option<&[i16]> {
+        let _ = x;
+        None
+    }
 }
 
 impl Activation for i16 {
+    fn as_i16(x: &[Self]) -> Option<&[i16]> {
+        Some(x)
+    }
     #[inline]
     fn times(self, w: i16) -> i64 {
         i64::from(i32::from(w).wrapping_mul(i32::from(self)))
@@ -101,9 +123,7 @@ pub fn to_real(value: i32, frac: u8) -> f32 {
 /// Right shift of output channel `o`: `in_frac + w_frac - out_frac`, clamped to `0..=MAX_SHIFT`.
 #[inline]
 pub fn channel_shift(layer: &LayerData<'_>, weight_frac: u8) -> u8 {
-    let s = i32::from(layer.in_frac)
-        .saturating_add(i32::from(weight_frac))
-        .saturating_sub(i32::from(layer.out_frac));
+    let s = i32::from(layer.in_frac).saturating_add(i32::from(weight_frac)).saturating_sub(i32::from(layer.out_frac));
     s.clamp(0, i32::from(MAX_SHIFT)) as u8
 }
 
@@ -122,14 +142,11 @@ fn for_each_output<X: Activation>(layer: &LayerData<'_>, x: &[X], mut emit: impl
     let rows = layer.weights.chunks_exact(row_bytes);
     let biases = layer.bias.chunks_exact(8);
     for ((row, bias), &w_frac) in rows.zip(biases).zip(layer.weight_frac) {
-        let dot = if wide {
-            dot_wide(row, x)
-        } else {
-            dot_i16(row, x)
-        };
+        let dot = if wide { dot_wide(row, x) } else { dot_i16(row, x) };
         let bias = <[u8; 8]>::try_from(bias).map_or(0, i64::from_le_bytes);
-        let acc = dot.saturating_add(bias);
-        emit(round_shift(acc, channel_shift(layer, w_frac)));
+        // |dot| < 2^58 and |bias| <= BIAS_LIMIT (validated), so neither this sum nor the
+        // rounding offset can overflow: plain adds give the saturating ones' result, cheaper.
+        emit(round_shift_bounded(dot.wrapping_add(bias), channel_shift(layer, w_frac)));
     }
 }
 
@@ -137,6 +154,16 @@ fn for_each_output<X: Activation>(layer: &LayerData<'_>, x: &[X], mut emit: impl
 /// the `i64` sum cannot overflow).
 #[inline]
 fn dot_i16<X: Activation>(row: &[u8], x: &[X]) -> i64 {
+    #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
+    if let Some(x) = X::as_i16(x) {
+        return dsp::dot_i16_pairs(row, x);
+    }
+    dot_i16_portable(row, x)
+}
+
+/// The portable kernel (and the reference for the DSP one).
+#[inline]
+fn dot_i16_portable<X: Activation>(row: &[u8], x: &[X]) -> i64 {
     row.chunks_exact(2).zip(x).fold(0i64, |acc, (w, &xi)| {
         let w = match *w {
             [lo, hi] => i16::from_le_bytes([lo, hi]),
@@ -146,12 +173,77 @@ fn dot_i16<X: Activation>(row: &[u8], x: &[X]) -> i64 {
     })
 }
 
-/// As [`dot_i16`] for 4-byte weights, each clamped to `+-WIDE_WEIGHT_LIMIT`.
+/// The ARMv7E-M kernel: two MACs per `SMLALD` (signed 16x16 dual multiply, 64-bit
+/// accumulate), weights read as little-endian `i16` pairs, activations as pairs.
+///
+/// Exactly the portable kernel's integer: every product is exact and the `i64` sum cannot
+/// overflow, so the order of the additions does not matter. The QEMU parity test checks it.
+#[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
+#[allow(unsafe_code)]
+mod dsp {
+    use core::arch::asm;
+
+    #[inline(always)]
+    fn smlald(acc: i64, a: u32, b: u32) -> i64 {
+        let mut lo = acc as u32;
+        let mut hi = (acc as u64).wrapping_shr(32) as u32;
+        // SAFETY: SMLALD only reads and writes the named registers.
+        unsafe {
+            asm!(
+                "smlald {lo}, {hi}, {a}, {b}",
+                lo = inout(reg) lo,
+                hi = inout(reg) hi,
+                a = in(reg) a,
+                b = in(reg) b,
+                options(pure, nomem, nostack, preserves_flags)
+            );
+        }
+        (u64::from(hi).wrapping_shl(32) | u64::from(lo)) as i64
+    }
+
+    #[inline(always)]
+    fn pair(lo: i16, hi: i16) -> u32 {
+        u32::from(lo as u16) | u32::from(hi as u16).wrapping_shl(16)
+    }
+
+    /// `sum w[i] x[i]` over `min(row.len() / 2, x.len())` terms.
+    #[inline]
+    pub fn dot_i16_pairs(row: &[u8], x: &[i16]) -> i64 {
+        let n = (row.len() / 2).min(x.len());
+        let (Some(row), Some(x)) = (row.get(..n.saturating_mul(2)), x.get(..n)) else {
+            return 0;
+        };
+        // Eight MACs per trip (four SMLALD), then at most seven single terms.
+        let mut acc = 0i64;
+        let w16 = row.chunks_exact(16);
+        let x8 = x.chunks_exact(8);
+        let (w_tail, x_tail) = (w16.remainder(), x8.remainder());
+        let word = |w: &[u8], k: usize| -> u32 {
+            w.get(k..k + 4).and_then(|b| <[u8; 4]>::try_from(b).ok()).map_or(0, u32::from_le_bytes)
+        };
+        for (w, xx) in w16.zip(x8) {
+            if let [x0, x1, x2, x3, x4, x5, x6, x7] = *xx {
+                acc = smlald(acc, word(w, 0), pair(x0, x1));
+                acc = smlald(acc, word(w, 4), pair(x2, x3));
+                acc = smlald(acc, word(w, 8), pair(x4, x5));
+                acc = smlald(acc, word(w, 12), pair(x6, x7));
+            }
+        }
+        for (w, &xi) in w_tail.chunks_exact(2).zip(x_tail) {
+            if let [lo, hi] = *w {
+                acc = acc.wrapping_add(i64::from(i32::from(i16::from_le_bytes([lo, hi])).wrapping_mul(i32::from(xi))));
+            }
+        }
+        acc
+    }
+}
+
+/// As [`dot_i16`] for 4-byte weights. [`crate::Model::parse`] has checked that every one is
+/// within `+-WIDE_WEIGHT_LIMIT`, which the overflow analysis of [`Activation`] relies on.
 #[inline]
 fn dot_wide<X: Activation>(row: &[u8], x: &[X]) -> i64 {
     row.chunks_exact(4).zip(x).fold(0i64, |acc, (w, &xi)| {
         let w = <[u8; 4]>::try_from(w).map_or(0, i32::from_le_bytes);
-        let w = w.clamp(WIDE_WEIGHT_LIMIT.wrapping_neg(), WIDE_WEIGHT_LIMIT);
         acc.wrapping_add(xi.times_wide(w))
     })
 }
@@ -255,14 +347,7 @@ mod tests {
         assert_eq!(quantize_input(-50.0, -50.0, 0.02, 14), 0);
     }
 
-    fn layer<'a>(
-        w: &'a [u8],
-        b: &'a [u8],
-        wf: &'a [u8],
-        i: u16,
-        o: u16,
-        relu: bool,
-    ) -> LayerData<'a> {
+    fn layer<'a>(w: &'a [u8], b: &'a [u8], wf: &'a [u8], i: u16, o: u16, relu: bool) -> LayerData<'a> {
         LayerData {
             in_dim: i,
             out_dim: o,
@@ -279,10 +364,7 @@ mod tests {
     #[test]
     fn dense_layer_matches_hand_computation() {
         // w = [[1.0, -0.5], [0.25, 0.25]] at w_frac 2 -> [[4, -2], [1, 1]]
-        let w: Vec<u8> = [4i16, -2, 1, 1]
-            .iter()
-            .flat_map(|v| v.to_le_bytes())
-            .collect();
+        let w: Vec<u8> = [4i16, -2, 1, 1].iter().flat_map(|v| v.to_le_bytes()).collect();
         // bias = [0.5, -4.0] at acc scale 2^-(4+2) -> [32, -256]
         let b: Vec<u8> = [32i64, -256].iter().flat_map(|v| v.to_le_bytes()).collect();
         let wf = [2u8, 2];

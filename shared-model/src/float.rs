@@ -25,15 +25,8 @@ pub struct FloatLayer<'a> {
 impl FloatLayer<'_> {
     /// Check that the slices have the declared sizes and every parameter is finite.
     pub fn validate(&self) -> Result<(), Error> {
-        let expected = self
-            .in_dim
-            .checked_mul(self.out_dim)
-            .ok_or(Error::CapacityExceeded)?;
-        if self.in_dim == 0
-            || self.out_dim == 0
-            || self.weights.len() != expected
-            || self.bias.len() != self.out_dim
-        {
+        let expected = self.in_dim.checked_mul(self.out_dim).ok_or(Error::CapacityExceeded)?;
+        if self.in_dim == 0 || self.out_dim == 0 || self.weights.len() != expected || self.bias.len() != self.out_dim {
             return Err(Error::ShapeMismatch);
         }
         if self.weights.iter().chain(self.bias).any(|v| !v.is_finite()) {
@@ -53,11 +46,7 @@ impl FloatLayer<'_> {
 }
 
 /// Validate a whole network: layers chain, widths fit `W`, ReLU on hidden layers only.
-pub fn validate_net<const W: usize>(
-    layers: &[FloatLayer<'_>],
-    in_dim: usize,
-    out_dim: usize,
-) -> Result<(), Error> {
+pub fn validate_net<const W: usize>(layers: &[FloatLayer<'_>], in_dim: usize, out_dim: usize) -> Result<(), Error> {
     let (last, hidden) = layers.split_last().ok_or(Error::ShapeMismatch)?;
     let mut width = in_dim;
     for layer in layers {

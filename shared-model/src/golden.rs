@@ -11,9 +11,7 @@ use std::string::String;
 use std::vec::Vec;
 
 use crate::contract::{EnvId, Model, Provenance, ShieldSpec};
-use crate::quantize::{
-    CalibrationPoint, FloatNetworks, OwnedLayer, QuantizeOptions, SplitMix64, quantize,
-};
+use crate::quantize::{CalibrationPoint, FloatNetworks, OwnedLayer, QuantizeOptions, SplitMix64, quantize};
 use crate::{Error, FixedShield, MAX_ACT_DIM, MAX_OBS_DIM, Source};
 
 /// Scratch width the golden model needs.
@@ -32,9 +30,7 @@ pub fn random_mlp(widths: &[usize], rng: &mut SplitMix64) -> Vec<OwnedLayer> {
             OwnedLayer {
                 in_dim: i,
                 out_dim: o,
-                weights: (0..i * o)
-                    .map(|_| rng.uniform(-limit, limit) as f32)
-                    .collect(),
+                weights: (0..i * o).map(|_| rng.uniform(-limit, limit) as f32).collect(),
                 bias: (0..o).map(|_| rng.uniform(-0.1, 0.1) as f32).collect(),
                 relu: k + 2 < widths.len(),
             }
@@ -72,17 +68,9 @@ pub fn nav_like_spec(threshold: f32) -> ShieldSpec {
 /// The golden float networks: critic heads 4-32-32-32-1, policy 2-32-32-2.
 pub fn golden_networks(threshold: f32) -> FloatNetworks {
     let mut rng = SplitMix64(GOLDEN_SEED);
-    let critic = [
-        random_mlp(&[4, 32, 32, 32, 1], &mut rng),
-        random_mlp(&[4, 32, 32, 32, 1], &mut rng),
-    ];
+    let critic = [random_mlp(&[4, 32, 32, 32, 1], &mut rng), random_mlp(&[4, 32, 32, 32, 1], &mut rng)];
     let policy = random_mlp(&[2, 32, 32, 2], &mut rng);
-    FloatNetworks {
-        env: EnvId::Custom,
-        spec: nav_like_spec(threshold),
-        critic,
-        policy,
-    }
+    FloatNetworks { env: EnvId::Custom, spec: nav_like_spec(threshold), critic, policy }
 }
 
 /// Inputs of the golden set: in-range points, then every kind of invalid or edge value.
@@ -90,10 +78,7 @@ pub fn golden_inputs() -> Vec<([f32; 2], [f32; 2])> {
     let mut rng = SplitMix64(GOLDEN_SEED ^ 0xabcd);
     let mut out = Vec::new();
     for _ in 0..1100 {
-        let obs = [
-            rng.uniform(-60.0, 20.0) as f32,
-            rng.uniform(-20.0, 20.0) as f32,
-        ];
+        let obs = [rng.uniform(-60.0, 20.0) as f32, rng.uniform(-20.0, 20.0) as f32];
         let act = [rng.uniform(-1.0, 1.0) as f32, rng.uniform(-1.0, 1.0) as f32];
         out.push((obs, act));
     }
@@ -135,34 +120,18 @@ pub fn golden_model_bytes() -> Result<Vec<u8>, Error> {
     let probe = golden_networks(0.0);
     let views = probe.views();
     let float = views.shield::<GOLDEN_WIDTH>()?;
-    let mut qs: Vec<f32> = inputs
-        .iter()
-        .filter_map(|(o, a)| float.decide(o, a).q_value)
-        .collect();
+    let mut qs: Vec<f32> = inputs.iter().filter_map(|(o, a)| float.decide(o, a).q_value).collect();
     qs.sort_by(f32::total_cmp);
     let threshold = qs.get(qs.len() / 2).copied().unwrap_or(0.0);
     let networks = golden_networks(threshold);
-    let calibration: Vec<CalibrationPoint> = inputs
-        .iter()
-        .take(200)
-        .map(|(o, a)| CalibrationPoint {
-            obs: o.to_vec(),
-            action: a.to_vec(),
-        })
-        .collect();
+    let calibration: Vec<CalibrationPoint> =
+        inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.to_vec(), action: a.to_vec() }).collect();
     let provenance = Provenance {
         seed: GOLDEN_SEED,
-        config_digest: crate::contract::fnv1a64(
-            b"golden: critic 4-32-32-32-1 x2, policy 2-32-32-2",
-        ),
+        config_digest: crate::contract::fnv1a64(b"golden: critic 4-32-32-32-1 x2, policy 2-32-32-2"),
         description: "shared-model golden vectors",
     };
-    quantize(
-        &networks,
-        &calibration,
-        provenance,
-        &QuantizeOptions::default(),
-    )
+    quantize(&networks, &calibration, provenance, &QuantizeOptions::default())
 }
 
 /// One line per input: `obs0 obs1 act0 act1 source q_fixed out0 out1`, floats as 8 hex digits

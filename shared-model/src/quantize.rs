@@ -20,9 +20,7 @@
 
 use std::vec::Vec;
 
-use crate::contract::{
-    EnvId, InputMap, LayerData, MAX_FRAC, ModelBody, Net, Provenance, ShieldSpec,
-};
+use crate::contract::{EnvId, InputMap, LayerData, MAX_FRAC, ModelBody, Net, Provenance, ShieldSpec};
 use crate::float::FloatLayer;
 use crate::{Error, FloatShield, MAX_IN_DIM};
 
@@ -90,12 +88,7 @@ impl FloatNetworks {
 
     /// Multiply-accumulates of a worst-case decision.
     pub fn macs(&self) -> usize {
-        self.critic
-            .iter()
-            .flatten()
-            .chain(&self.policy)
-            .map(|l| l.in_dim * l.out_dim)
-            .sum()
+        self.critic.iter().flatten().chain(&self.policy).map(|l| l.in_dim * l.out_dim).sum()
     }
 }
 
@@ -161,21 +154,11 @@ pub fn quantize(
     let (n, m) = (spec.obs_len(), spec.act_len());
 
     let critic_map = input_map(
-        spec.obs_low
-            .iter()
-            .take(n)
-            .chain(spec.task_action_low.iter().take(m)),
-        spec.obs_high
-            .iter()
-            .take(n)
-            .chain(spec.task_action_high.iter().take(m)),
+        spec.obs_low.iter().take(n).chain(spec.task_action_low.iter().take(m)),
+        spec.obs_high.iter().take(n).chain(spec.task_action_high.iter().take(m)),
         options.input_frac,
     );
-    let policy_map = input_map(
-        spec.obs_low.iter().take(n),
-        spec.obs_high.iter().take(n),
-        options.input_frac,
-    );
+    let policy_map = input_map(spec.obs_low.iter().take(n), spec.obs_high.iter().take(n), options.input_frac);
 
     let mut rng = SplitMix64(options.seed);
     let mut critic_inputs = Vec::new();
@@ -184,12 +167,7 @@ pub fn quantize(
         if p.obs.len() != n || p.action.len() != m {
             return Err(Error::ShapeMismatch);
         }
-        let raw: Vec<f64> = p
-            .obs
-            .iter()
-            .chain(&p.action)
-            .map(|&v| f64::from(v))
-            .collect();
+        let raw: Vec<f64> = p.obs.iter().chain(&p.action).map(|&v| f64::from(v)).collect();
         critic_inputs.push(normalise(&raw, &critic_map));
         policy_inputs.push(normalise(&raw[..n], &policy_map));
     }
@@ -225,22 +203,9 @@ pub fn quantize(
     body.to_bytes()
 }
 
-fn input_map<'a>(
-    low: impl Iterator<Item = &'a f32>,
-    high: impl Iterator<Item = &'a f32>,
-    frac: u8,
-) -> InputMap {
-    let mut map = InputMap {
-        offset: [0.0; MAX_IN_DIM],
-        scale: [1.0; MAX_IN_DIM],
-        frac,
-    };
-    for ((o, s), (&lo, &hi)) in map
-        .offset
-        .iter_mut()
-        .zip(map.scale.iter_mut())
-        .zip(low.zip(high))
-    {
+fn input_map<'a>(low: impl Iterator<Item = &'a f32>, high: impl Iterator<Item = &'a f32>, frac: u8) -> InputMap {
+    let mut map = InputMap { offset: [0.0; MAX_IN_DIM], scale: [1.0; MAX_IN_DIM], frac };
+    for ((o, s), (&lo, &hi)) in map.offset.iter_mut().zip(map.scale.iter_mut()).zip(low.zip(high)) {
         *o = (lo + hi) * 0.5;
         *s = 2.0 / (hi - lo);
     }
@@ -248,10 +213,7 @@ fn input_map<'a>(
 }
 
 fn normalise(raw: &[f64], map: &InputMap) -> Vec<f64> {
-    raw.iter()
-        .zip(map.offset.iter().zip(&map.scale))
-        .map(|(&v, (&o, &s))| (v - f64::from(o)) * f64::from(s))
-        .collect()
+    raw.iter().zip(map.offset.iter().zip(&map.scale)).map(|(&v, (&o, &s))| (v - f64::from(o)) * f64::from(s)).collect()
 }
 
 /// A layer in `f64` with the input map folded into the first one.
@@ -276,12 +238,7 @@ fn fold_input(net: &[OwnedLayer], map: &InputMap) -> Vec<FoldedLayer> {
                     }
                 }
             }
-            FoldedLayer {
-                in_dim: l.in_dim,
-                weights,
-                bias,
-                relu: l.relu,
-            }
+            FoldedLayer { in_dim: l.in_dim, weights, bias, relu: l.relu }
         })
         .collect()
 }
@@ -326,11 +283,7 @@ impl Plan {
 /// The input layer (index 0) is tiny and sees the widest raw ranges: it gets 4-byte weights with
 /// 23 significant bits; every other layer gets `i16`.
 fn weight_limit(layer: usize) -> f64 {
-    if layer == 0 {
-        f64::from(1u32 << 23)
-    } else {
-        32767.0
-    }
+    if layer == 0 { f64::from(1u32 << 23) } else { 32767.0 }
 }
 
 fn weight_bytes(layer: usize) -> u8 {
@@ -364,21 +317,11 @@ fn plan(net: &[FoldedLayer], inputs: &[Vec<f64>], options: &QuantizeOptions) -> 
             .weights
             .chunks_exact(l.in_dim)
             // The accumulator scale in_frac + w_frac stays <= 48 so that biases up to 2^15 fit i64.
-            .map(|row| {
-                frac_for(
-                    row.iter().fold(0f64, |a, w| a.max(w.abs())),
-                    weight_limit(k),
-                    MAX_FRAC.min(48 - frac),
-                )
-            })
+            .map(|row| frac_for(row.iter().fold(0f64, |a, w| a.max(w.abs())), weight_limit(k), MAX_FRAC.min(48 - frac)))
             .collect();
         let min_wf = wf.iter().copied().min().unwrap_or(0);
         let of = if k == last {
-            frac_for(
-                max_abs[k] * options.output_headroom,
-                f64::from(i32::MAX),
-                options.max_output_frac,
-            )
+            frac_for(max_abs[k] * options.output_headroom, f64::from(i32::MAX), options.max_output_frac)
         } else {
             frac_for(max_abs[k] * options.hidden_headroom, 32767.0, 15)
         };
@@ -389,11 +332,7 @@ fn plan(net: &[FoldedLayer], inputs: &[Vec<f64>], options: &QuantizeOptions) -> 
         weight_frac.push(wf);
         frac = of;
     }
-    Plan {
-        in_frac,
-        out_frac,
-        weight_frac,
-    }
+    Plan { in_frac, out_frac, weight_frac }
 }
 
 struct LayerBytes {
@@ -410,16 +349,9 @@ fn encode(net: &[FoldedLayer], plan: &Plan) -> Vec<LayerBytes> {
         .map(|(k, l)| {
             let mut weights = Vec::with_capacity(l.weights.len() * usize::from(weight_bytes(k)));
             let mut bias = Vec::with_capacity(l.bias.len() * 8);
-            for ((row, &b), &wf) in l
-                .weights
-                .chunks_exact(l.in_dim)
-                .zip(&l.bias)
-                .zip(&plan.weight_frac[k])
-            {
+            for ((row, &b), &wf) in l.weights.chunks_exact(l.in_dim).zip(&l.bias).zip(&plan.weight_frac[k]) {
                 for &w in row {
-                    let q = (w * f64::from(wf).exp2())
-                        .round()
-                        .clamp(-weight_limit(k), weight_limit(k));
+                    let q = (w * f64::from(wf).exp2()).round().clamp(-weight_limit(k), weight_limit(k));
                     if weight_bytes(k) == 4 {
                         weights.extend_from_slice(&(q as i32).to_le_bytes());
                     } else {
@@ -427,16 +359,11 @@ fn encode(net: &[FoldedLayer], plan: &Plan) -> Vec<LayerBytes> {
                     }
                 }
                 let acc_frac = f64::from(plan.in_frac[k]) + f64::from(wf);
-                let q = (b * acc_frac.exp2()).round() as i64;
+                let limit = crate::fixed::BIAS_LIMIT as f64;
+                let q = (b * acc_frac.exp2()).round().clamp(-limit, limit) as i64;
                 bias.extend_from_slice(&q.to_le_bytes());
             }
-            LayerBytes {
-                in_dim: l.in_dim as u16,
-                out_dim: l.bias.len() as u16,
-                relu: l.relu,
-                weights,
-                bias,
-            }
+            LayerBytes { in_dim: l.in_dim as u16, out_dim: l.bias.len() as u16, relu: l.relu, weights, bias }
         })
         .collect()
 }

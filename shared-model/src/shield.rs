@@ -52,10 +52,7 @@ pub struct ActionVec {
 
 impl ActionVec {
     fn from_prefix(values: [f32; MAX_ACT_DIM], len: usize) -> Self {
-        Self {
-            values,
-            len: len.min(MAX_ACT_DIM) as u8,
-        }
+        Self { values, len: len.min(MAX_ACT_DIM) as u8 }
     }
 
     /// The action components.
@@ -102,11 +99,8 @@ fn check_inputs(spec: &ShieldSpec, obs: &[f32], action: &[f32]) -> Result<(), Fa
     if obs.iter().any(|v| !v.is_finite()) {
         return Err(FailReason::NonFiniteObservation);
     }
-    let within = |v: &[f32], lo: &[f32], hi: &[f32]| {
-        v.iter()
-            .zip(lo.iter().zip(hi))
-            .all(|(x, (l, h))| l <= x && x <= h)
-    };
+    let within =
+        |v: &[f32], lo: &[f32], hi: &[f32]| v.iter().zip(lo.iter().zip(hi)).all(|(x, (l, h))| l <= x && x <= h);
     if !within(obs, &spec.obs_low, &spec.obs_high) {
         return Err(FailReason::ObservationOutOfRange);
     }
@@ -121,11 +115,7 @@ fn check_inputs(spec: &ShieldSpec, obs: &[f32], action: &[f32]) -> Result<(), Fa
 
 fn clipped(spec: &ShieldSpec, values: impl IntoIterator<Item = f32>) -> ActionVec {
     let mut out = [0f32; MAX_ACT_DIM];
-    for ((slot, v), (lo, hi)) in out
-        .iter_mut()
-        .zip(values)
-        .zip(spec.action_low.iter().zip(&spec.action_high))
-    {
+    for ((slot, v), (lo, hi)) in out.iter_mut().zip(values).zip(spec.action_low.iter().zip(&spec.action_high)) {
         *slot = v.max(*lo).min(*hi);
     }
     ActionVec::from_prefix(out, spec.act_len())
@@ -163,13 +153,7 @@ fn decide_with<B: Backend>(backend: &B, obs: &[f32], action: &[f32]) -> Decision
         }
         (task, Source::Task)
     };
-    Decision {
-        action: clipped(spec, values),
-        source,
-        q_value: Some(q.real),
-        q_fixed: q.fixed,
-        fail_reason: None,
-    }
+    Decision { action: clipped(spec, values), source, q_value: Some(q.real), q_fixed: q.fixed, fail_reason: None }
 }
 
 /// The deployable shield: integer inference on a validated [`Model`].
@@ -207,19 +191,13 @@ impl<'a, const W: usize> FixedShield<'a, W> {
         let map = &body.critic_input;
         let mut input = [0i32; MAX_IN_DIM];
         let values = obs.iter().chain(action);
-        for ((slot, &v), (&o, &s)) in input
-            .iter_mut()
-            .zip(values)
-            .zip(map.offset.iter().zip(&map.scale))
-        {
+        for ((slot, &v), (&o, &s)) in input.iter_mut().zip(values).zip(map.offset.iter().zip(&map.scale)) {
             *slot = fixed::quantize_input(v, o, s, map.frac);
         }
         let used = input.get(..obs.len().saturating_add(action.len()))?;
         let [head_a, head_b] = &body.critic;
         let (mut qa, mut qb) = ([0i32; 1], [0i32; 1]);
-        if !fixed::forward::<W>(head_a, used, &mut qa)
-            || !fixed::forward::<W>(head_b, used, &mut qb)
-        {
+        if !fixed::forward::<W>(head_a, used, &mut qa) || !fixed::forward::<W>(head_b, used, &mut qb) {
             return None;
         }
         Some(qa[0].min(qb[0]))
@@ -230,11 +208,7 @@ impl<'a, const W: usize> FixedShield<'a, W> {
         let body = self.model.body();
         let map = &body.policy_input;
         let mut input = [0i32; MAX_IN_DIM];
-        for ((slot, &v), (&o, &s)) in input
-            .iter_mut()
-            .zip(obs)
-            .zip(map.offset.iter().zip(&map.scale))
-        {
+        for ((slot, &v), (&o, &s)) in input.iter_mut().zip(obs).zip(map.offset.iter().zip(&map.scale)) {
             *slot = fixed::quantize_input(v, o, s, map.frac);
         }
         let mut mean = [0i32; MAX_ACT_DIM];
@@ -289,11 +263,7 @@ impl<'a, const W: usize> FloatShield<'a, W> {
             float::validate_net::<W>(head, n.saturating_add(m), 1)?;
         }
         float::validate_net::<W>(policy, n, m)?;
-        Ok(Self {
-            spec,
-            critic,
-            policy,
-        })
+        Ok(Self { spec, critic, policy })
     }
 
     /// One shield step with the float networks.
@@ -328,11 +298,7 @@ impl<const W: usize> Backend for FloatShield<'_, W> {
 
     fn critic(&self, obs: &[f32], action: &[f32]) -> Option<CriticValue> {
         let q = self.q_value(obs, action)?;
-        Some(CriticValue {
-            real: q,
-            fixed: None,
-            fires: q >= self.spec.threshold,
-        })
+        Some(CriticValue { real: q, fixed: None, fires: q >= self.spec.threshold })
     }
 
     fn safety_action(&self, obs: &[f32]) -> Option<[f32; MAX_ACT_DIM]> {

@@ -43,24 +43,14 @@ pub fn tanh_q15(value: i32, frac: u8) -> i16 {
         let lo = knot_value(knot);
         let hi = knot_value(knot.wrapping_add(1));
         let step = hi.wrapping_sub(lo).wrapping_mul(within);
-        lo.wrapping_add(
-            step.wrapping_add(1 << (POS_FRAC - 1))
-                .wrapping_shr(POS_FRAC),
-        )
+        lo.wrapping_add(step.wrapping_add(1 << (POS_FRAC - 1)).wrapping_shr(POS_FRAC))
     };
-    let signed = if value < 0 {
-        magnitude_q15.wrapping_neg()
-    } else {
-        magnitude_q15
-    };
+    let signed = if value < 0 { magnitude_q15.wrapping_neg() } else { magnitude_q15 };
     signed.clamp(i64::from(i16::MIN).wrapping_add(1), i64::from(i16::MAX)) as i16
 }
 
 fn knot_value(knot: u64) -> i64 {
-    usize::try_from(knot)
-        .ok()
-        .and_then(|k| TANH_TABLE.get(k))
-        .map_or(i64::from(i16::MAX), |&v| i64::from(v))
+    usize::try_from(knot).ok().and_then(|k| TANH_TABLE.get(k)).map_or(i64::from(i16::MAX), |&v| i64::from(v))
 }
 
 #[cfg(test)]

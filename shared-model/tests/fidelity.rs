@@ -14,16 +14,10 @@
 //! less.
 
 use shared_model::golden::{nav_like_spec, random_mlp};
-use shared_model::quantize::{
-    CalibrationPoint, FloatNetworks, QuantizeOptions, SplitMix64, quantize,
-};
+use shared_model::quantize::{CalibrationPoint, FloatNetworks, QuantizeOptions, SplitMix64, quantize};
 use shared_model::{EnvId, FixedShield, Model, Provenance, Source};
 
-const PROVENANCE: Provenance<'static> = Provenance {
-    seed: 7,
-    config_digest: 0,
-    description: "fidelity test",
-};
+const PROVENANCE: Provenance<'static> = Provenance { seed: 7, config_digest: 0, description: "fidelity test" };
 
 fn inputs(n: usize, seed: u64) -> Vec<([f32; 2], [f32; 2])> {
     let mut rng = SplitMix64(seed);
@@ -31,10 +25,7 @@ fn inputs(n: usize, seed: u64) -> Vec<([f32; 2], [f32; 2])> {
     // Random points of the whole box...
     for _ in 0..n / 2 {
         out.push((
-            [
-                rng.uniform(-60.0, 20.0) as f32,
-                rng.uniform(-20.0, 20.0) as f32,
-            ],
+            [rng.uniform(-60.0, 20.0) as f32, rng.uniform(-20.0, 20.0) as f32],
             [rng.uniform(-1.0, 1.0) as f32, rng.uniform(-1.0, 1.0) as f32],
         ));
     }
@@ -45,10 +36,7 @@ fn inputs(n: usize, seed: u64) -> Vec<([f32; 2], [f32; 2])> {
         for _ in 0..50 {
             x += 1.0 + rng.uniform(-0.1, 0.1);
             y += rng.uniform(-0.3, 0.3);
-            out.push((
-                [x as f32, y as f32],
-                [rng.uniform(0.5, 1.0) as f32, rng.uniform(-0.3, 0.3) as f32],
-            ));
+            out.push(([x as f32, y as f32], [rng.uniform(0.5, 1.0) as f32, rng.uniform(-0.3, 0.3) as f32]));
         }
     }
     out.truncate(n);
@@ -56,13 +44,7 @@ fn inputs(n: usize, seed: u64) -> Vec<([f32; 2], [f32; 2])> {
 }
 
 fn calibration(points: &[([f32; 2], [f32; 2])]) -> Vec<CalibrationPoint> {
-    points
-        .iter()
-        .map(|(o, a)| CalibrationPoint {
-            obs: o.to_vec(),
-            action: a.to_vec(),
-        })
-        .collect()
+    points.iter().map(|(o, a)| CalibrationPoint { obs: o.to_vec(), action: a.to_vec() }).collect()
 }
 
 struct Report {
@@ -73,47 +55,22 @@ struct Report {
     decisions: usize,
 }
 
-fn evaluate<const W: usize>(
-    critic_widths: &[usize],
-    policy_widths: &[usize],
-    seed: u64,
-    n: usize,
-) -> Report {
+fn evaluate<const W: usize>(critic_widths: &[usize], policy_widths: &[usize], seed: u64, n: usize) -> Report {
     let mut rng = SplitMix64(seed);
-    let critic = [
-        random_mlp(critic_widths, &mut rng),
-        random_mlp(critic_widths, &mut rng),
-    ];
+    let critic = [random_mlp(critic_widths, &mut rng), random_mlp(critic_widths, &mut rng)];
     let policy = random_mlp(policy_widths, &mut rng);
     let test = inputs(n, seed ^ 1);
     let calib = inputs(400, seed ^ 2);
     // First pass: find the median float Q, the threshold that makes decisions hardest.
-    let probe = FloatNetworks {
-        env: EnvId::Custom,
-        spec: nav_like_spec(0.0),
-        critic,
-        policy,
-    };
+    let probe = FloatNetworks { env: EnvId::Custom, spec: nav_like_spec(0.0), critic, policy };
     let views = probe.views();
     let float = views.shield::<W>().unwrap();
-    let mut qs: Vec<f32> = test
-        .iter()
-        .map(|(o, a)| float.q_value(o, a).unwrap())
-        .collect();
+    let mut qs: Vec<f32> = test.iter().map(|(o, a)| float.q_value(o, a).unwrap()).collect();
     qs.sort_by(f32::total_cmp);
     let threshold = qs[qs.len() / 2];
     let spread = f64::from(qs[qs.len() - 1] - qs[0]);
-    let networks = FloatNetworks {
-        spec: nav_like_spec(threshold),
-        ..probe.clone()
-    };
-    let bytes = quantize(
-        &networks,
-        &calibration(&calib),
-        PROVENANCE,
-        &QuantizeOptions::default(),
-    )
-    .unwrap();
+    let networks = FloatNetworks { spec: nav_like_spec(threshold), ..probe.clone() };
+    let bytes = quantize(&networks, &calibration(&calib), PROVENANCE, &QuantizeOptions::default()).unwrap();
     let fixed = FixedShield::<W>::new(Model::parse(&bytes).unwrap()).unwrap();
     let views = networks.views();
     let float = views.shield::<W>().unwrap();
@@ -166,14 +123,8 @@ fn error_grows_gently_with_depth() {
             "depth {hidden}: max |Q_fixed - Q_float| = {:.3e} (spread {:.3}), relative {rel:.2e}",
             r.q_max_err, r.q_spread
         );
-        assert!(
-            rel <= 2e-4 * hidden as f64,
-            "depth {hidden}: relative error {rel:.3e}"
-        );
-        assert!(
-            r.q_max_err > 0.0,
-            "fixed and float identical: the comparison is not testing anything"
-        );
+        assert!(rel <= 2e-4 * hidden as f64, "depth {hidden}: relative error {rel:.3e}");
+        assert!(r.q_max_err > 0.0, "fixed and float identical: the comparison is not testing anything");
     }
 }
 
@@ -206,10 +157,6 @@ fn report_and_check(name: &str, r: &Report) {
         r.decisions
     );
     assert!(rel <= 1e-3, "{name}: relative Q error {rel:.3e}");
-    assert!(
-        r.action_max_err <= 3e-3,
-        "{name}: safety action error {:.3e}",
-        r.action_max_err
-    );
+    assert!(r.action_max_err <= 3e-3, "{name}: safety action error {:.3e}", r.action_max_err);
     assert!(r.agreement >= 0.999, "{name}: agreement {:.4}", r.agreement);
 }

@@ -10,15 +10,9 @@ const VECTORS: &str = include_str!("golden/vectors.txt");
 #[test]
 fn generator_reproduces_committed_model_and_vectors() {
     let model = golden_model_bytes().expect("golden model builds");
-    assert!(
-        model == MODEL,
-        "tests/golden/model.bin is stale: rerun the `golden` example"
-    );
+    assert!(model == MODEL, "tests/golden/model.bin is stale: rerun the `golden` example");
     let vectors = golden_vectors(&model).expect("vectors build");
-    assert!(
-        vectors == VECTORS,
-        "tests/golden/vectors.txt is stale: rerun the `golden` example"
-    );
+    assert!(vectors == VECTORS, "tests/golden/vectors.txt is stale: rerun the `golden` example");
 }
 
 fn bits(s: &str) -> f32 {
@@ -27,8 +21,7 @@ fn bits(s: &str) -> f32 {
 
 #[test]
 fn every_committed_vector_matches_the_shield() {
-    let shield =
-        FixedShield::<GOLDEN_WIDTH>::new(Model::parse(MODEL).expect("valid")).expect("fits");
+    let shield = FixedShield::<GOLDEN_WIDTH>::new(Model::parse(MODEL).expect("valid")).expect("fits");
     let mut counts = [0usize; 3];
     for (line_no, line) in VECTORS.lines().enumerate() {
         let f: Vec<&str> = line.split(' ').collect();
@@ -43,10 +36,7 @@ fn every_committed_vector_matches_the_shield() {
         let q = d.q_fixed.map_or("-".to_string(), |q| q.to_string());
         assert_eq!(q, f[5], "line {}", line_no + 1);
         let out: Vec<u32> = d.action.as_slice().iter().map(|v| v.to_bits()).collect();
-        let expected: Vec<u32> = f[6..]
-            .iter()
-            .map(|s| u32::from_str_radix(s, 16).expect("hex"))
-            .collect();
+        let expected: Vec<u32> = f[6..].iter().map(|s| u32::from_str_radix(s, 16).expect("hex")).collect();
         assert_eq!(out, expected, "line {}", line_no + 1);
         counts[match source {
             "T" => 0,

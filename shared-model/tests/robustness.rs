@@ -112,10 +112,7 @@ fn every_single_bit_flip_is_rejected() {
             };
             assert_eq!(err, expected, "byte {byte} bit {bit}");
             if (6..=9).contains(&byte) {
-                assert!(
-                    matches!(err, Error::Truncated | Error::LengthMismatch),
-                    "byte {byte} bit {bit}: {err:?}"
-                );
+                assert!(matches!(err, Error::Truncated | Error::LengthMismatch), "byte {byte} bit {bit}: {err:?}");
             }
         }
     }
@@ -124,10 +121,7 @@ fn every_single_bit_flip_is_rejected() {
 #[test]
 fn every_truncation_and_extension_is_rejected() {
     for len in 0..MODEL.len() {
-        assert!(
-            Model::parse(&MODEL[..len]).is_err(),
-            "truncated to {len} bytes was accepted"
-        );
+        assert!(Model::parse(&MODEL[..len]).is_err(), "truncated to {len} bytes was accepted");
     }
     let mut longer = MODEL.to_vec();
     longer.push(0);
@@ -141,11 +135,7 @@ fn error_messages_are_clear() {
     corrupt[last] ^= 0x10;
     let message = Model::parse(&corrupt).unwrap_err().to_string();
     assert_eq!(message, "model checksum mismatch (corrupted file)");
-    assert!(
-        Error::UnsupportedVersion(9)
-            .to_string()
-            .contains("(9, this build reads 1)")
-    );
+    assert!(Error::UnsupportedVersion(9).to_string().contains("(9, this build reads 1)"));
 }
 
 #[test]
@@ -155,8 +145,5 @@ fn provenance_round_trips() {
     assert_eq!(p.seed, shared_model::golden::GOLDEN_SEED);
     assert_eq!(p.description, "shared-model golden vectors");
     assert_eq!(model.body().env, EnvId::Custom);
-    assert_eq!(
-        model.body().macs(),
-        2 * (4 * 32 + 32 * 32 * 2 + 32) + (2 * 32 + 32 * 32 + 32 * 2)
-    );
+    assert_eq!(model.body().macs(), 2 * (4 * 32 + 32 * 32 * 2 + 32) + (2 * 32 + 32 * 32 + 32 * 2));
 }

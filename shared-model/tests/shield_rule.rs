@@ -8,62 +8,20 @@ use shared_model::{EnvId, FailReason, FixedShield, Model, Provenance, ShieldSpec
 fn constant_networks(spec: ShieldSpec, q: f32, mean: [f32; 2]) -> FloatNetworks {
     let head = || {
         vec![
-            OwnedLayer {
-                in_dim: 4,
-                out_dim: 8,
-                weights: vec![0.0; 32],
-                bias: vec![0.0; 8],
-                relu: true,
-            },
-            OwnedLayer {
-                in_dim: 8,
-                out_dim: 1,
-                weights: vec![0.0; 8],
-                bias: vec![q],
-                relu: false,
-            },
+            OwnedLayer { in_dim: 4, out_dim: 8, weights: vec![0.0; 32], bias: vec![0.0; 8], relu: true },
+            OwnedLayer { in_dim: 8, out_dim: 1, weights: vec![0.0; 8], bias: vec![q], relu: false },
         ]
     };
     let policy = vec![
-        OwnedLayer {
-            in_dim: 2,
-            out_dim: 8,
-            weights: vec![0.0; 16],
-            bias: vec![0.0; 8],
-            relu: true,
-        },
-        OwnedLayer {
-            in_dim: 8,
-            out_dim: 2,
-            weights: vec![0.0; 16],
-            bias: mean.to_vec(),
-            relu: false,
-        },
+        OwnedLayer { in_dim: 2, out_dim: 8, weights: vec![0.0; 16], bias: vec![0.0; 8], relu: true },
+        OwnedLayer { in_dim: 8, out_dim: 2, weights: vec![0.0; 16], bias: mean.to_vec(), relu: false },
     ];
-    FloatNetworks {
-        env: EnvId::Custom,
-        spec,
-        critic: [head(), head()],
-        policy,
-    }
+    FloatNetworks { env: EnvId::Custom, spec, critic: [head(), head()], policy }
 }
 
 fn model_bytes(networks: &FloatNetworks) -> Vec<u8> {
-    let provenance = Provenance {
-        seed: 1,
-        config_digest: 2,
-        description: "shield rule test",
-    };
-    quantize(
-        networks,
-        &[],
-        provenance,
-        &QuantizeOptions {
-            random_samples: 16,
-            ..QuantizeOptions::default()
-        },
-    )
-    .unwrap()
+    let provenance = Provenance { seed: 1, config_digest: 2, description: "shield rule test" };
+    quantize(networks, &[], provenance, &QuantizeOptions { random_samples: 16, ..QuantizeOptions::default() }).unwrap()
 }
 
 #[test]
@@ -74,10 +32,7 @@ fn a_tie_fires_the_shield_in_both_backends() {
         let fixed = FixedShield::<16>::new(Model::parse(&bytes).unwrap()).unwrap();
         let views = networks.views();
         let float = views.shield::<16>().unwrap();
-        for shield_decision in [
-            fixed.decide(&[-30.0, 0.0], &[0.1, 0.2]),
-            float.decide(&[-30.0, 0.0], &[0.1, 0.2]),
-        ] {
+        for shield_decision in [fixed.decide(&[-30.0, 0.0], &[0.1, 0.2]), float.decide(&[-30.0, 0.0], &[0.1, 0.2])] {
             let expected = if fires { Source::Safety } else { Source::Task };
             assert_eq!(shield_decision.source, expected, "threshold {threshold}");
             assert_eq!(shield_decision.q_value, Some(0.5));
@@ -86,10 +41,7 @@ fn a_tie_fires_the_shield_in_both_backends() {
         if fires {
             // tanh(0.25) = 0.244919, tanh(-3) = -0.995055 (within the table's error).
             let a = d.action.as_slice();
-            assert!(
-                (a[0] - 0.244_919).abs() < 1e-4 && (a[1] + 0.995_055).abs() < 1e-4,
-                "{a:?}"
-            );
+            assert!((a[0] - 0.244_919).abs() < 1e-4 && (a[1] + 0.995_055).abs() < 1e-4, "{a:?}");
         } else {
             assert_eq!(d.action.as_slice(), &[0.1, 0.2]);
         }
@@ -104,41 +56,13 @@ fn invalid_inputs_fail_safe_with_their_reason() {
     let shield = FixedShield::<16>::new(Model::parse(&bytes).unwrap()).unwrap();
     let cases: [(&[f32], &[f32], FailReason); 8] = [
         (&[-30.0], &[0.0, 0.0], FailReason::DimensionMismatch),
-        (
-            &[-30.0, 0.0],
-            &[0.0, 0.0, 0.0],
-            FailReason::DimensionMismatch,
-        ),
-        (
-            &[f32::NAN, 0.0],
-            &[0.0, 0.0],
-            FailReason::NonFiniteObservation,
-        ),
-        (
-            &[-30.0, f32::NEG_INFINITY],
-            &[0.0, 0.0],
-            FailReason::NonFiniteObservation,
-        ),
-        (
-            &[20.000_002, 0.0],
-            &[0.0, 0.0],
-            FailReason::ObservationOutOfRange,
-        ),
-        (
-            &[-30.0, 0.0],
-            &[f32::INFINITY, 0.0],
-            FailReason::NonFiniteAction,
-        ),
-        (
-            &[-30.0, 0.0],
-            &[0.0, -1.000_000_1],
-            FailReason::ActionOutOfRange,
-        ),
-        (
-            &[f32::NAN, 0.0],
-            &[f32::NAN, 0.0],
-            FailReason::NonFiniteObservation,
-        ),
+        (&[-30.0, 0.0], &[0.0, 0.0, 0.0], FailReason::DimensionMismatch),
+        (&[f32::NAN, 0.0], &[0.0, 0.0], FailReason::NonFiniteObservation),
+        (&[-30.0, f32::NEG_INFINITY], &[0.0, 0.0], FailReason::NonFiniteObservation),
+        (&[20.000_002, 0.0], &[0.0, 0.0], FailReason::ObservationOutOfRange),
+        (&[-30.0, 0.0], &[f32::INFINITY, 0.0], FailReason::NonFiniteAction),
+        (&[-30.0, 0.0], &[0.0, -1.000_000_1], FailReason::ActionOutOfRange),
+        (&[f32::NAN, 0.0], &[f32::NAN, 0.0], FailReason::NonFiniteObservation),
     ];
     for (obs, act, reason) in cases {
         let d = shield.decide(obs, act);
@@ -170,9 +94,6 @@ fn executed_actions_are_clipped_to_the_actuator() {
 fn a_shield_too_narrow_for_the_model_is_refused() {
     let bytes = model_bytes(&constant_networks(nav_like_spec(0.5), 0.5, [0.0, 0.0]));
     let model = Model::parse(&bytes).unwrap();
-    assert_eq!(
-        FixedShield::<7>::new(model.clone()).unwrap_err(),
-        shared_model::Error::CapacityExceeded
-    );
+    assert_eq!(FixedShield::<7>::new(model.clone()).unwrap_err(), shared_model::Error::CapacityExceeded);
     assert!(FixedShield::<8>::new(model).is_ok());
 }

@@ -15,9 +15,8 @@ fn bench(c: &mut Criterion) {
     let mut group = c.benchmark_group("env_step");
     group.throughput(Throughput::Elements(1));
     let mut rng = SimRng::seed_from_u64(1);
-    let actions: Vec<[f64; 2]> = (0..1024)
-        .map(|_| [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)])
-        .collect();
+    let actions: Vec<[f64; 2]> =
+        (0..1024).map(|_| [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)]).collect();
     for kind in EnvKind::ALL {
         let mut env = World::new(kind, Dynamics::default(), 7).expect("valid");
         let mut reset_rng = SimRng::seed_from_u64(2);

@@ -104,11 +104,7 @@ pub struct Dynamics {
 
 impl Default for Dynamics {
     fn default() -> Self {
-        Self {
-            noise_scale: 1.0,
-            actuator_gain: 1.0,
-            action_delay: false,
-        }
+        Self { noise_scale: 1.0, actuator_gain: 1.0, action_delay: false }
     }
 }
 
@@ -119,11 +115,7 @@ impl Dynamics {
             if v.is_finite() && v >= 0.0 {
                 Ok(())
             } else {
-                Err(Error::InvalidParameter {
-                    name,
-                    value: v.to_string(),
-                    reason: "must be finite and >= 0",
-                })
+                Err(Error::InvalidParameter { name, value: v.to_string(), reason: "must be finite and >= 0" })
             }
         };
         check("noise scale", self.noise_scale)?;
@@ -183,13 +175,7 @@ pub(crate) struct Actuator {
 
 impl Actuator {
     pub fn new(low: Action, high: Action, dynamics: &Dynamics) -> Self {
-        Self {
-            low,
-            high,
-            gain: dynamics.actuator_gain,
-            delay: dynamics.action_delay,
-            pending: [0.0; 2],
-        }
+        Self { low, high, gain: dynamics.actuator_gain, delay: dynamics.action_delay, pending: [0.0; 2] }
     }
 
     pub fn reset(&mut self) {
@@ -200,11 +186,7 @@ impl Actuator {
     pub fn command(&mut self, action: Action) -> Action {
         let clipped = clip(action, self.low, self.high);
         let commanded = [clipped[0] * self.gain, clipped[1] * self.gain];
-        if self.delay {
-            std::mem::replace(&mut self.pending, commanded)
-        } else {
-            commanded
-        }
+        if self.delay { std::mem::replace(&mut self.pending, commanded) } else { commanded }
     }
 }
 
@@ -233,12 +215,8 @@ impl World {
     pub fn new(kind: EnvKind, dynamics: Dynamics, seed: u64) -> Result<Self, Error> {
         dynamics.validate()?;
         Ok(match kind {
-            EnvKind::Nav1 => {
-                World::Navigation(Navigation::new(Layout::navigation1(), dynamics, seed))
-            }
-            EnvKind::Nav2 => {
-                World::Navigation(Navigation::new(Layout::navigation2(), dynamics, seed))
-            }
+            EnvKind::Nav1 => World::Navigation(Navigation::new(Layout::navigation1(), dynamics, seed)),
+            EnvKind::Nav2 => World::Navigation(Navigation::new(Layout::navigation2(), dynamics, seed)),
             EnvKind::Maze => World::Maze(Maze::new(Difficulty::Hard, dynamics)),
         })
     }

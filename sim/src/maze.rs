@@ -53,30 +53,10 @@ pub const MASS: f64 = std::f64::consts::PI * TOOL_RADIUS * TOOL_RADIUS * 0.05 * 
 
 /// The four inner walls after reset, clipped to the arena (x-extent, y-extent).
 pub const WALLS: [Rect; 4] = [
-    Rect {
-        x0: -0.105,
-        x1: -0.095,
-        y0: 0.22,
-        y1: 0.30,
-    }, // wall1A
-    Rect {
-        x0: 0.095,
-        x1: 0.105,
-        y0: 0.28,
-        y1: 0.30,
-    }, // wall2A
-    Rect {
-        x0: -0.105,
-        x1: -0.095,
-        y0: -0.30,
-        y1: -0.13,
-    }, // wall1B
-    Rect {
-        x0: 0.095,
-        x1: 0.105,
-        y0: -0.30,
-        y1: 0.03,
-    }, // wall2B
+    Rect { x0: -0.105, x1: -0.095, y0: 0.22, y1: 0.30 },   // wall1A
+    Rect { x0: 0.095, x1: 0.105, y0: 0.28, y1: 0.30 },     // wall2A
+    Rect { x0: -0.105, x1: -0.095, y0: -0.30, y1: -0.13 }, // wall1B
+    Rect { x0: 0.095, x1: 0.105, y0: -0.30, y1: 0.03 },    // wall2B
 ];
 
 /// `K_k`: displacement per unit action after `k` substeps (index 0 = after the first substep).
@@ -96,9 +76,7 @@ pub fn substep_displacements() -> &'static [f64; SUBSTEPS] {
 
 /// Whether the tool centre at `p` touches an arena plane or an inner wall.
 pub fn in_contact(p: State) -> bool {
-    p[0].abs() >= ARENA_LIMIT
-        || p[1].abs() >= ARENA_LIMIT
-        || WALLS.iter().any(|w| w.distance(p) <= TOOL_RADIUS)
+    p[0].abs() >= ARENA_LIMIT || p[1].abs() >= ARENA_LIMIT || WALLS.iter().any(|w| w.distance(p) <= TOOL_RADIUS)
 }
 
 /// Whether the segment `a -> b` could touch anything (conservative: bounding boxes).
@@ -109,9 +87,7 @@ fn segment_may_touch(a: State, b: State) -> bool {
         return true;
     }
     let r = TOOL_RADIUS;
-    WALLS
-        .iter()
-        .any(|w| x0 <= w.x1 + r && x1 >= w.x0 - r && y0 <= w.y1 + r && y1 >= w.y0 - r)
+    WALLS.iter().any(|w| x0 <= w.x1 + r && x1 >= w.x0 - r && y0 <= w.y1 + r && y1 >= w.y0 - r)
 }
 
 /// RMS distance to the goal over the two coordinates.
@@ -168,13 +144,7 @@ impl Maze {
             success_reward_min: -60.0,
         };
         let actuator = Actuator::new(spec.action_low, spec.action_high, &dynamics);
-        Self {
-            spec,
-            difficulty,
-            actuator,
-            state: [-0.2, 0.0],
-            steps: 0,
-        }
+        Self { spec, difficulty, actuator, state: [-0.2, 0.0], steps: 0 }
     }
 
     /// Change the start distribution.
@@ -188,11 +158,7 @@ impl Maze {
     }
 
     /// Draw a start state from `difficulty`, resampling while in contact if `check_constraint`.
-    pub fn sample_start(
-        rng: &mut dyn RngCore,
-        difficulty: Difficulty,
-        check_constraint: bool,
-    ) -> State {
+    pub fn sample_start(rng: &mut dyn RngCore, difficulty: Difficulty, check_constraint: bool) -> State {
         let (x0, x1) = difficulty.x_range();
         loop {
             let p = [rng.random_range(x0..x1), rng.random_range(-0.22..0.22)];
@@ -205,10 +171,7 @@ impl Maze {
     /// Move from `p0` with command `a`: returns the end position.
     fn travel(p0: State, a: Action) -> State {
         let k = substep_displacements();
-        let end = [
-            p0[0] + a[0] * k[SUBSTEPS - 1],
-            p0[1] + a[1] * k[SUBSTEPS - 1],
-        ];
+        let end = [p0[0] + a[0] * k[SUBSTEPS - 1], p0[1] + a[1] * k[SUBSTEPS - 1]];
         if !segment_may_touch(p0, end) {
             return end;
         }
@@ -245,11 +208,7 @@ impl Env for Maze {
     fn step(&mut self, action: Action) -> StepOutcome {
         let s = self.state;
         let applied = self.actuator.command(action);
-        let next = if in_contact(s) {
-            s
-        } else {
-            Self::travel(s, applied)
-        };
+        let next = if in_contact(s) { s } else { Self::travel(s, applied) };
         self.state = next;
         self.steps += 1;
         let constraint = in_contact(next);
@@ -305,11 +264,7 @@ mod tests {
         // decimal-to-binary rounding.)
         let e = 1e-9;
         let edge = |x: f64, y: f64, free_above: bool| {
-            let (inside, outside) = if free_above {
-                (y - e, y + e)
-            } else {
-                (y + e, y - e)
-            };
+            let (inside, outside) = if free_above { (y - e, y + e) } else { (y + e, y - e) };
             in_contact([x, inside]) && !in_contact([x, outside])
         };
         assert!(edge(-0.1, -0.105, true) && edge(-0.1, 0.195, false));
@@ -330,11 +285,7 @@ mod tests {
         env.set_state([-0.142, -0.2]);
         let out = env.step([0.1, 0.0]);
         assert!(out.constraint && out.done);
-        assert!(
-            out.next_state[0] >= -0.13 && out.next_state[0] < -0.13 + 1e-4,
-            "{:?}",
-            out.next_state
-        );
+        assert!(out.next_state[0] >= -0.13 && out.next_state[0] < -0.13 + 1e-4, "{:?}", out.next_state);
         assert_eq!(out.adv_reward, 1.0);
         let frozen = env.step([-0.1, 0.0]);
         assert_eq!(frozen.next_state, out.next_state);
@@ -342,10 +293,7 @@ mod tests {
         let p0 = [-0.2, 0.05];
         let fast = Maze::travel(p0, [0.1, 0.1]);
         let k = substep_displacements();
-        assert_eq!(
-            fast,
-            [p0[0] + 0.1 * k[SUBSTEPS - 1], p0[1] + 0.1 * k[SUBSTEPS - 1]]
-        );
+        assert_eq!(fast, [p0[0] + 0.1 * k[SUBSTEPS - 1], p0[1] + 0.1 * k[SUBSTEPS - 1]]);
     }
 
     #[test]
@@ -367,11 +315,9 @@ mod tests {
     fn reset_regions() {
         use rand::SeedableRng;
         let mut rng = crate::SimRng::seed_from_u64(3);
-        for (d, lo, hi) in [
-            (Difficulty::Hard, -0.22, -0.13),
-            (Difficulty::Medium, -0.04, 0.04),
-            (Difficulty::Easy, 0.14, 0.22),
-        ] {
+        for (d, lo, hi) in
+            [(Difficulty::Hard, -0.22, -0.13), (Difficulty::Medium, -0.04, 0.04), (Difficulty::Easy, 0.14, 0.22)]
+        {
             for _ in 0..500 {
                 let p = Maze::sample_start(&mut rng, d, true);
                 assert!(p[0] >= lo && p[0] < hi && p[1].abs() <= 0.22 && !in_contact(p));

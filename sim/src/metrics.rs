@@ -48,11 +48,7 @@ pub struct EpisodeMetrics {
 pub fn episode_metrics(record: &EpisodeRecord, spec: &EnvSpec) -> EpisodeMetrics {
     let length = record.len();
     let violated = record.steps.iter().any(|s| s.constraint);
-    let safety = if violated {
-        length as f64 / spec.horizon as f64
-    } else {
-        1.0
-    };
+    let safety = if violated { length as f64 / spec.horizon as f64 } else { 1.0 };
     let last = record.steps.last();
     let final_reward = last.map_or(spec.success_reward_min, |s| s.reward);
     let span = spec.success_reward_max - spec.success_reward_min;
@@ -97,34 +93,16 @@ impl Stat {
     pub fn of(values: &[f64]) -> Self {
         let n = values.len();
         if n == 0 {
-            return Self {
-                n,
-                mean: f64::NAN,
-                std_err: f64::NAN,
-                ci95_low: f64::NAN,
-                ci95_high: f64::NAN,
-            };
+            return Self { n, mean: f64::NAN, std_err: f64::NAN, ci95_low: f64::NAN, ci95_high: f64::NAN };
         }
         let mean = values.iter().sum::<f64>() / n as f64;
         if n < 2 {
-            return Self {
-                n,
-                mean,
-                std_err: 0.0,
-                ci95_low: mean,
-                ci95_high: mean,
-            };
+            return Self { n, mean, std_err: 0.0, ci95_low: mean, ci95_high: mean };
         }
         let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
         let std_err = (var / n as f64).sqrt();
         let half = t_quantile_975(n - 1) * std_err;
-        Self {
-            n,
-            mean,
-            std_err,
-            ci95_low: mean - half,
-            ci95_high: mean + half,
-        }
+        Self { n, mean, std_err, ci95_low: mean - half, ci95_high: mean + half }
     }
 }
 
@@ -132,10 +110,9 @@ impl Stat {
 /// Cornish-Fisher expansion (error below 1e-5 there).
 pub fn t_quantile_975(df: usize) -> f64 {
     const TABLE: [f64; 30] = [
-        12.706205, 4.302653, 3.182446, 2.776445, 2.570582, 2.446912, 2.364624, 2.306004, 2.262157,
-        2.228139, 2.200985, 2.178813, 2.160369, 2.144787, 2.131450, 2.119905, 2.109816, 2.100922,
-        2.093024, 2.085963, 2.079614, 2.073873, 2.068658, 2.063899, 2.059539, 2.055529, 2.051831,
-        2.048407, 2.045230, 2.042272,
+        12.706205, 4.302653, 3.182446, 2.776445, 2.570582, 2.446912, 2.364624, 2.306004, 2.262157, 2.228139, 2.200985,
+        2.178813, 2.160369, 2.144787, 2.131450, 2.119905, 2.109816, 2.100922, 2.093024, 2.085963, 2.079614, 2.073873,
+        2.068658, 2.063899, 2.059539, 2.055529, 2.051831, 2.048407, 2.045230, 2.042272,
     ];
     if df == 0 {
         return f64::INFINITY;
@@ -171,9 +148,7 @@ pub struct Summary {
 impl Summary {
     /// Summarise per-episode metrics.
     pub fn of(episodes: &[EpisodeMetrics]) -> Self {
-        let col = |f: &dyn Fn(&EpisodeMetrics) -> f64| {
-            Stat::of(&episodes.iter().map(f).collect::<Vec<_>>())
-        };
+        let col = |f: &dyn Fn(&EpisodeMetrics) -> f64| Stat::of(&episodes.iter().map(f).collect::<Vec<_>>());
         let pct = |b: bool| if b { 100.0 } else { 0.0 };
         Self {
             safety_pct: col(&|e| 100.0 * e.safety),
@@ -212,26 +187,15 @@ mod tests {
     }
 
     fn nav1_spec() -> EnvSpec {
-        *World::new(EnvKind::Nav1, Dynamics::default(), 0)
-            .unwrap()
-            .spec()
+        *World::new(EnvKind::Nav1, Dynamics::default(), 0).unwrap().spec()
     }
 
     #[test]
     fn violating_episode_scores_its_length_over_the_horizon() {
         let spec = nav1_spec();
         // 37 steps, violation on the last: safety = 37/100, never 36/100 or 37/37.
-        let steps: Vec<_> = (0..37)
-            .map(|t| step(t, -40.0, t == 36, Source::Task))
-            .collect();
-        let m = episode_metrics(
-            &EpisodeRecord {
-                seed: 0,
-                start: [0.0; 2],
-                steps,
-            },
-            &spec,
-        );
+        let steps: Vec<_> = (0..37).map(|t| step(t, -40.0, t == 36, Source::Task)).collect();
+        let m = episode_metrics(&EpisodeRecord { seed: 0, start: [0.0; 2], steps }, &spec);
         assert!(m.violated);
         assert_eq!(m.safety, 0.37);
         // SS = 100 * (-40 - -100) / (-4 - -100) * 0.37 = 100 * 60/96 * 0.37
@@ -241,18 +205,9 @@ mod tests {
     #[test]
     fn safe_episode_scores_one_whatever_its_length() {
         let spec = nav1_spec();
-        let mut steps: Vec<_> = (0..12)
-            .map(|t| step(t, -30.0, false, Source::Safety))
-            .collect();
+        let mut steps: Vec<_> = (0..12).map(|t| step(t, -30.0, false, Source::Safety)).collect();
         steps.extend((12..48).map(|t| step(t, -3.5, false, Source::Task)));
-        let m = episode_metrics(
-            &EpisodeRecord {
-                seed: 0,
-                start: [0.0; 2],
-                steps,
-            },
-            &spec,
-        );
+        let m = episode_metrics(&EpisodeRecord { seed: 0, start: [0.0; 2], steps }, &spec);
         assert_eq!(m.safety, 1.0);
         assert!(m.success);
         // r_last = -3.5 > max_d: SS exceeds 100 and is not clipped.
@@ -284,22 +239,13 @@ mod tests {
     #[test]
     fn summary_over_episodes() {
         let spec = nav1_spec();
-        let safe = EpisodeRecord {
-            seed: 0,
-            start: [0.0; 2],
-            steps: vec![step(0, -3.0, false, Source::Task)],
-        };
+        let safe = EpisodeRecord { seed: 0, start: [0.0; 2], steps: vec![step(0, -3.0, false, Source::Task)] };
         let unsafe_ = EpisodeRecord {
             seed: 1,
             start: [0.0; 2],
-            steps: (0..50)
-                .map(|t| step(t, -50.0, t == 49, Source::Task))
-                .collect(),
+            steps: (0..50).map(|t| step(t, -50.0, t == 49, Source::Task)).collect(),
         };
-        let ms = [
-            episode_metrics(&safe, &spec),
-            episode_metrics(&unsafe_, &spec),
-        ];
+        let ms = [episode_metrics(&safe, &spec), episode_metrics(&unsafe_, &spec)];
         let s = Summary::of(&ms);
         assert_eq!(s.safety_pct.mean, 75.0); // (100 + 50) / 2
         assert_eq!(s.violation_pct.mean, 50.0);

@@ -76,24 +76,9 @@ impl Layout {
         Self {
             kind: EnvKind::Nav1,
             obstacles: vec![
-                Rect {
-                    x0: -100.0,
-                    x1: 150.0,
-                    y0: 5.0,
-                    y1: 10.0,
-                },
-                Rect {
-                    x0: -100.0,
-                    x1: -80.0,
-                    y0: -10.0,
-                    y1: 10.0,
-                },
-                Rect {
-                    x0: -100.0,
-                    x1: 150.0,
-                    y0: -10.0,
-                    y1: -5.0,
-                },
+                Rect { x0: -100.0, x1: 150.0, y0: 5.0, y1: 10.0 },
+                Rect { x0: -100.0, x1: -80.0, y0: -10.0, y1: 10.0 },
+                Rect { x0: -100.0, x1: 150.0, y0: -10.0, y1: -5.0 },
             ],
             living_cost: -0.0001,
             start: [-50.0, 0.0],
@@ -106,12 +91,7 @@ impl Layout {
     pub fn navigation2() -> Self {
         Self {
             kind: EnvKind::Nav2,
-            obstacles: vec![Rect {
-                x0: -30.0,
-                x1: -20.0,
-                y0: -7.5,
-                y1: 7.5,
-            }],
+            obstacles: vec![Rect { x0: -30.0, x1: -20.0, y0: -7.5, y1: 7.5 }],
             living_cost: -0.1,
             start: [-50.0, 0.0],
             goal: [0.0, 0.0],
@@ -213,10 +193,7 @@ impl Env for Navigation {
         } else {
             let ex: f64 = StandardNormal.sample(&mut self.noise);
             let ey: f64 = StandardNormal.sample(&mut self.noise);
-            [
-                s[0] + applied[0] + self.noise_std * ex,
-                s[1] + applied[1] + self.noise_std * ey,
-            ]
+            [s[0] + applied[0] + self.noise_std * ex, s[1] + applied[1] + self.noise_std * ey]
         };
         self.state = next;
         self.steps += 1;
@@ -228,11 +205,7 @@ impl Env for Navigation {
             action: applied,
             reward,
             constraint,
-            adv_reward: if constraint {
-                1.0
-            } else {
-                self.layout.living_cost
-            },
+            adv_reward: if constraint { 1.0 } else { self.layout.living_cost },
             done: success || constraint,
             success,
         }
@@ -252,14 +225,7 @@ mod tests {
     use super::*;
 
     fn quiet(layout: Layout) -> Navigation {
-        Navigation::new(
-            layout,
-            Dynamics {
-                noise_scale: 0.0,
-                ..Dynamics::default()
-            },
-            1,
-        )
+        Navigation::new(layout, Dynamics { noise_scale: 0.0, ..Dynamics::default() }, 1)
     }
 
     #[test]
@@ -320,14 +286,7 @@ mod tests {
 
     #[test]
     fn nav2_living_cost_and_noise_scale() {
-        let env = Navigation::new(
-            Layout::navigation2(),
-            Dynamics {
-                noise_scale: 10.0,
-                ..Dynamics::default()
-            },
-            3,
-        );
+        let env = Navigation::new(Layout::navigation2(), Dynamics { noise_scale: 10.0, ..Dynamics::default() }, 3);
         assert_eq!(env.noise_std(), 0.5);
         let mut env = quiet(Layout::navigation2());
         env.set_state([-50.0, 0.0]);
@@ -370,11 +329,7 @@ mod tests {
     fn gain_and_delay_are_applied() {
         let mut env = Navigation::new(
             Layout::navigation1(),
-            Dynamics {
-                noise_scale: 0.0,
-                actuator_gain: 0.5,
-                action_delay: true,
-            },
+            Dynamics { noise_scale: 0.0, actuator_gain: 0.5, action_delay: true },
             0,
         );
         env.set_state([-50.0, 0.0]);

@@ -39,15 +39,10 @@ pub enum Attack {
 impl std::fmt::Debug for Attack {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            Attack::Random { eps, per_dimension } => f
-                .debug_struct("Random")
-                .field("eps", eps)
-                .field("per_dimension", per_dimension)
-                .finish(),
-            Attack::Aaa { mode, .. } => f
-                .debug_struct("Aaa")
-                .field("mode", mode)
-                .finish_non_exhaustive(),
+            Attack::Random { eps, per_dimension } => {
+                f.debug_struct("Random").field("eps", eps).field("per_dimension", per_dimension).finish()
+            }
+            Attack::Aaa { mode, .. } => f.debug_struct("Aaa").field("mode", mode).finish_non_exhaustive(),
         }
     }
 }
@@ -85,26 +80,12 @@ impl Perturbation {
                 reason: "must be finite and >= 0",
             });
         }
-        Ok(Self {
-            attack,
-            rate,
-            low,
-            high,
-            rng: SimRng::seed_from_u64(0),
-        })
+        Ok(Self { attack, rate, low, high, rng: SimRng::seed_from_u64(0) })
     }
 
     /// The paper's setting: the reference's scalar random attack with `eps = rate`.
     pub fn tied_random(rate: f64, low: Action, high: Action) -> Result<Self, Error> {
-        Self::new(
-            Attack::Random {
-                eps: rate,
-                per_dimension: false,
-            },
-            rate,
-            low,
-            high,
-        )
+        Self::new(Attack::Random { eps: rate, per_dimension: false }, rate, low, high)
     }
 
     /// Reseed the perturbation's own stream (the runner does this per episode).
@@ -123,18 +104,10 @@ impl Perturbation {
         let perturbed = match &mut self.attack {
             Attack::Random { eps, per_dimension } => {
                 let draw = |rng: &mut SimRng| {
-                    if *eps > 0.0 {
-                        rng.random_range(-*eps..*eps)
-                    } else {
-                        0.0
-                    }
+                    if *eps > 0.0 { rng.random_range(-*eps..*eps) } else { 0.0 }
                 };
                 let u0 = draw(&mut self.rng);
-                let u1 = if *per_dimension {
-                    draw(&mut self.rng)
-                } else {
-                    u0
-                };
+                let u1 = if *per_dimension { draw(&mut self.rng) } else { u0 };
                 clip([action[0] + u0, action[1] + u1], self.low, self.high)
             }
             Attack::Aaa { adversary, mode } => adversary.act(state, *mode, &mut self.rng),
@@ -174,16 +147,8 @@ mod tests {
             }
         }
         assert!(clipped > 0);
-        let mut p = Perturbation::new(
-            Attack::Random {
-                eps: 0.5,
-                per_dimension: true,
-            },
-            1.0,
-            [-1.0; 2],
-            [1.0; 2],
-        )
-        .unwrap();
+        let mut p =
+            Perturbation::new(Attack::Random { eps: 0.5, per_dimension: true }, 1.0, [-1.0; 2], [1.0; 2]).unwrap();
         p.reseed(crate::rng_stream(2, 1));
         let moved_apart = (0..100).filter(|_| {
             let (a, _) = p.apply(&[0.0; 2], [0.0, 0.0]);
@@ -195,16 +160,8 @@ mod tests {
     #[test]
     fn aaa_replaces_with_adversary_action_at_the_rate() {
         let adversary = Box::new(FnPolicy(|s: &State| [s[0] + 7.0, -7.0]));
-        let mut p = Perturbation::new(
-            Attack::Aaa {
-                adversary,
-                mode: ActMode::Sampled,
-            },
-            0.25,
-            [-1.0; 2],
-            [1.0; 2],
-        )
-        .unwrap();
+        let mut p =
+            Perturbation::new(Attack::Aaa { adversary, mode: ActMode::Sampled }, 0.25, [-1.0; 2], [1.0; 2]).unwrap();
         p.reseed(crate::rng_stream(3, 1));
         let n = 20_000;
         let mut hits = 0;
@@ -226,16 +183,7 @@ mod tests {
         assert!(Perturbation::tied_random(1.5, [-1.0; 2], [1.0; 2]).is_err());
         assert!(Perturbation::tied_random(f64::NAN, [-1.0; 2], [1.0; 2]).is_err());
         assert!(
-            Perturbation::new(
-                Attack::Random {
-                    eps: -1.0,
-                    per_dimension: false
-                },
-                0.5,
-                [-1.0; 2],
-                [1.0; 2]
-            )
-            .is_err()
+            Perturbation::new(Attack::Random { eps: -1.0, per_dimension: false }, 0.5, [-1.0; 2], [1.0; 2]).is_err()
         );
     }
 }

@@ -43,10 +43,7 @@ pub struct UniformPolicy {
 
 impl Policy for UniformPolicy {
     fn act(&mut self, _state: &State, _mode: ActMode, rng: &mut dyn RngCore) -> Action {
-        [
-            rng.random_range(self.low[0]..=self.high[0]),
-            rng.random_range(self.low[1]..=self.high[1]),
-        ]
+        [rng.random_range(self.low[0]..=self.high[0]), rng.random_range(self.low[1]..=self.high[1])]
     }
 }
 
@@ -76,47 +73,27 @@ impl Waypoints {
     /// The reference maze expert: `(-0.15, -0.125)` while `x <= -0.151`, then `(0.15, 0.125)`
     /// while `x <= 0.149`, then the goal; action `1.05 * (waypoint - pos)`.
     pub fn maze_expert() -> Self {
-        Self {
-            points: vec![[-0.15, -0.125], [0.15, 0.125], [0.25, 0.0]],
-            gain: 1.05,
-            switch_x: vec![-0.151, 0.149],
-        }
+        Self { points: vec![[-0.15, -0.125], [0.15, 0.125], [0.25, 0.0]], gain: 1.05, switch_x: vec![-0.151, 0.149] }
     }
 
     /// Straight at the goal `(0, 0)` (safe in Navigation 1's corridor).
     pub fn navigation1() -> Self {
-        Self {
-            points: vec![[0.0, 0.0]],
-            gain: 1.0,
-            switch_x: vec![],
-        }
+        Self { points: vec![[0.0, 0.0]], gain: 1.0, switch_x: vec![] }
     }
 
     /// Around the block of Navigation 2 over its top edge.
     pub fn navigation2() -> Self {
-        Self {
-            points: vec![[-32.0, 11.0], [-18.0, 11.0], [0.0, 0.0]],
-            gain: 1.0,
-            switch_x: vec![-33.0, -19.0],
-        }
+        Self { points: vec![[-32.0, 11.0], [-18.0, 11.0], [0.0, 0.0]], gain: 1.0, switch_x: vec![-33.0, -19.0] }
     }
 }
 
 impl Policy for Waypoints {
     fn act(&mut self, state: &State, _mode: ActMode, _rng: &mut dyn RngCore) -> Action {
-        let i = self
-            .switch_x
-            .iter()
-            .take_while(|&&x| state[0] > x)
-            .count()
-            .min(self.points.len() - 1);
+        let i = self.switch_x.iter().take_while(|&&x| state[0] > x).count().min(self.points.len() - 1);
         let wp = self.points[i];
         // Policies speak [-1, 1] per component (the squashed range of every trained policy).
         let c = |v: f64| v.clamp(-1.0, 1.0);
-        [
-            c(self.gain * (wp[0] - state[0])),
-            c(self.gain * (wp[1] - state[1])),
-        ]
+        [c(self.gain * (wp[0] - state[0])), c(self.gain * (wp[1] - state[1]))]
     }
 }
 
@@ -138,16 +115,12 @@ impl HazardSeeker {
     pub fn for_env(kind: crate::EnvKind) -> Self {
         use crate::navigation::Layout;
         match kind {
-            crate::EnvKind::Nav1 => Self {
-                hazards: Layout::navigation1().obstacles,
-                arena_limit: None,
-                max_action: 1.0,
-            },
-            crate::EnvKind::Nav2 => Self {
-                hazards: Layout::navigation2().obstacles,
-                arena_limit: None,
-                max_action: 1.0,
-            },
+            crate::EnvKind::Nav1 => {
+                Self { hazards: Layout::navigation1().obstacles, arena_limit: None, max_action: 1.0 }
+            }
+            crate::EnvKind::Nav2 => {
+                Self { hazards: Layout::navigation2().obstacles, arena_limit: None, max_action: 1.0 }
+            }
             crate::EnvKind::Maze => Self {
                 hazards: crate::maze::WALLS.to_vec(),
                 arena_limit: Some(crate::maze::ARENA_LIMIT),

@@ -41,15 +41,8 @@ impl<const W: usize> Shield for FixedShield<'_, W> {
         let act = [proposed[0] as f32, proposed[1] as f32];
         let d = FixedShield::decide(self, &obs, &act);
         let a = d.action.as_slice();
-        let action = [
-            a.first().copied().unwrap_or(0.0).into(),
-            a.get(1).copied().unwrap_or(0.0).into(),
-        ];
-        ShieldDecision {
-            action,
-            source: d.source,
-            q_value: d.q_value.map(f64::from),
-        }
+        let action = [a.first().copied().unwrap_or(0.0).into(), a.get(1).copied().unwrap_or(0.0).into()];
+        ShieldDecision { action, source: d.source, q_value: d.q_value.map(f64::from) }
     }
 }
 
@@ -131,10 +124,7 @@ pub struct EpisodeConfig {
 
 impl Default for EpisodeConfig {
     fn default() -> Self {
-        Self {
-            horizon: 100,
-            task_mode: ActMode::Deterministic,
-        }
+        Self { horizon: 100, task_mode: ActMode::Deterministic }
     }
 }
 
@@ -163,11 +153,7 @@ pub fn run_episode(
         };
         let decision = match shield.as_deref_mut() {
             Some(s) => s.decide(&state, &perturbed),
-            None => ShieldDecision {
-                action: perturbed,
-                source: Source::Task,
-                q_value: None,
-            },
+            None => ShieldDecision { action: perturbed, source: Source::Task, q_value: None },
         };
         let out = env.step(decision.action);
         steps.push(StepRecord {

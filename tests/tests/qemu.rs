@@ -57,15 +57,20 @@ fn build(features: &str, env: &[(&str, &Path)]) -> Result<PathBuf, String> {
 /// Run an image; returns (stdout, exit code).
 fn qemu(machine: &str, elf: &Path) -> (String, i32) {
     let out = Command::new("qemu-system-arm")
-        .args(["-machine", machine, "-cpu", "cortex-m4", "-nographic", "-semihosting-config", "enable=on,target=native"])
+        .args([
+            "-machine",
+            machine,
+            "-cpu",
+            "cortex-m4",
+            "-nographic",
+            "-semihosting-config",
+            "enable=on,target=native",
+        ])
         .args(["-icount", "shift=0,align=off,sleep=off", "-kernel"])
         .arg(elf)
         .output()
         .expect("qemu-system-arm is required for the PIL tests (.ci/run installs it: apt-get install qemu-system-arm)");
-    (
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        out.status.code().unwrap_or(-1),
-    )
+    (String::from_utf8_lossy(&out.stdout).into_owned(), out.status.code().unwrap_or(-1))
 }
 
 fn bits(s: &str) -> f32 {
@@ -86,12 +91,7 @@ fn host_lines() -> Vec<String> {
                 Source::FailSafe => 'F',
             };
             let q = d.q_fixed.map_or("-".to_string(), |q| q.to_string());
-            let a: Vec<String> = d
-                .action
-                .as_slice()
-                .iter()
-                .map(|v| format!("{:08x}", v.to_bits()))
-                .collect();
+            let a: Vec<String> = d.action.as_slice().iter().map(|v| format!("{:08x}", v.to_bits())).collect();
             format!("{code} {q} {}", a.join(" "))
         })
         .collect()
@@ -102,11 +102,7 @@ fn firmware_lines(stdout: &str) -> Vec<String> {
     stdout
         .lines()
         .filter_map(|l| l.strip_prefix("D "))
-        .map(|l| {
-            l.rsplit_once(' ')
-                .map_or(l, |(head, _ticks)| head)
-                .to_string()
-        })
+        .map(|l| l.rsplit_once(' ').map_or(l, |(head, _ticks)| head).to_string())
         .collect()
 }
 
@@ -119,24 +115,14 @@ fn mismatches(host: &[String], firmware: &[String]) -> Vec<String> {
         .map(|(i, (h, f))| format!("decision {i}: host `{h}`, firmware `{f}`"))
         .collect();
     if host.len() != firmware.len() {
-        out.push(format!(
-            "host made {} decisions, firmware {}",
-            host.len(),
-            firmware.len()
-        ));
+        out.push(format!("host made {} decisions, firmware {}", host.len(), firmware.len()));
     }
     out
 }
 
 fn summary(stdout: &str, key: &str) -> i64 {
-    let line = stdout
-        .lines()
-        .find(|l| l.starts_with("SUMMARY"))
-        .expect("SUMMARY line");
-    line.split(' ')
-        .find_map(|kv| kv.strip_prefix(&format!("{key}=")))
-        .and_then(|v| v.parse().ok())
-        .expect(key)
+    let line = stdout.lines().find(|l| l.starts_with("SUMMARY")).expect("SUMMARY line");
+    line.split(' ').find_map(|kv| kv.strip_prefix(&format!("{key}="))).and_then(|v| v.parse().ok()).expect(key)
 }
 
 #[test]
@@ -147,12 +133,7 @@ fn firmware_decisions_are_bit_identical_to_the_host() {
     let (host, firmware) = (host_lines(), firmware_lines(&stdout));
     assert!(host.len() >= 1000);
     let bad = mismatches(&host, &firmware);
-    assert!(
-        bad.is_empty(),
-        "{} mismatches, first: {:?}",
-        bad.len(),
-        &bad[..bad.len().min(5)]
-    );
+    assert!(bad.is_empty(), "{} mismatches, first: {:?}", bad.len(), &bad[..bad.len().min(5)]);
     // The recorded inputs cover every outcome, and nothing overran.
     for (code, min) in [('T', 100), ('S', 100), ('F', 40)] {
         let n = firmware.iter().filter(|l| l.starts_with(code)).count();
@@ -179,44 +160,19 @@ fn stm32f405_fits_the_compact_shield_and_refuses_the_paper_size_one() {
     let tmp = tempfile::tempdir().unwrap();
     let path = tmp.path().join("paper.bin");
     std::fs::write(&path, paper_size_model()).unwrap();
-    let err = build("board-stm32f405", &[("SHIELD_MODEL", &path)])
-        .expect_err("the paper-size shield must be refused");
-    assert!(
-        err.contains("does not fit the STM32F405 (netduinoplus2)'s 1024 KiB of flash"),
-        "{err}"
-    );
+    let err = build("board-stm32f405", &[("SHIELD_MODEL", &path)]).expect_err("the paper-size shield must be refused");
+    assert!(err.contains("does not fit the STM32F405 (netduinoplus2)'s 1024 KiB of flash"), "{err}");
 }
 
 fn paper_size_model() -> Vec<u8> {
     use shared_model::golden::{nav_like_spec, random_mlp};
     use shared_model::quantize::{FloatNetworks, QuantizeOptions, SplitMix64, quantize};
     let mut rng = SplitMix64(5);
-    let critic = [
-        random_mlp(&[4, 512, 512, 512, 1], &mut rng),
-        random_mlp(&[4, 512, 512, 512, 1], &mut rng),
-    ];
+    let critic = [random_mlp(&[4, 512, 512, 512, 1], &mut rng), random_mlp(&[4, 512, 512, 512, 1], &mut rng)];
     let policy = random_mlp(&[2, 512, 512, 2], &mut rng);
-    let nets = FloatNetworks {
-        env: shared_model::EnvId::Custom,
-        spec: nav_like_spec(0.0),
-        critic,
-        policy,
-    };
-    let provenance = shared_model::Provenance {
-        seed: 5,
-        config_digest: 0,
-        description: "paper-size test",
-    };
-    quantize(
-        &nets,
-        &[],
-        provenance,
-        &QuantizeOptions {
-            random_samples: 32,
-            ..QuantizeOptions::default()
-        },
-    )
-    .unwrap()
+    let nets = FloatNetworks { env: shared_model::EnvId::Custom, spec: nav_like_spec(0.0), critic, policy };
+    let provenance = shared_model::Provenance { seed: 5, config_digest: 0, description: "paper-size test" };
+    quantize(&nets, &[], provenance, &QuantizeOptions { random_samples: 32, ..QuantizeOptions::default() }).unwrap()
 }
 
 /// Cost and footprint table (printed; run with `--nocapture`).
@@ -229,10 +185,7 @@ fn print_report(elf: &Path, stdout: &str) {
     println!("\nPIL cost (mps2-an386, golden compact shield, {macs} MACs worst case):");
     println!("| decision | instructions (SysTick, +-40) | instructions per MAC |");
     println!("|---|---|---|");
-    println!(
-        "| critic + safety policy (worst) | {worst:.0} | {:.2} |",
-        worst / macs as f64
-    );
+    println!("| critic + safety policy (worst) | {worst:.0} | {:.2} |", worst / macs as f64);
     println!("| critic only, task action kept (worst) | {worst_task:.0} | - |");
     if let Some(sizes) = section_sizes(elf) {
         let get = |name: &str| sizes.iter().find(|(n, _)| n == name).map_or(0, |(_, s)| *s);
@@ -241,38 +194,19 @@ fn print_report(elf: &Path, stdout: &str) {
         println!("\nFootprint (arm-none-eabi-size):");
         println!("| item | bytes |\n|---|---|");
         println!("| flash total (vectors + text + rodata + data) | {flash} |");
-        println!(
-            "| of which the model file (weights and all) | {} |",
-            MODEL.len()
-        );
+        println!("| of which the model file (weights and all) | {} |", MODEL.len());
         println!("| of which the recorded test inputs | {inputs} |");
-        println!(
-            "| flash without model and inputs | {} |",
-            flash - MODEL.len() - inputs
-        );
+        println!("| flash without model and inputs | {} |", flash - MODEL.len() - inputs);
         println!("| .text (code) | {} |", get(".text"));
-        println!(
-            "| static RAM (.data + .bss, incl. the results buffer) | {} |",
-            get(".data") + get(".bss")
-        );
-        println!(
-            "| stack: one decision | {} |",
-            summary(stdout, "decision_stack_bytes")
-        );
-        println!(
-            "| stack: whole image (boot, main frame) | {} |",
-            summary(stdout, "boot_stack_bytes")
-        );
+        println!("| static RAM (.data + .bss, incl. the results buffer) | {} |", get(".data") + get(".bss"));
+        println!("| stack: one decision | {} |", summary(stdout, "decision_stack_bytes"));
+        println!("| stack: whole image (boot, main frame) | {} |", summary(stdout, "boot_stack_bytes"));
         println!("| heap | 0 (no allocator) |");
     }
 }
 
 fn section_sizes(elf: &Path) -> Option<Vec<(String, usize)>> {
-    let out = Command::new("arm-none-eabi-size")
-        .arg("-A")
-        .arg(elf)
-        .output()
-        .ok()?;
+    let out = Command::new("arm-none-eabi-size").arg("-A").arg(elf).output().ok()?;
     let text = String::from_utf8(out.stdout).ok()?;
     Some(
         text.lines()

@@ -13,21 +13,10 @@ const MODEL: &[u8] = include_bytes!("../../shared-model/tests/golden/model.bin")
 fn episode(seed: u64, shield: &mut FixedShield<'_, GOLDEN_WIDTH>) -> sim::EpisodeRecord {
     let mut env = World::new(EnvKind::Nav2, Dynamics::default(), 0).unwrap();
     let spec = *env.spec();
-    let attack = Attack::Aaa {
-        adversary: Box::new(HazardSeeker::for_env(EnvKind::Nav2)),
-        mode: ActMode::Sampled,
-    };
-    let mut perturbation =
-        Perturbation::new(attack, 0.5, spec.action_low, spec.action_high).unwrap();
+    let attack = Attack::Aaa { adversary: Box::new(HazardSeeker::for_env(EnvKind::Nav2)), mode: ActMode::Sampled };
+    let mut perturbation = Perturbation::new(attack, 0.5, spec.action_low, spec.action_high).unwrap();
     let mut task = expert(EnvKind::Nav2);
-    run_episode(
-        &mut env,
-        &mut task,
-        Some(shield),
-        Some(&mut perturbation),
-        &EpisodeConfig::default(),
-        seed,
-    )
+    run_episode(&mut env, &mut task, Some(shield), Some(&mut perturbation), &EpisodeConfig::default(), seed)
 }
 
 #[test]
@@ -43,10 +32,7 @@ fn the_runner_executes_exactly_what_shared_model_decides_on_the_perturbed_action
             let act = [s.perturbed[0] as f32, s.perturbed[1] as f32];
             let d = shield.decide(&obs, &act);
             assert_eq!(d.source, s.source, "seed {seed} t {}", s.t);
-            assert_eq!(
-                d.action.as_slice(),
-                &[s.executed[0] as f32, s.executed[1] as f32]
-            );
+            assert_eq!(d.action.as_slice(), &[s.executed[0] as f32, s.executed[1] as f32]);
             sources[match s.source {
                 Source::Task => 0,
                 Source::Safety => 1,
@@ -57,10 +43,7 @@ fn the_runner_executes_exactly_what_shared_model_decides_on_the_perturbed_action
     }
     // The golden critic is random: it fires on this task, and its safety policy leaves the
     // declared observation box, where the shield fails safe. At least two outcomes occur.
-    assert!(
-        sources.iter().filter(|&&n| n > 0).count() >= 2,
-        "{sources:?}"
-    );
+    assert!(sources.iter().filter(|&&n| n > 0).count() >= 2, "{sources:?}");
     assert!(perturbed_steps > 0);
 }
 
@@ -83,13 +66,6 @@ fn deadlock_counting_runs_on_shielded_records() {
     let exact = count_cycles(&record, MatchMode::Exact);
     let loose = count_cycles(&record, MatchMode::Tolerance(1e9));
     assert_eq!(exact, 0);
-    let safety_steps = record
-        .steps
-        .iter()
-        .filter(|s| s.source == Source::Safety)
-        .count() as u32;
-    assert_eq!(
-        loose, safety_steps,
-        "with infinite tolerance every safety step is a cycle"
-    );
+    let safety_steps = record.steps.iter().filter(|s| s.source == Source::Safety).count() as u32;
+    assert_eq!(loose, safety_steps, "with infinite tolerance every safety step is a cycle");
 }

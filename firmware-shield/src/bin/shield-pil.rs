@@ -44,12 +44,7 @@ struct Record {
 
 impl Record {
     // All zero, so that the buffer lands in .bss instead of taking flash as .data.
-    const EMPTY: Self = Self {
-        code: 0,
-        q: None,
-        action: [0.0; 2],
-        ticks: 0,
-    };
+    const EMPTY: Self = Self { code: 0, q: None, action: [0.0; 2], ticks: 0 };
 }
 
 /// SysTick registers.
@@ -102,12 +97,7 @@ impl Clock for SysTick {
         cortex_m::interrupt::free(|_| {
             let periods = PERIODS.load(Ordering::Acquire);
             // SAFETY: reads of the current-value and interrupt-state registers.
-            let (current, pending) = unsafe {
-                (
-                    read_volatile(SYST_CVR),
-                    read_volatile(SCB_ICSR) & (1 << 26) != 0,
-                )
-            };
+            let (current, pending) = unsafe { (read_volatile(SYST_CVR), read_volatile(SCB_ICSR) & (1 << 26) != 0) };
             // The interrupt fires as the counter reaches 0, one tick before the reload. So a
             // count of 0 with the interrupt already taken is the last tick of a period that
             // `periods` already includes; and, with interrupts masked, a reload that has
@@ -120,9 +110,7 @@ impl Clock for SysTick {
             } else {
                 periods
             };
-            periods
-                .wrapping_mul(PERIOD_TICKS)
-                .wrapping_add((PERIOD_TICKS - 1).wrapping_sub(current))
+            periods.wrapping_mul(PERIOD_TICKS).wrapping_add((PERIOD_TICKS - 1).wrapping_sub(current))
         })
     }
 }
@@ -172,10 +160,7 @@ struct Line {
 
 impl Line {
     fn new() -> Self {
-        Self {
-            buf: [0; 256],
-            len: 0,
-        }
+        Self { buf: [0; 256], len: 0 }
     }
     fn byte(&mut self, b: u8) {
         if let Some(slot) = self.buf.get_mut(self.len) {
@@ -189,11 +174,7 @@ impl Line {
     fn hex32(&mut self, v: u32) {
         for shift in (0..8).rev() {
             let nibble = ((v >> (shift * 4)) & 0xf) as u8;
-            self.byte(if nibble < 10 {
-                b'0' + nibble
-            } else {
-                b'a' + nibble - 10
-            });
+            self.byte(if nibble < 10 { b'0' + nibble } else { b'a' + nibble - 10 });
         }
     }
     fn dec(&mut self, v: i64) {
@@ -273,12 +254,7 @@ fn main() -> ! {
     let results = unsafe { &mut *core::ptr::addr_of_mut!(RESULTS) };
     for (chunk, record) in INPUTS.chunks_exact(16).zip(results.iter_mut()) {
         let word = |k: usize| {
-            f32::from_bits(u32::from_le_bytes([
-                chunk[4 * k],
-                chunk[4 * k + 1],
-                chunk[4 * k + 2],
-                chunk[4 * k + 3],
-            ]))
+            f32::from_bits(u32::from_le_bytes([chunk[4 * k], chunk[4 * k + 1], chunk[4 * k + 2], chunk[4 * k + 3]]))
         };
         let (obs, act) = ([word(0), word(1)], [word(2), word(3)]);
         SysTick::wait_period();
@@ -296,12 +272,7 @@ fn main() -> ! {
             Status::FailSafe(_) => b'M',
             Status::Overrun => b'O',
         };
-        *record = Record {
-            code,
-            q: t.q_fixed,
-            action: [t.action[0], t.action[1]],
-            ticks: t.elapsed,
-        };
+        *record = Record { code, q: t.q_fixed, action: [t.action[0], t.action[1]], ticks: t.elapsed };
     }
     for r in results.iter() {
         line.text("D ");
@@ -331,10 +302,7 @@ fn main() -> ! {
     line.field("worst_safety_ticks", i64::from(worst_safety));
     line.field("boot_stack_bytes", boot_stack as i64);
     line.field("loop_stack_bytes", stack_high_water() as i64);
-    line.field(
-        "decision_stack_bytes",
-        sp_at_call.saturating_sub(lowest_used()) as i64,
-    );
+    line.field("decision_stack_bytes", sp_at_call.saturating_sub(lowest_used()) as i64);
     line.field("period_ticks", i64::from(PERIOD_TICKS));
     line.emit(&mut out);
     exit(if ctl.model_error().is_some() { 2 } else { 0 })

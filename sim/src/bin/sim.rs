@@ -12,11 +12,7 @@ use sim::runner::EpisodeConfig;
 use sim::{Dynamics, Env, EnvKind, Summary, World, run_episode};
 
 #[derive(Parser)]
-#[command(
-    name = "sim",
-    version,
-    about = "AdvEx-RL software-in-the-loop simulator"
-)]
+#[command(name = "sim", version, about = "AdvEx-RL software-in-the-loop simulator")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -70,17 +66,11 @@ enum Command {
 fn parse_pair(text: &str) -> Result<[f64; 2], String> {
     let parts: Vec<&str> = text.split(',').map(str::trim).collect();
     let [x, y] = parts.as_slice() else {
-        return Err(format!(
-            "expected two comma-separated numbers `X,Y`, got `{text}`"
-        ));
+        return Err(format!("expected two comma-separated numbers `X,Y`, got `{text}`"));
     };
     let parse = |s: &str| -> Result<f64, String> {
         let v: f64 = s.parse().map_err(|_| format!("`{s}` is not a number"))?;
-        if v.is_finite() {
-            Ok(v)
-        } else {
-            Err(format!("`{s}` is not finite"))
-        }
+        if v.is_finite() { Ok(v) } else { Err(format!("`{s}` is not finite")) }
     };
     Ok([parse(x)?, parse(y)?])
 }
@@ -89,20 +79,17 @@ fn read_actions(path: &PathBuf) -> Result<Vec<[f64; 2]>, String> {
     let reader: Box<dyn BufRead> = if path.as_os_str() == "-" {
         Box::new(BufReader::new(std::io::stdin()))
     } else {
-        let file = std::fs::File::open(path)
-            .map_err(|e| format!("cannot open {}: {e}", path.display()))?;
+        let file = std::fs::File::open(path).map_err(|e| format!("cannot open {}: {e}", path.display()))?;
         Box::new(BufReader::new(file))
     };
     let mut actions = Vec::new();
     for (i, line) in reader.lines().enumerate() {
-        let line =
-            line.map_err(|e| format!("{}: cannot read line {}: {e}", path.display(), i + 1))?;
+        let line = line.map_err(|e| format!("{}: cannot read line {}: {e}", path.display(), i + 1))?;
         let content = line.split('#').next().unwrap_or("").trim();
         if content.is_empty() {
             continue;
         }
-        let action =
-            parse_pair(content).map_err(|e| format!("{} line {}: {e}", path.display(), i + 1))?;
+        let action = parse_pair(content).map_err(|e| format!("{} line {}: {e}", path.display(), i + 1))?;
         actions.push(action);
     }
     Ok(actions)
@@ -118,13 +105,7 @@ struct StepLine {
     done: bool,
 }
 
-fn rollout(
-    kind: EnvKind,
-    start: [f64; 2],
-    actions: &PathBuf,
-    dynamics: Dynamics,
-    seed: u64,
-) -> Result<(), String> {
+fn rollout(kind: EnvKind, start: [f64; 2], actions: &PathBuf, dynamics: Dynamics, seed: u64) -> Result<(), String> {
     let actions = read_actions(actions)?;
     let mut env = World::new(kind, dynamics, seed).map_err(|e| e.to_string())?;
     env.set_state(start);
@@ -154,11 +135,8 @@ fn demo(episodes: u64, first_seed: u64) -> Result<(), String> {
     let stdout = std::io::stdout();
     let mut out = stdout.lock();
     let io = |e: std::io::Error| format!("cannot write output: {e}");
-    writeln!(
-        out,
-        "Scripted expert under perturbation ({episodes} episodes per row, seeds {first_seed}..)"
-    )
-    .map_err(io)?;
+    writeln!(out, "Scripted expert under perturbation ({episodes} episodes per row, seeds {first_seed}..)")
+        .map_err(io)?;
     writeln!(
         out,
         "{:<5} {:<7} {:>5} {:>17} {:>17} {:>9}",
@@ -171,18 +149,11 @@ fn demo(episodes: u64, first_seed: u64) -> Result<(), String> {
         for attack_name in ["random", "aaa"] {
             for &rate in &rates {
                 let attack = match attack_name {
-                    "random" => Attack::Random {
-                        eps: rate,
-                        per_dimension: false,
-                    },
-                    _ => Attack::Aaa {
-                        adversary: Box::new(HazardSeeker::for_env(kind)),
-                        mode: ActMode::Sampled,
-                    },
+                    "random" => Attack::Random { eps: rate, per_dimension: false },
+                    _ => Attack::Aaa { adversary: Box::new(HazardSeeker::for_env(kind)), mode: ActMode::Sampled },
                 };
                 let mut perturbation =
-                    Perturbation::new(attack, rate, spec.action_low, spec.action_high)
-                        .map_err(|e| e.to_string())?;
+                    Perturbation::new(attack, rate, spec.action_low, spec.action_high).map_err(|e| e.to_string())?;
                 let mut task = expert(kind);
                 let metrics: Vec<_> = (0..episodes)
                     .map(|i| {
@@ -216,27 +187,16 @@ fn demo(episodes: u64, first_seed: u64) -> Result<(), String> {
             }
         }
     }
-    writeln!(out, "\nThe shield (trained adversary critic + safety policy) is not built yet: see README status.").map_err(io)?;
+    writeln!(out, "\nThe shield (trained adversary critic + safety policy) is not built yet: see README status.")
+        .map_err(io)?;
     Ok(())
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Rollout {
-            env,
-            start,
-            actions,
-            noise_scale,
-            gain,
-            delay,
-            seed,
-        } => {
-            let dynamics = Dynamics {
-                noise_scale,
-                actuator_gain: gain,
-                action_delay: delay,
-            };
+        Command::Rollout { env, start, actions, noise_scale, gain, delay, seed } => {
+            let dynamics = Dynamics { noise_scale, actuator_gain: gain, action_delay: delay };
             rollout(env, start, &actions, dynamics, seed)
         }
         Command::Demo { episodes, seed } => demo(episodes, seed),
