@@ -219,7 +219,7 @@ mod dsp {
         let x8 = x.chunks_exact(8);
         let (w_tail, x_tail) = (w16.remainder(), x8.remainder());
         let word = |w: &[u8], k: usize| -> u32 {
-            w.get(k..k + 4).and_then(|b| <[u8; 4]>::try_from(b).ok()).map_or(0, u32::from_le_bytes)
+            w.get(k..k.wrapping_add(4)).and_then(|b| <[u8; 4]>::try_from(b).ok()).map_or(0, u32::from_le_bytes)
         };
         for (w, xx) in w16.zip(x8) {
             if let [x0, x1, x2, x3, x4, x5, x6, x7] = *xx {
