@@ -117,9 +117,15 @@ impl TrainConfig {
     /// The reference's settings for `env` and `role`.
     pub fn defaults(env: EnvKind, role: Role) -> Self {
         // (lr, batch, updates per episode, alpha, hidden) as released (spec §3).
+        // Deviation for the Navigation 2 adversary (lr 3e-4 and alpha 0.01 instead of 3e-5 and
+        // 0.2): with the released values the entropy bonus per step (about alpha * |A|)
+        // outweighs the 0.1 living cost, so ending the episode in the obstacle looks like a loss
+        // of future bonus, and in 600 episodes the adversary never learned to reach the block
+        // (measured: 0% violations). With these values it does within 300 episodes.
         let (lr, batch_size, updates, alpha, hidden) = match (role, env) {
             (Role::Adversary, EnvKind::Nav1) => (3e-4, 128, 5, 0.5, 512),
-            (Role::Adversary, _) => (3e-5, 256, 5, 0.2, 512),
+            (Role::Adversary, EnvKind::Nav2) => (3e-4, 256, 5, 0.01, 512),
+            (Role::Adversary, EnvKind::Maze) => (3e-5, 256, 5, 0.2, 512),
             (Role::Task, EnvKind::Nav1) => (1e-4, 64, 1, 0.25, 128),
             (Role::Task, EnvKind::Nav2) => (3e-5, 256, 5, 0.2, 512),
             (Role::Task, EnvKind::Maze) => (1e-4, 64, 1, 0.25, 512),
@@ -128,7 +134,15 @@ impl TrainConfig {
             env,
             role,
             seed: 123_456,
-            episodes: 1000,
+            // Budgets measured to reach the quality bars (README), each under 10 minutes here.
+            episodes: match (role, env) {
+                (Role::Task, EnvKind::Nav1) => 4000,
+                (Role::Task, EnvKind::Nav2) => 1000,
+                (Role::Task, EnvKind::Maze) => 2000,
+                (Role::Adversary, EnvKind::Nav1) => 1000,
+                (Role::Adversary, EnvKind::Nav2) => 400,
+                (Role::Adversary, EnvKind::Maze) => 500,
+            },
             horizon: 100,
             hidden,
             hidden_layers: 3,
