@@ -49,6 +49,26 @@ pub mod replay;
 pub mod sac;
 pub mod train;
 
+/// Keep freed memory in the heap instead of returning it to the kernel.
+///
+/// candle allocates a fresh buffer for every op and frees it soon after. With glibc's defaults
+/// the larger ones are mmapped and unmapped each time, and the heap is trimmed eagerly, so every
+/// update faults in (and the kernel zeroes) hundreds of megabytes: the candle probe counted ~860k
+/// minor faults per 200 updates. Measured here, this does as well as mimalloc with eager commit.
+/// Called once by [`train::train`] and by the binary; harmless to call again.
+pub fn keep_freed_memory() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        // SAFETY: mallopt only changes allocator thresholds; it is thread-safe in glibc.
+        #[allow(unsafe_code)]
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+            libc::mallopt(libc::M_TOP_PAD, 256 << 20);
+        }
+    });
+}
+
 /// Everything that can go wrong in the trainer.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {

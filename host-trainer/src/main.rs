@@ -8,21 +8,6 @@ use host_trainer::config::{Role, TrainConfig};
 use host_trainer::train::{TrainOptions, evaluate, load_best, load_config, train};
 use sim::EnvKind;
 
-/// candle allocates a fresh buffer for every op and frees it soon after. With glibc's defaults
-/// the larger ones are mmapped and unmapped each time, and the heap is trimmed eagerly, so every
-/// update faults in (and the kernel zeroes) hundreds of megabytes: the candle probe counted ~860k
-/// minor faults per 200 updates. Keeping freed memory in the heap removes that; measured here it
-/// does as well as mimalloc with eager commit (`host-trainer bench`).
-fn keep_freed_memory() {
-    // SAFETY: mallopt only changes allocator thresholds; called before any other thread exists.
-    #[allow(unsafe_code)]
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_TOP_PAD, 256 << 20);
-    }
-}
-
 #[derive(Parser)]
 #[command(name = "host-trainer", version, about = "Train the AdvEx-RL agents: SAC task policy and adversary")]
 struct Cli {
@@ -157,7 +142,7 @@ fn report(summary: host_trainer::train::TrainSummary) -> Result<(), host_trainer
 }
 
 fn main() -> ExitCode {
-    keep_freed_memory();
+    host_trainer::keep_freed_memory();
     // candle reads the thread count from the environment on every matmul when unset (a
     // /proc/cpuinfo parse each time, candle probe); one thread is also the fastest here.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {

@@ -265,6 +265,7 @@ pub struct TrainSummary {
 
 /// Train a SAC agent into a run directory (fresh, or resumed from its last checkpoint).
 pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummary> {
+    crate::keep_freed_memory();
     let out = &options.out;
     let started = Instant::now();
     let device = Device::Cpu;
