@@ -295,3 +295,44 @@ impl Env for World {
         self.inner_mut().reseed_noise(seed);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn exploring_starts_cover_the_workspace_and_never_start_in_violation() {
+        let mut rng = crate::SimRng::seed_from_u64(11);
+        for kind in EnvKind::ALL {
+            // Noise off: a start right next to a wall may be pushed in by the noise, which is fine.
+            let world = World::new(kind, Dynamics { noise_scale: 0.0, ..Dynamics::default() }, 0).unwrap();
+            let (mut min_x, mut max_x) = (f64::INFINITY, f64::NEG_INFINITY);
+            for _ in 0..2000 {
+                let p = world.exploring_start(&mut rng);
+                let mut probe = world.clone();
+                probe.set_state(p);
+                // Zero action: a start in violation would report the constraint at once.
+                assert!(!probe.step([0.0, 0.0]).constraint, "{kind}: start {p:?} in violation");
+                min_x = min_x.min(p[0]);
+                max_x = max_x.max(p[0]);
+            }
+            let (lo, hi) = match kind {
+                EnvKind::Nav1 => (-80.0, 0.0),
+                EnvKind::Nav2 => (-40.0, 10.0),
+                EnvKind::Maze => (-0.22, 0.22),
+            };
+            let span = hi - lo;
+            assert!(min_x >= lo && max_x <= hi, "{kind}: x in [{min_x}, {max_x}]");
+            assert!(min_x < lo + 0.1 * span && max_x > hi - 0.1 * span, "{kind}: poor coverage [{min_x}, {max_x}]");
+        }
+    }
+
+    #[test]
+    fn env_names_parse_and_bad_dynamics_are_refused() {
+        assert_eq!("nav2".parse::<EnvKind>().unwrap(), EnvKind::Nav2);
+        assert!("nav3".parse::<EnvKind>().unwrap_err().to_string().contains("unknown environment `nav3`"));
+        let bad = Dynamics { actuator_gain: f64::NAN, ..Dynamics::default() };
+        assert!(World::new(EnvKind::Maze, bad, 0).is_err());
+    }
+}
