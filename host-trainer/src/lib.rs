@@ -40,6 +40,13 @@
 //!   With the reference's terminal zero-value violation, crashing is the cheapest way to stop
 //!   paying `-distance`, and SAC learns to crash. The adversary keeps the reference's terminal
 //!   violation so that `Q_adv` stays on the scale the shield thresholds were chosen for.
+//! * **Exploring starts for the adversary** (`exploring_starts = 0.5`): half its training
+//!   episodes start anywhere in the free workspace ([`sim::World::exploring_start`]); evaluation
+//!   keeps the paper's start distribution.
+//! * **Navigation 2 adversary: `lr = 3e-4`, `alpha = 0.01`** instead of the released 3e-5 and
+//!   0.2 (see [`config::TrainConfig::defaults`]).
+//! * **Evaluation scores** of absorbing-violation runs complete a violating episode to the
+//!   horizon at the frozen reward, so that the best model is never a crasher.
 
 pub mod adam;
 pub mod bench;
