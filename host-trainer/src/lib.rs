@@ -15,7 +15,7 @@
 //! * [`replay`]: the uniform replay buffer, sampled without replacement.
 //! * [`train`]: the training loop behind `host-trainer train`: run directories, `metrics.csv`,
 //!   atomic checkpoints, resume, evaluation and the best model, progress bar.
-//! * [`bench`]: `host-trainer bench`, updates per second and env steps per second.
+//! * [`bench`](mod@bench): `host-trainer bench`, updates per second and env steps per second.
 //!
 //! ## Invariants
 //!
