@@ -4,7 +4,7 @@
 //! environments constant for constant (see `shared/reference/advex-rl-spec.md` sections 1, 6, 7
 //! and 8) and wraps them in the machinery of an experiment:
 //!
-//! * [`env`]: the [`Env`] abstraction and [`World`], the concrete environments behind it;
+//! * [`env`](mod@env): the [`Env`] abstraction and [`World`], the concrete environments behind it;
 //!   [`navigation`] (Navigation 1 and 2) and [`maze`] (the MuJoCo point-mass maze as an exact
 //!   2-D model); [`Dynamics`] variants (noise scale, actuator gain, one-step delay) as data.
 //! * [`perturbation`]: action-channel middleware with its own seeded RNG: `Random` (the

@@ -8,7 +8,7 @@
 //! * [`Attack::Aaa`]: `a <- adversary(s)`, sampled (as the AdvEx-RL tests) or mean (as the
 //!   baseline tests), and then not clipped (the plant clips).
 //!
-//! In the paper rate and eps are tied (`eps = rate`), which [`Perturbation::tied`] builds. The
+//! In the paper rate and eps are tied (`eps = rate`), which [`Perturbation::tied_random`] builds. The
 //! perturbation owns its RNG, reseeded per episode by the runner, so the attack sequence does not
 //! depend on what the policies or the plant draw.
 
