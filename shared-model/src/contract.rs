@@ -429,16 +429,14 @@ impl<'a> Model<'a> {
 }
 
 /// `ceil(threshold * 2^frac)`, saturated to `i32`.
+///
+/// In `f32`: scaling by a power of two is exact (barring overflow, which saturates anyway), and
+/// `ceilf` is exact, so this equals the real-number result, without pulling soft `f64` into
+/// the firmware.
 pub fn threshold_to_fixed(threshold: f32, frac: u8) -> i32 {
-    let scaled = libm::ldexp(f64::from(threshold), i32::from(frac));
-    let t = libm::ceil(scaled);
-    if t >= f64::from(i32::MAX) {
-        i32::MAX
-    } else if t <= f64::from(i32::MIN) {
-        i32::MIN
-    } else {
-        t as i32
-    }
+    let t = libm::ceilf(libm::ldexpf(threshold, i32::from(frac)));
+    // 2^31 is exactly representable; `as` saturates and maps NaN (refused at validation) to 0.
+    if t >= 2_147_483_648.0 { i32::MAX } else { t as i32 }
 }
 
 #[cfg(test)]

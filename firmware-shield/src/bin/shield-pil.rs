@@ -181,8 +181,10 @@ impl Line {
         if v < 0 {
             self.byte(b'-');
         }
+        // Every printed value fits 32 bits; u32 division keeps the 64-bit division routine out
+        // of the image.
         let mut digits = [0u8; 20];
-        let mut n = v.unsigned_abs();
+        let mut n = u32::try_from(v.unsigned_abs()).unwrap_or(u32::MAX);
         let mut k = 0;
         loop {
             digits[k] = b'0' + (n % 10) as u8;
