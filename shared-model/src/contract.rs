@@ -211,27 +211,15 @@ impl LayerData<'_> {
         if self.in_frac > MAX_FRAC || self.out_frac > MAX_FRAC {
             return Err(Error::BadQuantisation);
         }
-        let limit = crate::fixed::BIAS_LIMIT;
-        let bias_ok = self
-            .bias
-            .chunks_exact(8)
-            .map(|b| <[u8; 8]>::try_from(b).map_or(0, i64::from_le_bytes))
-            .all(|b| (limit.wrapping_neg()..=limit).contains(&b));
-        if !bias_ok {
+        // The accumulator's overflow analysis bounds biases and wide weights; checked once here so
+        // that the kernel needs neither saturating adds nor a clamp per weight.
+        let bias = |b: &[u8]| <[u8; 8]>::try_from(b).map_or(0, i64::from_le_bytes);
+        let wide = |w: &[u8]| <[u8; 4]>::try_from(w).map_or(0, |w| i64::from(i32::from_le_bytes(w)));
+        if !all_within(self.bias, 8, bias, crate::fixed::BIAS_LIMIT)
+            || (self.weight_bytes == 4
+                && !all_within(self.weights, 4, wide, i64::from(crate::fixed::WIDE_WEIGHT_LIMIT)))
+        {
             return Err(Error::BadQuantisation);
-        }
-        // The accumulator's overflow analysis bounds wide weights; checked once here so that the
-        // kernel need not clamp each one.
-        if self.weight_bytes == 4 {
-            let limit = crate::fixed::WIDE_WEIGHT_LIMIT;
-            let in_range = self
-                .weights
-                .chunks_exact(4)
-                .map(|w| <[u8; 4]>::try_from(w).map_or(0, i32::from_le_bytes))
-                .all(|w| (limit.wrapping_neg()..=limit).contains(&w));
-            if !in_range {
-                return Err(Error::BadQuantisation);
-            }
         }
         for &wf in self.weight_frac {
             let shift = i32::from(self.in_frac).saturating_add(i32::from(wf)).saturating_sub(i32::from(self.out_frac));
@@ -241,6 +229,11 @@ impl LayerData<'_> {
         }
         Ok(())
     }
+}
+
+/// Whether every little-endian integer of `width` bytes in `bytes` is within `+-limit`.
+fn all_within(bytes: &[u8], width: usize, decode: impl Fn(&[u8]) -> i64, limit: i64) -> bool {
+    bytes.chunks_exact(width).all(|chunk| (limit.wrapping_neg()..=limit).contains(&decode(chunk)))
 }
 
 /// A network: a short list of layers.

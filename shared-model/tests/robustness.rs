@@ -147,3 +147,32 @@ fn provenance_round_trips() {
     assert_eq!(model.body().env, EnvId::Custom);
     assert_eq!(model.body().macs(), 2 * (4 * 32 + 32 * 32 * 2 + 32) + (2 * 32 + 32 * 32 + 32 * 2));
 }
+
+#[test]
+fn out_of_range_biases_and_wide_weights_are_refused() {
+    let model = Model::parse(MODEL).unwrap();
+    let layer = model.body().critic[0][0];
+    assert_eq!(layer.weight_bytes, 4, "the golden input layer uses wide weights");
+
+    let mut bias = layer.bias.to_vec();
+    bias[..8].copy_from_slice(&((1i64 << 61) + 1).to_le_bytes());
+    let mut body = model.body().clone();
+    body.critic[0][0].bias = &bias;
+    assert_eq!(body.validate(), Err(Error::BadQuantisation));
+
+    let mut weights = layer.weights.to_vec();
+    weights[..4].copy_from_slice(&((1i32 << 24) + 1).to_le_bytes());
+    let mut body = model.body().clone();
+    body.critic[0][0].weights = &weights;
+    assert_eq!(body.validate(), Err(Error::BadQuantisation));
+
+    // At the limits themselves the model is still valid.
+    let mut edge_weights = layer.weights.to_vec();
+    edge_weights[..4].copy_from_slice(&(-(1i32 << 24)).to_le_bytes());
+    let mut edge_bias = layer.bias.to_vec();
+    edge_bias[..8].copy_from_slice(&(1i64 << 61).to_le_bytes());
+    let mut body = model.body().clone();
+    body.critic[0][0].weights = &edge_weights;
+    body.critic[0][0].bias = &edge_bias;
+    assert_eq!(body.validate(), Ok(()));
+}
