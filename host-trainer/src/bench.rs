@@ -16,6 +16,7 @@ use crate::Result;
 use crate::config::{Role, TrainConfig};
 use crate::replay::{Replay, Transition};
 use crate::sac::Sac;
+use crate::train::noise;
 
 /// One row of the update benchmark.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -52,14 +53,10 @@ pub fn bench_updates(hidden: usize, layers: usize, batch: usize, updates: usize)
         });
     }
     let device = Device::Cpu;
-    let noise = |rng: &mut ChaCha8Rng| -> Result<candle_core::Tensor> {
-        let data: Vec<f32> = (0..batch * 2).map(|_| StandardNormal.sample(&mut *rng)).collect();
-        Ok(candle_core::Tensor::from_vec(data, (batch, 2), &device)?)
-    };
     let mut run = |n: usize, rng: &mut ChaCha8Rng| -> Result<()> {
         for _ in 0..n {
             let (b1, b2) = (replay.sample(batch, rng, &device)?, replay.sample(batch, rng, &device)?);
-            let (e1, e2) = (noise(rng)?, noise(rng)?);
+            let (e1, e2) = (noise(rng, batch, &device)?, noise(rng, batch, &device)?);
             agent.update(&b1, &b2, &e1, &e2)?;
         }
         Ok(())

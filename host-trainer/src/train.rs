@@ -145,11 +145,8 @@ pub fn evaluate(agent: &Sac, config: &TrainConfig, episodes: usize) -> Result<Ev
         if config.violation == Violation::Absorbing
             && let Some(last) = record.steps.last().filter(|s| s.constraint)
         {
-            let mut frozen = env.clone();
-            frozen.set_state(last.next_state);
-            let again = frozen.step([0.0, 0.0]);
             let remaining = config.horizon.saturating_sub(record.len()) as f64;
-            ret += remaining * role_reward(config.role, again.reward, again.adv_reward);
+            ret += remaining * frozen_reward(config, &env, last.next_state);
         }
         success += usize::from(record.steps.last().is_some_and(|s| s.success));
         violation += usize::from(record.violation_step().is_some());
@@ -170,6 +167,14 @@ fn role_reward(role: Role, reward: f64, adv_reward: f64) -> f64 {
     }
 }
 
+/// The role's reward per step of a plant frozen in violation at `state` (on a copy of `env`).
+fn frozen_reward(config: &TrainConfig, env: &World, state: [f64; 2]) -> f64 {
+    let mut frozen = env.clone();
+    frozen.set_state(state);
+    let again = frozen.step([0.0, 0.0]);
+    role_reward(config.role, again.reward, again.adv_reward)
+}
+
 /// What the learner stores for one step: the role's reward and the bootstrap mask.
 fn stored_reward_and_mask(config: &TrainConfig, env: &World, out: &StepOutcome) -> (f64, f64) {
     let reward = role_reward(config.role, out.reward, out.adv_reward);
@@ -178,10 +183,7 @@ fn stored_reward_and_mask(config: &TrainConfig, env: &World, out: &StepOutcome) 
             Violation::Terminal => (reward, 0.0),
             Violation::Absorbing => {
                 // The plant is frozen in the obstacle: the same reward would come every step.
-                let mut frozen = env.clone();
-                frozen.set_state(out.next_state);
-                let again = frozen.step([0.0, 0.0]);
-                let per_step = role_reward(config.role, again.reward, again.adv_reward);
+                let per_step = frozen_reward(config, env, out.next_state);
                 (reward + config.gamma / (1.0 - config.gamma) * per_step, 0.0)
             }
         };
@@ -437,7 +439,8 @@ fn progress_bar(enabled: bool, config: &TrainConfig, done: usize) -> Option<indi
     Some(bar)
 }
 
-fn noise(rng: &mut ChaCha8Rng, rows: usize, device: &Device) -> Result<Tensor> {
+/// `[rows, 2]` standard-normal noise from a seeded generator (candle's RNG cannot be seeded).
+pub(crate) fn noise(rng: &mut ChaCha8Rng, rows: usize, device: &Device) -> Result<Tensor> {
     let data: Vec<f32> = (0..rows * 2).map(|_| StandardNormal.sample(&mut *rng)).collect();
     Ok(Tensor::from_vec(data, (rows, 2), device)?)
 }

@@ -13,7 +13,7 @@
 //! In the fixed-point backend step 3 compares integers: `q_fixed >= ceil(threshold * 2^q_frac)`,
 //! which is exactly `q_fixed * 2^-q_frac >= threshold`.
 
-use crate::contract::{Model, ShieldSpec};
+use crate::contract::{InputMap, Model, ShieldSpec};
 use crate::float::{self, FloatLayer};
 use crate::{Error, MAX_ACT_DIM, MAX_IN_DIM, fixed, tanh};
 
@@ -156,6 +156,15 @@ fn decide_with<B: Backend>(backend: &B, obs: &[f32], action: &[f32]) -> Decision
     Decision { action: clipped(spec, values), source, q_value: Some(q.real), q_fixed: q.fixed, fail_reason: None }
 }
 
+/// Quantise network inputs through their input map (unused slots stay 0).
+fn quantize_inputs<'v>(map: &InputMap, values: impl Iterator<Item = &'v f32>) -> [i32; MAX_IN_DIM] {
+    let mut input = [0i32; MAX_IN_DIM];
+    for ((slot, &v), (&o, &s)) in input.iter_mut().zip(values).zip(map.offset.iter().zip(&map.scale)) {
+        *slot = fixed::quantize_input(v, o, s, map.frac);
+    }
+    input
+}
+
 /// The deployable shield: integer inference on a validated [`Model`].
 ///
 /// `W` is the scratch width (the widest layer it accepts); the decision uses two `[i16; W]`
@@ -189,11 +198,7 @@ impl<'a, const W: usize> FixedShield<'a, W> {
     pub fn q_fixed(&self, obs: &[f32], action: &[f32]) -> Option<i32> {
         let body = self.model.body();
         let map = &body.critic_input;
-        let mut input = [0i32; MAX_IN_DIM];
-        let values = obs.iter().chain(action);
-        for ((slot, &v), (&o, &s)) in input.iter_mut().zip(values).zip(map.offset.iter().zip(&map.scale)) {
-            *slot = fixed::quantize_input(v, o, s, map.frac);
-        }
+        let input = quantize_inputs(map, obs.iter().chain(action));
         let used = input.get(..obs.len().saturating_add(action.len()))?;
         let [head_a, head_b] = &body.critic;
         let (mut qa, mut qb) = ([0i32; 1], [0i32; 1]);
@@ -207,10 +212,7 @@ impl<'a, const W: usize> FixedShield<'a, W> {
     fn policy_mean(&self, obs: &[f32]) -> Option<[i32; MAX_ACT_DIM]> {
         let body = self.model.body();
         let map = &body.policy_input;
-        let mut input = [0i32; MAX_IN_DIM];
-        for ((slot, &v), (&o, &s)) in input.iter_mut().zip(obs).zip(map.offset.iter().zip(&map.scale)) {
-            *slot = fixed::quantize_input(v, o, s, map.frac);
-        }
+        let input = quantize_inputs(map, obs.iter());
         let mut mean = [0i32; MAX_ACT_DIM];
         fixed::forward::<W>(&body.policy, input.get(..obs.len())?, &mut mean).then_some(mean)
     }
