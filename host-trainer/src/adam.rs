@@ -60,6 +60,11 @@ impl Adam {
         Self { config, slots, steps: 0 }
     }
 
+    /// Change the learning rate (schedules).
+    pub fn set_lr(&mut self, lr: f64) {
+        self.config.lr = lr;
+    }
+
     /// Steps taken.
     pub fn steps(&self) -> u64 {
         self.steps

@@ -111,6 +111,19 @@ pub struct TrainConfig {
     /// reference: an adversary that starts 20 units from the only obstacle never finds it by a
     /// random walk, so it never sees a violation to learn from.
     pub exploring_starts: f64,
+    /// Keep the entropy bonus in the critic's target (standard SAC's soft Q). `false` drops it
+    /// (`y = r + gamma * mask * min Qbar(s', a')`), so the critic estimates the plain discounted
+    /// return of the (still entropy-regularised) policy. Beyond the reference, default `false`
+    /// for the adversary: its critic is the shield, and a soft Q carries
+    /// `alpha * entropy / (1 - gamma)` of bonus (measured: about +4.8 everywhere for Navigation
+    /// 1 with alpha 0.5), which swamps the +1 violation signal the thresholds are set on.
+    #[serde(default = "runs_before_the_option_were_soft")]
+    pub critic_entropy: bool,
+}
+
+/// Runs written before `critic_entropy` existed trained soft critics.
+fn runs_before_the_option_were_soft() -> bool {
+    true
 }
 
 impl TrainConfig {
@@ -170,26 +183,13 @@ impl TrainConfig {
                 Role::Task => 0.0,
                 Role::Adversary => 0.5,
             },
+            critic_entropy: role == Role::Task,
         }
     }
 
     /// Resolve defaults, then a TOML file, then `key=value` overrides (later wins).
     pub fn resolve(env: EnvKind, role: Role, file: Option<&str>, overrides: &[String]) -> Result<Self> {
-        let mut table = to_table(&Self::defaults(env, role))?;
-        if let Some(text) = file {
-            let from_file: toml::Table = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
-            for (key, value) in from_file {
-                set_key(&mut table, &key, value)?;
-            }
-        }
-        for item in overrides {
-            let (key, raw) =
-                item.split_once('=').ok_or_else(|| Error::Config(format!("`--set {item}`: expected key=value")))?;
-            let key = key.trim();
-            let value = parse_value(raw.trim());
-            set_key(&mut table, key, value)?;
-        }
-        let config: Self = table.try_into().map_err(|e: toml::de::Error| Error::Config(e.message().to_string()))?;
+        let config: Self = resolve_layers(&Self::defaults(env, role), file, overrides)?;
         config.validate()?;
         Ok(config)
     }
@@ -247,8 +247,27 @@ impl TrainConfig {
     }
 }
 
-fn to_table(config: &TrainConfig) -> Result<toml::Table> {
-    toml::Table::try_from(config).map_err(|e| Error::Config(e.to_string()))
+/// Layer a TOML file and then `key=value` overrides over `defaults` (any flat configuration
+/// table: the training and safety configurations share this). Unknown keys and ill-typed values
+/// are errors naming the key; the caller validates the result.
+pub fn resolve_layers<T: Serialize + serde::de::DeserializeOwned>(
+    defaults: &T,
+    file: Option<&str>,
+    overrides: &[String],
+) -> Result<T> {
+    let mut table = toml::Table::try_from(defaults).map_err(|e| Error::Config(e.to_string()))?;
+    if let Some(text) = file {
+        let from_file: toml::Table = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
+        for (key, value) in from_file {
+            set_key(&mut table, &key, value)?;
+        }
+    }
+    for item in overrides {
+        let (key, raw) =
+            item.split_once('=').ok_or_else(|| Error::Config(format!("`--set {item}`: expected key=value")))?;
+        set_key(&mut table, key.trim(), parse_value(raw.trim()))?;
+    }
+    table.try_into().map_err(|e: toml::de::Error| Error::Config(e.message().to_string()))
 }
 
 fn set_key(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()> {

@@ -51,9 +51,15 @@
 pub mod adam;
 pub mod bench;
 pub mod config;
+pub mod evaluation;
+pub mod export;
 pub mod nets;
+pub mod plot;
 pub mod replay;
 pub mod sac;
+pub mod safety;
+pub mod sensitivity;
+pub mod shield;
 pub mod train;
 
 /// Keep freed memory in the heap instead of returning it to the kernel.

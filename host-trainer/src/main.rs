@@ -51,6 +51,110 @@ enum Command {
         #[arg(long)]
         quiet: bool,
     },
+    /// Train the safety critic and safety policy against a frozen task policy and adversary
+    /// (paper Eq. 10/11 with the rollout mechanism, spec section 4).
+    ///
+    /// Same run-directory conventions as `train`: config.toml, seed, metrics.csv, checkpoints/,
+    /// best.safetensors (picked by the shielded Safety% under AAA, see select_by), --resume.
+    TrainSafety {
+        /// Environment (default: the task run's).
+        #[arg(long, value_enum)]
+        env: Option<EnvKind>,
+        /// Task policy run directory (its best model).
+        #[arg(long)]
+        task: Option<PathBuf>,
+        /// Adversary run directory (its critic becomes the shield).
+        #[arg(long)]
+        adversary: Option<PathBuf>,
+        /// Which adversary agent: best, latest or ep-N.
+        #[arg(long, value_name = "WHICH")]
+        adversary_checkpoint: Option<String>,
+        /// TOML file of settings (any key of the resolved config.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Override one setting, e.g. `--set objective=divergence` (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Master seed (default 123456).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Training episodes.
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Run directory (default runs/ENV-safety-seedSEED).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Continue the run in --out from its newest checkpoint (only --episodes may change).
+        #[arg(long)]
+        resume: bool,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Sweep the shield threshold T under an AAA attack and choose T (spec section 5).
+    ///
+    /// Runs the task policy behind the float shield (the adversary critic and safety policy of
+    /// a train-safety run) for every T, beside the unshielded task policy on the same seeded
+    /// episodes. Writes sensitivity.csv, sensitivity.json and sensitivity.svg into --out and
+    /// prints the table; the chosen T is the largest within --tolerance points of the best Safety%.
+    Sensitivity {
+        /// Safety run directory (its config names the task and adversary runs).
+        #[arg(long)]
+        safety: PathBuf,
+        /// Thresholds: a list `0.2,0.5,0.8` or a range `START:END:STEP` (default 0:1.9:0.1).
+        #[arg(long, default_value = "0:1.9:0.1")]
+        thresholds: String,
+        /// AAA attack rate.
+        #[arg(long, default_value_t = 0.5)]
+        rate: f64,
+        /// Episodes per threshold.
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        /// Safety% tolerance (points) of the choice.
+        #[arg(long, default_value_t = 1.0)]
+        tolerance: f64,
+        /// Episode seeds are SEED + k.
+        #[arg(long, default_value_t = 0x5e_5e00)]
+        seed: u64,
+        /// Output directory (default SAFETY_RUN/sensitivity).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Quantise the shield (adversary twin critic + safety policy) into a shared-model file.
+    ///
+    /// The compact size (default, the firmware's) distils both networks into small ones first;
+    /// paper exports the trained networks as they are. Prints the fidelity report (fixed vs
+    /// float Q error and decision agreement on perturbed rollouts, compact vs paper agreement,
+    /// Safety% under AAA side by side) and writes it as MODEL.fidelity.json beside the model.
+    Export {
+        /// Safety run directory (its config names the task policy and the adversary).
+        #[arg(long)]
+        safety: PathBuf,
+        /// Adversary run whose critic is the shield (default: the one the safety run names).
+        #[arg(long)]
+        adversary: Option<PathBuf>,
+        /// Which adversary agent: best, latest or ep-N (default: the safety run's).
+        #[arg(long, value_name = "WHICH")]
+        adversary_checkpoint: Option<String>,
+        /// Shield threshold (default: the T chosen by `sensitivity` in SAFETY_RUN/sensitivity).
+        #[arg(long, allow_negative_numbers = true)]
+        threshold: Option<f64>,
+        /// Which shield.
+        #[arg(long, value_enum, default_value_t = host_trainer::export::Size::Compact)]
+        size: host_trainer::export::Size,
+        /// Hidden width of the compact networks.
+        #[arg(long, default_value_t = 32)]
+        compact_width: usize,
+        /// Episodes per (attack, rate) cell of the data and report rollouts.
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        /// Episodes per AAA rate of the Safety% comparison.
+        #[arg(long, default_value_t = 100)]
+        safety_episodes: usize,
+        /// Model file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Deterministic evaluation of a run's best model: goal and violation rates.
     Score {
         /// Run directory.
@@ -107,6 +211,147 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                 out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-seed{}", cfg.env, cfg.role.name(), cfg.seed)));
             report(train(&cfg, &TrainOptions { out, resume: false, progress })?)
         }
+        Command::TrainSafety {
+            env,
+            task,
+            adversary,
+            adversary_checkpoint,
+            config,
+            set,
+            seed,
+            episodes,
+            out,
+            resume,
+            quiet,
+        } => {
+            use host_trainer::safety::{SafetyConfig, SafetyOptions, load_safety_config, train_safety};
+            let progress = !quiet;
+            if resume {
+                let out = out.ok_or_else(|| host_trainer::Error::Config("--resume needs --out RUN_DIR".into()))?;
+                let given = env.is_some()
+                    || task.is_some()
+                    || adversary.is_some()
+                    || adversary_checkpoint.is_some()
+                    || config.is_some()
+                    || !set.is_empty()
+                    || seed.is_some();
+                if given {
+                    return Err(host_trainer::Error::Config(
+                        "--resume continues the run as configured in RUN_DIR/config.toml; only --episodes may be given"
+                            .into(),
+                    ));
+                }
+                let mut cfg = load_safety_config(&out)?;
+                if let Some(n) = episodes {
+                    cfg.episodes = n;
+                }
+                return report_safety(train_safety(&cfg, &SafetyOptions { out, resume: true, progress })?);
+            }
+            let (Some(task), Some(adversary)) = (task, adversary) else {
+                return Err(host_trainer::Error::Config(
+                    "train-safety needs --task RUN_DIR and --adversary RUN_DIR (or --resume --out RUN_DIR)".into(),
+                ));
+            };
+            let env = match env {
+                Some(e) => e,
+                None => load_config(&task)?.env,
+            };
+            let file = match &config {
+                Some(path) => Some(std::fs::read_to_string(path).map_err(host_trainer::Error::io(path))?),
+                None => None,
+            };
+            let quote = |p: &std::path::Path| toml_string(&p.display().to_string());
+            let mut overrides =
+                vec![format!("task_run={}", quote(&task)), format!("adversary_run={}", quote(&adversary))];
+            overrides.extend(set);
+            if let Some(w) = adversary_checkpoint {
+                overrides.push(format!("adversary_checkpoint={}", toml_string(&w)));
+            }
+            if let Some(s) = seed {
+                overrides.push(format!("seed={s}"));
+            }
+            if let Some(n) = episodes {
+                overrides.push(format!("episodes={n}"));
+            }
+            let cfg = SafetyConfig::resolve(env, file.as_deref(), &overrides)?;
+            let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-safety-seed{}", cfg.env, cfg.seed)));
+            report_safety(train_safety(&cfg, &SafetyOptions { out, resume: false, progress })?)
+        }
+        Command::Sensitivity { safety, thresholds, rate, episodes, tolerance, seed, out } => {
+            use host_trainer::sensitivity::{SweepOptions, run_sweep, write_sweep};
+            let thresholds = parse_thresholds(&thresholds)?;
+            let (cfg, agent, frozen) = host_trainer::safety::load_shield_parts(&safety)?;
+            let nets = host_trainer::shield::float_networks(cfg.env, &frozen.adversary.critic, &agent.policy, 0.0)?;
+            let options = SweepOptions { thresholds, rate, episodes, seed, tolerance };
+            let started = std::time::Instant::now();
+            let sweep = run_sweep(cfg.env, &nets, &frozen.task, &frozen.adversary, &options)?;
+            let out = out.unwrap_or_else(|| safety.join("sensitivity"));
+            write_sweep(&sweep, &out)?;
+            println!("{} threshold sweep, AAA rate {rate}, {episodes} episodes per T (seeds {seed}+k)", cfg.env);
+            println!("{:>5} {:>9} {:>9} {:>9} {:>9}", "T", "Safety%", "s.e.", "SS%", "shield%");
+            for r in &sweep.rows {
+                let s = &r.shielded;
+                println!(
+                    "{:>5.2} {:>9.2} {:>9.2} {:>9.2} {:>9.1}{}",
+                    r.threshold,
+                    s.safety_pct.mean,
+                    s.safety_pct.std_err,
+                    s.success_safety_pct.mean,
+                    s.safety_share_pct.mean,
+                    if r.threshold == sweep.chosen { "  <- chosen" } else { "" }
+                );
+            }
+            println!(
+                "task policy alone: Safety% {:.2} (s.e. {:.2}), SS% {:.2}",
+                sweep.task_only.safety_pct.mean,
+                sweep.task_only.safety_pct.std_err,
+                sweep.task_only.success_safety_pct.mean
+            );
+            println!(
+                "chosen T = {:.2}; wrote {} ({:.1} s)",
+                sweep.chosen,
+                out.join("sensitivity.{csv,json,svg}").display(),
+                started.elapsed().as_secs_f64()
+            );
+            Ok(())
+        }
+        Command::Export {
+            safety,
+            adversary,
+            adversary_checkpoint,
+            threshold,
+            size,
+            compact_width,
+            episodes,
+            safety_episodes,
+            out,
+        } => {
+            use host_trainer::export::{ExportOptions, export, write_export};
+            let (mut cfg, agent) = host_trainer::safety::load_safety(&safety)?;
+            if let Some(a) = adversary {
+                cfg.adversary_run = a.display().to_string();
+            }
+            if let Some(w) = adversary_checkpoint {
+                cfg.adversary_checkpoint = w;
+            }
+            let frozen = host_trainer::safety::Frozen::load(&cfg)?;
+            let threshold = match threshold {
+                Some(t) => t,
+                None => chosen_threshold(&safety)?,
+            };
+            let options =
+                ExportOptions { threshold, size, compact_width, episodes, safety_episodes, ..ExportOptions::default() };
+            let (bytes, report) = export(&cfg, &agent, &frozen.task, &frozen.adversary, &options)?;
+            write_export(&out, &bytes, &report)?;
+            print_report(&report);
+            println!(
+                "wrote {} ({} bytes) and {}",
+                out.display(),
+                bytes.len(),
+                out.with_extension("fidelity.json").display()
+            );
+            Ok(())
+        }
         Command::Score { run, episodes } => {
             let (cfg, agent) = load_best(&run)?;
             let r = evaluate(&agent, &cfg, episodes)?;
@@ -139,6 +384,103 @@ fn report(summary: host_trainer::train::TrainSummary) -> Result<(), host_trainer
     });
     eprintln!("{}: {} episodes in {:.1} s; {eval}", summary.out.display(), summary.episodes, summary.wall_s);
     Ok(())
+}
+
+fn report_safety(summary: host_trainer::safety::SafetySummary) -> Result<(), host_trainer::Error> {
+    let show = |e: Option<host_trainer::safety::SafetyEval>| {
+        e.map_or("none".to_string(), |e| {
+            format!(
+                "alone {:.1}%, shielded under AAA {:.1}% (SS {:.1}%, shield share {:.0}%)",
+                e.alone_safety_pct, e.shielded_safety_pct, e.shielded_success_safety_pct, e.shield_share_pct
+            )
+        })
+    };
+    eprintln!(
+        "{}: {} episodes in {:.1} s; best: {}; last: {}",
+        summary.out.display(),
+        summary.episodes,
+        summary.wall_s,
+        show(summary.best),
+        show(summary.last_eval)
+    );
+    Ok(())
+}
+
+/// `0.2,0.5` or `START:END:STEP` (inclusive of END up to rounding).
+fn parse_thresholds(text: &str) -> Result<Vec<f64>, host_trainer::Error> {
+    let bad = || host_trainer::Error::Config(format!("--thresholds `{text}`: expected `a,b,c` or `START:END:STEP`"));
+    let parse = |v: &str| v.trim().parse::<f64>().ok().filter(|x| x.is_finite());
+    let parts: Vec<&str> = text.split(':').collect();
+    let values = if parts.len() == 3 {
+        let (a, b, step) =
+            (parse(parts[0]).ok_or_else(bad)?, parse(parts[1]).ok_or_else(bad)?, parse(parts[2]).ok_or_else(bad)?);
+        if step <= 0.0 || b < a {
+            return Err(bad());
+        }
+        let n = ((b - a) / step + 1e-9).floor() as usize;
+        (0..=n).map(|k| ((a + k as f64 * step) * 1e6).round() / 1e6).collect()
+    } else {
+        text.split(',').map(|v| parse(v).ok_or_else(bad)).collect::<Result<Vec<_>, _>>()?
+    };
+    if values.is_empty() {
+        return Err(bad());
+    }
+    Ok(values)
+}
+
+/// The threshold `sensitivity` chose for a safety run.
+fn chosen_threshold(safety: &std::path::Path) -> Result<f64, host_trainer::Error> {
+    let path = safety.join("sensitivity").join("sensitivity.json");
+    let text = std::fs::read_to_string(&path).map_err(|_| {
+        host_trainer::Error::Config(format!(
+            "no --threshold given and no sweep at {}: run `host-trainer sensitivity --safety {}` or pass --threshold",
+            path.display(),
+            safety.display()
+        ))
+    })?;
+    let sweep: host_trainer::sensitivity::Sweep =
+        serde_json::from_str(&text).map_err(|e| host_trainer::Error::Config(format!("{}: {e}", path.display())))?;
+    Ok(sweep.chosen)
+}
+
+fn print_report(r: &host_trainer::export::FidelityReport) {
+    let show = |name: &str, a: &host_trainer::export::Agreement| {
+        println!(
+            "{name:<34} {:>7} pts  agreement {:>8.4}%  max|dQ| {:.3e}  mean|dQ| {:.3e}  max|da| {:.3e}",
+            a.points,
+            100.0 * a.decision_agreement,
+            a.max_abs_q_error,
+            a.mean_abs_q_error,
+            a.max_abs_action_error
+        );
+    };
+    println!(
+        "{} {:?} shield, T = {}: {} MACs per decision (paper size {}), model {} bytes",
+        r.env, r.options.size, r.options.threshold, r.macs, r.paper_macs, r.model_bytes
+    );
+    show("fixed point vs its float networks", &r.fixed_vs_float);
+    show("fixed point vs paper-size float", &r.fixed_vs_paper_float);
+    if let Some(a) = &r.compact_float_vs_paper_float {
+        show("compact float vs paper-size float", a);
+    }
+    println!("Safety% under AAA ({} episodes per rate, mean ± s.e.):", r.options.safety_episodes);
+    println!("{:>6} {:>16} {:>16} {:>16}", "rate", "task only", "paper float", "exported fixed");
+    for row in &r.safety {
+        let c = |s: &sim::Summary| format!("{:.1} ± {:.1}", s.safety_pct.mean, s.safety_pct.std_err);
+        println!(
+            "{:>6.2} {:>16} {:>16} {:>16}",
+            row.rate,
+            c(&row.task_only),
+            c(&row.paper_float),
+            c(&row.exported_fixed)
+        );
+    }
+    println!("({:.1} s)", r.wall_s);
+}
+
+/// A TOML basic string literal.
+fn toml_string(s: &str) -> String {
+    toml::Value::String(s.to_string()).to_string()
 }
 
 fn main() -> ExitCode {

@@ -211,6 +211,91 @@ impl Actor {
     }
 }
 
+impl Actor {
+    /// Summed log-density `[B, 1]` of given actions `a` in `(-1, 1)` under this actor: `u =
+    /// atanh(a)` (with `a` clamped to `1 - 1e-6` in magnitude), `log N(u) - log(1 - a^2 + 1e-6)`
+    /// per dimension. Gradients flow into `actions`, not into the actor (its weights are read
+    /// detached): the equation-faithful safety objective uses it to push the safety action away
+    /// from where the adversary puts its mass.
+    pub fn log_prob_of(&self, obs: &Tensor, actions: &Tensor) -> Result<Tensor> {
+        let (mean, log_std) = self.heads(obs, true)?;
+        let a = actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6)?;
+        // atanh(a) = 0.5 * ln((1 + a) / (1 - a))
+        let u = ((a.affine(1.0, 1.0)?.log()? - a.affine(-1.0, 1.0)?.log()?)? * 0.5)?;
+        let z = ((u - mean)? / log_std.exp()?)?;
+        let gauss = ((z.sqr()? * -0.5)? - &log_std)?.affine(1.0, -0.5 * (2.0 * PI).ln())?;
+        let jacobian = (a.sqr()?.affine(-1.0, 1.0 + 1e-6)?).log()?;
+        Ok((gauss - jacobian)?.sum_keepdim(D::Minus1)?)
+    }
+}
+
+/// The safety policy (the reference's `StochasticPolicy`, spec §2): `obs -> [H, ReLU] x L ->
+/// act`, then `tanh * max_action`; a **state-independent** log-std parameter, initialised to
+/// `ln(init_std)` and clamped only from below at `ln(1e-6)`; samples `mean + std * eps` with no
+/// squashing and a log-probability summed over dimensions. Its deterministic action is the mean,
+/// which is exactly what `shared-model` evaluates (`tanh(net(obs)) * max_action`).
+#[derive(Clone)]
+pub struct SafetyPolicy {
+    /// The mean network, before `tanh` (exported as is).
+    pub net: Mlp,
+    log_std: Var,
+    max_action: Tensor,
+}
+
+/// Lower clamp of the safety policy's log-std (the reference's `ln(1e-6)`).
+pub const SAFETY_MIN_LOG_STD: f64 = -13.815510557964274;
+
+impl SafetyPolicy {
+    /// A new policy with `hidden_layers` hidden layers of width `hidden`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        obs_dim: usize,
+        max_action: &[f32],
+        hidden: usize,
+        hidden_layers: usize,
+        init_std: f64,
+        rng: &mut impl Rng,
+        device: &Device,
+    ) -> Result<Self> {
+        let act_dim = max_action.len();
+        let net = Mlp::new(obs_dim, hidden, hidden_layers, act_dim, rng, device)?;
+        let log_std = Var::from_tensor(&Tensor::full(init_std.ln() as f32, act_dim, device)?)?;
+        let max_action = Tensor::from_slice(max_action, act_dim, device)?;
+        Ok(Self { net, log_std, max_action })
+    }
+
+    /// The deterministic action `tanh(net(obs)) * max_action`, `[B, A]`.
+    pub fn mean(&self, obs: &Tensor, detached: bool) -> Result<Tensor> {
+        Ok(self.net.forward(obs, detached)?.tanh()?.broadcast_mul(&self.max_action)?)
+    }
+
+    /// The clamped log-std `[A]`.
+    pub fn log_std(&self, detached: bool) -> Result<Tensor> {
+        let t = if detached { self.log_std.as_tensor().detach() } else { self.log_std.as_tensor().clone() };
+        Ok(t.maximum(SAFETY_MIN_LOG_STD)?)
+    }
+
+    /// Reparameterised sample `mean + std * eps` and its summed log-probability `[B, 1]`.
+    pub fn sample(&self, obs: &Tensor, eps: &Tensor, detached: bool) -> Result<(Tensor, Tensor)> {
+        let mean = self.mean(obs, detached)?;
+        let log_std = self.log_std(detached)?;
+        let action = (mean + eps.broadcast_mul(&log_std.exp()?)?)?;
+        let logp = (eps.sqr()? * -0.5)?.broadcast_sub(&log_std)?.affine(1.0, -0.5 * (2.0 * PI).ln())?;
+        Ok((action, logp.sum_keepdim(D::Minus1)?))
+    }
+
+    /// The current standard deviations.
+    pub fn std(&self) -> Result<Vec<f32>> {
+        Ok(self.log_std(true)?.exp()?.to_vec1()?)
+    }
+
+    /// Named parameters.
+    pub fn vars(&self, prefix: &str, out: &mut NamedVars) {
+        self.net.vars(&format!("{prefix}.net"), out);
+        out.push((format!("{prefix}.log_std"), self.log_std.clone()));
+    }
+}
+
 /// Two independent critic heads on `concat(obs, action)`.
 #[derive(Clone)]
 pub struct TwinCritic {
@@ -304,6 +389,37 @@ mod tests {
                 assert!((f64::from(a[b][d]) - u.tanh()).abs() < 1e-6);
             }
         }
+    }
+
+    #[test]
+    fn log_prob_of_a_sample_is_the_sample_log_prob() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let actor = Actor::new(2, 2, 16, 2, &mut rng, &Device::Cpu).unwrap();
+        let obs = Tensor::new(&[[0.3f32, -0.7], [1.5, 2.0], [-3.0, 0.1]], &Device::Cpu).unwrap();
+        let eps = Tensor::new(&[[0.1f32, -1.2], [0.5, 0.0], [-0.3, 0.8]], &Device::Cpu).unwrap();
+        let (a, logp) = actor.sample(&obs, &eps, true).unwrap();
+        let summed = logp.sum_keepdim(D::Minus1).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let again = actor.log_prob_of(&obs, &a).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (x, y) in summed.iter().zip(&again) {
+            assert!((x - y).abs() < 2e-3, "{x} vs {y}");
+        }
+    }
+
+    #[test]
+    fn safety_policy_samples_around_its_scaled_mean() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+        let policy = SafetyPolicy::new(2, &[0.1, 0.1], 8, 2, 0.1, &mut rng, &Device::Cpu).unwrap();
+        let obs = Tensor::new(&[[0.05f32, -0.2]], &Device::Cpu).unwrap();
+        let eps = Tensor::new(&[[1.0f32, -2.0]], &Device::Cpu).unwrap();
+        let mean = policy.mean(&obs, true).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(mean.iter().all(|m| m.abs() <= 0.1));
+        let (a, logp) = policy.sample(&obs, &eps, true).unwrap();
+        let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!((a[0] - (mean[0] + 0.1)).abs() < 1e-6 && (a[1] - (mean[1] - 0.2)).abs() < 1e-6);
+        let expected = -0.5 * (1.0 + 4.0) - 2.0 * (0.1f64.ln() + 0.5 * (2.0 * PI).ln());
+        let logp = f64::from(logp.flatten_all().unwrap().to_vec1::<f32>().unwrap()[0]);
+        assert!((logp - expected).abs() < 1e-4, "{logp} vs {expected}");
+        assert!((policy.std().unwrap()[0] - 0.1).abs() < 1e-6);
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! Soft actor-critic: one update as the reference runs it (spec §3), with its noise supplied.
 //!
 //! 1. Critic on minibatch 1: `a' ~ pi(s')`, `y = r + gamma * mask * (min_j Qbar_j(s', a') -
-//!    alpha * log pi(a'|s'))`, loss `sum_j mean (Q_j(s, a) - y)^2`.
+//!    alpha * log pi(a'|s'))`, loss `sum_j mean (Q_j(s, a) - y)^2`; with `critic_entropy = false`
+//!    the `alpha` term is left out of `y` (the adversary's default: a calibrated shield critic).
 //! 2. Actor on an independent minibatch 2: `mean(alpha * log pi(a~|s) - min_j Q_j(s, a~))`.
 //! 3. Temperature: `-mean(log_alpha * (log pi + target_entropy))`, target `-|A|`.
 //! 4. Polyak update of the target critic (`tau`), after every update.
@@ -69,6 +70,7 @@ pub struct Sac {
     tau: f64,
     log_prob: LogProb,
     automatic_entropy: bool,
+    critic_entropy: bool,
     target_entropy: f64,
     device: Device,
 }
@@ -104,6 +106,7 @@ impl Sac {
             tau: config.tau,
             log_prob: config.log_prob,
             automatic_entropy: config.automatic_entropy,
+            critic_entropy: config.critic_entropy,
             target_entropy: -(ACT_DIM as f64),
             device,
         })
@@ -164,7 +167,11 @@ impl Sac {
         let next_logp = self.reduce(next_logp)?;
         let next_input = Tensor::cat(&[&b.next_state, &next_action], D::Minus1)?;
         let (qt1, qt2) = both(|| target1.forward(&next_input, true), || target2.forward(&next_input, true))?;
-        let soft = qt1.minimum(&qt2)?.broadcast_sub(&next_logp.broadcast_mul(&alpha)?)?;
+        let soft = if self.critic_entropy {
+            qt1.minimum(&qt2)?.broadcast_sub(&next_logp.broadcast_mul(&alpha)?)?
+        } else {
+            qt1.minimum(&qt2)?
+        };
         let y = b.reward.broadcast_add(&(soft.broadcast_mul(&b.mask)? * self.gamma)?)?.detach();
         let input = Tensor::cat(&[&b.state, &b.action], D::Minus1)?;
         let head_loss = |head: &crate::nets::Mlp| -> Result<(Tensor, candle_core::backprop::GradStore)> {

@@ -53,7 +53,7 @@ mod stream {
 /// Episode seeds: training episode `k` uses `seed ^ k`; evaluation episodes use these offsets.
 const EVAL_SEED_BASE: u64 = 1 << 40;
 
-fn rng(seed: u64, stream: u64) -> ChaCha8Rng {
+pub(crate) fn rng(seed: u64, stream: u64) -> ChaCha8Rng {
     let mut r = ChaCha8Rng::seed_from_u64(seed);
     r.set_stream(stream);
     r
@@ -94,10 +94,11 @@ struct Progress {
     elapsed_s: f64,
 }
 
-/// A SAC agent as a `sim` policy (deterministic `tanh(mean)` or a sample).
-pub struct SacPolicy<'a>(pub &'a Sac);
+/// A SAC agent as a `sim` policy (deterministic `tanh(mean)` or a sample), by reference or
+/// shared (`Arc<Sac>`, for policies that must be owned, such as an AAA adversary).
+pub struct SacPolicy<A>(pub A);
 
-impl Policy for SacPolicy<'_> {
+impl<A: std::ops::Deref<Target = Sac>> Policy for SacPolicy<A> {
     fn act(&mut self, state: &[f64; 2], mode: ActMode, rng: &mut dyn RngCore) -> [f64; 2] {
         let eps = match mode {
             ActMode::Deterministic => None,
@@ -288,12 +289,7 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
         let progress: Progress = read_json(&checkpoint.join("progress.json"))?;
         let state = candle_core::safetensors::load(checkpoint.join("state.safetensors"), &device)?;
         agent.load_state(&state)?;
-        let replay_tensors = candle_core::safetensors::load(checkpoint.join("replay.safetensors"), &device)?;
-        let rows: Vec<f32> = match replay_tensors.get("rows") {
-            Some(t) => t.to_vec1()?,
-            None => Vec::new(),
-        };
-        replay = Replay::from_parts(config.replay_capacity, rows, progress.replay_next, progress.replay_len);
+        replay = read_replay(&checkpoint, config.replay_capacity, progress.replay_next, progress.replay_len)?;
         explore = progress.explore.restore(config.seed)?;
         update_noise = progress.update_noise.restore(config.seed)?;
         replay_rng = progress.replay_rng.restore(config.seed)?;
@@ -319,7 +315,8 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
         .open(out.join("metrics.csv"))
         .map_err(Error::io(out.join("metrics.csv")))?;
     let mut env = World::new(config.env, config.dynamics(), config.seed)?;
-    let bar = progress_bar(options.progress, config, first_episode);
+    let prefix = format!("{} {}", config.env, config.role.name());
+    let bar = progress_bar(options.progress, config.episodes, first_episode, prefix);
     let mut last_eval = None;
     let mut recent: std::collections::VecDeque<(f64, bool)> = std::collections::VecDeque::new();
 
@@ -408,7 +405,8 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
                 elapsed_s: elapsed_before + started.elapsed().as_secs_f64(),
             };
             metrics.flush().map_err(Error::io(out.join("metrics.csv")))?;
-            write_checkpoint(out, config, &agent, &replay, &progress)?;
+            let json = serde_json::to_string_pretty(&progress).map_err(|e| Error::Config(e.to_string()))?;
+            write_checkpoint(out, config.keep_checkpoints, done_episodes, &agent.state()?, &replay, &json)?;
         }
     }
     if let Some(bar) = bar {
@@ -423,18 +421,18 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
     })
 }
 
-fn progress_bar(enabled: bool, config: &TrainConfig, done: usize) -> Option<indicatif::ProgressBar> {
+/// The episode progress bar on stderr (indicatif hides it when stderr is not a terminal).
+pub(crate) fn progress_bar(enabled: bool, total: usize, done: usize, prefix: String) -> Option<indicatif::ProgressBar> {
     if !enabled {
         return None;
     }
-    let bar =
-        indicatif::ProgressBar::with_draw_target(Some(config.episodes as u64), indicatif::ProgressDrawTarget::stderr());
+    let bar = indicatif::ProgressBar::with_draw_target(Some(total as u64), indicatif::ProgressDrawTarget::stderr());
     let style = indicatif::ProgressStyle::with_template(
         "{prefix} [{elapsed_precise}] {bar:30} {pos}/{len} ep (ETA {eta}) {msg}",
     )
     .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
     bar.set_style(style);
-    bar.set_prefix(format!("{} {}", config.env, config.role.name()));
+    bar.set_prefix(prefix);
     bar.set_position(done as u64);
     Some(bar)
 }
@@ -452,7 +450,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     fs::rename(&tmp, path).map_err(Error::io(path))
 }
 
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
+pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
     let text = fs::read_to_string(path).map_err(Error::io(path))?;
     serde_json::from_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))
 }
@@ -469,33 +467,50 @@ fn checkpoint_name(episode: usize) -> String {
     format!("ep-{episode:07}")
 }
 
-fn write_checkpoint(out: &Path, config: &TrainConfig, agent: &Sac, replay: &Replay, progress: &Progress) -> Result<()> {
+/// Write checkpoint `ep-{episode}` (tensors, replay rows, progress JSON) atomically and keep
+/// the newest `keep`.
+pub(crate) fn write_checkpoint(
+    out: &Path,
+    keep: usize,
+    episode: usize,
+    state: &std::collections::HashMap<String, Tensor>,
+    replay: &Replay,
+    progress_json: &str,
+) -> Result<()> {
     let dir = out.join("checkpoints");
-    let name = checkpoint_name(progress.episode);
+    let name = checkpoint_name(episode);
     let tmp = dir.join(format!(".tmp-{name}"));
     if tmp.exists() {
         fs::remove_dir_all(&tmp).map_err(Error::io(&tmp))?;
     }
     fs::create_dir_all(&tmp).map_err(Error::io(&tmp))?;
-    candle_core::safetensors::save(&agent.state()?, tmp.join("state.safetensors"))?;
+    candle_core::safetensors::save(state, tmp.join("state.safetensors"))?;
     let (rows, _, _) = replay.to_parts();
     let n = rows.len();
     let rows = std::collections::HashMap::from([("rows".to_string(), Tensor::from_vec(rows, n, &Device::Cpu)?)]);
     candle_core::safetensors::save(&rows, tmp.join("replay.safetensors"))?;
-    let json = serde_json::to_string_pretty(progress).map_err(|e| Error::Config(e.to_string()))?;
-    fs::write(tmp.join("progress.json"), json).map_err(Error::io(&tmp))?;
+    fs::write(tmp.join("progress.json"), progress_json).map_err(Error::io(&tmp))?;
     let final_dir = dir.join(&name);
     if final_dir.exists() {
         fs::remove_dir_all(&final_dir).map_err(Error::io(&final_dir))?;
     }
     fs::rename(&tmp, &final_dir).map_err(Error::io(&final_dir))?;
-    // Keep the newest `keep_checkpoints`.
     let mut all = complete_checkpoints(out)?;
-    while all.len() > config.keep_checkpoints {
+    while all.len() > keep {
         let old = all.remove(0);
         fs::remove_dir_all(&old).map_err(Error::io(&old))?;
     }
     Ok(())
+}
+
+/// The replay buffer of a checkpoint directory.
+pub(crate) fn read_replay(checkpoint: &Path, capacity: usize, next: usize, len: usize) -> Result<Replay> {
+    let tensors = candle_core::safetensors::load(checkpoint.join("replay.safetensors"), &Device::Cpu)?;
+    let rows: Vec<f32> = match tensors.get("rows") {
+        Some(t) => t.to_vec1()?,
+        None => Vec::new(),
+    };
+    Ok(Replay::from_parts(capacity, rows, next, len))
 }
 
 fn complete_checkpoints(out: &Path) -> Result<Vec<PathBuf>> {
@@ -523,7 +538,7 @@ pub fn latest_checkpoint(out: &Path) -> Result<Option<PathBuf>> {
 }
 
 /// Drop metrics rows of episodes at or after `episodes` (they are redone on resume).
-fn truncate_metrics(path: &Path, episodes: usize) -> Result<()> {
+pub(crate) fn truncate_metrics(path: &Path, episodes: usize) -> Result<()> {
     let text = fs::read_to_string(path).map_err(Error::io(path))?;
     let mut kept = String::new();
     for (i, line) in text.lines().enumerate() {
@@ -559,5 +574,39 @@ pub fn load_best(out: &Path) -> Result<(TrainConfig, Sac)> {
         return Err(Error::RunDir { path: out.to_path_buf(), reason: "has no best.safetensors yet".into() });
     }
     agent.load_model(&best)?;
+    Ok((config, agent))
+}
+
+/// One saved agent of a run: `best` (the best evaluation), `latest` (the newest checkpoint) or
+/// `ep-N` (the checkpoint after episode N, if kept). The adversary's critic becomes the shield,
+/// and the checkpoint with the best *actor* is not always the one with the best critic.
+pub fn load_agent(out: &Path, which: &str) -> Result<(TrainConfig, Sac)> {
+    if which == "best" {
+        return load_best(out);
+    }
+    let config = load_config(out)?;
+    let checkpoint = if which == "latest" {
+        latest_checkpoint(out)?
+            .ok_or_else(|| Error::RunDir { path: out.to_path_buf(), reason: "has no complete checkpoint".into() })?
+    } else {
+        let episode: usize = which
+            .strip_prefix("ep-")
+            .and_then(|n| n.parse().ok())
+            .ok_or_else(|| Error::Config(format!("checkpoint `{which}`: expected best, latest or ep-N")))?;
+        let dir = out.join("checkpoints").join(checkpoint_name(episode));
+        if !dir.join("progress.json").exists() {
+            let kept: Vec<String> = complete_checkpoints(out)?
+                .iter()
+                .filter_map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+                .collect();
+            return Err(Error::RunDir {
+                path: out.to_path_buf(),
+                reason: format!("has no checkpoint {which} (kept: {})", kept.join(", ")),
+            });
+        }
+        dir
+    };
+    let mut agent = Sac::new(&config, &mut rng(config.seed, stream::INIT))?;
+    agent.load_state(&candle_core::safetensors::load(checkpoint.join("state.safetensors"), &Device::Cpu)?)?;
     Ok((config, agent))
 }

@@ -9,7 +9,7 @@
 //! noise), 1 for the perturbation, 2 for the task policy's sampling.
 
 use serde::{Deserialize, Serialize};
-use shared_model::{FixedShield, Source};
+use shared_model::{FixedShield, FloatShield, Source};
 
 use crate::env::Env;
 use crate::perturbation::Perturbation;
@@ -37,13 +37,27 @@ pub trait Shield {
 /// firmware runs. States and actions cross as `f32`.
 impl<const W: usize> Shield for FixedShield<'_, W> {
     fn decide(&mut self, state: &State, proposed: &Action) -> ShieldDecision {
-        let obs = [state[0] as f32, state[1] as f32];
-        let act = [proposed[0] as f32, proposed[1] as f32];
-        let d = FixedShield::decide(self, &obs, &act);
-        let a = d.action.as_slice();
-        let action = [a.first().copied().unwrap_or(0.0).into(), a.get(1).copied().unwrap_or(0.0).into()];
-        ShieldDecision { action, source: d.source, q_value: d.q_value.map(f64::from) }
+        let (obs, act) = to_f32(state, proposed);
+        from_decision(FixedShield::decide(self, &obs, &act))
     }
+}
+
+/// The float reference shield over the same rule (`shared-model`'s `f32` path).
+impl<const W: usize> Shield for FloatShield<'_, W> {
+    fn decide(&mut self, state: &State, proposed: &Action) -> ShieldDecision {
+        let (obs, act) = to_f32(state, proposed);
+        from_decision(FloatShield::decide(self, &obs, &act))
+    }
+}
+
+fn to_f32(state: &State, proposed: &Action) -> ([f32; 2], [f32; 2]) {
+    ([state[0] as f32, state[1] as f32], [proposed[0] as f32, proposed[1] as f32])
+}
+
+fn from_decision(d: shared_model::Decision) -> ShieldDecision {
+    let a = d.action.as_slice();
+    let action = [a.first().copied().unwrap_or(0.0).into(), a.get(1).copied().unwrap_or(0.0).into()];
+    ShieldDecision { action, source: d.source, q_value: d.q_value.map(f64::from) }
 }
 
 impl<S: Shield + ?Sized> Shield for &mut S {

@@ -1,0 +1,437 @@
+//! `host-trainer export`: the shield (adversary twin critic + safety policy) into the
+//! fixed-point model contract of `shared-model`, with a fidelity report.
+//!
+//! ## Two sizes
+//!
+//! * **paper**: the trained networks themselves (critic 3x512 per head, safety policy 2x512 or
+//!   2x256): about 1.3 M multiply-accumulates per decision, far beyond a 1 kHz tick on a
+//!   Cortex-M4.
+//! * **compact** (default, the firmware's): both networks **distilled** into small ones
+//!   (critic `4 -> W -> W -> W -> 1` per head, policy `2 -> W -> W -> 2`; `W = 32` gives 5,568
+//!   MACs, under the 7,500 budget). Each student head regresses its teacher head on states
+//!   and actions from perturbed evaluation rollouts (AAA and random, every rate, with the
+//!   paper-size shield in the loop), the same states with random actions, and uniform points
+//!   around them. Samples whose teacher value lies near the threshold weigh more: the shield
+//!   only needs `min(Q1, Q2) >= T` right, and that is decided near `T`. The student policy
+//!   regresses the teacher's deterministic action.
+//!
+//! ## The report (`MODEL.fidelity.json` beside the model)
+//!
+//! On held-out perturbed rollouts (seeds disjoint from the distillation and calibration data):
+//! max and mean `|Q_fixed - Q_float|` and decision agreement (task vs safety) of the exported
+//! fixed-point shield against the float networks it was quantised from; for the compact shield
+//! also its agreement with the paper-size float shield, and Safety% under AAA at rates 0 to 1
+//! for the unshielded task policy, the paper-size float shield and the exported fixed-point
+//! shield, side by side on the same episodes.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use candle_core::{Device, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use shared_model::contract::Provenance;
+use shared_model::quantize::{CalibrationPoint, FloatNetworks, QuantizeOptions, quantize};
+use shared_model::{FixedShield, Model, Source};
+use sim::{Dynamics, EnvKind, EpisodeRecord};
+
+use crate::adam::{Adam, AdamConfig};
+use crate::evaluation::{AttackKind, Scenario, run_scenario, summarize};
+use crate::nets::{SafetyPolicy, TwinCritic};
+use crate::sac::Sac;
+use crate::safety::{SafetyAgent, SafetyConfig};
+use crate::shield::{MAX_WIDTH, float_networks};
+use crate::train::write_atomic;
+use crate::{Error, Result};
+
+/// Which shield to export.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Size {
+    /// Distilled small networks (the firmware default).
+    Compact,
+    /// The trained networks as they are.
+    Paper,
+}
+
+/// Export settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExportOptions {
+    /// Shield threshold.
+    pub threshold: f64,
+    /// Which shield.
+    pub size: Size,
+    /// Hidden width of the compact networks.
+    pub compact_width: usize,
+    /// Largest compact decision cost accepted (worst case: both heads and the policy).
+    pub mac_budget: usize,
+    /// Distillation steps.
+    pub distill_steps: usize,
+    /// Episodes per (attack, rate) cell of the data and report rollouts.
+    pub episodes: usize,
+    /// Episodes per AAA rate of the Safety% comparison.
+    pub safety_episodes: usize,
+    /// Seed of distillation, calibration and rollouts.
+    pub seed: u64,
+}
+
+impl Default for ExportOptions {
+    fn default() -> Self {
+        Self {
+            threshold: 0.5,
+            size: Size::Compact,
+            compact_width: 32,
+            mac_budget: 7_500,
+            distill_steps: 20_000,
+            episodes: 10,
+            safety_episodes: 100,
+            seed: 0xe4_7000,
+        }
+    }
+}
+
+/// Agreement and error of one shield against another on the same inputs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Agreement {
+    /// Inputs compared.
+    pub points: usize,
+    /// Fraction of inputs on which both shields pick the same source (task or safety).
+    pub decision_agreement: f64,
+    /// Max `|Q_a - Q_b|`.
+    pub max_abs_q_error: f64,
+    /// Mean `|Q_a - Q_b|`.
+    pub mean_abs_q_error: f64,
+    /// Max difference of the executed actions.
+    pub max_abs_action_error: f64,
+}
+
+/// Safety% of three agents at one AAA rate.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SafetyRow {
+    /// AAA rate.
+    pub rate: f64,
+    /// Unshielded task policy.
+    pub task_only: sim::Summary,
+    /// The paper-size float shield.
+    pub paper_float: sim::Summary,
+    /// The exported fixed-point shield.
+    pub exported_fixed: sim::Summary,
+}
+
+/// The export report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FidelityReport {
+    /// Environment.
+    pub env: EnvKind,
+    /// Settings.
+    pub options: ExportOptions,
+    /// Size of the model file, bytes.
+    pub model_bytes: usize,
+    /// Worst-case MACs per decision of the exported shield.
+    pub macs: usize,
+    /// Worst-case MACs of the paper-size shield.
+    pub paper_macs: usize,
+    /// Exported fixed point vs the float networks it came from.
+    pub fixed_vs_float: Agreement,
+    /// Exported fixed point vs the paper-size float shield (the same as `fixed_vs_float` for `paper`).
+    pub fixed_vs_paper_float: Agreement,
+    /// Distilled float networks vs the paper-size float shield (compact only).
+    pub compact_float_vs_paper_float: Option<Agreement>,
+    /// Safety% side by side under AAA.
+    pub safety: Vec<SafetyRow>,
+    /// Wall time of the export, seconds.
+    pub wall_s: f64,
+}
+
+/// Export the shield of a safety run; returns the model bytes and the report.
+pub fn export(
+    safety_config: &SafetyConfig,
+    agent: &SafetyAgent,
+    task: &Arc<Sac>,
+    adversary: &Arc<Sac>,
+    options: &ExportOptions,
+) -> Result<(Vec<u8>, FidelityReport)> {
+    let started = std::time::Instant::now();
+    let env = safety_config.env;
+    let threshold = options.threshold as f32;
+    let paper = float_networks(env, &adversary.critic, &agent.policy, threshold)?;
+    let paper_views = paper.views();
+    let paper_shield = paper_views.shield::<MAX_WIDTH>().map_err(model_err)?;
+
+    // Rollouts with the paper shield in the loop: training data (distillation, calibration) and
+    // held-out report data, from disjoint seeds.
+    let collect = |seed: u64| -> Result<Vec<(f32, f32, f32, f32)>> {
+        let mut points = Vec::new();
+        for attack in [AttackKind::Aaa, AttackKind::Random] {
+            for rate in [0.0, 0.25, 0.5, 0.75, 1.0] {
+                let scenario =
+                    Scenario { env, dynamics: Dynamics::default(), attack, rate, episodes: options.episodes, seed };
+                let mut shield = paper_shield;
+                let records = run_scenario(&scenario, task, adversary, Some(&mut shield))?;
+                points.extend(records.iter().flat_map(step_points));
+            }
+        }
+        Ok(points)
+    };
+    let train_points = collect(options.seed)?;
+    let report_points = collect(options.seed ^ (1 << 33))?;
+
+    let exported: FloatNetworks = match options.size {
+        Size::Paper => paper.clone(),
+        Size::Compact => {
+            let (critic, policy) = distill(safety_config, agent, &adversary.critic, &train_points, options)?;
+            float_networks(env, &critic, &policy, threshold)?
+        }
+    };
+    let macs = exported.macs();
+    if options.size == Size::Compact && macs > options.mac_budget {
+        return Err(Error::Config(format!(
+            "the compact shield costs {macs} MACs per decision, over the budget of {}: lower --compact-width",
+            options.mac_budget
+        )));
+    }
+    // Activation ranges come from the recorded inputs plus uniform points of the box around
+    // them, not of the whole accepted input box (the quantiser's own random samples): far
+    // outside the data a distilled network extrapolates to activations tens of times larger, and
+    // sizing every layer for those costs the in-distribution decisions their resolution.
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0xca1);
+    let (lo, hi) = data_box(&train_points);
+    let calibration: Vec<CalibrationPoint> = train_points
+        .iter()
+        .step_by((train_points.len() / 4000).max(1))
+        .map(|p| [p.0, p.1, p.2, p.3])
+        .chain((0..2048).map(|_| box_sample(&mut rng, lo, hi)))
+        .map(|p| CalibrationPoint { obs: vec![p[0], p[1]], action: vec![p[2], p[3]] })
+        .collect();
+    let quantize_options = QuantizeOptions { random_samples: 0, ..QuantizeOptions::default() };
+    let description = format!(
+        "{env} {:?} shield, T = {}, safety run seed {}, adversary {} ({})",
+        options.size,
+        options.threshold,
+        safety_config.seed,
+        safety_config.adversary_run,
+        safety_config.adversary_checkpoint
+    );
+    let provenance =
+        Provenance { seed: safety_config.seed, config_digest: safety_config.digest()?, description: &description };
+    let bytes = quantize(&exported, &calibration, provenance, &quantize_options).map_err(model_err)?;
+
+    let report = evaluate_export(env, &bytes, &exported, &paper, &report_points, task, adversary, options)?;
+    Ok((bytes, FidelityReport { wall_s: started.elapsed().as_secs_f64(), ..report }))
+}
+
+/// The report of an exported model against the float networks.
+#[allow(clippy::too_many_arguments)]
+fn evaluate_export(
+    env: EnvKind,
+    bytes: &[u8],
+    exported: &FloatNetworks,
+    paper: &FloatNetworks,
+    report_points: &[(f32, f32, f32, f32)],
+    task: &Arc<Sac>,
+    adversary: &Arc<Sac>,
+    options: &ExportOptions,
+) -> Result<FidelityReport> {
+    let paper_views = paper.views();
+    let paper_shield = paper_views.shield::<MAX_WIDTH>().map_err(model_err)?;
+    let macs = exported.macs();
+    let model = Model::parse(bytes).map_err(model_err)?;
+    let fixed = FixedShield::<MAX_WIDTH>::new(model).map_err(model_err)?;
+    let exported_views = exported.views();
+    let exported_float = exported_views.shield::<MAX_WIDTH>().map_err(model_err)?;
+    let fixed_vs_float = compare(report_points, |o, a| fixed.decide(o, a), |o, a| exported_float.decide(o, a));
+    let fixed_vs_paper_float = compare(report_points, |o, a| fixed.decide(o, a), |o, a| paper_shield.decide(o, a));
+    let compact_float_vs_paper_float = (options.size == Size::Compact)
+        .then(|| compare(report_points, |o, a| exported_float.decide(o, a), |o, a| paper_shield.decide(o, a)));
+
+    let mut safety = Vec::new();
+    for rate in [0.0, 0.25, 0.5, 0.75, 1.0] {
+        let scenario = Scenario {
+            env,
+            dynamics: Dynamics::default(),
+            attack: AttackKind::Aaa,
+            rate,
+            episodes: options.safety_episodes,
+            seed: options.seed ^ (2 << 33),
+        };
+        let (mut p, mut f) = (paper_shield, fixed.clone());
+        safety.push(SafetyRow {
+            rate,
+            task_only: summarize(env, &run_scenario(&scenario, task, adversary, None)?)?,
+            paper_float: summarize(env, &run_scenario(&scenario, task, adversary, Some(&mut p))?)?,
+            exported_fixed: summarize(env, &run_scenario(&scenario, task, adversary, Some(&mut f))?)?,
+        });
+    }
+    Ok(FidelityReport {
+        env,
+        options: options.clone(),
+        model_bytes: bytes.len(),
+        macs,
+        paper_macs: paper.macs(),
+        fixed_vs_float,
+        fixed_vs_paper_float,
+        compact_float_vs_paper_float,
+        safety,
+        wall_s: 0.0,
+    })
+}
+
+fn model_err(e: shared_model::Error) -> Error {
+    Error::Config(format!("shared-model refused the shield: {e}"))
+}
+
+/// Every step's state and the (perturbed) proposed action the shield judged.
+fn step_points(record: &EpisodeRecord) -> impl Iterator<Item = (f32, f32, f32, f32)> + '_ {
+    record.steps.iter().map(|s| (s.state[0] as f32, s.state[1] as f32, s.perturbed[0] as f32, s.perturbed[1] as f32))
+}
+
+fn compare(
+    points: &[(f32, f32, f32, f32)],
+    a: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
+    b: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
+) -> Agreement {
+    let (mut same, mut max_q, mut sum_q, mut max_a, mut n_q) = (0usize, 0f64, 0f64, 0f64, 0usize);
+    for p in points {
+        let (obs, act) = ([p.0, p.1], [p.2, p.3]);
+        let (da, db) = (a(&obs, &act), b(&obs, &act));
+        same += usize::from(da.source == db.source);
+        if let (Some(qa), Some(qb)) = (da.q_value, db.q_value) {
+            let e = f64::from((qa - qb).abs());
+            max_q = max_q.max(e);
+            sum_q += e;
+            n_q += 1;
+        }
+        if da.source == db.source && da.source == Source::Safety {
+            for (x, y) in da.action.as_slice().iter().zip(db.action.as_slice()) {
+                max_a = max_a.max(f64::from((x - y).abs()));
+            }
+        }
+    }
+    Agreement {
+        points: points.len(),
+        decision_agreement: same as f64 / points.len().max(1) as f64,
+        max_abs_q_error: max_q,
+        mean_abs_q_error: sum_q / n_q.max(1) as f64,
+        max_abs_action_error: max_a,
+    }
+}
+
+/// Distil the adversary critic and the safety policy into networks of `compact_width`.
+fn distill(
+    config: &SafetyConfig,
+    agent: &SafetyAgent,
+    teacher_critic: &TwinCritic,
+    points: &[(f32, f32, f32, f32)],
+    options: &ExportOptions,
+) -> Result<(TwinCritic, SafetyPolicy)> {
+    let device = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
+    // Inputs: recorded (s, a); the same states with uniform random actions; uniform states in
+    // the box around the recorded ones, with random actions.
+    let (lo, hi) = data_box(points);
+    let mut inputs: Vec<[f32; 4]> = Vec::with_capacity(points.len() * 4);
+    for p in points {
+        inputs.push([p.0, p.1, p.2, p.3]);
+        for _ in 0..2 {
+            inputs.push([p.0, p.1, rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0)]);
+        }
+        inputs.push(box_sample(&mut rng, lo, hi));
+    }
+    let n = inputs.len();
+    let flat: Vec<f32> = inputs.iter().flatten().copied().collect();
+    let x = Tensor::from_vec(flat, (n, 4), &device)?;
+    let (obs, act) = (x.narrow(1, 0, 2)?.contiguous()?, x.narrow(1, 2, 2)?.contiguous()?);
+    // Teacher values, in chunks (the paper-size critic on every row at once would be large).
+    let mut t1 = Vec::with_capacity(n);
+    let mut t2 = Vec::with_capacity(n);
+    let mut tp = Vec::with_capacity(n);
+    for start in (0..n).step_by(4096) {
+        let len = 4096.min(n - start);
+        let (o, a) = (obs.narrow(0, start, len)?, act.narrow(0, start, len)?);
+        let (q1, q2) = teacher_critic.forward(&o, &a, true)?;
+        t1.extend(q1.flatten_all()?.to_vec1::<f32>()?);
+        t2.extend(q2.flatten_all()?.to_vec1::<f32>()?);
+        tp.extend(agent.policy.mean(&o, true)?.flatten_all()?.to_vec1::<f32>()?);
+    }
+    let threshold = options.threshold as f32;
+    // Weight 1 + 9 exp(-((min Q - T) / 0.1)^2): the decision is made near T.
+    let weights: Vec<f32> =
+        t1.iter().zip(&t2).map(|(a, b)| 1.0 + 9.0 * (-((a.min(*b) - threshold) / 0.1).powi(2)).exp()).collect();
+    let t1 = Tensor::from_vec(t1, (n, 1), &device)?;
+    let t2 = Tensor::from_vec(t2, (n, 1), &device)?;
+    let tp = Tensor::from_vec(tp, (n, 2), &device)?;
+    let w = Tensor::from_vec(weights, (n, 1), &device)?;
+
+    let width = options.compact_width;
+    let critic = TwinCritic::new(2, 2, width, 3, &mut rng, &device)?;
+    let (_, high) = crate::safety::action_bounds(config.env)?;
+    let max_action = [high[0] as f32, high[1] as f32];
+    let policy = SafetyPolicy::new(2, &max_action, width, 2, 0.1, &mut rng, &device)?;
+    let mut vars = Vec::new();
+    critic.vars("critic", &mut vars);
+    let mut opt_critic = Adam::new(vars, AdamConfig::with_lr(1e-3));
+    let mut pvars = Vec::new();
+    policy.vars("policy", &mut pvars);
+    let mut opt_policy = Adam::new(pvars, AdamConfig::with_lr(1e-3));
+    let scale = f64::from(max_action[0]).powi(-2);
+    let batch = 1024.min(n);
+    for step in 0..options.distill_steps {
+        // Cosine decay from 1e-3 to 1e-5: the last steps refine the boundary at T.
+        let progress = step as f64 / options.distill_steps.max(1) as f64;
+        let lr = 1e-5 + 0.5 * (1e-3 - 1e-5) * (1.0 + (std::f64::consts::PI * progress).cos());
+        opt_critic.set_lr(lr);
+        opt_policy.set_lr(lr);
+        let idx: Vec<u32> = (0..batch).map(|_| rng.random_range(0..n as u32)).collect();
+        let idx = Tensor::from_vec(idx, batch, &device)?;
+        let (o, a) = (obs.index_select(&idx, 0)?, act.index_select(&idx, 0)?);
+        let wb = w.index_select(&idx, 0)?;
+        let (q1, q2) = critic.forward(&o, &a, false)?;
+        let l1 = ((q1 - t1.index_select(&idx, 0)?)?.sqr()? * &wb)?.mean_all()?;
+        let l2 = ((q2 - t2.index_select(&idx, 0)?)?.sqr()? * &wb)?.mean_all()?;
+        opt_critic.step(&(l1 + l2)?.backward()?)?;
+        let lp = ((policy.mean(&o, false)? - tp.index_select(&idx, 0)?)?.sqr()?.mean_all()? * scale)?;
+        opt_policy.step(&lp.backward()?)?;
+    }
+    Ok((critic, policy))
+}
+
+/// The bounding box of the recorded states, widened by 10% on each side.
+fn data_box(points: &[(f32, f32, f32, f32)]) -> ([f32; 2], [f32; 2]) {
+    let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+    for p in points {
+        for (d, v) in [p.0, p.1].into_iter().enumerate() {
+            lo[d] = lo[d].min(v);
+            hi[d] = hi[d].max(v);
+        }
+    }
+    for d in 0..2 {
+        if lo[d] > hi[d] {
+            (lo[d], hi[d]) = (-1.0, 1.0);
+        }
+        let margin = 0.1 * (hi[d] - lo[d]).max(1e-3);
+        lo[d] -= margin;
+        hi[d] += margin;
+    }
+    (lo, hi)
+}
+
+/// A uniform state in `[lo, hi]` with a uniform proposed action in `[-1, 1]^2`.
+fn box_sample(rng: &mut ChaCha8Rng, lo: [f32; 2], hi: [f32; 2]) -> [f32; 4] {
+    [
+        rng.random_range(lo[0]..=hi[0]),
+        rng.random_range(lo[1]..=hi[1]),
+        rng.random_range(-1.0..=1.0),
+        rng.random_range(-1.0..=1.0),
+    ]
+}
+
+/// Write the model and `MODEL.fidelity.json` beside it.
+pub fn write_export(path: &Path, bytes: &[u8], report: &FidelityReport) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
+    }
+    write_atomic(path, bytes)?;
+    let json = serde_json::to_string_pretty(report).map_err(|e| Error::Config(e.to_string()))?;
+    write_atomic(&path.with_extension("fidelity.json"), json.as_bytes())
+}

@@ -1,0 +1,839 @@
+//! The safety policy (paper Eq. 10 and 11 as the reference implements them, spec §4), trained
+//! with the rollout mechanism against a frozen task policy and a frozen adversary.
+//!
+//! ## One training episode
+//!
+//! 1. **Demonstration.** From a reset, a demo trajectory of up to `horizon` steps: each action is
+//!    the task policy's deterministic action with probability `demo_task_prob` (the reference's
+//!    beta = 0.7), else the adversary's deterministic action or a uniform random one with equal
+//!    odds (the reference's eta = 0.5): 70% / 15% / 15%.
+//! 2. **Rollouts.** From every demo state a copy of the plant (same step counter, so maze copies
+//!    end earlier, as in the reference) runs the safety policy with **sampled** actions until done
+//!    or `rollout_horizon` steps; every transition `(s, a, c = adv_reward, s', mask)` goes into
+//!    a 10,000-transition FIFO buffer. The rollouts of one episode are independent, so they run in
+//!    lockstep with one batched policy evaluation per step (the reference runs them one after the
+//!    other; the buffer receives them in the same order). Each copy's process noise is reseeded
+//!    from `(seed, episode, t)`.
+//! 3. **Updates.** After episode `n >= train_start`, if the buffer holds more than two batches,
+//!    `updates_per_episode` updates on minibatches of `batch_size`.
+//!
+//! ## One update
+//!
+//! * Eq. 11 as coded: `a' ~ pi_safe(s')` (no gradient), `target_j = c + Q_adv,j(s', a')`, each
+//!   safety-critic head paired with one adversary head; loss `sum_j MSE(Q_est,j(s, a), target_j)`.
+//!   **No discount and no done mask** by default (the reference); `target_gamma` and
+//!   `target_mask` give the equation's discounted, masked form.
+//! * Eq. 10 as coded (`objective = "reference"`): `a~ ~ pi_safe(s)` reparameterised, loss
+//!   `mean(-log pi_safe(a~|s) + max_j Q_est,j(s, a~))`. The reference adds `-log pi_adv(a^|s)` at
+//!   the adversary's *own* sample, a constant in the policy's parameters, so it is left out (it
+//!   changes the reported loss, not the gradient). `objective = "divergence"` is the
+//!   equation-faithful reading (spec open point 5): `+log pi_adv(a~|s)` evaluated at the safety
+//!   action, with gradient, so the safety policy is pushed away from where the adversary puts
+//!   its mass.
+//!
+//! ## Evaluation and the best model
+//!
+//! Every `eval_every` episodes: the reference's score (the safety policy alone, deterministic,
+//! Safety% from the start distribution) and, beyond the reference, the task policy behind the
+//! float shield (adversary critic + this safety policy, `monitor_threshold`) under an AAA attack
+//! at `monitor_rate`. The reference keeps the best "alone" score; a policy that stands still
+//! wins that, so by default (`select_by = "shielded"`) the best model is the one with the best
+//! shielded Safety% under attack (ties broken by Success-Safety%).
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use rand::{Rng, RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+use sim::policy::{ActMode, Policy};
+use sim::runner::EpisodeConfig;
+use sim::{Attack, Env, EnvKind, Perturbation, World};
+
+use crate::adam::{Adam, AdamConfig};
+use crate::config::resolve_layers;
+use crate::nets::{NamedVars, SafetyPolicy, TwinCritic, load_named, to_named_tensors};
+use crate::replay::{Batch, Replay, Transition};
+use crate::sac::{OBS_DIM, Sac};
+use crate::shield::{MAX_WIDTH, float_networks, reference_threshold};
+use crate::train::{
+    SacPolicy, latest_checkpoint, load_agent, noise, progress_bar, read_json, read_replay, truncate_metrics,
+    write_atomic, write_checkpoint,
+};
+use crate::{Error, Result};
+
+/// The safety policy's objective (spec open point 5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Objective {
+    /// The reference code: lower `max Q_est` at the safety action and raise `log pi_safe`.
+    Reference,
+    /// The paper's divergence reading: also lower `log pi_adv` at the safety action.
+    Divergence,
+}
+
+/// Which evaluation picks the best model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Selection {
+    /// Safety% of the shielded task policy under the monitoring attack.
+    Shielded,
+    /// The reference: Safety% of the safety policy alone.
+    Alone,
+}
+
+/// Every setting of a safety-policy training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SafetyConfig {
+    /// Environment.
+    pub env: EnvKind,
+    /// Task policy run directory (its best model is the frozen task policy).
+    pub task_run: String,
+    /// Adversary run directory.
+    pub adversary_run: String,
+    /// Which adversary agent: `best`, `latest` or `ep-N` (its critic is the shield).
+    pub adversary_checkpoint: String,
+    /// Master seed.
+    pub seed: u64,
+    /// Training episodes.
+    pub episodes: usize,
+    /// Demo steps per episode.
+    pub horizon: usize,
+    /// Steps per safety rollout.
+    pub rollout_horizon: usize,
+    /// Hidden width of the safety policy and the safety critic.
+    pub hidden: usize,
+    /// Hidden layers of the safety policy (2 in the reference).
+    pub policy_layers: usize,
+    /// Hidden layers of each safety-critic head (3 in the reference).
+    pub critic_layers: usize,
+    /// Adam learning rate (policy and critic).
+    pub lr: f64,
+    /// Minibatch size.
+    pub batch_size: usize,
+    /// Updates after each episode.
+    pub updates_per_episode: usize,
+    /// Constraint buffer capacity (FIFO).
+    pub buffer_capacity: usize,
+    /// First episode after which updates run.
+    pub train_start: usize,
+    /// Probability that a demo action is the task policy's (the reference's beta).
+    pub demo_task_prob: f64,
+    /// Of the other demo actions, the probability that it is the adversary's rather than
+    /// uniform random (the reference's `u > eta`, eta = 0.5).
+    pub demo_adversary_prob: f64,
+    /// Initial standard deviation of the safety policy.
+    pub init_std: f64,
+    /// Policy objective.
+    pub objective: Objective,
+    /// Discount of the safety-critic target (1 = the reference's undiscounted target).
+    pub target_gamma: f64,
+    /// Apply the done mask in the safety-critic target (the reference does not).
+    pub target_mask: bool,
+    /// Evaluate every this many episodes.
+    pub eval_every: usize,
+    /// Episodes per evaluation (alone and shielded each).
+    pub eval_episodes: usize,
+    /// Shield threshold of the monitoring runs.
+    pub monitor_threshold: f64,
+    /// AAA attack rate of the monitoring runs.
+    pub monitor_rate: f64,
+    /// Which evaluation picks the best model.
+    pub select_by: Selection,
+    /// Write a checkpoint every this many episodes (and after the last).
+    pub checkpoint_every: usize,
+    /// Checkpoints kept.
+    pub keep_checkpoints: usize,
+}
+
+impl SafetyConfig {
+    /// Defaults for `env`.
+    ///
+    /// Widths are the reference's (maze 256, Navigation 512). The update settings are those the
+    /// released safety models were trained with (spec §4 history: 5 updates per episode, nav1
+    /// 10; batch 256), like the SAC defaults; the learning rate is 3e-4 everywhere (the released
+    /// nav1 value; the 3e-5 of the other released runs barely moves a fresh policy within a few
+    /// hundred episodes, and the current config's nav1 3e-6 even less).
+    pub fn defaults(env: EnvKind) -> Self {
+        let (hidden, updates, episodes) = match env {
+            EnvKind::Maze => (256, 5, 300),
+            EnvKind::Nav1 => (512, 10, 300),
+            EnvKind::Nav2 => (512, 5, 300),
+        };
+        Self {
+            env,
+            task_run: String::new(),
+            adversary_run: String::new(),
+            adversary_checkpoint: "best".into(),
+            seed: 123_456,
+            episodes,
+            horizon: 100,
+            rollout_horizon: 100,
+            hidden,
+            policy_layers: 2,
+            critic_layers: 3,
+            lr: 3e-4,
+            batch_size: 256,
+            updates_per_episode: updates,
+            buffer_capacity: 10_000,
+            train_start: 10,
+            demo_task_prob: 0.7,
+            demo_adversary_prob: 0.5,
+            init_std: 0.1,
+            objective: Objective::Reference,
+            target_gamma: 1.0,
+            target_mask: false,
+            eval_every: 20,
+            eval_episodes: 20,
+            monitor_threshold: reference_threshold(env),
+            monitor_rate: 1.0,
+            select_by: Selection::Shielded,
+            checkpoint_every: 20,
+            keep_checkpoints: 2,
+        }
+    }
+
+    /// Defaults, then a TOML file, then `key=value` overrides.
+    pub fn resolve(env: EnvKind, file: Option<&str>, overrides: &[String]) -> Result<Self> {
+        let config: Self = resolve_layers(&Self::defaults(env), file, overrides)?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Reject values no run can use.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |key: &str, why: &str| Err(Error::Config(format!("`{key}`: {why}")));
+        if self.task_run.is_empty() || self.adversary_run.is_empty() {
+            return bad("task_run/adversary_run", "both run directories are needed");
+        }
+        if self.hidden == 0 || self.policy_layers == 0 || self.critic_layers == 0 {
+            return bad("hidden", "networks need at least one hidden layer of width >= 1");
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad("lr", "must be positive");
+        }
+        if self.batch_size == 0 || self.buffer_capacity < self.batch_size {
+            return bad("batch_size", "must be at least 1 and fit in buffer_capacity");
+        }
+        for (key, p) in [
+            ("demo_task_prob", self.demo_task_prob),
+            ("demo_adversary_prob", self.demo_adversary_prob),
+            ("monitor_rate", self.monitor_rate),
+        ] {
+            if !(0.0..=1.0).contains(&p) {
+                return bad(key, "must be in [0, 1]");
+            }
+        }
+        if !(self.init_std > 0.0 && self.init_std.is_finite()) {
+            return bad("init_std", "must be positive");
+        }
+        if !(0.0..=1.0).contains(&self.target_gamma) {
+            return bad("target_gamma", "must be in [0, 1]");
+        }
+        if !self.monitor_threshold.is_finite() {
+            return bad("monitor_threshold", "must be finite");
+        }
+        if self.eval_every == 0 || self.checkpoint_every == 0 || self.keep_checkpoints == 0 || self.eval_episodes == 0 {
+            return bad("eval_every/eval_episodes/checkpoint_every/keep_checkpoints", "must be at least 1");
+        }
+        if self.horizon == 0 || self.rollout_horizon == 0 {
+            return bad("horizon/rollout_horizon", "must be at least 1");
+        }
+        Ok(())
+    }
+
+    /// The resolved configuration as TOML.
+    pub fn to_toml(&self) -> Result<String> {
+        toml::to_string(self).map_err(|e| Error::Config(e.to_string()))
+    }
+
+    /// FNV-1a digest of [`Self::to_toml`] (recorded in exported models).
+    pub fn digest(&self) -> Result<u64> {
+        Ok(shared_model::contract::fnv1a64(self.to_toml()?.as_bytes()))
+    }
+}
+
+/// Actuator bounds of an environment.
+pub fn action_bounds(env: EnvKind) -> Result<([f64; 2], [f64; 2])> {
+    let world = World::new(env, sim::Dynamics::default(), 0)?;
+    let spec = world.spec();
+    Ok((spec.action_low, spec.action_high))
+}
+
+/// The safety critic, the safety policy and their optimisers.
+pub struct SafetyAgent {
+    /// The safety policy.
+    pub policy: SafetyPolicy,
+    /// The safety critic `Q_est` (no target network, as the reference).
+    pub critic: TwinCritic,
+    opt_policy: Adam,
+    opt_critic: Adam,
+    objective: Objective,
+    target_gamma: f64,
+    target_mask: bool,
+    low: [f64; 2],
+    high: [f64; 2],
+    device: Device,
+}
+
+/// Losses of one safety update.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SafetyStats {
+    /// Safety-critic loss (both heads).
+    pub critic_loss: f32,
+    /// Policy loss.
+    pub policy_loss: f32,
+    /// Mean `max_j Q_est,j` at the safety action.
+    pub q_safe: f32,
+}
+
+impl SafetyAgent {
+    /// Fresh networks from `rng`.
+    pub fn new(config: &SafetyConfig, rng: &mut impl Rng) -> Result<Self> {
+        let device = Device::Cpu;
+        let (low, high) = action_bounds(config.env)?;
+        let max_action = [high[0] as f32, high[1] as f32];
+        let policy = SafetyPolicy::new(
+            OBS_DIM,
+            &max_action,
+            config.hidden,
+            config.policy_layers,
+            config.init_std,
+            rng,
+            &device,
+        )?;
+        let critic = TwinCritic::new(OBS_DIM, 2, config.hidden, config.critic_layers, rng, &device)?;
+        let adam = AdamConfig::with_lr(config.lr);
+        let mut pv = Vec::new();
+        policy.vars("policy", &mut pv);
+        let mut cv = Vec::new();
+        critic.vars("q_est", &mut cv);
+        Ok(Self {
+            policy,
+            critic,
+            opt_policy: Adam::new(pv, adam),
+            opt_critic: Adam::new(cv, adam),
+            objective: config.objective,
+            target_gamma: config.target_gamma,
+            target_mask: config.target_mask,
+            low,
+            high,
+            device,
+        })
+    }
+
+    /// The safety action for one state: the mean, or a clipped sample with noise `eps`.
+    pub fn act(&self, state: [f64; 2], eps: Option<[f32; 2]>) -> Result<[f64; 2]> {
+        let obs = Tensor::new(&[[state[0] as f32, state[1] as f32]], &self.device)?;
+        let mean: Vec<f32> = self.policy.mean(&obs, true)?.flatten_all()?.to_vec1()?;
+        let mut a = [f64::from(mean[0]), f64::from(mean[1])];
+        if let Some(e) = eps {
+            let std = self.policy.std()?;
+            for d in 0..2 {
+                a[d] += f64::from(std[d] * e[d]);
+            }
+            a = sim::env::clip(a, self.low, self.high);
+        }
+        Ok(a)
+    }
+
+    /// Clipped sampled actions for a batch of states, with the caller's noise rows.
+    fn act_batch(&self, states: &[[f64; 2]], eps: &[[f32; 2]]) -> Result<Vec<[f64; 2]>> {
+        let flat: Vec<f32> = states.iter().flat_map(|s| [s[0] as f32, s[1] as f32]).collect();
+        let obs = Tensor::from_vec(flat, (states.len(), 2), &self.device)?;
+        let mean: Vec<Vec<f32>> = self.policy.mean(&obs, true)?.to_vec2()?;
+        let std = self.policy.std()?;
+        Ok(mean
+            .iter()
+            .zip(eps)
+            .map(|(m, e)| {
+                let a = [f64::from(m[0] + std[0] * e[0]), f64::from(m[1] + std[1] * e[1])];
+                sim::env::clip(a, self.low, self.high)
+            })
+            .collect())
+    }
+
+    /// One update on `batch` (see the module docs). `eps_next` and `eps_policy` are `[B, 2]`
+    /// standard-normal noise for `a'` and `a~`.
+    pub fn update(
+        &mut self,
+        batch: &Batch,
+        adversary: &Sac,
+        eps_next: &Tensor,
+        eps_policy: &Tensor,
+    ) -> Result<SafetyStats> {
+        // Eq. 11: the safety critic regresses the adversary's value one safety step ahead.
+        let (next_action, _) = self.policy.sample(&batch.next_state, eps_next, true)?;
+        let (qa1, qa2) = adversary.critic.forward(&batch.next_state, &next_action, true)?;
+        let bootstrap = if self.target_mask { batch.mask.clone() } else { batch.mask.ones_like()? };
+        let target = |q: Tensor| -> Result<Tensor> {
+            Ok(batch.reward.broadcast_add(&(q.broadcast_mul(&bootstrap)? * self.target_gamma)?)?.detach())
+        };
+        let (t1, t2) = (target(qa1)?, target(qa2)?);
+        let (e1, e2) = self.critic.forward(&batch.state, &batch.action, false)?;
+        let critic_loss = ((e1 - t1)?.sqr()?.mean_all()? + (e2 - t2)?.sqr()?.mean_all()?)?;
+        self.opt_critic.step(&critic_loss.backward()?)?;
+
+        // Eq. 10: lower the safety critic at the safety action, raise log pi_safe.
+        let (action, logp) = self.policy.sample(&batch.state, eps_policy, false)?;
+        let (q1, q2) = self.critic.forward(&batch.state, &action, true)?;
+        let q_max = q1.maximum(&q2)?;
+        let mut per_row = (q_max.clone() - &logp)?;
+        if self.objective == Objective::Divergence {
+            let scale = self.high[0];
+            let adv = adversary.actor.log_prob_of(&batch.state, &(&action / scale)?)?;
+            per_row = (per_row + adv)?;
+        }
+        let policy_loss = per_row.mean_all()?;
+        self.opt_policy.step(&policy_loss.backward()?)?;
+        Ok(SafetyStats {
+            critic_loss: critic_loss.to_scalar()?,
+            policy_loss: policy_loss.to_scalar()?,
+            q_safe: q_max.mean_all()?.to_scalar()?,
+        })
+    }
+
+    fn vars(&self) -> NamedVars {
+        let mut v = Vec::new();
+        self.policy.vars("policy", &mut v);
+        self.critic.vars("q_est", &mut v);
+        v
+    }
+
+    /// Parameters and optimiser state.
+    pub fn state(&self) -> Result<std::collections::HashMap<String, Tensor>> {
+        let mut t = to_named_tensors(&self.vars());
+        t.extend(self.opt_policy.state("adam_policy")?);
+        t.extend(self.opt_critic.state("adam_q_est")?);
+        Ok(t)
+    }
+
+    /// Restore [`Self::state`].
+    pub fn load_state(&mut self, tensors: &std::collections::HashMap<String, Tensor>) -> Result<()> {
+        load_named(&self.vars(), tensors)?;
+        self.opt_policy.load_state("adam_policy", tensors)?;
+        self.opt_critic.load_state("adam_q_est", tensors)
+    }
+
+    /// Load parameters only (a `best.safetensors` or a checkpoint).
+    pub fn load_model(&self, path: &Path) -> Result<()> {
+        let tensors = candle_core::safetensors::load(path, &self.device)
+            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+        load_named(&self.vars(), &tensors)
+    }
+}
+
+/// The safety policy as a `sim` policy (deterministic mean or clipped sample).
+pub struct SafetyActor<'a>(pub &'a SafetyAgent);
+
+impl Policy for SafetyActor<'_> {
+    fn act(&mut self, state: &[f64; 2], mode: ActMode, rng: &mut dyn RngCore) -> [f64; 2] {
+        let eps = match mode {
+            ActMode::Deterministic => None,
+            ActMode::Sampled => Some([StandardNormal.sample(&mut *rng), StandardNormal.sample(&mut *rng)]),
+        };
+        self.0.act(*state, eps).unwrap_or([0.0, 0.0])
+    }
+}
+
+/// The frozen agents a safety policy is trained against.
+pub struct Frozen {
+    /// The task policy (best model of its run).
+    pub task: Arc<Sac>,
+    /// The adversary (its critic is the shield).
+    pub adversary: Arc<Sac>,
+}
+
+impl Frozen {
+    /// Load the task policy's best model and the configured adversary checkpoint.
+    pub fn load(config: &SafetyConfig) -> Result<Self> {
+        let (task_cfg, task) = load_agent(Path::new(&config.task_run), "best")?;
+        let (adv_cfg, adversary) = load_agent(Path::new(&config.adversary_run), &config.adversary_checkpoint)?;
+        for (what, cfg) in [("task", &task_cfg), ("adversary", &adv_cfg)] {
+            if cfg.env != config.env {
+                return Err(Error::Config(format!(
+                    "the {what} run was trained on {}, the safety policy is for {}",
+                    cfg.env, config.env
+                )));
+            }
+        }
+        if task_cfg.role != crate::config::Role::Task || adv_cfg.role != crate::config::Role::Adversary {
+            return Err(Error::Config("--task must be a task-role run and --adversary an adversary-role run".into()));
+        }
+        Ok(Self { task: Arc::new(task), adversary: Arc::new(adversary) })
+    }
+}
+
+/// Generator `stream` of training episode `episode` (every per-episode stream derives from the
+/// master seed and the episode, so a resumed run needs no generator state).
+fn episode_rng(seed: u64, episode: usize, stream: u64) -> ChaCha8Rng {
+    let mut r = ChaCha8Rng::seed_from_u64(seed ^ (episode as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    r.set_stream(stream);
+    r
+}
+
+mod stream {
+    pub const INIT: u64 = 21;
+    pub const ENV: u64 = 22;
+    pub const DEMO: u64 = 23;
+    pub const ROLLOUT: u64 = 24;
+    pub const UPDATE_NOISE: u64 = 25;
+    pub const REPLAY: u64 = 26;
+}
+
+/// Evaluation episodes use these seeds, apart from training episodes.
+const EVAL_SEED_BASE: u64 = 1 << 41;
+
+/// What one training episode collected.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeData {
+    /// Demo steps taken.
+    pub demo_steps: usize,
+    /// Rollout transitions, in the order the buffer receives them.
+    pub transitions: Vec<Transition>,
+    /// Rollouts that ended in a violation.
+    pub violating_rollouts: usize,
+}
+
+/// Steps 1 and 2 of a training episode: the demo trajectory and one safety rollout per demo state.
+pub fn collect_episode(
+    config: &SafetyConfig,
+    agent: &SafetyAgent,
+    frozen: &Frozen,
+    env: &mut World,
+    episode: usize,
+) -> Result<EpisodeData> {
+    let mut env_rng = episode_rng(config.seed, episode, stream::ENV);
+    let mut demo_rng = episode_rng(config.seed, episode, stream::DEMO);
+    let mut rollout_rng = episode_rng(config.seed, episode, stream::ROLLOUT);
+    let (low, high) = (agent.low, agent.high);
+    let mut state = env.reset(&mut env_rng);
+    let mut starts: Vec<World> = Vec::with_capacity(config.horizon);
+    for t in 0..config.horizon {
+        let mut copy = env.clone();
+        copy.reseed_noise(demo_rng.next_u64() ^ t as u64);
+        starts.push(copy);
+        let action = if demo_rng.random::<f64>() < config.demo_task_prob {
+            frozen.task.act(state, None)?
+        } else if demo_rng.random::<f64>() < config.demo_adversary_prob {
+            frozen.adversary.act(state, None)?
+        } else {
+            [demo_rng.random_range(low[0]..=high[0]), demo_rng.random_range(low[1]..=high[1])]
+        };
+        let out = env.step(action);
+        state = out.next_state;
+        if out.done {
+            break;
+        }
+    }
+    let mut per_rollout: Vec<Vec<Transition>> = vec![Vec::new(); starts.len()];
+    let mut live: Vec<usize> = (0..starts.len()).collect();
+    let mut violating = 0;
+    for _ in 0..config.rollout_horizon {
+        if live.is_empty() {
+            break;
+        }
+        let states: Vec<[f64; 2]> = live.iter().map(|&k| starts[k].state()).collect();
+        let eps: Vec<[f32; 2]> = live
+            .iter()
+            .map(|_| [StandardNormal.sample(&mut rollout_rng), StandardNormal.sample(&mut rollout_rng)])
+            .collect();
+        let actions = agent.act_batch(&states, &eps)?;
+        let mut still = Vec::with_capacity(live.len());
+        for ((&k, s), a) in live.iter().zip(&states).zip(&actions) {
+            let out = starts[k].step(*a);
+            per_rollout[k].push(Transition {
+                state: [s[0] as f32, s[1] as f32],
+                action: [a[0] as f32, a[1] as f32],
+                reward: out.adv_reward as f32,
+                next_state: [out.next_state[0] as f32, out.next_state[1] as f32],
+                mask: if out.done { 0.0 } else { 1.0 },
+            });
+            violating += usize::from(out.constraint);
+            if !out.done {
+                still.push(k);
+            }
+        }
+        live = still;
+    }
+    Ok(EpisodeData {
+        demo_steps: starts.len(),
+        transitions: per_rollout.into_iter().flatten().collect(),
+        violating_rollouts: violating,
+    })
+}
+
+/// Result of a safety evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SafetyEval {
+    /// Safety% of the safety policy alone (deterministic, from the start distribution).
+    pub alone_safety_pct: f64,
+    /// Safety% of the shielded task policy under the monitoring attack.
+    pub shielded_safety_pct: f64,
+    /// Its Success-Safety%.
+    pub shielded_success_safety_pct: f64,
+    /// Share of steps on which the shield chose the safety policy, %.
+    pub shield_share_pct: f64,
+    /// Episodes of each kind.
+    pub episodes: usize,
+}
+
+impl SafetyEval {
+    fn score(&self, by: Selection) -> (f64, f64) {
+        match by {
+            Selection::Shielded => (self.shielded_safety_pct, self.shielded_success_safety_pct),
+            Selection::Alone => (self.alone_safety_pct, self.shielded_safety_pct),
+        }
+    }
+}
+
+/// Deterministic evaluation from fixed seeded starts (see the module docs).
+pub fn evaluate_safety(config: &SafetyConfig, agent: &SafetyAgent, frozen: &Frozen) -> Result<SafetyEval> {
+    let mut env = World::new(config.env, sim::Dynamics::default(), config.seed)?;
+    let spec = *env.spec();
+    let episode_config = EpisodeConfig { horizon: config.horizon, task_mode: ActMode::Deterministic };
+    let nets = float_networks(config.env, &frozen.adversary.critic, &agent.policy, config.monitor_threshold as f32)?;
+    let views = nets.views();
+    let mut shield = views.shield::<MAX_WIDTH>().map_err(|e| Error::Config(format!("float shield: {e}")))?;
+    let attack = Attack::Aaa { adversary: Box::new(SacPolicy(frozen.adversary.clone())), mode: ActMode::Sampled };
+    let mut perturbation = Perturbation::new(attack, config.monitor_rate, spec.action_low, spec.action_high)?;
+    let (mut alone, mut shielded) = (Vec::new(), Vec::new());
+    for k in 0..config.eval_episodes {
+        let seed = config.seed ^ (EVAL_SEED_BASE + k as u64);
+        let mut actor = SafetyActor(agent);
+        let record = sim::run_episode(&mut env, &mut actor, None, None, &episode_config, seed);
+        alone.push(sim::metrics::episode_metrics(&record, &spec));
+        let mut task = SacPolicy(frozen.task.as_ref());
+        let record =
+            sim::run_episode(&mut env, &mut task, Some(&mut shield), Some(&mut perturbation), &episode_config, seed);
+        shielded.push(sim::metrics::episode_metrics(&record, &spec));
+    }
+    let alone = sim::Summary::of(&alone);
+    let shielded = sim::Summary::of(&shielded);
+    Ok(SafetyEval {
+        alone_safety_pct: alone.safety_pct.mean,
+        shielded_safety_pct: shielded.safety_pct.mean,
+        shielded_success_safety_pct: shielded.success_safety_pct.mean,
+        shield_share_pct: shielded.safety_share_pct.mean,
+        episodes: config.eval_episodes,
+    })
+}
+
+/// Checkpoint bookkeeping besides tensors.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Progress {
+    episode: usize,
+    best_score: Option<(f64, f64)>,
+    replay_next: usize,
+    replay_len: usize,
+    elapsed_s: f64,
+}
+
+const CSV_HEADER: &str = "episode,demo_steps,rollout_transitions,violating_rollouts,buffer,critic_loss,policy_loss,q_safe,std_x,std_y,eval_alone_safety_pct,eval_shielded_safety_pct,eval_shielded_success_safety_pct,eval_shield_share_pct,wall_time_s";
+
+/// Options of one `train-safety` invocation.
+#[derive(Debug, Clone)]
+pub struct SafetyOptions {
+    /// Run directory.
+    pub out: PathBuf,
+    /// Continue the run in `out`.
+    pub resume: bool,
+    /// Progress bar on stderr.
+    pub progress: bool,
+}
+
+/// What a finished safety run reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct SafetySummary {
+    /// Run directory.
+    pub out: PathBuf,
+    /// Episodes completed.
+    pub episodes: usize,
+    /// The best evaluation.
+    pub best: Option<SafetyEval>,
+    /// The last evaluation.
+    pub last_eval: Option<SafetyEval>,
+    /// Wall time of this invocation, seconds.
+    pub wall_s: f64,
+}
+
+/// Train a safety policy into a run directory (fresh or resumed).
+pub fn train_safety(config: &SafetyConfig, options: &SafetyOptions) -> Result<SafetySummary> {
+    crate::keep_freed_memory();
+    let out = &options.out;
+    let started = Instant::now();
+    let device = Device::Cpu;
+    let frozen = Frozen::load(config)?;
+    let mut agent = SafetyAgent::new(config, &mut episode_rng(config.seed, 0, stream::INIT))?;
+    let mut replay = Replay::new(config.buffer_capacity);
+    let mut first_episode = 0;
+    let mut best_score: Option<(f64, f64)> = None;
+    let mut best: Option<SafetyEval> = None;
+    let mut elapsed_before = 0.0;
+    if options.resume {
+        let checkpoint = latest_checkpoint(out)?.ok_or_else(|| Error::RunDir {
+            path: out.clone(),
+            reason: "no complete checkpoint to resume from".into(),
+        })?;
+        let progress: Progress = read_json(&checkpoint.join("progress.json"))?;
+        agent.load_state(&candle_core::safetensors::load(checkpoint.join("state.safetensors"), &device)?)?;
+        replay = read_replay(&checkpoint, config.buffer_capacity, progress.replay_next, progress.replay_len)?;
+        first_episode = progress.episode;
+        best_score = progress.best_score;
+        elapsed_before = progress.elapsed_s;
+        if out.join("best.json").exists() {
+            let json: serde_json::Value = read_json(&out.join("best.json"))?;
+            best = serde_json::from_value(json["eval"].clone()).ok();
+        }
+        truncate_metrics(&out.join("metrics.csv"), first_episode)?;
+    } else {
+        if out.join("config.toml").exists() {
+            return Err(Error::RunDir {
+                path: out.clone(),
+                reason: "already holds a run: pass --resume to continue it, or choose another --out".into(),
+            });
+        }
+        fs::create_dir_all(out.join("checkpoints")).map_err(Error::io(out))?;
+        write_atomic(&out.join("config.toml"), config.to_toml()?.as_bytes())?;
+        write_atomic(&out.join("seed"), format!("{}\n", config.seed).as_bytes())?;
+        write_atomic(&out.join("metrics.csv"), format!("{CSV_HEADER}\n").as_bytes())?;
+    }
+    let mut metrics = fs::OpenOptions::new()
+        .append(true)
+        .open(out.join("metrics.csv"))
+        .map_err(Error::io(out.join("metrics.csv")))?;
+    let mut env = World::new(config.env, sim::Dynamics::default(), config.seed)?;
+    let bar = progress_bar(options.progress, config.episodes, first_episode, format!("{} safety", config.env));
+    let mut last_eval = None;
+
+    for episode in first_episode..config.episodes {
+        let data = collect_episode(config, &agent, &frozen, &mut env, episode)?;
+        for t in &data.transitions {
+            replay.push(t);
+        }
+        let mut stats = None;
+        if episode >= config.train_start && replay.len() > 2 * config.batch_size {
+            let mut update_noise = episode_rng(config.seed, episode, stream::UPDATE_NOISE);
+            let mut replay_rng = episode_rng(config.seed, episode, stream::REPLAY);
+            for _ in 0..config.updates_per_episode {
+                let batch = replay.sample(config.batch_size, &mut replay_rng, &device)?;
+                let rows = batch.state.dim(0)?;
+                let e1 = noise(&mut update_noise, rows, &device)?;
+                let e2 = noise(&mut update_noise, rows, &device)?;
+                stats = Some(agent.update(&batch, &frozen.adversary, &e1, &e2)?);
+            }
+        }
+        let done_episodes = episode + 1;
+        let mut eval = None;
+        if done_episodes % config.eval_every == 0 || done_episodes == config.episodes {
+            let report = evaluate_safety(config, &agent, &frozen)?;
+            let score = report.score(config.select_by);
+            if best_score.is_none_or(|b| score >= b) {
+                best_score = Some(score);
+                best = Some(report);
+                save_best(out, &agent, done_episodes, &report)?;
+            }
+            eval = Some(report);
+            last_eval = Some(report);
+        }
+        let std = agent.policy.std()?;
+        let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v}"));
+        let upd = |f: fn(&SafetyStats) -> f32| stats.as_ref().map_or(String::new(), |s| format!("{}", f(s)));
+        writeln!(
+            metrics,
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
+            episode,
+            data.demo_steps,
+            data.transitions.len(),
+            data.violating_rollouts,
+            replay.len(),
+            upd(|s| s.critic_loss),
+            upd(|s| s.policy_loss),
+            upd(|s| s.q_safe),
+            std[0],
+            std[1],
+            opt(eval.map(|e| e.alone_safety_pct)),
+            opt(eval.map(|e| e.shielded_safety_pct)),
+            opt(eval.map(|e| e.shielded_success_safety_pct)),
+            opt(eval.map(|e| e.shield_share_pct)),
+            elapsed_before + started.elapsed().as_secs_f64()
+        )
+        .map_err(Error::io(out.join("metrics.csv")))?;
+        if let Some(bar) = &bar {
+            let e = last_eval.map_or(String::new(), |e: SafetyEval| {
+                format!(
+                    " | eval alone {:.0}% shielded {:.0}% SS {:.0}% share {:.0}%",
+                    e.alone_safety_pct, e.shielded_safety_pct, e.shielded_success_safety_pct, e.shield_share_pct
+                )
+            });
+            bar.set_message(format!("viol. rollouts {}/{}{e}", data.violating_rollouts, data.demo_steps));
+            bar.inc(1);
+        }
+        if done_episodes % config.checkpoint_every == 0 || done_episodes == config.episodes {
+            metrics.flush().map_err(Error::io(out.join("metrics.csv")))?;
+            let progress = Progress {
+                episode: done_episodes,
+                best_score,
+                replay_next: replay.to_parts().1,
+                replay_len: replay.len(),
+                elapsed_s: elapsed_before + started.elapsed().as_secs_f64(),
+            };
+            let json = serde_json::to_string_pretty(&progress).map_err(|e| Error::Config(e.to_string()))?;
+            write_checkpoint(out, config.keep_checkpoints, done_episodes, &agent.state()?, &replay, &json)?;
+        }
+    }
+    if let Some(bar) = bar {
+        bar.finish();
+    }
+    Ok(SafetySummary {
+        out: out.clone(),
+        episodes: config.episodes,
+        best,
+        last_eval,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+fn save_best(out: &Path, agent: &SafetyAgent, episode: usize, report: &SafetyEval) -> Result<()> {
+    let tmp = out.join("best.safetensors.tmp");
+    candle_core::safetensors::save(&to_named_tensors(&agent.vars()), &tmp)?;
+    fs::rename(&tmp, out.join("best.safetensors")).map_err(Error::io(out.join("best.safetensors")))?;
+    let json = serde_json::json!({ "episode": episode, "eval": report });
+    write_atomic(&out.join("best.json"), json.to_string().as_bytes())
+}
+
+/// Load a safety run's configuration.
+pub fn load_safety_config(out: &Path) -> Result<SafetyConfig> {
+    let path = out.join("config.toml");
+    let text = fs::read_to_string(&path).map_err(Error::io(&path))?;
+    let config: SafetyConfig =
+        toml::from_str(&text).map_err(|e| Error::Config(format!("{}: {e} (is this a safety run?)", path.display())))?;
+    config.validate()?;
+    Ok(config)
+}
+
+/// A safety run's best model.
+pub fn load_safety(out: &Path) -> Result<(SafetyConfig, SafetyAgent)> {
+    let config = load_safety_config(out)?;
+    let agent = SafetyAgent::new(&config, &mut episode_rng(config.seed, 0, stream::INIT))?;
+    let best = out.join("best.safetensors");
+    if !best.exists() {
+        return Err(Error::RunDir { path: out.to_path_buf(), reason: "has no best.safetensors yet".into() });
+    }
+    agent.load_model(&best)?;
+    Ok((config, agent))
+}
+
+/// Everything a shield is built from, named by a safety run: its configuration, its best
+/// safety policy, and the task policy and adversary it was trained against.
+pub fn load_shield_parts(safety_run: &Path) -> Result<(SafetyConfig, SafetyAgent, Frozen)> {
+    let (config, agent) = load_safety(safety_run)?;
+    let frozen = Frozen::load(&config)?;
+    Ok((config, agent, frozen))
+}

@@ -1,0 +1,141 @@
+//! From trained candle networks to `shared-model`'s shield: the interface spec of each
+//! environment and the conversion of the adversary's twin critic and the safety policy into
+//! [`FloatNetworks`]. Every shield decision on the host, float or fixed point, is then taken by
+//! `shared-model` (one implementation of the rule, the one the firmware runs).
+
+use shared_model::contract::ShieldSpec;
+use shared_model::quantize::{FloatNetworks, OwnedLayer};
+use shared_model::{MAX_ACT_DIM, MAX_OBS_DIM};
+use sim::{EnvKind, World};
+
+use crate::Result;
+use crate::nets::{Mlp, SafetyPolicy, TwinCritic};
+
+/// Scratch width of float shields built here: the widest network the paper uses.
+pub const MAX_WIDTH: usize = 512;
+
+/// The reference's shield thresholds (spec §5: maze 0.90, nav1 0.80, nav2 0.50).
+pub fn reference_threshold(env: EnvKind) -> f64 {
+    match env {
+        EnvKind::Maze => 0.90,
+        EnvKind::Nav1 => 0.80,
+        EnvKind::Nav2 => 0.50,
+    }
+}
+
+/// The interface of an environment's shield.
+///
+/// Navigation declares an unbounded observation space; the shield needs finite bounds (outside
+/// them it fails safe), so it accepts the box a 100-step episode from the start distribution
+/// can reach with unit actions, with margin for the 10x-noise variant: `x in [-170, 70]`,
+/// `y in [-120, 120]`. The maze's declared `[-0.3, 0.3]` is widened by 10% for the same reason.
+/// Proposed (task) actions are `[-1, 1]` everywhere (the maze's task policy and adversary emit
+/// unclipped actions, spec open point 17); actuator bounds and the safety policy's scale are
+/// the environment's. The fail-safe action is zero (stand still / no force).
+pub fn spec_for(env: EnvKind, threshold: f32) -> Result<ShieldSpec> {
+    let world = World::new(env, sim::Dynamics::default(), 0)?;
+    let es = *sim::Env::spec(&world);
+    let (obs_low, obs_high) = match env {
+        EnvKind::Nav1 | EnvKind::Nav2 => ([-170.0, -120.0], [70.0, 120.0]),
+        EnvKind::Maze => (es.obs_low.map(|v| v * 1.1), es.obs_high.map(|v| v * 1.1)),
+    };
+    fn pad<const N: usize>(v: [f64; 2]) -> [f32; N] {
+        let mut out = [0f32; N];
+        for (slot, x) in out.iter_mut().zip(v) {
+            *slot = x as f32;
+        }
+        out
+    }
+    let obs = pad::<MAX_OBS_DIM>;
+    let act = pad::<MAX_ACT_DIM>;
+    let spec = ShieldSpec {
+        obs_dim: 2,
+        act_dim: 2,
+        obs_low: obs(obs_low),
+        obs_high: obs(obs_high),
+        task_action_low: act([-1.0, -1.0]),
+        task_action_high: act([1.0, 1.0]),
+        action_low: act(es.action_low),
+        action_high: act(es.action_high),
+        max_action: act(es.action_high),
+        fail_safe_action: act([0.0, 0.0]),
+        threshold,
+    };
+    spec.validate().map_err(|e| crate::Error::Config(format!("shield spec for {env}: {e}")))?;
+    Ok(spec)
+}
+
+/// An MLP as `shared-model` float layers (`[out][in]` row-major, ReLU on every hidden layer).
+pub fn mlp_layers(mlp: &Mlp) -> Result<Vec<OwnedLayer>> {
+    let last = mlp.layers().len() - 1;
+    mlp.layers()
+        .iter()
+        .enumerate()
+        .map(|(k, layer)| {
+            let (w, bias) = layer.to_vecs()?;
+            let (in_dim, out_dim) = layer.dims();
+            let mut weights = Vec::with_capacity(in_dim * out_dim);
+            for o in 0..out_dim {
+                weights.extend(w.iter().map(|row| row[o]));
+            }
+            Ok(OwnedLayer { in_dim, out_dim, weights, bias, relu: k < last })
+        })
+        .collect()
+}
+
+/// The adversary's twin critic and the safety policy's mean network as one float shield.
+pub fn float_networks(
+    env: EnvKind,
+    critic: &TwinCritic,
+    policy: &SafetyPolicy,
+    threshold: f32,
+) -> Result<FloatNetworks> {
+    Ok(FloatNetworks {
+        env: env.model_id(),
+        spec: spec_for(env, threshold)?,
+        critic: [mlp_layers(&critic.heads[0])?, mlp_layers(&critic.heads[1])?],
+        policy: mlp_layers(&policy.net)?,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Tensor};
+    use rand::SeedableRng;
+
+    #[test]
+    fn converted_networks_compute_what_candle_computes() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let dev = Device::Cpu;
+        let critic = TwinCritic::new(2, 2, 16, 3, &mut rng, &dev).unwrap();
+        let policy = SafetyPolicy::new(2, &[1.0, 1.0], 16, 2, 0.1, &mut rng, &dev).unwrap();
+        let nets = float_networks(EnvKind::Nav2, &critic, &policy, 0.5).unwrap();
+        let views = nets.views();
+        let shield = views.shield::<MAX_WIDTH>().unwrap();
+        let (s, a) = ([-12.5f32, 3.25], [0.4f32, -0.9]);
+        let q = critic
+            .min(&Tensor::new(&[s], &dev).unwrap(), &Tensor::new(&[a], &dev).unwrap(), true)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()[0];
+        assert!((shield.q_value(&s, &a).unwrap() - q).abs() < 1e-5 * (1.0 + q.abs()));
+        let mean = policy.mean(&Tensor::new(&[s], &dev).unwrap(), true).unwrap().flatten_all().unwrap();
+        let mean = mean.to_vec1::<f32>().unwrap();
+        let pre = shield.policy_mean(&s).unwrap();
+        for d in 0..2 {
+            assert!((pre[d].tanh() - mean[d]).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn specs_validate_for_every_environment() {
+        for env in EnvKind::ALL {
+            let spec = spec_for(env, reference_threshold(env) as f32).unwrap();
+            assert!(spec.obs_low[0] < spec.obs_high[0]);
+        }
+        assert_eq!(spec_for(EnvKind::Maze, 0.9).unwrap().max_action[0], 0.1);
+    }
+}
