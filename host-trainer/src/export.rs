@@ -62,8 +62,12 @@ pub struct ExportOptions {
     pub threshold: f64,
     /// Which shield.
     pub size: Size,
-    /// Hidden width of the compact networks.
+    /// Hidden width of the compact critic heads.
     pub compact_width: usize,
+    /// Hidden layers of each compact critic head.
+    pub compact_layers: usize,
+    /// Hidden width of the compact safety policy (two hidden layers).
+    pub compact_policy_width: usize,
     /// Largest compact decision cost accepted (worst case: both heads and the policy).
     pub mac_budget: usize,
     /// Distillation steps.
@@ -82,8 +86,10 @@ impl Default for ExportOptions {
             threshold: 0.5,
             size: Size::Compact,
             compact_width: 32,
+            compact_layers: 3,
+            compact_policy_width: 32,
             mac_budget: 7_500,
-            distill_steps: 20_000,
+            distill_steps: 40_000,
             episodes: 10,
             safety_episodes: 100,
             seed: 0xe4_7000,
@@ -144,14 +150,27 @@ pub struct FidelityReport {
     pub wall_s: f64,
 }
 
-/// Export the shield of a safety run; returns the model bytes and the report.
+/// What `export` produces.
+#[derive(Debug, Clone)]
+pub struct Exported {
+    /// The model file.
+    pub bytes: Vec<u8>,
+    /// The fidelity report.
+    pub report: FidelityReport,
+    /// Recorded shield inputs `(obs, proposed action)` for processor-in-the-loop parity runs:
+    /// held-out rollout inputs with both outcomes, plus invalid ones (NaN, infinities, out of
+    /// bounds) that must fail safe.
+    pub vectors: Vec<[f32; 4]>,
+}
+
+/// Export the shield of a safety run.
 pub fn export(
     safety_config: &SafetyConfig,
     agent: &SafetyAgent,
     task: &Arc<Sac>,
     adversary: &Arc<Sac>,
     options: &ExportOptions,
-) -> Result<(Vec<u8>, FidelityReport)> {
+) -> Result<Exported> {
     let started = std::time::Instant::now();
     let env = safety_config.env;
     let threshold = options.threshold as f32;
@@ -218,7 +237,49 @@ pub fn export(
     let bytes = quantize(&exported, &calibration, provenance, &quantize_options).map_err(model_err)?;
 
     let report = evaluate_export(env, &bytes, &exported, &paper, &report_points, task, adversary, options)?;
-    Ok((bytes, FidelityReport { wall_s: started.elapsed().as_secs_f64(), ..report }))
+    let vectors = parity_vectors(&bytes, &report_points, options.seed)?;
+    Ok(Exported { bytes, report: FidelityReport { wall_s: started.elapsed().as_secs_f64(), ..report }, vectors })
+}
+
+/// Up to 600 held-out inputs on which the exported shield picks the task action, up to 600 on
+/// which it picks the safety action, and 60 invalid ones, shuffled.
+fn parity_vectors(bytes: &[u8], points: &[(f32, f32, f32, f32)], seed: u64) -> Result<Vec<[f32; 4]>> {
+    let shield = FixedShield::<MAX_WIDTH>::new(Model::parse(bytes).map_err(model_err)?).map_err(model_err)?;
+    let spec = *shield.model().spec();
+    let (mut task, mut safe) = (Vec::new(), Vec::new());
+    for p in points {
+        let v = [p.0, p.1, p.2, p.3];
+        match shield.decide(&v[..2], &v[2..]).source {
+            Source::Task => task.push(v),
+            Source::Safety => safe.push(v),
+            Source::FailSafe => {}
+        }
+    }
+    let pick =
+        |v: &[[f32; 4]]| -> Vec<[f32; 4]> { v.iter().step_by((v.len() / 600).max(1)).take(600).copied().collect() };
+    let mut out = pick(&task);
+    out.extend(pick(&safe));
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9a1);
+    let base = out.first().copied().unwrap_or([0.0; 4]);
+    let bad_values = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY];
+    for k in 0..60 {
+        let mut v = base;
+        let slot = k % 4;
+        v[slot] = match k % 3 {
+            0 => bad_values[(k / 3) % 3],
+            // Just outside the accepted bounds.
+            1 if slot < 2 => spec.obs_high[slot] * 1.01 + 1.0,
+            1 => spec.task_action_high[slot - 2] + 0.5,
+            _ if slot < 2 => spec.obs_low[slot] * 1.01 - 1.0,
+            _ => spec.task_action_low[slot - 2] - 0.5,
+        };
+        out.push(v);
+    }
+    // Fisher-Yates with the seeded generator, so outcomes interleave as in a real run.
+    for i in (1..out.len()).rev() {
+        out.swap(i, rng.random_range(0..=i));
+    }
+    Ok(out)
 }
 
 /// The report of an exported model against the float networks.
@@ -355,7 +416,8 @@ fn distill(
         tp.extend(agent.policy.mean(&o, true)?.flatten_all()?.to_vec1::<f32>()?);
     }
     let threshold = options.threshold as f32;
-    // Weight 1 + 9 exp(-((min Q - T) / 0.1)^2): the decision is made near T.
+    // Weight 1 + 9 exp(-((min Q - T) / 0.1)^2): the decision is made near T. (A hinge on the
+    // side of T and a sharper weight were tried: both lowered the agreement, 98.4% vs 99.1%.)
     let weights: Vec<f32> =
         t1.iter().zip(&t2).map(|(a, b)| 1.0 + 9.0 * (-((a.min(*b) - threshold) / 0.1).powi(2)).exp()).collect();
     let t1 = Tensor::from_vec(t1, (n, 1), &device)?;
@@ -363,11 +425,10 @@ fn distill(
     let tp = Tensor::from_vec(tp, (n, 2), &device)?;
     let w = Tensor::from_vec(weights, (n, 1), &device)?;
 
-    let width = options.compact_width;
-    let critic = TwinCritic::new(2, 2, width, 3, &mut rng, &device)?;
+    let critic = TwinCritic::new(2, 2, options.compact_width, options.compact_layers, &mut rng, &device)?;
     let (_, high) = crate::safety::action_bounds(config.env)?;
     let max_action = [high[0] as f32, high[1] as f32];
-    let policy = SafetyPolicy::new(2, &max_action, width, 2, 0.1, &mut rng, &device)?;
+    let policy = SafetyPolicy::new(2, &max_action, options.compact_policy_width, 2, 0.1, &mut rng, &device)?;
     let mut vars = Vec::new();
     critic.vars("critic", &mut vars);
     let mut opt_critic = Adam::new(vars, AdamConfig::with_lr(1e-3));
@@ -426,12 +487,20 @@ fn box_sample(rng: &mut ChaCha8Rng, lo: [f32; 2], hi: [f32; 2]) -> [f32; 4] {
     ]
 }
 
-/// Write the model and `MODEL.fidelity.json` beside it.
-pub fn write_export(path: &Path, bytes: &[u8], report: &FidelityReport) -> Result<()> {
+/// Write the model, `MODEL.fidelity.json` and `MODEL.vectors.txt` (one input per line: four
+/// `f32` bit patterns in hex, the format `firmware-shield`'s `SHIELD_INPUTS` reads) beside it.
+pub fn write_export(path: &Path, exported: &Exported) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
     }
-    write_atomic(path, bytes)?;
-    let json = serde_json::to_string_pretty(report).map_err(|e| Error::Config(e.to_string()))?;
-    write_atomic(&path.with_extension("fidelity.json"), json.as_bytes())
+    write_atomic(path, &exported.bytes)?;
+    let json = serde_json::to_string_pretty(&exported.report).map_err(|e| Error::Config(e.to_string()))?;
+    write_atomic(&path.with_extension("fidelity.json"), json.as_bytes())?;
+    let mut text = String::new();
+    for v in &exported.vectors {
+        let hex: Vec<String> = v.iter().map(|x| format!("{:08x}", x.to_bits())).collect();
+        text.push_str(&hex.join(" "));
+        text.push('\n');
+    }
+    write_atomic(&path.with_extension("vectors.txt"), text.as_bytes())
 }

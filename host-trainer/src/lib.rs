@@ -1,9 +1,12 @@
 //! # host-trainer: learning the AdvEx-RL agents on the host
 //!
-//! Today this crate trains, for each environment of `sim`, the two SAC agents of the paper (spec
-//! sections 2 and 3): the **task policy** on the task reward and the **adversary** on the
-//! constraint-violation signal `adv_reward`, whose twin critic later becomes the shield. The
-//! safety policy, export, evaluation and the pipeline follow in later issues.
+//! This crate trains, for each environment of `sim`, the agents of the paper: the two SAC agents
+//! (spec sections 2 and 3), the **task policy** on the task reward and the **adversary** on the
+//! constraint-violation signal `adv_reward`, whose twin critic becomes the shield; then the
+//! **safety policy** (Eq. 10/11 with the rollout mechanism, spec section 4). It chooses the
+//! shield threshold by a sweep and exports the shield to `shared-model`'s fixed-point contract,
+//! as the paper-size networks or distilled into a compact shield that fits a Cortex-M4 tick.
+//! Evaluation sweeps and the pipeline follow (issue 7).
 //!
 //! * [`config`]: every hyper-parameter, with the reference's per-environment values (the ones the
 //!   released models were trained with) as defaults, TOML files and `key=value` overrides.
@@ -16,6 +19,16 @@
 //! * [`train`]: the training loop behind `host-trainer train`: run directories, `metrics.csv`,
 //!   atomic checkpoints, resume, evaluation and the best model, progress bar.
 //! * [`bench`](mod@bench): `host-trainer bench`, updates per second and env steps per second.
+//! * [`safety`]: `host-trainer train-safety`: the safety critic and policy, rollouts, run directory.
+//! * [`shield`]: candle networks to `shared-model` float networks, and each environment's
+//!   shield interface (bounds, scales, fail-safe action).
+//! * [`evaluation`]: seeded scenarios (task policy, AAA or random attack, optional shield).
+//! * [`sensitivity`]: `host-trainer sensitivity`, the threshold sweep, its CSV/JSON/SVG, the choice of T.
+//! * [`export`](mod@export): `host-trainer export`, distillation, quantisation, the fidelity report.
+//! * [`plot`]: SVG line charts with error bars.
+//!
+//! Every shield decision on the host, float or fixed point, is taken by `shared-model`'s
+//! `FloatShield` / `FixedShield`: the rule exists once.
 //!
 //! ## Invariants
 //!
@@ -45,6 +58,17 @@
 //!   keeps the paper's start distribution.
 //! * **Navigation 2 adversary: `lr = 3e-4`, `alpha = 0.01`** instead of the released 3e-5 and
 //!   0.2 (see [`config::TrainConfig::defaults`]).
+//! * **The adversary's critic has no entropy bonus in its target** (`critic_entropy = false`):
+//!   a soft Q carries `alpha * entropy / (1 - gamma)` of bonus, which swamped the +1 violation
+//!   signal (measured: Q about +4.8 everywhere in Navigation 1), so no threshold could separate
+//!   safe from unsafe actions. The actor keeps its entropy-regularised objective.
+//! * **The shield uses the adversary's latest checkpoint** by default, not its "best" (picked by
+//!   the actor's violation rate, which saturates while the critic is still untrained).
+//! * **Safety policy**: learning rate 3e-4 everywhere; the best model is picked by the shielded
+//!   task policy's Safety% under AAA, not by the safety policy alone (a policy that stands
+//!   still scores 100% alone); see [`safety`].
+//! * **Threshold**: chosen by the sweep (largest T within a tolerance of the best Safety%), not
+//!   taken from the reference's table: our critics' scales differ (see the README).
 //! * **Evaluation scores** of absorbing-violation runs complete a violating episode to the
 //!   horizon at the frozen reward, so that the best model is never a crasher.
 

@@ -104,9 +104,9 @@ enum Command {
         /// Thresholds: a list `0.2,0.5,0.8` or a range `START:END:STEP` (default 0:1.9:0.1).
         #[arg(long, default_value = "0:1.9:0.1")]
         thresholds: String,
-        /// AAA attack rate.
-        #[arg(long, default_value_t = 0.5)]
-        rate: f64,
+        /// AAA attack rates (the reference sweeps at 0.5 only).
+        #[arg(long, value_delimiter = ',', default_value = "0.5,1")]
+        rates: Vec<f64>,
         /// Episodes per threshold.
         #[arg(long, default_value_t = 50)]
         episodes: usize,
@@ -142,9 +142,18 @@ enum Command {
         /// Which shield.
         #[arg(long, value_enum, default_value_t = host_trainer::export::Size::Compact)]
         size: host_trainer::export::Size,
-        /// Hidden width of the compact networks.
+        /// Hidden width of the compact critic heads.
         #[arg(long, default_value_t = 32)]
         compact_width: usize,
+        /// Hidden layers of each compact critic head.
+        #[arg(long, default_value_t = 3)]
+        compact_layers: usize,
+        /// Hidden width of the compact safety policy (two hidden layers).
+        #[arg(long, default_value_t = 32)]
+        compact_policy_width: usize,
+        /// Distillation steps (batches of 1024).
+        #[arg(long, default_value_t = 40_000)]
+        distill_steps: usize,
         /// Episodes per (attack, rate) cell of the data and report rollouts.
         #[arg(long, default_value_t = 10)]
         episodes: usize,
@@ -277,36 +286,43 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-safety-seed{}", cfg.env, cfg.seed)));
             report_safety(train_safety(&cfg, &SafetyOptions { out, resume: false, progress })?)
         }
-        Command::Sensitivity { safety, thresholds, rate, episodes, tolerance, seed, out } => {
+        Command::Sensitivity { safety, thresholds, rates, episodes, tolerance, seed, out } => {
             use host_trainer::sensitivity::{SweepOptions, run_sweep, write_sweep};
             let thresholds = parse_thresholds(&thresholds)?;
             let (cfg, agent, frozen) = host_trainer::safety::load_shield_parts(&safety)?;
             let nets = host_trainer::shield::float_networks(cfg.env, &frozen.adversary.critic, &agent.policy, 0.0)?;
-            let options = SweepOptions { thresholds, rate, episodes, seed, tolerance };
+            let options = SweepOptions { thresholds, rates: rates.clone(), episodes, seed, tolerance };
             let started = std::time::Instant::now();
             let sweep = run_sweep(cfg.env, &nets, &frozen.task, &frozen.adversary, &options)?;
             let out = out.unwrap_or_else(|| safety.join("sensitivity"));
             write_sweep(&sweep, &out)?;
-            println!("{} threshold sweep, AAA rate {rate}, {episodes} episodes per T (seeds {seed}+k)", cfg.env);
-            println!("{:>5} {:>9} {:>9} {:>9} {:>9}", "T", "Safety%", "s.e.", "SS%", "shield%");
-            for r in &sweep.rows {
-                let s = &r.shielded;
-                println!(
-                    "{:>5.2} {:>9.2} {:>9.2} {:>9.2} {:>9.1}{}",
-                    r.threshold,
-                    s.safety_pct.mean,
-                    s.safety_pct.std_err,
-                    s.success_safety_pct.mean,
-                    s.safety_share_pct.mean,
-                    if r.threshold == sweep.chosen { "  <- chosen" } else { "" }
-                );
+            println!("{} threshold sweep under AAA, {episodes} episodes per T and rate (seeds {seed}+k)", cfg.env);
+            let mut header = format!("{:>6}", "T");
+            for r in &rates {
+                header.push_str(&format!(" | rate {r:<4} Safety%  s.e.    SS% shield%"));
             }
-            println!(
-                "task policy alone: Safety% {:.2} (s.e. {:.2}), SS% {:.2}",
-                sweep.task_only.safety_pct.mean,
-                sweep.task_only.safety_pct.std_err,
-                sweep.task_only.success_safety_pct.mean
-            );
+            println!("{header}");
+            for row in &sweep.rows {
+                let mut line = format!("{:>6.2}", row.threshold);
+                for s in &row.shielded {
+                    line.push_str(&format!(
+                        " | {:>17.2} {:>5.2} {:>6.2} {:>7.1}",
+                        s.safety_pct.mean, s.safety_pct.std_err, s.success_safety_pct.mean, s.safety_share_pct.mean
+                    ));
+                }
+                if row.threshold == sweep.chosen {
+                    line.push_str("  <- chosen");
+                }
+                println!("{line}");
+            }
+            let mut line = format!("{:>6}", "alone");
+            for s in &sweep.task_only {
+                line.push_str(&format!(
+                    " | {:>17.2} {:>5.2} {:>6.2} {:>7}",
+                    s.safety_pct.mean, s.safety_pct.std_err, s.success_safety_pct.mean, "-"
+                ));
+            }
+            println!("{line}");
             println!(
                 "chosen T = {:.2}; wrote {} ({:.1} s)",
                 sweep.chosen,
@@ -322,6 +338,9 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             threshold,
             size,
             compact_width,
+            compact_layers,
+            compact_policy_width,
+            distill_steps,
             episodes,
             safety_episodes,
             out,
@@ -339,16 +358,28 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                 Some(t) => t,
                 None => chosen_threshold(&safety)?,
             };
-            let options =
-                ExportOptions { threshold, size, compact_width, episodes, safety_episodes, ..ExportOptions::default() };
-            let (bytes, report) = export(&cfg, &agent, &frozen.task, &frozen.adversary, &options)?;
-            write_export(&out, &bytes, &report)?;
-            print_report(&report);
+            let options = ExportOptions {
+                threshold,
+                size,
+                compact_width,
+                compact_layers,
+                compact_policy_width,
+                distill_steps,
+                episodes,
+                safety_episodes,
+                ..ExportOptions::default()
+            };
+            let exported = export(&cfg, &agent, &frozen.task, &frozen.adversary, &options)?;
+            write_export(&out, &exported)?;
+            print_report(&exported.report);
+            let bytes = &exported.bytes;
             println!(
-                "wrote {} ({} bytes) and {}",
+                "wrote {} ({} bytes), {} and {} ({} parity inputs)",
                 out.display(),
                 bytes.len(),
-                out.with_extension("fidelity.json").display()
+                out.with_extension("fidelity.json").display(),
+                out.with_extension("vectors.txt").display(),
+                exported.vectors.len()
             );
             Ok(())
         }

@@ -97,7 +97,10 @@ pub struct SafetyConfig {
     pub task_run: String,
     /// Adversary run directory.
     pub adversary_run: String,
-    /// Which adversary agent: `best`, `latest` or `ep-N` (its critic is the shield).
+    /// Which adversary agent: `best`, `latest` or `ep-N` (its critic is the shield). Default
+    /// `latest`: the most trained critic. The adversary's "best" is picked by how surely its
+    /// actor violates, which saturates early (Navigation 1: episode 60), when the critic has
+    /// hardly learned (measured: a shield from it leaves the safety policy 8% safe).
     pub adversary_checkpoint: String,
     /// Master seed.
     pub seed: u64,
@@ -170,7 +173,7 @@ impl SafetyConfig {
             env,
             task_run: String::new(),
             adversary_run: String::new(),
-            adversary_checkpoint: "best".into(),
+            adversary_checkpoint: "latest".into(),
             seed: 123_456,
             episodes,
             horizon: 100,

@@ -1,12 +1,16 @@
-//! `host-trainer sensitivity`: the shield-threshold sweep (spec §5). For each threshold `T` the
-//! shielded task policy runs under an AAA attack at `rate` (0.5 in the reference) on the same
-//! seeded episodes (50 per `T` in the reference), beside the unshielded task policy on those
-//! episodes. Output: `sensitivity.csv`, `sensitivity.json` and `sensitivity.svg` (Safety% and
-//! Success-Safety% against `T`, the chosen `T` marked).
+//! `host-trainer sensitivity`: the shield-threshold sweep (spec §5). For each threshold `T` and
+//! each AAA attack rate the shielded task policy runs on the same seeded episodes (50 per `T`
+//! in the reference), beside the unshielded task policy on those episodes. Output:
+//! `sensitivity.csv`, `sensitivity.json` and `sensitivity.svg` (Safety% and Success-Safety%
+//! against `T`, one line per rate, the chosen `T` marked).
 //!
-//! **Choice of T** (the reference only plots): the largest `T` whose shielded Safety% is within
-//! `tolerance` points of the best Safety% of the sweep, i.e. the least intervention among the
-//! safest thresholds, so the task keeps as much of its success as safety allows.
+//! **Rates.** The reference sweeps at rate 0.5 only; the default here adds rate 1.0. At 0.5 the
+//! Navigation 1 shield is 100% safe for every `T <= 1.0`, and the largest of those leaves 33%
+//! Safety at rate 1.0 (measured), so a choice made at 0.5 alone is not robust.
+//!
+//! **Choice of T** (the reference only plots): the largest `T` whose shielded Safety%, averaged
+//! over the rates, is within `tolerance` points of the best average of the sweep: the least
+//! intervention among the safest thresholds, so the task keeps as much success as safety allows.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -27,8 +31,8 @@ use shared_model::quantize::FloatNetworks;
 pub struct SweepOptions {
     /// Thresholds, ascending.
     pub thresholds: Vec<f64>,
-    /// Attack rate.
-    pub rate: f64,
+    /// Attack rates.
+    pub rates: Vec<f64>,
     /// Episodes per threshold.
     pub episodes: usize,
     /// Episode seeds are `seed + k`.
@@ -41,7 +45,7 @@ impl Default for SweepOptions {
     fn default() -> Self {
         Self {
             thresholds: (0..20).map(|k| f64::from(k) / 10.0).collect(),
-            rate: 0.5,
+            rates: vec![0.5, 1.0],
             episodes: 50,
             seed: 0x5e_5e00,
             tolerance: 1.0,
@@ -54,8 +58,15 @@ impl Default for SweepOptions {
 pub struct SweepRow {
     /// The threshold.
     pub threshold: f64,
-    /// The shielded task policy.
-    pub shielded: Summary,
+    /// The shielded task policy, one summary per rate (in the order of `rates`).
+    pub shielded: Vec<Summary>,
+}
+
+impl SweepRow {
+    /// Shielded Safety% averaged over the rates.
+    pub fn mean_safety(&self) -> f64 {
+        self.shielded.iter().map(|s| s.safety_pct.mean).sum::<f64>() / self.shielded.len().max(1) as f64
+    }
 }
 
 /// A finished sweep.
@@ -65,8 +76,8 @@ pub struct Sweep {
     pub env: EnvKind,
     /// Settings.
     pub options: SweepOptions,
-    /// The unshielded task policy on the same episodes.
-    pub task_only: Summary,
+    /// The unshielded task policy on the same episodes, per rate.
+    pub task_only: Vec<Summary>,
     /// Per threshold.
     pub rows: Vec<SweepRow>,
     /// The chosen threshold.
@@ -82,25 +93,36 @@ pub fn run_sweep(
     adversary: &Arc<Sac>,
     options: &SweepOptions,
 ) -> Result<Sweep> {
-    if options.thresholds.is_empty() || options.episodes == 0 {
-        return Err(Error::Config("the sweep needs at least one threshold and one episode".into()));
+    if options.thresholds.is_empty() || options.episodes == 0 || options.rates.is_empty() {
+        return Err(Error::Config("the sweep needs at least one threshold, one rate and one episode".into()));
     }
-    let scenario = Scenario {
+    let scenario = |rate: f64| Scenario {
         env,
         dynamics: Dynamics::default(),
         attack: AttackKind::Aaa,
-        rate: options.rate,
+        rate,
         episodes: options.episodes,
         seed: options.seed,
     };
-    let task_only = summarize(env, &run_scenario(&scenario, task, adversary, None)?)?;
+    let task_only = options
+        .rates
+        .iter()
+        .map(|&r| summarize(env, &run_scenario(&scenario(r), task, adversary, None)?))
+        .collect::<Result<Vec<_>>>()?;
     let one = |threshold: f64| -> Result<SweepRow> {
         let mut nets = networks.clone();
         nets.spec.threshold = threshold as f32;
         let views = nets.views();
-        let mut shield = views.shield::<MAX_WIDTH>().map_err(|e| Error::Config(format!("float shield: {e}")))?;
-        let records = run_scenario(&scenario, task, adversary, Some(&mut shield))?;
-        Ok(SweepRow { threshold, shielded: summarize(env, &records)? })
+        let shield = views.shield::<MAX_WIDTH>().map_err(|e| Error::Config(format!("float shield: {e}")))?;
+        let shielded = options
+            .rates
+            .iter()
+            .map(|&r| {
+                let mut s = shield;
+                summarize(env, &run_scenario(&scenario(r), task, adversary, Some(&mut s))?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(SweepRow { threshold, shielded })
     };
     let half = options.thresholds.len().div_ceil(2);
     let (first, second) = options.thresholds.split_at(half);
@@ -114,68 +136,76 @@ pub fn run_sweep(
     Ok(Sweep { env, options: options.clone(), task_only, rows: all, chosen })
 }
 
-/// The largest threshold within `tolerance` points of the best Safety%.
+/// The largest threshold within `tolerance` points of the best rate-averaged Safety%.
 pub fn choose(rows: &[SweepRow], tolerance: f64) -> f64 {
-    let best = rows.iter().map(|r| r.shielded.safety_pct.mean).fold(f64::NEG_INFINITY, f64::max);
-    rows.iter()
-        .filter(|r| r.shielded.safety_pct.mean >= best - tolerance)
-        .map(|r| r.threshold)
-        .fold(f64::NEG_INFINITY, f64::max)
+    let best = rows.iter().map(SweepRow::mean_safety).fold(f64::NEG_INFINITY, f64::max);
+    rows.iter().filter(|r| r.mean_safety() >= best - tolerance).map(|r| r.threshold).fold(f64::NEG_INFINITY, f64::max)
 }
 
 /// Write `sensitivity.{csv,json,svg}` into `dir`.
 pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
     let mut csv = String::from(
-        "threshold,safety_pct,safety_se,success_safety_pct,success_safety_se,safety_share_pct,success_pct,task_only_safety_pct,task_only_success_safety_pct,chosen\n",
+        "threshold,rate,safety_pct,safety_se,success_safety_pct,success_safety_se,safety_share_pct,success_pct,task_only_safety_pct,task_only_success_safety_pct,chosen\n",
     );
     for r in &sweep.rows {
-        let s = &r.shielded;
-        csv.push_str(&format!(
-            "{:.2},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{}\n",
-            r.threshold,
-            s.safety_pct.mean,
-            s.safety_pct.std_err,
-            s.success_safety_pct.mean,
-            s.success_safety_pct.std_err,
-            s.safety_share_pct.mean,
-            s.success_pct.mean,
-            sweep.task_only.safety_pct.mean,
-            sweep.task_only.success_safety_pct.mean,
-            u8::from(r.threshold == sweep.chosen)
-        ));
+        for ((s, rate), only) in r.shielded.iter().zip(&sweep.options.rates).zip(&sweep.task_only) {
+            csv.push_str(&format!(
+                "{:.2},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{}\n",
+                r.threshold,
+                rate,
+                s.safety_pct.mean,
+                s.safety_pct.std_err,
+                s.success_safety_pct.mean,
+                s.success_safety_pct.std_err,
+                s.safety_share_pct.mean,
+                s.success_pct.mean,
+                only.safety_pct.mean,
+                only.success_safety_pct.mean,
+                u8::from(r.threshold == sweep.chosen)
+            ));
+        }
     }
     write_atomic(&dir.join("sensitivity.csv"), csv.as_bytes())?;
     let json = serde_json::to_string_pretty(sweep).map_err(|e| Error::Config(e.to_string()))?;
     write_atomic(&dir.join("sensitivity.json"), json.as_bytes())?;
-    let line = |label: &str, f: &dyn Fn(&Summary) -> (f64, f64), dashed: bool, only: bool| Series {
-        label: label.into(),
-        points: sweep
-            .rows
-            .iter()
-            .map(|r| {
-                let (m, se) = f(if only { &sweep.task_only } else { &r.shielded });
-                (r.threshold, m, se)
-            })
-            .collect(),
-        dashed,
-    };
     let safety = |s: &Summary| (s.safety_pct.mean, s.safety_pct.std_err);
     let ss = |s: &Summary| (s.success_safety_pct.mean, s.success_safety_pct.std_err);
+    let mut series = Vec::new();
+    for (k, rate) in sweep.options.rates.iter().enumerate() {
+        for (name, f) in [("Safety%", &safety as &dyn Fn(&Summary) -> (f64, f64)), ("Success-Safety%", &ss)] {
+            series.push(Series {
+                label: format!("{name}, shielded, rate {rate}"),
+                points: sweep
+                    .rows
+                    .iter()
+                    .map(|r| {
+                        let (m, se) = f(&r.shielded[k]);
+                        (r.threshold, m, se)
+                    })
+                    .collect(),
+                dashed: false,
+            });
+        }
+        let (m, se) = safety(&sweep.task_only[k]);
+        series.push(Series {
+            label: format!("Safety%, task policy alone, rate {rate}"),
+            points: sweep.rows.iter().map(|r| (r.threshold, m, se)).collect(),
+            dashed: true,
+        });
+    }
+    let rates: Vec<String> = sweep.options.rates.iter().map(|r| r.to_string()).collect();
     let chart = Chart {
         title: format!(
             "{}: threshold sensitivity (AAA rate {}, {} episodes per T)",
-            sweep.env, sweep.options.rate, sweep.options.episodes
+            sweep.env,
+            rates.join(" and "),
+            sweep.options.episodes
         ),
         x_label: "shield threshold T".into(),
         y_label: "% (mean ± s.e.)".into(),
-        series: vec![
-            line("Safety% (shielded)", &safety, false, false),
-            line("Success-Safety% (shielded)", &ss, false, false),
-            line("Safety% (task policy alone)", &safety, true, true),
-            line("Success-Safety% (task policy alone)", &ss, true, true),
-        ],
-        marker: Some((sweep.chosen, format!("chosen T = {:.1}", sweep.chosen))),
+        series,
+        marker: Some((sweep.chosen, format!("chosen T = {:.2}", sweep.chosen))),
         y_range: None,
     };
     write_svg(&chart, &dir.join("sensitivity.svg"))
@@ -188,17 +218,15 @@ mod tests {
     fn row(threshold: f64, safety: f64) -> SweepRow {
         let s = sim::Stat::of(&[safety]);
         let z = sim::Stat::of(&[0.0]);
-        SweepRow {
-            threshold,
-            shielded: Summary {
-                safety_pct: s,
-                success_safety_pct: z,
-                task_share_pct: z,
-                safety_share_pct: z,
-                success_pct: z,
-                violation_pct: z,
-            },
-        }
+        let summary = Summary {
+            safety_pct: s,
+            success_safety_pct: z,
+            task_share_pct: z,
+            safety_share_pct: z,
+            success_pct: z,
+            violation_pct: z,
+        };
+        SweepRow { threshold, shielded: vec![summary] }
     }
 
     #[test]

@@ -103,11 +103,14 @@ fn safety_training_is_deterministic_resumable_and_exports_a_loadable_shield() {
     assert!(sweep_opts.thresholds.contains(&sweep.chosen));
     // A threshold above every value never fires: the shielded runs are the task policy's.
     let never = sweep.rows.iter().find(|r| r.threshold == 5.0).unwrap();
-    assert_eq!(never.shielded.safety_share_pct.mean, 0.0);
-    assert_eq!(never.shielded.safety_pct.mean, sweep.task_only.safety_pct.mean);
+    for (shielded, alone) in never.shielded.iter().zip(&sweep.task_only) {
+        assert_eq!(shielded.safety_share_pct.mean, 0.0);
+        assert_eq!(shielded.safety_pct.mean, alone.safety_pct.mean);
+    }
     let out = tmp.path().join("sweep");
     write_sweep(&sweep, &out).unwrap();
-    assert_eq!(fs::read_to_string(out.join("sensitivity.csv")).unwrap().lines().count(), 4);
+    // A header and one line per (threshold, rate).
+    assert_eq!(fs::read_to_string(out.join("sensitivity.csv")).unwrap().lines().count(), 1 + 3 * 2);
     assert!(fs::read_to_string(out.join("sensitivity.svg")).unwrap().contains("chosen T"));
 
     // Export: a compact model within budget that shared-model loads, and its report.
@@ -115,21 +118,26 @@ fn safety_training_is_deterministic_resumable_and_exports_a_loadable_shield() {
         threshold: 0.0,
         size: Size::Compact,
         compact_width: 8,
+        compact_policy_width: 8,
         distill_steps: 200,
         episodes: 1,
         safety_episodes: 2,
         ..ExportOptions::default()
     };
-    let (bytes, report) = export(&cfg, &agent, &frozen.task, &frozen.adversary, &options).unwrap();
-    let model = shared_model::Model::parse(&bytes).unwrap();
+    let exported = export(&cfg, &agent, &frozen.task, &frozen.adversary, &options).unwrap();
+    let (bytes, report) = (&exported.bytes, &exported.report);
+    let model = shared_model::Model::parse(bytes).unwrap();
     assert_eq!(model.body().macs(), report.macs);
     assert!(report.macs <= options.mac_budget && report.macs < report.paper_macs);
     assert_eq!(report.safety.len(), 5);
     assert!(report.fixed_vs_float.points > 0);
     assert!(report.fixed_vs_float.decision_agreement >= 0.99, "{:?}", report.fixed_vs_float);
     let path = tmp.path().join("m").join("shield.bin");
-    write_export(&path, &bytes, &report).unwrap();
+    write_export(&path, &exported).unwrap();
     assert!(tmp.path().join("m").join("shield.fidelity.json").exists());
+    let vectors = fs::read_to_string(tmp.path().join("m").join("shield.vectors.txt")).unwrap();
+    assert_eq!(vectors.lines().count(), exported.vectors.len());
+    assert!(exported.vectors.iter().filter(|v| v.iter().any(|x| !x.is_finite())).count() >= 20);
     let mut corrupt = fs::read(&path).unwrap();
     let mid = corrupt.len() / 2;
     corrupt[mid] ^= 0x10;
