@@ -1,8 +1,9 @@
 //! Build script of the PIL image (only with the `qemu` feature; the library needs nothing).
 //!
-//! * Embeds the shield model (`SHIELD_MODEL`, default: shared-model's committed golden model)
-//!   after validating it with `shared-model` itself, and the recorded inputs (`SHIELD_INPUTS`, a
-//!   golden-vector file; its first four columns are observation and proposed action bits).
+//! * Embeds the shield model (`SHIELD_MODEL`, default: the trained Navigation 2 compact shield
+//!   in `models/`, exported by `host-trainer export`) after validating it with `shared-model`
+//!   itself, and the recorded inputs (`SHIELD_INPUTS`, default: the inputs that export recorded;
+//!   one input per line, its first four columns the observation and proposed action bits).
 //! * Picks the board's memory map and refuses, with a message, a model that does not fit it.
 //! * Passes `-Tlink.x` to binaries only (a `RUSTFLAGS` variable would otherwise drop it).
 
@@ -44,9 +45,10 @@ fn main() {
     }
     let manifest = PathBuf::from(env::var("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR"));
     let out = PathBuf::from(env::var("OUT_DIR").expect("cargo sets OUT_DIR"));
-    let golden = manifest.join("../shared-model/tests/golden");
-    let model_path = env::var_os("SHIELD_MODEL").map_or(golden.join("model.bin"), PathBuf::from);
-    let inputs_path = env::var_os("SHIELD_INPUTS").map_or(golden.join("vectors.txt"), PathBuf::from);
+    // The default: the trained Navigation 2 compact shield and the inputs its export recorded.
+    let models = manifest.join("models");
+    let model_path = env::var_os("SHIELD_MODEL").map_or(models.join("nav2-compact.bin"), PathBuf::from);
+    let inputs_path = env::var_os("SHIELD_INPUTS").map_or(models.join("nav2-compact.vectors.txt"), PathBuf::from);
     println!("cargo:rerun-if-changed={}", model_path.display());
     println!("cargo:rerun-if-changed={}", inputs_path.display());
 

@@ -840,3 +840,79 @@ pub fn load_shield_parts(safety_run: &Path) -> Result<(SafetyConfig, SafetyAgent
     let frozen = Frozen::load(&config)?;
     Ok((config, agent, frozen))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{Role, TrainConfig};
+
+    fn setup(extra: &[&str]) -> (SafetyAgent, Sac, Batch, Tensor, Tensor) {
+        let adv_cfg = TrainConfig::resolve(EnvKind::Nav2, Role::Adversary, None, &["hidden=8".into()]).unwrap();
+        let adversary = Sac::new(&adv_cfg, &mut ChaCha8Rng::seed_from_u64(1)).unwrap();
+        let mut overrides: Vec<String> =
+            ["task_run=\"t\"", "adversary_run=\"a\"", "hidden=16", "lr=0.003"].iter().map(|s| s.to_string()).collect();
+        overrides.extend(extra.iter().map(|s| s.to_string()));
+        let cfg = SafetyConfig::resolve(EnvKind::Nav2, None, &overrides).unwrap();
+        let agent = SafetyAgent::new(&cfg, &mut ChaCha8Rng::seed_from_u64(2)).unwrap();
+        let dev = Device::Cpu;
+        let batch = Batch {
+            state: Tensor::new(&[[-20.0f32, 1.0], [-5.0, -3.0]], &dev).unwrap(),
+            action: Tensor::new(&[[0.5f32, 0.5], [-0.2, 0.9]], &dev).unwrap(),
+            reward: Tensor::new(&[[-0.1f32], [1.0]], &dev).unwrap(),
+            next_state: Tensor::new(&[[-19.5f32, 1.5], [-5.2, -2.1]], &dev).unwrap(),
+            mask: Tensor::new(&[[1.0f32], [0.0]], &dev).unwrap(),
+        };
+        let eps = Tensor::zeros((2, 2), candle_core::DType::F32, &dev).unwrap();
+        (agent, adversary, batch, eps.clone(), eps)
+    }
+
+    /// Q_est after many updates on one batch, and the Eq. 11 targets for it.
+    fn fit(extra: &[&str]) -> (Vec<Vec<f32>>, Vec<Vec<f32>>, Vec<Vec<f32>>) {
+        let (mut agent, adversary, batch, e1, e2) = setup(extra);
+        for _ in 0..600 {
+            agent.update(&batch, &adversary, &e1, &e2).unwrap();
+        }
+        // With eps = 0 the next action is the (updated) policy mean.
+        let next = agent.policy.mean(&batch.next_state, true).unwrap();
+        let (qa1, _) = adversary.critic.forward(&batch.next_state, &next, true).unwrap();
+        let (e, _) = agent.critic.forward(&batch.state, &batch.action, true).unwrap();
+        (e.to_vec2().unwrap(), qa1.to_vec2().unwrap(), batch.reward.to_vec2().unwrap())
+    }
+
+    #[test]
+    fn the_safety_critic_regresses_c_plus_the_adversary_value_with_no_discount_or_mask() {
+        let (q_est, q_adv, c) = fit(&[]);
+        for b in 0..2 {
+            let target = c[b][0] + q_adv[b][0];
+            assert!((q_est[b][0] - target).abs() < 0.05, "row {b}: {} vs {target}", q_est[b][0]);
+        }
+    }
+
+    #[test]
+    fn the_masked_discounted_variant_stops_at_terminal_transitions() {
+        let (q_est, q_adv, c) = fit(&["target_mask=true", "target_gamma=0.5"]);
+        assert!((q_est[0][0] - (c[0][0] + 0.5 * q_adv[0][0])).abs() < 0.05, "{q_est:?}");
+        assert!((q_est[1][0] - c[1][0]).abs() < 0.05, "terminal row: {q_est:?}");
+    }
+
+    #[test]
+    fn the_policy_moves_towards_lower_safety_critic_values() {
+        let (mut agent, adversary, batch, e1, e2) = setup(&["lr=0.001"]);
+        for _ in 0..50 {
+            agent.update(&batch, &adversary, &e1, &e2).unwrap();
+        }
+        let q_at_policy = |agent: &SafetyAgent| -> f32 {
+            let a = agent.policy.mean(&batch.state, true).unwrap();
+            let (q1, q2) = agent.critic.forward(&batch.state, &a, true).unwrap();
+            q1.maximum(&q2).unwrap().mean_all().unwrap().to_scalar().unwrap()
+        };
+        let before = q_at_policy(&agent);
+        for _ in 0..100 {
+            agent.update(&batch, &adversary, &e1, &e2).unwrap();
+        }
+        let after = q_at_policy(&agent);
+        assert!(after < before, "max Q_est at the safety action: {before} -> {after}");
+        // Raising log pi_safe shrinks the standard deviation (the reference's objective).
+        assert!(agent.policy.std().unwrap()[0] < 0.1);
+    }
+}

@@ -5,6 +5,10 @@
 //! STM32F405 build on `netduinoplus2`) with `-icount shift=0`, and compares every decision with
 //! `shared-model` on the host. Needs `qemu-system-arm` (`.ci/run` installs it).
 //!
+//! Two models: the firmware's default, a trained Navigation 2 compact shield exported by
+//! `host-trainer export` (`firmware-shield/models/`, with the held-out rollout inputs the
+//! export wrote beside it), and `shared-model`'s golden model with its vectors.
+//!
 //! `cargo test -p advex-tests --test qemu -- --nocapture` also prints the cost and footprint
 //! table (numbers are reported, never asserted against a speed target).
 
@@ -14,8 +18,15 @@ use std::process::Command;
 use shared_model::golden::GOLDEN_WIDTH;
 use shared_model::{FixedShield, Model, Source};
 
-const MODEL: &[u8] = include_bytes!("../../shared-model/tests/golden/model.bin");
-const VECTORS: &str = include_str!("../../shared-model/tests/golden/vectors.txt");
+const GOLDEN_MODEL: &[u8] = include_bytes!("../../shared-model/tests/golden/model.bin");
+const GOLDEN_VECTORS: &str = include_str!("../../shared-model/tests/golden/vectors.txt");
+const TRAINED_MODEL: &[u8] = include_bytes!("../../firmware-shield/models/nav2-compact.bin");
+const TRAINED_VECTORS: &str = include_str!("../../firmware-shield/models/nav2-compact.vectors.txt");
+
+fn golden_env() -> Vec<(&'static str, PathBuf)> {
+    let dir = root().join("shared-model/tests/golden");
+    vec![("SHIELD_MODEL", dir.join("model.bin")), ("SHIELD_INPUTS", dir.join("vectors.txt"))]
+}
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -26,7 +37,7 @@ fn target_dir() -> PathBuf {
 }
 
 /// Build the image; `Err(stderr)` if cargo fails.
-fn build(features: &str, env: &[(&str, &Path)]) -> Result<PathBuf, String> {
+fn build(features: &str, env: &[(&str, PathBuf)]) -> Result<PathBuf, String> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let mut cmd = Command::new(cargo);
     cmd.current_dir(root())
@@ -77,10 +88,10 @@ fn bits(s: &str) -> f32 {
     f32::from_bits(u32::from_str_radix(s, 16).expect("hex"))
 }
 
-/// The host's decision for each golden input, in the firmware's line format (without ticks).
-fn host_lines() -> Vec<String> {
-    let shield = FixedShield::<GOLDEN_WIDTH>::new(Model::parse(MODEL).unwrap()).unwrap();
-    VECTORS
+/// The host's decision for each recorded input, in the firmware's line format (without ticks).
+fn host_lines(model: &[u8], vectors: &str) -> Vec<String> {
+    let shield = FixedShield::<GOLDEN_WIDTH>::new(Model::parse(model).unwrap()).unwrap();
+    vectors
         .lines()
         .map(|l| {
             let f: Vec<&str> = l.split(' ').collect();
@@ -125,12 +136,12 @@ fn summary(stdout: &str, key: &str) -> i64 {
     line.split(' ').find_map(|kv| kv.strip_prefix(&format!("{key}="))).and_then(|v| v.parse().ok()).expect(key)
 }
 
-#[test]
-fn firmware_decisions_are_bit_identical_to_the_host() {
-    let elf = build("qemu", &[]).expect("PIL image builds");
+/// Build with `env`, run on mps2-an386, compare with the host; returns the image and its output.
+fn parity(model: &[u8], vectors: &str, env: &[(&str, PathBuf)]) -> (PathBuf, String) {
+    let elf = build("qemu", env).expect("PIL image builds");
     let (stdout, code) = qemu("mps2-an386", &elf);
     assert_eq!(code, 0, "image exit code; output:\n{stdout}");
-    let (host, firmware) = (host_lines(), firmware_lines(&stdout));
+    let (host, firmware) = (host_lines(model, vectors), firmware_lines(&stdout));
     assert!(host.len() >= 1000);
     let bad = mismatches(&host, &firmware);
     assert!(bad.is_empty(), "{} mismatches, first: {:?}", bad.len(), &bad[..bad.len().min(5)]);
@@ -144,8 +155,18 @@ fn firmware_decisions_are_bit_identical_to_the_host() {
     let mut tampered = firmware.clone();
     tampered[500] = tampered[500].replacen(' ', " 1", 1);
     assert_eq!(mismatches(&host, &tampered).len(), 1);
+    (elf, stdout)
+}
 
-    print_report(&elf, &stdout);
+#[test]
+fn firmware_decisions_are_bit_identical_to_the_host_golden_model() {
+    parity(GOLDEN_MODEL, GOLDEN_VECTORS, &golden_env());
+}
+
+#[test]
+fn firmware_runs_the_exported_nav2_shield_bit_identically() {
+    let (elf, stdout) = parity(TRAINED_MODEL, TRAINED_VECTORS, &[]);
+    print_report(&elf, &stdout, TRAINED_MODEL, TRAINED_VECTORS);
 }
 
 #[test]
@@ -153,14 +174,14 @@ fn stm32f405_fits_the_compact_shield_and_refuses_the_paper_size_one() {
     let elf = build("board-stm32f405", &[]).expect("compact shield builds for the STM32F405");
     let (stdout, code) = qemu("netduinoplus2", &elf);
     assert_eq!(code, 0, "{stdout}");
-    let bad = mismatches(&host_lines(), &firmware_lines(&stdout));
+    let bad = mismatches(&host_lines(TRAINED_MODEL, TRAINED_VECTORS), &firmware_lines(&stdout));
     assert!(bad.is_empty(), "{bad:?}");
 
     // A paper-size shield (twin critic 3 x 512, policy 2 x 512): 2.7 MB in Q15, over 1 MiB.
     let tmp = tempfile::tempdir().unwrap();
     let path = tmp.path().join("paper.bin");
     std::fs::write(&path, paper_size_model()).unwrap();
-    let err = build("board-stm32f405", &[("SHIELD_MODEL", &path)]).expect_err("the paper-size shield must be refused");
+    let err = build("board-stm32f405", &[("SHIELD_MODEL", path)]).expect_err("the paper-size shield must be refused");
     assert!(err.contains("does not fit the STM32F405 (netduinoplus2)'s 1024 KiB of flash"), "{err}");
 }
 
@@ -176,13 +197,13 @@ fn paper_size_model() -> Vec<u8> {
 }
 
 /// Cost and footprint table (printed; run with `--nocapture`).
-fn print_report(elf: &Path, stdout: &str) {
-    let macs = Model::parse(MODEL).unwrap().body().macs();
+fn print_report(elf: &Path, stdout: &str, model: &[u8], vectors: &str) {
+    let macs = Model::parse(model).unwrap().body().macs();
     // mps2-an386: SysTick at 25 MHz, -icount shift=0 runs one instruction per ns: 40 per tick.
     let insn_per_tick = 40.0;
     let worst = summary(stdout, "worst_safety_ticks") as f64 * insn_per_tick;
     let worst_task = summary(stdout, "worst_task_ticks") as f64 * insn_per_tick;
-    println!("\nPIL cost (mps2-an386, golden compact shield, {macs} MACs worst case):");
+    println!("\nPIL cost (mps2-an386, exported nav2 compact shield, {macs} MACs worst case):");
     println!("| decision | instructions (SysTick, +-40) | instructions per MAC |");
     println!("|---|---|---|");
     println!("| critic + safety policy (worst) | {worst:.0} | {:.2} |", worst / macs as f64);
@@ -190,13 +211,13 @@ fn print_report(elf: &Path, stdout: &str) {
     if let Some(sizes) = section_sizes(elf) {
         let get = |name: &str| sizes.iter().find(|(n, _)| n == name).map_or(0, |(_, s)| *s);
         let flash = get(".vector_table") + get(".text") + get(".rodata") + get(".data");
-        let inputs = VECTORS.lines().count() * 16;
+        let inputs = vectors.lines().count() * 16;
         println!("\nFootprint (arm-none-eabi-size):");
         println!("| item | bytes |\n|---|---|");
         println!("| flash total (vectors + text + rodata + data) | {flash} |");
-        println!("| of which the model file (weights and all) | {} |", MODEL.len());
+        println!("| of which the model file (weights and all) | {} |", model.len());
         println!("| of which the recorded test inputs | {inputs} |");
-        println!("| flash without model and inputs | {} |", flash - MODEL.len() - inputs);
+        println!("| flash without model and inputs | {} |", flash - model.len() - inputs);
         println!("| .text (code) | {} |", get(".text"));
         println!("| static RAM (.data + .bss, incl. the results buffer) | {} |", get(".data") + get(".bss"));
         println!("| stack: one decision | {} |", summary(stdout, "decision_stack_bytes"));
