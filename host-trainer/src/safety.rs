@@ -866,8 +866,10 @@ mod tests {
         (agent, adversary, batch, eps.clone(), eps)
     }
 
+    type Rows = Vec<Vec<f32>>;
+
     /// Q_est after many updates on one batch, and the Eq. 11 targets for it.
-    fn fit(extra: &[&str]) -> (Vec<Vec<f32>>, Vec<Vec<f32>>, Vec<Vec<f32>>) {
+    fn fit(extra: &[&str]) -> (Rows, Rows, Rows) {
         let (mut agent, adversary, batch, e1, e2) = setup(extra);
         for _ in 0..600 {
             agent.update(&batch, &adversary, &e1, &e2).unwrap();
