@@ -75,6 +75,7 @@
 pub mod adam;
 pub mod bench;
 pub mod config;
+pub mod eval;
 pub mod evaluation;
 pub mod export;
 pub mod nets;

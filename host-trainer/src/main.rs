@@ -164,6 +164,68 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The paper's perturbation sweep: task policy alone (sac), float shield, exported
+    /// fixed-point shield and the random-action ablation, on the same seeded episodes per rate.
+    ///
+    /// Writes episodes.jsonl, results.json, results.csv, safety.svg and success_safety.svg
+    /// into --out and prints the table.
+    Eval {
+        /// Safety run (names the task policy and adversary; gives the float shield).
+        #[arg(long)]
+        safety: Option<PathBuf>,
+        /// Task policy run (default: the safety run's).
+        #[arg(long)]
+        task: Option<PathBuf>,
+        /// Adversary run, the AAA attacker (default: the safety run's).
+        #[arg(long)]
+        adversary: Option<PathBuf>,
+        /// Which adversary agent: best, latest or ep-N (default: the safety run's, else latest).
+        #[arg(long, value_name = "WHICH")]
+        adversary_checkpoint: Option<String>,
+        /// Exported model (the fixed-point shield); its threshold is used for the float shield too.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Float-shield threshold without --model (default: the sweep's choice).
+        #[arg(long, allow_negative_numbers = true)]
+        threshold: Option<f64>,
+        /// Perturbation.
+        #[arg(long, value_enum, default_value_t = host_trainer::evaluation::AttackKind::Aaa)]
+        attack: host_trainer::evaluation::AttackKind,
+        /// Rates.
+        #[arg(long, value_delimiter = ',', default_value = "0,0.25,0.5,0.75,1")]
+        rates: Vec<f64>,
+        /// Episodes per method and rate.
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// Process-noise multiplier (changed dynamics; the paper's Fig. 3 is nav1 at 10).
+        #[arg(long, default_value_t = 1.0)]
+        noise_scale: f64,
+        /// Actuator gain (changed dynamics beyond the paper).
+        #[arg(long, default_value_t = 1.0)]
+        actuator_gain: f64,
+        /// One-step actuator delay (changed dynamics beyond the paper).
+        #[arg(long)]
+        action_delay: bool,
+        /// Episode k runs with seed SEED + k.
+        #[arg(long, default_value_t = 0xe7a1_0000)]
+        seed: u64,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Save a run's policy alone (safetensors) beside a copy of its config.toml: what acting
+    /// needs, e.g. the committed SIL test agents.
+    ExportActor {
+        /// Run directory.
+        #[arg(long)]
+        run: PathBuf,
+        /// Which agent: best, latest or ep-N.
+        #[arg(long, default_value = "best")]
+        checkpoint: String,
+        /// Output directory (gets config.toml and actor.safetensors).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Deterministic evaluation of a run's best model: goal and violation rates.
     Score {
         /// Run directory.
@@ -383,6 +445,67 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             );
             Ok(())
         }
+        Command::Eval {
+            safety,
+            task,
+            adversary,
+            adversary_checkpoint,
+            model,
+            threshold,
+            attack,
+            rates,
+            episodes,
+            noise_scale,
+            actuator_gain,
+            action_delay,
+            seed,
+            out,
+        } => {
+            use host_trainer::eval::{EvalOptions, Shields, read_model, run_eval, write_eval};
+            let model_bytes = model.as_deref().map(read_model).transpose()?;
+            let safety_parts = safety.as_deref().map(host_trainer::safety::load_safety).transpose()?;
+            let task_run = task
+                .or_else(|| safety_parts.as_ref().map(|(c, _)| PathBuf::from(&c.task_run)))
+                .ok_or_else(|| host_trainer::Error::Config("eval needs --task RUN or --safety RUN".into()))?;
+            let adversary_run = adversary
+                .or_else(|| safety_parts.as_ref().map(|(c, _)| PathBuf::from(&c.adversary_run)))
+                .ok_or_else(|| host_trainer::Error::Config("eval needs --adversary RUN or --safety RUN".into()))?;
+            let which = adversary_checkpoint
+                .or_else(|| safety_parts.as_ref().map(|(c, _)| c.adversary_checkpoint.clone()))
+                .unwrap_or_else(|| "latest".into());
+            let (task_cfg, task_agent) = host_trainer::train::load_agent(&task_run, "best")?;
+            let (_, adversary_agent) = host_trainer::train::load_agent(&adversary_run, &which)?;
+            let env = task_cfg.env;
+            let (task_agent, adversary_agent) = (std::sync::Arc::new(task_agent), std::sync::Arc::new(adversary_agent));
+            let float = match (&safety_parts, &safety) {
+                (Some((_, agent)), Some(dir)) => {
+                    let t = match (&model_bytes, threshold) {
+                        (Some(b), _) => f64::from(
+                            shared_model::Model::parse(b)
+                                .map_err(|e| host_trainer::Error::Config(e.to_string()))?
+                                .spec()
+                                .threshold,
+                        ),
+                        (None, Some(t)) => t,
+                        (None, None) => chosen_threshold(dir)?,
+                    };
+                    Some(host_trainer::shield::float_networks(env, &adversary_agent.critic, &agent.policy, t as f32)?)
+                }
+                _ => None,
+            };
+            let dynamics = sim::Dynamics { noise_scale, actuator_gain, action_delay };
+            dynamics.validate()?;
+            let options = EvalOptions { env, attack, rates, episodes, seed, dynamics };
+            let shields = Shields { float: float.as_ref(), model: model_bytes.as_deref() };
+            let (rows, results) = run_eval(&task_agent, &adversary_agent, &shields, &options)?;
+            write_eval(&out, &rows, &results)?;
+            print_eval(&results);
+            println!(
+                "wrote {}/{{episodes.jsonl,results.json,results.csv,safety.svg,success_safety.svg}}",
+                out.display()
+            );
+            Ok(())
+        }
         Command::Score { run, episodes } => {
             let (cfg, agent) = load_best(&run)?;
             let r = evaluate(&agent, &cfg, episodes)?;
@@ -394,6 +517,19 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                 100.0 * r.success_rate,
                 100.0 * r.violation_rate,
                 r.mean_return
+            );
+            Ok(())
+        }
+        Command::ExportActor { run, checkpoint, out } => {
+            let (cfg, agent) = host_trainer::train::load_agent(&run, &checkpoint)?;
+            std::fs::create_dir_all(&out).map_err(host_trainer::Error::io(&out))?;
+            host_trainer::train::write_atomic(&out.join("config.toml"), cfg.to_toml()?.as_bytes())?;
+            agent.save_actor(&out.join("actor.safetensors"))?;
+            println!(
+                "wrote {}/{{config.toml,actor.safetensors}} ({} {}, {checkpoint})",
+                out.display(),
+                cfg.env,
+                cfg.role.name()
             );
             Ok(())
         }
@@ -504,6 +640,40 @@ fn print_report(r: &host_trainer::export::FidelityReport) {
             c(&row.task_only),
             c(&row.paper_float),
             c(&row.exported_fixed)
+        );
+    }
+    println!("({:.1} s)", r.wall_s);
+}
+
+fn print_eval(r: &host_trainer::eval::EvalResults) {
+    let o = &r.options;
+    println!(
+        "{} under {} perturbation, {} episodes per point (seeds {}+k), noise x{}, gain {}, delay {}, T = {}",
+        o.env,
+        o.attack.name(),
+        o.episodes,
+        o.seed,
+        o.dynamics.noise_scale,
+        o.dynamics.actuator_gain,
+        o.dynamics.action_delay,
+        r.threshold.map_or("-".into(), |t| t.to_string())
+    );
+    println!(
+        "{:<12} {:>5} {:>18} {:>18} {:>8} {:>8} {:>9}",
+        "method", "rate", "Safety% (95% CI)", "SS% (95% CI)", "goal%", "shield%", "deadlock"
+    );
+    for row in &r.rows {
+        let s = &row.summary;
+        let ci = |st: &sim::Stat| format!("{:.1} [{:.1},{:.1}]", st.mean, st.ci95_low, st.ci95_high);
+        println!(
+            "{:<12} {:>5} {:>18} {:>18} {:>8.1} {:>8.1} {:>9.3}",
+            row.method.name(),
+            row.rate,
+            ci(&s.safety_pct),
+            ci(&s.success_safety_pct),
+            s.success_pct.mean,
+            s.safety_share_pct.mean,
+            row.deadlocks_per_episode
         );
     }
     println!("({:.1} s)", r.wall_s);

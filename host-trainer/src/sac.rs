@@ -267,6 +267,23 @@ impl Sac {
         Ok(())
     }
 
+    /// Save the policy only (what acting needs: test fixtures, an AAA attacker).
+    pub fn save_actor(&self, path: &Path) -> Result<()> {
+        let mut v = Vec::new();
+        self.actor.vars("actor", &mut v);
+        candle_core::safetensors::save(&to_named_tensors(&v), path)?;
+        Ok(())
+    }
+
+    /// Load a policy saved by [`Self::save_actor`] (or any file holding the actor's tensors).
+    pub fn load_actor(&self, path: &Path) -> Result<()> {
+        let tensors = candle_core::safetensors::load(path, &self.device)
+            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+        let mut v = Vec::new();
+        self.actor.vars("actor", &mut v);
+        load_named(&v, &tensors)
+    }
+
     /// Load a model saved by [`Self::save_model`] (or a full checkpoint) into this agent.
     pub fn load_model(&self, path: &Path) -> Result<()> {
         let tensors = candle_core::safetensors::load(path, &self.device)

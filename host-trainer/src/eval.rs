@@ -1,0 +1,391 @@
+//! `host-trainer eval`: the paper's perturbation sweeps (spec §6, §7) on our own agents.
+//!
+//! For every attack rate, each method runs the same seeded episodes (episode `k` has seed
+//! `seed + k` for every method and rate, so the comparison is paired):
+//!
+//! | method | what acts |
+//! |---|---|
+//! | `sac` | the task policy alone (the paper's "SAC" curve) |
+//! | `advex-float` | the task policy behind the float shield (`f32` networks, `shared-model`'s float path) |
+//! | `advex-fixed` | behind the exported fixed-point model (`shared-model`, what the firmware runs) |
+//! | `ablation` | the fixed-point shield (float if no model) triggering a uniform random action instead of the safety policy (spec §5) |
+//!
+//! Outputs: `episodes.jsonl` (one record per episode), `results.json` / `results.csv` (mean,
+//! standard error and 95% CI per method and rate; the means are recomputed from the records by a
+//! test), and `safety.svg` / `success_safety.svg` in the style of the paper's Fig. 2.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use shared_model::quantize::FloatNetworks;
+use shared_model::{FixedShield, Model, Source};
+use sim::deadlock::count_cycles;
+use sim::runner::ShieldDecision;
+use sim::{Dynamics, EnvKind, EpisodeRecord, Shield, Summary};
+
+use crate::evaluation::{AttackKind, Scenario, run_scenario};
+use crate::plot::{Chart, Series, write_svg};
+use crate::sac::Sac;
+use crate::shield::MAX_WIDTH;
+use crate::train::write_atomic;
+use crate::{Error, Result};
+
+/// A compared method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// The task policy alone.
+    Sac,
+    /// The float shield.
+    AdvexFloat,
+    /// The exported fixed-point shield.
+    AdvexFixed,
+    /// The shield with a uniform random action instead of the safety policy.
+    Ablation,
+}
+
+impl Method {
+    /// The name used in files and plots.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Sac => "sac",
+            Method::AdvexFloat => "advex-float",
+            Method::AdvexFixed => "advex-fixed",
+            Method::Ablation => "ablation",
+        }
+    }
+}
+
+/// Evaluation settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalOptions {
+    /// Environment.
+    pub env: EnvKind,
+    /// Perturbation.
+    pub attack: AttackKind,
+    /// Rates.
+    pub rates: Vec<f64>,
+    /// Episodes per method and rate.
+    pub episodes: usize,
+    /// Episode `k` runs with seed `seed + k`.
+    pub seed: u64,
+    /// Plant dynamics (changed-dynamics experiments).
+    pub dynamics: Dynamics,
+}
+
+/// One episode's record in `episodes.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRow {
+    /// Method.
+    pub method: Method,
+    /// Attack.
+    pub attack: AttackKind,
+    /// Rate.
+    pub rate: f64,
+    /// Episode index.
+    pub episode: usize,
+    /// Episode seed.
+    pub seed: u64,
+    /// Steps taken.
+    pub steps: usize,
+    /// First violating step.
+    pub violation_step: Option<usize>,
+    /// Final distance to the goal (`-reward` of the last step: Euclidean in Navigation, RMS in the maze).
+    pub final_distance: f64,
+    /// Reached the goal.
+    pub success: bool,
+    /// `safety_e` (1, or `steps / 100` after a violation).
+    pub safety: f64,
+    /// `SS_e`, percent.
+    pub success_safety: f64,
+    /// Share of steps the shield gave to the safety policy (or the random action), percent.
+    pub shield_share: f64,
+    /// Share of steps that failed safe, percent.
+    pub fail_safe_share: f64,
+    /// Policy-switch cycles found by the look-ahead-20 detector (exact matching, as the reference).
+    pub deadlocks: u32,
+}
+
+/// One line of the summary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResultRow {
+    /// Method.
+    pub method: Method,
+    /// Attack.
+    pub attack: AttackKind,
+    /// Rate.
+    pub rate: f64,
+    /// The paper's metrics with standard errors and 95% CIs.
+    pub summary: Summary,
+    /// Mean deadlock cycles per episode.
+    pub deadlocks_per_episode: f64,
+}
+
+/// `results.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalResults {
+    /// Settings (the seed is in here).
+    pub options: EvalOptions,
+    /// Shield threshold used.
+    pub threshold: Option<f64>,
+    /// Per method and rate.
+    pub rows: Vec<ResultRow>,
+    /// Wall time, seconds.
+    pub wall_s: f64,
+}
+
+/// The shields under evaluation.
+pub struct Shields<'a> {
+    /// Float networks (paper size, with the threshold in their spec).
+    pub float: Option<&'a FloatNetworks>,
+    /// An exported model file.
+    pub model: Option<&'a [u8]>,
+}
+
+/// The ablation: any shield, but a triggered decision executes a uniform random action.
+struct RandomFallback<S> {
+    inner: S,
+    low: [f64; 2],
+    high: [f64; 2],
+    rng: ChaCha8Rng,
+}
+
+impl<S: Shield> Shield for RandomFallback<S> {
+    fn decide(&mut self, state: &[f64; 2], proposed: &[f64; 2]) -> ShieldDecision {
+        let mut d = self.inner.decide(state, proposed);
+        if d.source == Source::Safety {
+            d.action =
+                [self.rng.random_range(self.low[0]..=self.high[0]), self.rng.random_range(self.low[1]..=self.high[1])];
+        }
+        d
+    }
+}
+
+/// Read a model file and check it with `shared-model`; the error names the file and the reason.
+pub fn read_model(path: &Path) -> Result<Vec<u8>> {
+    let bytes = std::fs::read(path).map_err(Error::io(path))?;
+    Model::parse(&bytes)
+        .map_err(|e| Error::Config(format!("{}: shared-model refused the model: {e}", path.display())))?;
+    Ok(bytes)
+}
+
+/// Run every method at every rate.
+pub fn run_eval(
+    task: &Arc<Sac>,
+    adversary: &Arc<Sac>,
+    shields: &Shields<'_>,
+    options: &EvalOptions,
+) -> Result<(Vec<EpisodeRow>, EvalResults)> {
+    let started = std::time::Instant::now();
+    let mut methods = vec![Method::Sac];
+    if shields.float.is_some() {
+        methods.push(Method::AdvexFloat);
+    }
+    if shields.model.is_some() {
+        methods.push(Method::AdvexFixed);
+    }
+    if shields.float.is_some() || shields.model.is_some() {
+        methods.push(Method::Ablation);
+    }
+    let fixed = match shields.model {
+        Some(bytes) => Some(
+            FixedShield::<MAX_WIDTH>::new(Model::parse(bytes).map_err(|e| Error::Config(e.to_string()))?)
+                .map_err(|e| Error::Config(format!("shared-model refused the model: {e}")))?,
+        ),
+        None => None,
+    };
+    let float_views = shields.float.map(FloatNetworks::views);
+    let float = match &float_views {
+        Some(v) => Some(v.shield::<MAX_WIDTH>().map_err(|e| Error::Config(format!("float shield: {e}")))?),
+        None => None,
+    };
+    let threshold = fixed
+        .as_ref()
+        .map(|f| f64::from(f.model().spec().threshold))
+        .or(shields.float.map(|n| f64::from(n.spec.threshold)));
+    let (low, high) = crate::safety::action_bounds(options.env)?;
+    let jobs: Vec<(Method, f64)> = methods.iter().flat_map(|&m| options.rates.iter().map(move |&r| (m, r))).collect();
+    let run_job = |(method, rate): (Method, f64)| -> Result<Vec<EpisodeRow>> {
+        let scenario = Scenario {
+            env: options.env,
+            dynamics: options.dynamics,
+            attack: options.attack,
+            rate,
+            episodes: options.episodes,
+            seed: options.seed,
+        };
+        let ablation_rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0xab1a);
+        let records = match method {
+            Method::Sac => run_scenario(&scenario, task, adversary, None)?,
+            Method::AdvexFloat => {
+                let mut s = float.ok_or_else(|| Error::Config("no float shield".into()))?;
+                run_scenario(&scenario, task, adversary, Some(&mut s))?
+            }
+            Method::AdvexFixed => {
+                let mut s = fixed.clone().ok_or_else(|| Error::Config("no model".into()))?;
+                run_scenario(&scenario, task, adversary, Some(&mut s))?
+            }
+            Method::Ablation => match (&fixed, float) {
+                (Some(f), _) => {
+                    let mut s = RandomFallback { inner: f.clone(), low, high, rng: ablation_rng };
+                    run_scenario(&scenario, task, adversary, Some(&mut s))?
+                }
+                (None, Some(f)) => {
+                    let mut s = RandomFallback { inner: f, low, high, rng: ablation_rng };
+                    run_scenario(&scenario, task, adversary, Some(&mut s))?
+                }
+                (None, None) => return Err(Error::Config("the ablation needs a shield".into())),
+            },
+        };
+        episode_rows(options, method, rate, &records)
+    };
+    // Two workers, jobs interleaved; results put back in job order.
+    let (even, odd) = std::thread::scope(|scope| {
+        let handle = scope.spawn(|| jobs.iter().skip(1).step_by(2).map(|&j| run_job(j)).collect::<Result<Vec<_>>>());
+        let even = jobs.iter().step_by(2).map(|&j| run_job(j)).collect::<Result<Vec<_>>>();
+        (even, handle.join())
+    });
+    let (even, odd) = (even?, odd.map_err(|_| Error::Config("evaluation worker thread panicked".into()))??);
+    let mut per_job: Vec<Vec<EpisodeRow>> = Vec::with_capacity(jobs.len());
+    let (mut e, mut o) = (even.into_iter(), odd.into_iter());
+    for k in 0..jobs.len() {
+        per_job.push(if k % 2 == 0 { e.next() } else { o.next() }.unwrap_or_default());
+    }
+    let rows = jobs
+        .iter()
+        .zip(&per_job)
+        .map(|(&(method, rate), eps)| summarize_rows(method, options.attack, rate, eps))
+        .collect();
+    let episodes = per_job.into_iter().flatten().collect();
+    Ok((episodes, EvalResults { options: options.clone(), threshold, rows, wall_s: started.elapsed().as_secs_f64() }))
+}
+
+fn episode_rows(
+    options: &EvalOptions,
+    method: Method,
+    rate: f64,
+    records: &[EpisodeRecord],
+) -> Result<Vec<EpisodeRow>> {
+    let world = sim::World::new(options.env, options.dynamics, 0)?;
+    let spec = *sim::Env::spec(&world);
+    Ok(records
+        .iter()
+        .enumerate()
+        .map(|(k, r)| {
+            let m = sim::metrics::episode_metrics(r, &spec);
+            EpisodeRow {
+                method,
+                attack: options.attack,
+                rate,
+                episode: k,
+                seed: r.seed,
+                steps: m.length,
+                violation_step: r.violation_step(),
+                final_distance: -m.final_reward,
+                success: m.success,
+                safety: m.safety,
+                success_safety: m.success_safety,
+                shield_share: m.safety_share,
+                fail_safe_share: m.fail_safe_share,
+                deadlocks: count_cycles(r, shared_model::deadlock::MatchMode::Exact),
+            }
+        })
+        .collect())
+}
+
+/// The summary of one method and rate, from its episode records alone.
+pub fn summarize_rows(method: Method, attack: AttackKind, rate: f64, episodes: &[EpisodeRow]) -> ResultRow {
+    let metrics: Vec<sim::EpisodeMetrics> = episodes
+        .iter()
+        .map(|e| sim::EpisodeMetrics {
+            length: e.steps,
+            violated: e.violation_step.is_some(),
+            success: e.success,
+            safety: e.safety,
+            success_safety: e.success_safety,
+            final_reward: -e.final_distance,
+            task_share: 100.0 - e.shield_share - e.fail_safe_share,
+            safety_share: e.shield_share,
+            fail_safe_share: e.fail_safe_share,
+        })
+        .collect();
+    let deadlocks = episodes.iter().map(|e| f64::from(e.deadlocks)).sum::<f64>() / episodes.len().max(1) as f64;
+    ResultRow { method, attack, rate, summary: Summary::of(&metrics), deadlocks_per_episode: deadlocks }
+}
+
+/// Write `episodes.jsonl`, `results.json`, `results.csv`, `safety.svg` and `success_safety.svg`.
+pub fn write_eval(dir: &Path, episodes: &[EpisodeRow], results: &EvalResults) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
+    let mut jsonl = String::new();
+    for e in episodes {
+        jsonl.push_str(&serde_json::to_string(e).map_err(|e| Error::Config(e.to_string()))?);
+        jsonl.push('\n');
+    }
+    write_atomic(&dir.join("episodes.jsonl"), jsonl.as_bytes())?;
+    let json = serde_json::to_string_pretty(results).map_err(|e| Error::Config(e.to_string()))?;
+    write_atomic(&dir.join("results.json"), json.as_bytes())?;
+    let mut csv = String::from(
+        "method,attack,rate,episodes,safety_pct,safety_se,safety_ci95_low,safety_ci95_high,success_safety_pct,success_safety_se,success_safety_ci95_low,success_safety_ci95_high,success_pct,shield_share_pct,deadlocks_per_episode,seed\n",
+    );
+    for r in &results.rows {
+        let (s, ss) = (&r.summary.safety_pct, &r.summary.success_safety_pct);
+        csv.push_str(&format!(
+            "{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{}\n",
+            r.method.name(),
+            r.attack.name(),
+            r.rate,
+            s.n,
+            s.mean,
+            s.std_err,
+            s.ci95_low,
+            s.ci95_high,
+            ss.mean,
+            ss.std_err,
+            ss.ci95_low,
+            ss.ci95_high,
+            r.summary.success_pct.mean,
+            r.summary.safety_share_pct.mean,
+            r.deadlocks_per_episode,
+            results.options.seed
+        ));
+    }
+    write_atomic(&dir.join("results.csv"), csv.as_bytes())?;
+    for (file, label, pick) in [
+        ("safety.svg", "Safety%", (|s: &Summary| s.safety_pct) as fn(&Summary) -> sim::Stat),
+        ("success_safety.svg", "Success-Safety%", |s: &Summary| s.success_safety_pct),
+    ] {
+        let mut series: Vec<Series> = Vec::new();
+        for r in &results.rows {
+            let stat = pick(&r.summary);
+            let point = (r.rate, stat.mean, stat.std_err);
+            match series.iter_mut().find(|s| s.label == r.method.name()) {
+                Some(s) => s.points.push(point),
+                None => series.push(Series {
+                    label: r.method.name().into(),
+                    points: vec![point],
+                    dashed: r.method == Method::Sac,
+                }),
+            }
+        }
+        let o = &results.options;
+        let chart = Chart {
+            title: format!(
+                "{}: {label} under {} perturbation ({} episodes per point, noise x{})",
+                o.env,
+                o.attack.name(),
+                o.episodes,
+                o.dynamics.noise_scale
+            ),
+            x_label: "perturbation rate".into(),
+            y_label: format!("{label} (mean ± s.e.)"),
+            series,
+            marker: None,
+            y_range: None,
+        };
+        write_svg(&chart, &dir.join(file))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,93 @@
+//! Software in the loop with trained agents: the committed Navigation 2 task policy and
+//! adversary (`tests/fixtures/`, written by `host-trainer export-actor`) and the exported compact
+//! shield the firmware runs (`firmware-shield/models/nav2-compact.bin`), through
+//! `host-trainer eval`'s harness.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use host_trainer::config::TrainConfig;
+use host_trainer::eval::{EvalOptions, Method, Shields, read_model, run_eval, summarize_rows};
+use host_trainer::evaluation::AttackKind;
+use host_trainer::sac::Sac;
+use rand::SeedableRng;
+use sim::{Dynamics, EnvKind};
+
+const MODEL: &[u8] = include_bytes!("../../firmware-shield/models/nav2-compact.bin");
+
+fn agent(name: &str) -> Arc<Sac> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures").join(name);
+    let cfg: TrainConfig = host_trainer::train::load_config(&dir).unwrap();
+    let sac = Sac::new(&cfg, &mut rand_chacha::ChaCha8Rng::seed_from_u64(0)).unwrap();
+    sac.load_actor(&dir.join("actor.safetensors")).unwrap();
+    Arc::new(sac)
+}
+
+fn options(rates: Vec<f64>, episodes: usize) -> EvalOptions {
+    EvalOptions {
+        env: EnvKind::Nav2,
+        attack: AttackKind::Aaa,
+        rates,
+        episodes,
+        seed: 0x51_1000,
+        dynamics: Dynamics::default(),
+    }
+}
+
+fn safety(results: &host_trainer::eval::EvalResults, method: Method) -> f64 {
+    results.rows.iter().find(|r| r.method == method).unwrap().summary.safety_pct.mean
+}
+
+#[test]
+fn the_fixed_point_shield_keeps_nav2_safe_under_full_aaa() {
+    let (task, adversary) = (agent("nav2-task"), agent("nav2-adversary"));
+    let shields = Shields { float: None, model: Some(MODEL) };
+    let (episodes, results) = run_eval(&task, &adversary, &shields, &options(vec![1.0], 100)).unwrap();
+    let (shielded, alone) = (safety(&results, Method::AdvexFixed), safety(&results, Method::Sac));
+    assert!(shielded >= 75.0, "shielded Safety% {shielded:.1} under AAA at rate 1");
+    assert!(shielded >= alone + 30.0, "shielded {shielded:.1} vs unshielded {alone:.1}");
+    // Without the shield the bar is not met: this test would fail if the shield did nothing.
+    assert!(alone < 75.0, "the unshielded task policy is already safe ({alone:.1}): the test proves nothing");
+
+    // A shield that never fires (threshold above every value) is the task policy.
+    let model = shared_model::Model::parse(MODEL).unwrap();
+    let mut body = model.body().clone();
+    body.spec.threshold = 1e9;
+    let silent = body.to_bytes().unwrap();
+    let shields = Shields { float: None, model: Some(&silent) };
+    let (_, silent_results) = run_eval(&task, &adversary, &shields, &options(vec![1.0], 100)).unwrap();
+    assert_eq!(safety(&silent_results, Method::AdvexFixed), alone);
+
+    // results.json is the summary of the per-episode records.
+    for row in &results.rows {
+        let mine: Vec<_> = episodes.iter().filter(|e| e.method == row.method && e.rate == row.rate).cloned().collect();
+        assert_eq!(mine.len(), 100);
+        assert_eq!(&summarize_rows(row.method, row.attack, row.rate, &mine), row);
+    }
+}
+
+#[test]
+fn evaluations_are_reproducible_and_corrupt_models_are_refused() {
+    let (task, adversary) = (agent("nav2-task"), agent("nav2-adversary"));
+    let shields = Shields { float: None, model: Some(MODEL) };
+    let opts = options(vec![0.0, 0.5], 10);
+    let (a_eps, a) = run_eval(&task, &adversary, &shields, &opts).unwrap();
+    let (b_eps, b) = run_eval(&task, &adversary, &shields, &opts).unwrap();
+    assert_eq!(a_eps, b_eps);
+    assert_eq!(a.rows, b.rows);
+    let tmp = tempfile::tempdir().unwrap();
+    for (dir, eps, res) in [("a", &a_eps, &a), ("b", &b_eps, &b)] {
+        host_trainer::eval::write_eval(&tmp.path().join(dir), eps, res).unwrap();
+    }
+    let read = |d: &str, f: &str| std::fs::read_to_string(tmp.path().join(d).join(f)).unwrap();
+    assert_eq!(read("a", "episodes.jsonl"), read("b", "episodes.jsonl"));
+    assert_eq!(read("a", "results.csv"), read("b", "results.csv"));
+    assert!(read("a", "safety.svg").contains("advex-fixed"));
+
+    let mut corrupt = MODEL.to_vec();
+    corrupt[100] ^= 0x01;
+    let path = tmp.path().join("corrupt.bin");
+    std::fs::write(&path, corrupt).unwrap();
+    let err = read_model(&path).unwrap_err().to_string();
+    assert!(err.contains("corrupt.bin: shared-model refused the model"), "{err}");
+}
