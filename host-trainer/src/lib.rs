@@ -6,7 +6,7 @@
 //! **safety policy** (Eq. 10/11 with the rollout mechanism, spec section 4). It chooses the
 //! shield threshold by a sweep and exports the shield to `shared-model`'s fixed-point contract,
 //! as the paper-size networks or distilled into a compact shield that fits a Cortex-M4 tick.
-//! Evaluation sweeps and the pipeline follow (issue 7).
+//! `eval` runs the paper's perturbation sweeps and `pipeline` chains everything into a report.
 //!
 //! * [`config`]: every hyper-parameter, with the reference's per-environment values (the ones the
 //!   released models were trained with) as defaults, TOML files and `key=value` overrides.
@@ -25,6 +25,8 @@
 //! * [`evaluation`]: seeded scenarios (task policy, AAA or random attack, optional shield).
 //! * [`sensitivity`]: `host-trainer sensitivity`, the threshold sweep, its CSV/JSON/SVG, the choice of T.
 //! * [`export`](mod@export): `host-trainer export`, distillation, quantisation, the fidelity report.
+//! * [`eval`](mod@eval): `host-trainer eval`, the perturbation sweeps (SAC, float and fixed shield, ablation).
+//! * [`pipeline`]: `host-trainer pipeline`, the main job: every stage for one environment, `report.md`.
 //! * [`plot`]: SVG line charts with error bars.
 //!
 //! Every shield decision on the host, float or fixed point, is taken by `shared-model`'s
@@ -79,6 +81,7 @@ pub mod eval;
 pub mod evaluation;
 pub mod export;
 pub mod nets;
+pub mod pipeline;
 pub mod plot;
 pub mod replay;
 pub mod sac;

@@ -17,6 +17,28 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The main job: train, choose T, export the compact fixed-point shield, evaluate, report.
+    ///
+    /// Per seed: task policy and adversary (side by side), safety policy, threshold sweep,
+    /// compact export, evaluation under AAA and random perturbation; then OUT/report.md.
+    /// Completed stages are kept, so an interrupted pipeline continues where it stopped.
+    Pipeline {
+        /// Environment.
+        #[arg(long, value_enum, default_value_t = EnvKind::Nav2)]
+        env: EnvKind,
+        /// Training seeds (SEED, SEED+1, ...).
+        #[arg(long, default_value_t = 1)]
+        seeds: usize,
+        /// First training seed.
+        #[arg(long, default_value_t = 123_456)]
+        seed: u64,
+        /// quick (under 20 minutes for nav2 here) or paper (the reference's budgets).
+        #[arg(long, value_enum, default_value_t = host_trainer::pipeline::Budget::Quick)]
+        budget: host_trainer::pipeline::Budget,
+        /// Output directory (default runs/pipeline-ENV-BUDGET).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Train a SAC task policy (task reward) or adversary (adv_reward) into a run directory.
     ///
     /// Defaults are the reference's per-environment hyper-parameters (as released). The run
@@ -245,6 +267,24 @@ enum Command {
 
 fn run(cli: Cli) -> Result<(), host_trainer::Error> {
     match cli.command {
+        Command::Pipeline { env, seeds, seed, budget, out } => {
+            use host_trainer::pipeline::{PipelineOptions, run_pipeline};
+            if seeds == 0 {
+                return Err(host_trainer::Error::Config("--seeds must be at least 1".into()));
+            }
+            let out = out.unwrap_or_else(|| {
+                PathBuf::from(format!("runs/pipeline-{env}-{}", format!("{budget:?}").to_lowercase()))
+            });
+            let started = std::time::Instant::now();
+            let report = run_pipeline(&PipelineOptions { env, seeds, base_seed: seed, budget, out })?;
+            println!("{}", std::fs::read_to_string(&report).map_err(host_trainer::Error::io(&report))?);
+            eprintln!(
+                "pipeline finished in {:.1} min; report: {}",
+                started.elapsed().as_secs_f64() / 60.0,
+                report.display()
+            );
+            Ok(())
+        }
         Command::Train { env, role, config, set, seed, episodes, out, resume, quiet } => {
             let progress = !quiet;
             if resume {

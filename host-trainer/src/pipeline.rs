@@ -1,0 +1,391 @@
+//! `host-trainer pipeline`: the product's main job, end to end on one environment.
+//!
+//! Per training seed: task policy and adversary (trained side by side, one per core), safety
+//! policy, threshold sweep, compact fixed-point export, and the evaluation under AAA and random
+//! perturbation; then `report.md` with the tables and links to the plots. Every stage writes
+//! into `OUT/seed-N/` with the conventions of its own command, and a stage whose output is
+//! complete is not redone: an interrupted pipeline continues where it stopped.
+//!
+//! Budgets: `quick` (the default; under 20 minutes for nav2 on this 2-core machine) trains
+//! shorter and evaluates on fewer episodes; `paper` uses the reference's budgets (the defaults of
+//! every command).
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use sim::EnvKind;
+
+use crate::config::{Role, TrainConfig};
+use crate::eval::{EvalOptions, EvalResults, Method, Shields, run_eval, write_eval};
+use crate::evaluation::AttackKind;
+use crate::export::{ExportOptions, export, write_export};
+use crate::safety::{SafetyConfig, SafetyOptions, load_shield_parts, train_safety};
+use crate::sensitivity::{Sweep, SweepOptions, run_sweep, write_sweep};
+use crate::shield::float_networks;
+use crate::train::{TrainOptions, load_config, train, write_atomic};
+use crate::{Error, Result};
+
+/// How much to train and evaluate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Budget {
+    /// Short training and evaluation (the default).
+    Quick,
+    /// The reference's budgets.
+    Paper,
+    /// Tiny networks and a few episodes: exercises every stage in seconds, for tests. Its
+    /// numbers mean nothing.
+    Smoke,
+}
+
+/// The budget's numbers.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Plan {
+    /// Task policy episodes (`None`: the environment's default).
+    pub task_episodes: Option<usize>,
+    /// Adversary episodes.
+    pub adversary_episodes: Option<usize>,
+    /// Safety policy episodes.
+    pub safety_episodes: usize,
+    /// Sweep episodes per threshold and rate.
+    pub sweep_episodes: usize,
+    /// Distillation steps.
+    pub distill_steps: usize,
+    /// Export rollout episodes per cell.
+    pub export_episodes: usize,
+    /// Episodes per rate of the export's Safety% table and of the evaluation.
+    pub eval_episodes: usize,
+    /// Extra `key=value` settings of the task and adversary runs.
+    pub sac_overrides: &'static [&'static str],
+    /// Extra settings of the safety run.
+    pub safety_overrides: &'static [&'static str],
+    /// Sweep thresholds: first and last, in tenths (step 0.1).
+    pub thresholds: (i32, i32),
+    /// Compact shield width.
+    pub compact_width: usize,
+}
+
+impl Budget {
+    /// The numbers of this budget.
+    pub fn plan(self) -> Plan {
+        match self {
+            Budget::Quick => Plan {
+                task_episodes: Some(400),
+                adversary_episodes: Some(600),
+                safety_episodes: 100,
+                sweep_episodes: 20,
+                distill_steps: 20_000,
+                export_episodes: 5,
+                eval_episodes: 50,
+                sac_overrides: &[],
+                safety_overrides: &[],
+                thresholds: (-10, 19),
+                compact_width: 32,
+            },
+            Budget::Paper => Plan {
+                task_episodes: None,
+                adversary_episodes: None,
+                safety_episodes: SafetyConfig::defaults(EnvKind::Nav2).episodes,
+                sweep_episodes: 50,
+                distill_steps: ExportOptions::default().distill_steps,
+                export_episodes: ExportOptions::default().episodes,
+                eval_episodes: 100,
+                sac_overrides: &[],
+                safety_overrides: &[],
+                thresholds: (-10, 19),
+                compact_width: 32,
+            },
+            Budget::Smoke => Plan {
+                task_episodes: Some(12),
+                adversary_episodes: Some(12),
+                safety_episodes: 6,
+                sweep_episodes: 2,
+                distill_steps: 100,
+                export_episodes: 1,
+                eval_episodes: 2,
+                sac_overrides: &[
+                    "hidden=16",
+                    "hidden_layers=2",
+                    "batch_size=32",
+                    "train_start=2",
+                    "eval_every=5",
+                    "eval_episodes=2",
+                ],
+                safety_overrides: &[
+                    "hidden=16",
+                    "batch_size=32",
+                    "train_start=2",
+                    "eval_every=3",
+                    "eval_episodes=2",
+                    "horizon=30",
+                    "rollout_horizon=20",
+                ],
+                thresholds: (-2, 2),
+                compact_width: 8,
+            },
+        }
+    }
+}
+
+/// Pipeline settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PipelineOptions {
+    /// Environment.
+    pub env: EnvKind,
+    /// Training seeds (`base_seed + k`).
+    pub seeds: usize,
+    /// First seed.
+    pub base_seed: u64,
+    /// Budget.
+    pub budget: Budget,
+    /// Output directory.
+    pub out: PathBuf,
+}
+
+/// What one seed produced.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SeedOutcome {
+    /// Training seed.
+    pub seed: u64,
+    /// The chosen threshold.
+    pub threshold: f64,
+    /// Export report.
+    pub fidelity: crate::export::FidelityReport,
+    /// Evaluations (AAA, random).
+    pub evaluations: Vec<EvalResults>,
+    /// Wall time per stage, seconds.
+    pub stage_s: Vec<(String, f64)>,
+}
+
+fn stage(name: &str, started: Instant, times: &mut Vec<(String, f64)>) {
+    let s = started.elapsed().as_secs_f64();
+    eprintln!("  {name}: {s:.1} s");
+    times.push((name.to_string(), s));
+}
+
+/// Train (or finish training) an agent in `dir`.
+fn train_role(env: EnvKind, role: Role, seed: u64, plan: &Plan, dir: &Path) -> Result<()> {
+    let episodes = match role {
+        Role::Task => plan.task_episodes,
+        Role::Adversary => plan.adversary_episodes,
+    };
+    discard_if_unresumable(dir)?;
+    if dir.join("config.toml").exists() {
+        let cfg = load_config(dir)?;
+        train(&cfg, &TrainOptions { out: dir.to_path_buf(), resume: true, progress: false })?;
+        return Ok(());
+    }
+    let mut overrides = vec![format!("seed={seed}")];
+    overrides.extend(plan.sac_overrides.iter().map(|s| s.to_string()));
+    if let Some(n) = episodes {
+        overrides.push(format!("episodes={n}"));
+    }
+    let cfg = TrainConfig::resolve(env, role, None, &overrides)?;
+    train(&cfg, &TrainOptions { out: dir.to_path_buf(), resume: false, progress: false })?;
+    Ok(())
+}
+
+/// A run directory killed before its first checkpoint cannot be resumed: start it again.
+fn discard_if_unresumable(dir: &Path) -> Result<()> {
+    if dir.join("config.toml").exists() && crate::train::latest_checkpoint(dir)?.is_none() {
+        eprintln!("  {} was interrupted before its first checkpoint: starting it again", dir.display());
+        std::fs::remove_dir_all(dir).map_err(Error::io(dir))?;
+    }
+    Ok(())
+}
+
+/// One seed, every stage.
+pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
+    let env = options.env;
+    let plan = options.budget.plan();
+    let dir = options.out.join(format!("seed-{seed}"));
+    std::fs::create_dir_all(&dir).map_err(Error::io(&dir))?;
+    let mut times = Vec::new();
+    eprintln!("{env} seed {seed} ({:?} budget) -> {}", options.budget, dir.display());
+
+    let t = Instant::now();
+    let (task_dir, adv_dir) = (dir.join("task"), dir.join("adversary"));
+    let (a, b) = std::thread::scope(|scope| {
+        let h = scope.spawn(|| train_role(env, Role::Adversary, seed, &plan, &adv_dir));
+        (train_role(env, Role::Task, seed, &plan, &task_dir), h.join())
+    });
+    a?;
+    b.map_err(|_| Error::Config("adversary training thread panicked".into()))??;
+    stage("task policy and adversary", t, &mut times);
+
+    let t = Instant::now();
+    let safety_dir = dir.join("safety");
+    discard_if_unresumable(&safety_dir)?;
+    if safety_dir.join("config.toml").exists() {
+        let mut cfg = crate::safety::load_safety_config(&safety_dir)?;
+        cfg.episodes = plan.safety_episodes.max(cfg.episodes);
+        train_safety(&cfg, &SafetyOptions { out: safety_dir.clone(), resume: true, progress: false })?;
+    } else {
+        let quote = |p: &Path| toml::Value::String(p.display().to_string()).to_string();
+        let mut overrides = vec![
+            format!("task_run={}", quote(&task_dir)),
+            format!("adversary_run={}", quote(&adv_dir)),
+            format!("seed={seed}"),
+            format!("episodes={}", plan.safety_episodes),
+        ];
+        overrides.extend(plan.safety_overrides.iter().map(|s| s.to_string()));
+        let cfg = SafetyConfig::resolve(env, None, &overrides)?;
+        train_safety(&cfg, &SafetyOptions { out: safety_dir.clone(), resume: false, progress: false })?;
+    }
+    stage("safety policy", t, &mut times);
+
+    let t = Instant::now();
+    let (cfg, agent, frozen) = load_shield_parts(&safety_dir)?;
+    let paper = float_networks(env, &frozen.adversary.critic, &agent.policy, 0.0)?;
+    let sweep_path = safety_dir.join("sensitivity").join("sensitivity.json");
+    let sweep: Sweep = match std::fs::read_to_string(&sweep_path).ok().and_then(|t| serde_json::from_str(&t).ok()) {
+        Some(s) => s,
+        None => {
+            let sweep_options = SweepOptions {
+                thresholds: (plan.thresholds.0..=plan.thresholds.1).map(|k| f64::from(k) / 10.0).collect(),
+                episodes: plan.sweep_episodes,
+                ..SweepOptions::default()
+            };
+            let sweep = run_sweep(env, &paper, &frozen.task, &frozen.adversary, &sweep_options)?;
+            write_sweep(&sweep, &safety_dir.join("sensitivity"))?;
+            sweep
+        }
+    };
+    stage("threshold sweep", t, &mut times);
+
+    let t = Instant::now();
+    let model_path = dir.join(format!("{env}-compact.bin"));
+    let export_options = ExportOptions {
+        threshold: sweep.chosen,
+        compact_width: plan.compact_width,
+        compact_policy_width: plan.compact_width,
+        distill_steps: plan.distill_steps,
+        episodes: plan.export_episodes,
+        safety_episodes: plan.eval_episodes,
+        ..ExportOptions::default()
+    };
+    let exported = export(&cfg, &agent, &frozen.task, &frozen.adversary, &export_options)?;
+    write_export(&model_path, &exported)?;
+    stage("export (distil, quantise, report)", t, &mut times);
+
+    let t = Instant::now();
+    let mut nets = paper.clone();
+    nets.spec.threshold = sweep.chosen as f32;
+    let mut evaluations = Vec::new();
+    for attack in [AttackKind::Aaa, AttackKind::Random] {
+        let eval_options = EvalOptions {
+            env,
+            attack,
+            rates: vec![0.0, 0.25, 0.5, 0.75, 1.0],
+            episodes: plan.eval_episodes,
+            seed: 0xe7a1_0000,
+            dynamics: sim::Dynamics::default(),
+        };
+        let shields = Shields { float: Some(&nets), model: Some(&exported.bytes) };
+        let (rows, results) = run_eval(&frozen.task, &frozen.adversary, &shields, &eval_options)?;
+        write_eval(&dir.join(format!("eval-{}", attack.name())), &rows, &results)?;
+        evaluations.push(results);
+    }
+    stage("evaluation (AAA and random)", t, &mut times);
+    Ok(SeedOutcome { seed, threshold: sweep.chosen, fidelity: exported.report, evaluations, stage_s: times })
+}
+
+/// Run every seed and write `report.md`; returns its path.
+pub fn run_pipeline(options: &PipelineOptions) -> Result<PathBuf> {
+    let started = Instant::now();
+    std::fs::create_dir_all(&options.out).map_err(Error::io(&options.out))?;
+    let mut outcomes = Vec::new();
+    for k in 0..options.seeds {
+        outcomes.push(run_seed(options, options.base_seed + k as u64)?);
+    }
+    let report = render_report(options, &outcomes, started.elapsed().as_secs_f64());
+    let path = options.out.join("report.md");
+    write_atomic(&path, report.as_bytes())?;
+    let json = serde_json::to_string_pretty(&outcomes).map_err(|e| Error::Config(e.to_string()))?;
+    write_atomic(&options.out.join("pipeline.json"), json.as_bytes())?;
+    Ok(path)
+}
+
+fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f64) -> String {
+    let mut md = String::new();
+    let env = options.env;
+    let _ = writeln!(md, "# AdvEx-RL pipeline report: {env}\n");
+    let _ = writeln!(
+        md,
+        "Budget `{:?}`, {} training seed(s) from {}, {:.1} minutes on this machine. Every number below comes from \
+         the files next to this report (`seed-N/`); rerun with `host-trainer pipeline --env {env} --seeds {} --budget {:?}`.\n",
+        options.budget,
+        options.seeds,
+        options.base_seed,
+        wall_s / 60.0,
+        options.seeds,
+        options.budget
+    );
+    let _ = writeln!(md, "## The shield\n");
+    let _ = writeln!(
+        md,
+        "| seed | chosen T | MACs (compact / paper) | fixed vs its float | compact vs paper-size float | model bytes |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|");
+    for o in outcomes {
+        let f = &o.fidelity;
+        let _ = writeln!(
+            md,
+            "| {} | {:.2} | {} / {} | {:.2}% | {:.2}% | {} |",
+            o.seed,
+            o.threshold,
+            f.macs,
+            f.paper_macs,
+            100.0 * f.fixed_vs_float.decision_agreement,
+            100.0 * f.fixed_vs_paper_float.decision_agreement,
+            f.model_bytes
+        );
+    }
+    for (k, attack) in [AttackKind::Aaa, AttackKind::Random].into_iter().enumerate() {
+        let _ = writeln!(md, "\n## {} perturbation\n", attack.name().to_uppercase());
+        let _ = writeln!(
+            md,
+            "Safety% / Success-Safety% (mean over seeds of the per-seed means; per-seed 95% CIs in `results.csv`).\n"
+        );
+        let rates = [0.0, 0.25, 0.5, 0.75, 1.0];
+        let _ = writeln!(md, "| method | {} |", rates.map(|r| format!("rate {r}")).join(" | "));
+        let _ = writeln!(md, "|---|{}", "---|".repeat(rates.len()));
+        for method in [Method::Sac, Method::AdvexFloat, Method::AdvexFixed, Method::Ablation] {
+            let cells: Vec<String> = rates
+                .iter()
+                .map(|&rate| {
+                    let rows: Vec<&crate::eval::ResultRow> = outcomes
+                        .iter()
+                        .filter_map(|o| o.evaluations.get(k))
+                        .flat_map(|e| e.rows.iter().filter(move |r| r.method == method && r.rate == rate))
+                        .collect();
+                    let n = rows.len().max(1) as f64;
+                    let s = rows.iter().map(|r| r.summary.safety_pct.mean).sum::<f64>() / n;
+                    let ss = rows.iter().map(|r| r.summary.success_safety_pct.mean).sum::<f64>() / n;
+                    format!("{s:.1} / {ss:.1}")
+                })
+                .collect();
+            let _ = writeln!(md, "| {} | {} |", method.name(), cells.join(" | "));
+        }
+        for o in outcomes {
+            let d = format!("seed-{}/eval-{}", o.seed, attack.name());
+            let _ = writeln!(
+                md,
+                "\nSeed {}: ![Safety%]({d}/safety.svg) ![Success-Safety%]({d}/success_safety.svg)",
+                o.seed
+            );
+        }
+    }
+    let _ = writeln!(md, "\n## Threshold sweeps\n");
+    for o in outcomes {
+        let _ = writeln!(md, "![sweep seed {}](seed-{}/safety/sensitivity/sensitivity.svg)", o.seed, o.seed);
+    }
+    let _ = writeln!(md, "\n## Stage times (seconds)\n");
+    for o in outcomes {
+        let stages: Vec<String> = o.stage_s.iter().map(|(n, s)| format!("{n} {s:.0}")).collect();
+        let _ = writeln!(md, "* seed {}: {}", o.seed, stages.join(", "));
+    }
+    md
+}

@@ -1,0 +1,49 @@
+//! The main job end to end on the smoke budget (tiny networks): every stage runs, the report and
+//! the files it links exist, and a second invocation reuses the finished stages and reproduces
+//! the results.
+
+use host_trainer::pipeline::{Budget, PipelineOptions, run_pipeline};
+use sim::EnvKind;
+
+#[test]
+fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
+    let tmp = tempfile::tempdir().unwrap();
+    let options =
+        PipelineOptions { env: EnvKind::Nav1, seeds: 1, base_seed: 7, budget: Budget::Smoke, out: tmp.path().into() };
+    let report = run_pipeline(&options).unwrap();
+    let text = std::fs::read_to_string(&report).unwrap();
+    for needle in [
+        "# AdvEx-RL pipeline report: nav1",
+        "## AAA perturbation",
+        "## RANDOM perturbation",
+        "| advex-fixed |",
+        "| ablation |",
+    ] {
+        assert!(text.contains(needle), "report lacks `{needle}`:\n{text}");
+    }
+    let seed = tmp.path().join("seed-7");
+    for f in [
+        "task/best.safetensors",
+        "adversary/config.toml",
+        "safety/best.safetensors",
+        "safety/sensitivity/sensitivity.svg",
+        "nav1-compact.bin",
+        "nav1-compact.fidelity.json",
+        "eval-aaa/results.json",
+        "eval-aaa/episodes.jsonl",
+        "eval-random/safety.svg",
+    ] {
+        assert!(seed.join(f).exists(), "missing {f}");
+    }
+    let first = std::fs::read_to_string(seed.join("eval-aaa/results.csv")).unwrap();
+    let model = std::fs::read(seed.join("nav1-compact.bin")).unwrap();
+    shared_model::Model::parse(&model).unwrap();
+
+    // Again: the trained stages are kept, the downstream results are identical.
+    let mtime = |f: &str| std::fs::metadata(seed.join(f)).unwrap().modified().unwrap();
+    let before = mtime("task/best.safetensors");
+    run_pipeline(&options).unwrap();
+    assert_eq!(mtime("task/best.safetensors"), before);
+    assert_eq!(std::fs::read_to_string(seed.join("eval-aaa/results.csv")).unwrap(), first);
+    assert_eq!(std::fs::read(seed.join("nav1-compact.bin")).unwrap(), model);
+}
