@@ -85,3 +85,19 @@ fn a_tiny_run_trains_scores_and_resumes() {
     let text = String::from_utf8_lossy(&out_score.stdout);
     assert!(out_score.status.success() && text.contains("maze adversary (3 episodes"), "{text}");
 }
+
+#[test]
+fn eval_refuses_a_corrupt_model_by_name() {
+    let tmp = tempfile::tempdir().unwrap();
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../firmware-shield/models/nav2-compact.bin");
+    let mut bytes = std::fs::read(model).unwrap();
+    bytes[100] ^= 1;
+    let path = tmp.path().join("corrupt.bin");
+    std::fs::write(&path, bytes).unwrap();
+    let p = path.display().to_string();
+    let out = tmp.path().join("out").display().to_string();
+    fails_with(
+        &["eval", "--task", "nowhere", "--adversary", "nowhere", "--model", &p, "--out", &out],
+        "corrupt.bin: shared-model refused the model: model checksum mismatch",
+    );
+}
