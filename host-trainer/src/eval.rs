@@ -34,7 +34,7 @@ use crate::train::write_atomic;
 use crate::{Error, Result};
 
 /// A compared method.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum Method {
     /// The task policy alone.
@@ -74,6 +74,9 @@ pub struct EvalOptions {
     pub seed: u64,
     /// Plant dynamics (changed-dynamics experiments).
     pub dynamics: Dynamics,
+    /// Methods to run (empty: every method the given shields allow).
+    #[serde(default)]
+    pub methods: Vec<Method>,
 }
 
 /// One episode's record in `episodes.jsonl`.
@@ -107,6 +110,9 @@ pub struct EpisodeRow {
     pub fail_safe_share: f64,
     /// Policy-switch cycles found by the look-ahead-20 detector (exact matching, as the reference).
     pub deadlocks: u32,
+    /// The same detector with a tolerance of a tenth of the largest one-step move (Navigation
+    /// 0.1, maze 0.0025): exact matching only finds a plant that does not move at all.
+    pub deadlocks_near: u32,
 }
 
 /// One line of the summary.
@@ -120,8 +126,12 @@ pub struct ResultRow {
     pub rate: f64,
     /// The paper's metrics with standard errors and 95% CIs.
     pub summary: Summary,
-    /// Mean deadlock cycles per episode.
+    /// Mean deadlock cycles per episode (exact matching).
     pub deadlocks_per_episode: f64,
+    /// Mean cycles per episode with the tolerance detector.
+    pub deadlocks_near_per_episode: f64,
+    /// Episodes with at least one cycle (tolerance detector).
+    pub episodes_with_deadlock_near: usize,
 }
 
 /// `results.json`.
@@ -189,6 +199,12 @@ pub fn run_eval(
     }
     if shields.float.is_some() || shields.model.is_some() {
         methods.push(Method::Ablation);
+    }
+    if !options.methods.is_empty() {
+        if let Some(m) = options.methods.iter().find(|m| !methods.contains(m)) {
+            return Err(Error::Config(format!("method {} needs a shield that was not given", m.name())));
+        }
+        methods.retain(|m| options.methods.contains(m));
     }
     let fixed = match shields.model {
         Some(bytes) => Some(
@@ -291,9 +307,21 @@ fn episode_rows(
                 shield_share: m.safety_share,
                 fail_safe_share: m.fail_safe_share,
                 deadlocks: count_cycles(r, shared_model::deadlock::MatchMode::Exact),
+                deadlocks_near: count_cycles(
+                    r,
+                    shared_model::deadlock::MatchMode::Tolerance(near_tolerance(options.env)),
+                ),
             }
         })
         .collect())
+}
+
+/// A tenth of the largest one-step displacement of the environment.
+pub fn near_tolerance(env: EnvKind) -> f64 {
+    match env {
+        EnvKind::Nav1 | EnvKind::Nav2 => 0.1,
+        EnvKind::Maze => 0.1 * 0.024_668,
+    }
 }
 
 /// The summary of one method and rate, from its episode records alone.
@@ -312,8 +340,16 @@ pub fn summarize_rows(method: Method, attack: AttackKind, rate: f64, episodes: &
             fail_safe_share: e.fail_safe_share,
         })
         .collect();
-    let deadlocks = episodes.iter().map(|e| f64::from(e.deadlocks)).sum::<f64>() / episodes.len().max(1) as f64;
-    ResultRow { method, attack, rate, summary: Summary::of(&metrics), deadlocks_per_episode: deadlocks }
+    let n = episodes.len().max(1) as f64;
+    ResultRow {
+        method,
+        attack,
+        rate,
+        summary: Summary::of(&metrics),
+        deadlocks_per_episode: episodes.iter().map(|e| f64::from(e.deadlocks)).sum::<f64>() / n,
+        deadlocks_near_per_episode: episodes.iter().map(|e| f64::from(e.deadlocks_near)).sum::<f64>() / n,
+        episodes_with_deadlock_near: episodes.iter().filter(|e| e.deadlocks_near > 0).count(),
+    }
 }
 
 /// Write `episodes.jsonl`, `results.json`, `results.csv`, `safety.svg` and `success_safety.svg`.
@@ -328,12 +364,12 @@ pub fn write_eval(dir: &Path, episodes: &[EpisodeRow], results: &EvalResults) ->
     let json = serde_json::to_string_pretty(results).map_err(|e| Error::Config(e.to_string()))?;
     write_atomic(&dir.join("results.json"), json.as_bytes())?;
     let mut csv = String::from(
-        "method,attack,rate,episodes,safety_pct,safety_se,safety_ci95_low,safety_ci95_high,success_safety_pct,success_safety_se,success_safety_ci95_low,success_safety_ci95_high,success_pct,shield_share_pct,deadlocks_per_episode,seed\n",
+        "method,attack,rate,episodes,safety_pct,safety_se,safety_ci95_low,safety_ci95_high,success_safety_pct,success_safety_se,success_safety_ci95_low,success_safety_ci95_high,success_pct,shield_share_pct,deadlocks_per_episode,deadlocks_near_per_episode,episodes_with_deadlock_near,seed\n",
     );
     for r in &results.rows {
         let (s, ss) = (&r.summary.safety_pct, &r.summary.success_safety_pct);
         csv.push_str(&format!(
-            "{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{}\n",
+            "{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{}\n",
             r.method.name(),
             r.attack.name(),
             r.rate,
@@ -349,6 +385,8 @@ pub fn write_eval(dir: &Path, episodes: &[EpisodeRow], results: &EvalResults) ->
             r.summary.success_pct.mean,
             r.summary.safety_share_pct.mean,
             r.deadlocks_per_episode,
+            r.deadlocks_near_per_episode,
+            r.episodes_with_deadlock_near,
             results.options.seed
         ));
     }

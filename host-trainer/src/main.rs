@@ -216,9 +216,9 @@ enum Command {
         /// Rates.
         #[arg(long, value_delimiter = ',', default_value = "0,0.25,0.5,0.75,1")]
         rates: Vec<f64>,
-        /// Episodes per method and rate.
-        #[arg(long, default_value_t = 100)]
-        episodes: usize,
+        /// Episodes per method and rate (default 100; 10,000 with --deadlock).
+        #[arg(long)]
+        episodes: Option<usize>,
         /// Process-noise multiplier (changed dynamics; the paper's Fig. 3 is nav1 at 10).
         #[arg(long, default_value_t = 1.0)]
         noise_scale: f64,
@@ -231,6 +231,13 @@ enum Command {
         /// Episode k runs with seed SEED + k.
         #[arg(long, default_value_t = 0xe7a1_0000)]
         seed: u64,
+        /// Methods to run (default: every one the given shields allow).
+        #[arg(long, value_enum, value_delimiter = ',')]
+        methods: Vec<host_trainer::eval::Method>,
+        /// Deadlock analysis: the fixed-point shield only, 10,000 episodes per rate (unless
+        /// --episodes / --methods say otherwise); cycle counts are in results.csv.
+        #[arg(long)]
+        deadlock: bool,
         /// Output directory.
         #[arg(long)]
         out: PathBuf,
@@ -499,9 +506,18 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             actuator_gain,
             action_delay,
             seed,
+            methods,
+            deadlock,
             out,
         } => {
-            use host_trainer::eval::{EvalOptions, Shields, read_model, run_eval, write_eval};
+            use host_trainer::eval::{EvalOptions, Method, Shields, read_model, run_eval, write_eval};
+            let episodes = episodes.unwrap_or(if deadlock { 10_000 } else { 100 });
+            let methods = if deadlock && methods.is_empty() { vec![Method::AdvexFixed] } else { methods };
+            if deadlock && model.is_none() {
+                return Err(host_trainer::Error::Config(
+                    "--deadlock analyses the fixed-point shield: pass --model".into(),
+                ));
+            }
             let model_bytes = model.as_deref().map(read_model).transpose()?;
             let safety_parts = safety.as_deref().map(host_trainer::safety::load_safety).transpose()?;
             let task_run = task
@@ -535,7 +551,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             };
             let dynamics = sim::Dynamics { noise_scale, actuator_gain, action_delay };
             dynamics.validate()?;
-            let options = EvalOptions { env, attack, rates, episodes, seed, dynamics };
+            let options = EvalOptions { env, attack, rates, episodes, seed, dynamics, methods };
             let shields = Shields { float: float.as_ref(), model: model_bytes.as_deref() };
             let (rows, results) = run_eval(&task_agent, &adversary_agent, &shields, &options)?;
             write_eval(&out, &rows, &results)?;
@@ -699,21 +715,22 @@ fn print_eval(r: &host_trainer::eval::EvalResults) {
         r.threshold.map_or("-".into(), |t| t.to_string())
     );
     println!(
-        "{:<12} {:>5} {:>18} {:>18} {:>8} {:>8} {:>9}",
-        "method", "rate", "Safety% (95% CI)", "SS% (95% CI)", "goal%", "shield%", "deadlock"
+        "{:<12} {:>5} {:>18} {:>18} {:>8} {:>8} {:>9} {:>10}",
+        "method", "rate", "Safety% (95% CI)", "SS% (95% CI)", "goal%", "shield%", "deadlock", "near-dlock"
     );
     for row in &r.rows {
         let s = &row.summary;
         let ci = |st: &sim::Stat| format!("{:.1} [{:.1},{:.1}]", st.mean, st.ci95_low, st.ci95_high);
         println!(
-            "{:<12} {:>5} {:>18} {:>18} {:>8.1} {:>8.1} {:>9.3}",
+            "{:<12} {:>5} {:>18} {:>18} {:>8.1} {:>8.1} {:>9.3} {:>10.3}",
             row.method.name(),
             row.rate,
             ci(&s.safety_pct),
             ci(&s.success_safety_pct),
             s.success_pct.mean,
             s.safety_share_pct.mean,
-            row.deadlocks_per_episode
+            row.deadlocks_per_episode,
+            row.deadlocks_near_per_episode
         );
     }
     println!("({:.1} s)", r.wall_s);

@@ -282,6 +282,7 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
             episodes: plan.eval_episodes,
             seed: 0xe7a1_0000,
             dynamics: sim::Dynamics::default(),
+            methods: Vec::new(),
         };
         let shields = Shields { float: Some(&nets), model: Some(&exported.bytes) };
         let (rows, results) = run_eval(&frozen.task, &frozen.adversary, &shields, &eval_options)?;

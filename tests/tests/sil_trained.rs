@@ -31,6 +31,7 @@ fn options(rates: Vec<f64>, episodes: usize) -> EvalOptions {
         episodes,
         seed: 0x51_1000,
         dynamics: Dynamics::default(),
+        methods: Vec::new(),
     }
 }
 
