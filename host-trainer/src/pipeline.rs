@@ -68,12 +68,18 @@ pub struct Plan {
 }
 
 impl Budget {
-    /// The numbers of this budget.
-    pub fn plan(self) -> Plan {
+    /// The numbers of this budget for `env`. The quick budget shortens what is expensive:
+    /// nav2's task policy (512 wide, 5 updates per episode: 400 of its 1000 episodes) and every
+    /// adversary (600 episodes; maze 500); nav1's task policy (128 wide, 1 update per episode,
+    /// 31 s for its 4000) and the maze's keep their defaults.
+    pub fn plan(self, env: EnvKind) -> Plan {
         match self {
             Budget::Quick => Plan {
-                task_episodes: Some(400),
-                adversary_episodes: Some(600),
+                task_episodes: match env {
+                    EnvKind::Nav2 => Some(400),
+                    EnvKind::Nav1 | EnvKind::Maze => None,
+                },
+                adversary_episodes: Some(if env == EnvKind::Maze { 500 } else { 600 }),
                 safety_episodes: 100,
                 sweep_episodes: 20,
                 distill_steps: 20_000,
@@ -199,7 +205,7 @@ fn discard_if_unresumable(dir: &Path) -> Result<()> {
 /// One seed, every stage.
 pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
     let env = options.env;
-    let plan = options.budget.plan();
+    let plan = options.budget.plan(env);
     let dir = options.out.join(format!("seed-{seed}"));
     std::fs::create_dir_all(&dir).map_err(Error::io(&dir))?;
     let mut times = Vec::new();
