@@ -15,6 +15,64 @@ struct Cli {
     command: Command,
 }
 
+/// The run-directory options `train` and `train-safety` share.
+#[derive(clap::Args)]
+struct RunArgs {
+    /// TOML file of settings (any key of the resolved config.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override one setting, e.g. `--set lr=1e-4` (repeatable; wins over --config).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Master seed (default 123456, the reference's).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Training episodes.
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Run directory (default runs/ENV-ROLE-seedSEED).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Continue the run in --out from its newest checkpoint (only --episodes may change).
+    #[arg(long)]
+    resume: bool,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+impl RunArgs {
+    /// `--resume` takes the configuration from the run directory: refuse anything else.
+    fn resume_dir(&self, others_given: bool) -> Result<Option<PathBuf>, host_trainer::Error> {
+        if !self.resume {
+            return Ok(None);
+        }
+        let out = self.out.clone().ok_or_else(|| host_trainer::Error::Config("--resume needs --out RUN_DIR".into()))?;
+        if others_given || self.config.is_some() || !self.set.is_empty() || self.seed.is_some() {
+            return Err(host_trainer::Error::Config(
+                "--resume continues the run as configured in RUN_DIR/config.toml; only --episodes may be given".into(),
+            ));
+        }
+        Ok(Some(out))
+    }
+
+    /// The --config file's text, and the overrides with --seed and --episodes appended.
+    fn layers(&self, mut overrides: Vec<String>) -> Result<(Option<String>, Vec<String>), host_trainer::Error> {
+        let file = match &self.config {
+            Some(path) => Some(std::fs::read_to_string(path).map_err(host_trainer::Error::io(path))?),
+            None => None,
+        };
+        overrides.extend(self.set.iter().cloned());
+        if let Some(s) = self.seed {
+            overrides.push(format!("seed={s}"));
+        }
+        if let Some(n) = self.episodes {
+            overrides.push(format!("episodes={n}"));
+        }
+        Ok((file, overrides))
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// The main job: train, choose T, export the compact fixed-point shield, evaluate, report.
@@ -51,27 +109,8 @@ enum Command {
         /// Which reward to learn from.
         #[arg(long, value_enum)]
         role: Option<Role>,
-        /// TOML file of settings (any key of the resolved config.toml).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Override one setting, e.g. `--set lr=1e-4` (repeatable; wins over --config).
-        #[arg(long = "set", value_name = "KEY=VALUE")]
-        set: Vec<String>,
-        /// Master seed (default 123456, the reference's).
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Training episodes.
-        #[arg(long)]
-        episodes: Option<usize>,
-        /// Run directory (default runs/ENV-ROLE-seedSEED).
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Continue the run in --out from its newest checkpoint (only --episodes may change).
-        #[arg(long)]
-        resume: bool,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
+        #[command(flatten)]
+        run: RunArgs,
     },
     /// Train the safety critic and safety policy against a frozen task policy and adversary
     /// (paper Eq. 10/11 with the rollout mechanism, spec section 4).
@@ -91,27 +130,8 @@ enum Command {
         /// Which adversary agent: best, latest or ep-N.
         #[arg(long, value_name = "WHICH")]
         adversary_checkpoint: Option<String>,
-        /// TOML file of settings (any key of the resolved config.toml).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Override one setting, e.g. `--set objective=divergence` (repeatable).
-        #[arg(long = "set", value_name = "KEY=VALUE")]
-        set: Vec<String>,
-        /// Master seed (default 123456).
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Training episodes.
-        #[arg(long)]
-        episodes: Option<usize>,
-        /// Run directory (default runs/ENV-safety-seedSEED).
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Continue the run in --out from its newest checkpoint (only --episodes may change).
-        #[arg(long)]
-        resume: bool,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
+        #[command(flatten)]
+        run: RunArgs,
     },
     /// Sweep the shield threshold T under an AAA attack and choose T (spec section 5).
     ///
@@ -292,18 +312,11 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             );
             Ok(())
         }
-        Command::Train { env, role, config, set, seed, episodes, out, resume, quiet } => {
-            let progress = !quiet;
-            if resume {
-                let out = out.ok_or_else(|| host_trainer::Error::Config("--resume needs --out RUN_DIR".into()))?;
-                if env.is_some() || role.is_some() || config.is_some() || !set.is_empty() || seed.is_some() {
-                    return Err(host_trainer::Error::Config(
-                        "--resume continues the run as configured in RUN_DIR/config.toml; only --episodes may be given"
-                            .into(),
-                    ));
-                }
+        Command::Train { env, role, run } => {
+            let progress = !run.quiet;
+            if let Some(out) = run.resume_dir(env.is_some() || role.is_some())? {
                 let mut cfg = load_config(&out)?;
-                if let Some(n) = episodes {
+                if let Some(n) = run.episodes {
                     cfg.episodes = n;
                 }
                 return report(train(&cfg, &TrainOptions { out, resume: true, progress })?);
@@ -313,54 +326,20 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                     "train needs --env and --role (or --resume --out RUN_DIR)".into(),
                 ));
             };
-            let file = match &config {
-                Some(path) => Some(std::fs::read_to_string(path).map_err(host_trainer::Error::io(path))?),
-                None => None,
-            };
-            let mut overrides = set;
-            if let Some(s) = seed {
-                overrides.push(format!("seed={s}"));
-            }
-            if let Some(n) = episodes {
-                overrides.push(format!("episodes={n}"));
-            }
+            let (file, overrides) = run.layers(Vec::new())?;
             let cfg = TrainConfig::resolve(env, role, file.as_deref(), &overrides)?;
-            let out =
-                out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-seed{}", cfg.env, cfg.role.name(), cfg.seed)));
+            let out = run
+                .out
+                .unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-seed{}", cfg.env, cfg.role.name(), cfg.seed)));
             report(train(&cfg, &TrainOptions { out, resume: false, progress })?)
         }
-        Command::TrainSafety {
-            env,
-            task,
-            adversary,
-            adversary_checkpoint,
-            config,
-            set,
-            seed,
-            episodes,
-            out,
-            resume,
-            quiet,
-        } => {
+        Command::TrainSafety { env, task, adversary, adversary_checkpoint, run } => {
             use host_trainer::safety::{SafetyConfig, SafetyOptions, load_safety_config, train_safety};
-            let progress = !quiet;
-            if resume {
-                let out = out.ok_or_else(|| host_trainer::Error::Config("--resume needs --out RUN_DIR".into()))?;
-                let given = env.is_some()
-                    || task.is_some()
-                    || adversary.is_some()
-                    || adversary_checkpoint.is_some()
-                    || config.is_some()
-                    || !set.is_empty()
-                    || seed.is_some();
-                if given {
-                    return Err(host_trainer::Error::Config(
-                        "--resume continues the run as configured in RUN_DIR/config.toml; only --episodes may be given"
-                            .into(),
-                    ));
-                }
+            let progress = !run.quiet;
+            let others = env.is_some() || task.is_some() || adversary.is_some() || adversary_checkpoint.is_some();
+            if let Some(out) = run.resume_dir(others)? {
                 let mut cfg = load_safety_config(&out)?;
-                if let Some(n) = episodes {
+                if let Some(n) = run.episodes {
                     cfg.episodes = n;
                 }
                 return report_safety(train_safety(&cfg, &SafetyOptions { out, resume: true, progress })?);
@@ -374,25 +353,14 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                 Some(e) => e,
                 None => load_config(&task)?.env,
             };
-            let file = match &config {
-                Some(path) => Some(std::fs::read_to_string(path).map_err(host_trainer::Error::io(path))?),
-                None => None,
-            };
             let quote = |p: &std::path::Path| toml_string(&p.display().to_string());
-            let mut overrides =
-                vec![format!("task_run={}", quote(&task)), format!("adversary_run={}", quote(&adversary))];
-            overrides.extend(set);
+            let mut first = vec![format!("task_run={}", quote(&task)), format!("adversary_run={}", quote(&adversary))];
             if let Some(w) = adversary_checkpoint {
-                overrides.push(format!("adversary_checkpoint={}", toml_string(&w)));
+                first.push(format!("adversary_checkpoint={}", toml_string(&w)));
             }
-            if let Some(s) = seed {
-                overrides.push(format!("seed={s}"));
-            }
-            if let Some(n) = episodes {
-                overrides.push(format!("episodes={n}"));
-            }
+            let (file, overrides) = run.layers(first)?;
             let cfg = SafetyConfig::resolve(env, file.as_deref(), &overrides)?;
-            let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-safety-seed{}", cfg.env, cfg.seed)));
+            let out = run.out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-safety-seed{}", cfg.env, cfg.seed)));
             report_safety(train_safety(&cfg, &SafetyOptions { out, resume: false, progress })?)
         }
         Command::Sensitivity { safety, thresholds, rates, episodes, tolerance, seed, out } => {

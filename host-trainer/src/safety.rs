@@ -62,8 +62,8 @@ use crate::replay::{Batch, Replay, Transition};
 use crate::sac::{OBS_DIM, Sac};
 use crate::shield::{MAX_WIDTH, float_networks, reference_threshold};
 use crate::train::{
-    SacPolicy, latest_checkpoint, load_agent, noise, progress_bar, read_json, read_replay, truncate_metrics,
-    write_atomic, write_checkpoint,
+    SacPolicy, create_run_dir, latest_checkpoint, load_agent, noise, progress_bar, read_json, read_replay,
+    truncate_metrics, write_atomic, write_checkpoint,
 };
 use crate::{Error, Result};
 
@@ -640,16 +640,8 @@ struct Progress {
 
 const CSV_HEADER: &str = "episode,demo_steps,rollout_transitions,violating_rollouts,buffer,critic_loss,policy_loss,q_safe,std_x,std_y,eval_alone_safety_pct,eval_shielded_safety_pct,eval_shielded_success_safety_pct,eval_shield_share_pct,wall_time_s";
 
-/// Options of one `train-safety` invocation.
-#[derive(Debug, Clone)]
-pub struct SafetyOptions {
-    /// Run directory.
-    pub out: PathBuf,
-    /// Continue the run in `out`.
-    pub resume: bool,
-    /// Progress bar on stderr.
-    pub progress: bool,
-}
+/// Options of one `train-safety` invocation (the same as `train`'s).
+pub type SafetyOptions = crate::train::TrainOptions;
 
 /// What a finished safety run reports.
 #[derive(Debug, Clone, Serialize)]
@@ -696,16 +688,7 @@ pub fn train_safety(config: &SafetyConfig, options: &SafetyOptions) -> Result<Sa
         }
         truncate_metrics(&out.join("metrics.csv"), first_episode)?;
     } else {
-        if out.join("config.toml").exists() {
-            return Err(Error::RunDir {
-                path: out.clone(),
-                reason: "already holds a run: pass --resume to continue it, or choose another --out".into(),
-            });
-        }
-        fs::create_dir_all(out.join("checkpoints")).map_err(Error::io(out))?;
-        write_atomic(&out.join("config.toml"), config.to_toml()?.as_bytes())?;
-        write_atomic(&out.join("seed"), format!("{}\n", config.seed).as_bytes())?;
-        write_atomic(&out.join("metrics.csv"), format!("{CSV_HEADER}\n").as_bytes())?;
+        create_run_dir(out, &config.to_toml()?, config.seed, CSV_HEADER)?;
     }
     let mut metrics = fs::OpenOptions::new()
         .append(true)

@@ -240,7 +240,7 @@ impl Row {
     }
 }
 
-/// Options of one `train` invocation.
+/// Options of one `train` or `train-safety` invocation.
 #[derive(Debug, Clone)]
 pub struct TrainOptions {
     /// Run directory.
@@ -298,16 +298,7 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
         elapsed_before = progress.elapsed_s;
         truncate_metrics(&out.join("metrics.csv"), first_episode)?;
     } else {
-        if out.join("config.toml").exists() {
-            return Err(Error::RunDir {
-                path: out.clone(),
-                reason: "already holds a run: pass --resume to continue it, or choose another --out".into(),
-            });
-        }
-        fs::create_dir_all(out.join("checkpoints")).map_err(Error::io(out))?;
-        write_atomic(&out.join("config.toml"), config.to_toml()?.as_bytes())?;
-        write_atomic(&out.join("seed"), format!("{}\n", config.seed).as_bytes())?;
-        write_atomic(&out.join("metrics.csv"), format!("{CSV_HEADER}\n").as_bytes())?;
+        create_run_dir(out, &config.to_toml()?, config.seed, CSV_HEADER)?;
     }
 
     let mut metrics = fs::OpenOptions::new()
@@ -441,6 +432,21 @@ pub(crate) fn progress_bar(enabled: bool, total: usize, done: usize, prefix: Str
 pub(crate) fn noise(rng: &mut ChaCha8Rng, rows: usize, device: &Device) -> Result<Tensor> {
     let data: Vec<f32> = (0..rows * 2).map(|_| StandardNormal.sample(&mut *rng)).collect();
     Ok(Tensor::from_vec(data, (rows, 2), device)?)
+}
+
+/// Start a fresh run directory: refuse one that already holds a run, then write the resolved
+/// configuration, the seed and the metrics header (shared by every trainer).
+pub(crate) fn create_run_dir(out: &Path, config_toml: &str, seed: u64, csv_header: &str) -> Result<()> {
+    if out.join("config.toml").exists() {
+        return Err(Error::RunDir {
+            path: out.to_path_buf(),
+            reason: "already holds a run: pass --resume to continue it, or choose another --out".into(),
+        });
+    }
+    fs::create_dir_all(out.join("checkpoints")).map_err(Error::io(out))?;
+    write_atomic(&out.join("config.toml"), config_toml.as_bytes())?;
+    write_atomic(&out.join("seed"), format!("{seed}\n").as_bytes())?;
+    write_atomic(&out.join("metrics.csv"), format!("{csv_header}\n").as_bytes())
 }
 
 /// Write `bytes` to `path` via a temporary file and a rename.
