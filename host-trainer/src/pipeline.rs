@@ -272,8 +272,18 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
         safety_episodes: plan.eval_episodes,
         ..ExportOptions::default()
     };
-    let exported = export(&cfg, &agent, &frozen.task, &frozen.adversary, &export_options)?;
-    write_export(&model_path, &exported)?;
+    // A finished export with the same settings is kept (export is deterministic).
+    let fidelity_path = model_path.with_extension("fidelity.json");
+    let previous: Option<crate::export::FidelityReport> =
+        std::fs::read_to_string(&fidelity_path).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let (bytes, fidelity) = match (previous, std::fs::read(&model_path)) {
+        (Some(report), Ok(bytes)) if report.options == export_options => (bytes, report),
+        _ => {
+            let exported = export(&cfg, &agent, &frozen.task, &frozen.adversary, &export_options)?;
+            write_export(&model_path, &exported)?;
+            (exported.bytes, exported.report)
+        }
+    };
     stage("export (distil, quantise, report)", t, &mut times);
 
     let t = Instant::now();
@@ -290,13 +300,24 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
             dynamics: sim::Dynamics::default(),
             methods: Vec::new(),
         };
-        let shields = Shields { float: Some(&nets), model: Some(&exported.bytes) };
-        let (rows, results) = run_eval(&frozen.task, &frozen.adversary, &shields, &eval_options)?;
-        write_eval(&dir.join(format!("eval-{}", attack.name())), &rows, &results)?;
+        let eval_dir = dir.join(format!("eval-{}", attack.name()));
+        let previous: Option<EvalResults> = std::fs::read_to_string(eval_dir.join("results.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .filter(|r: &EvalResults| r.options == eval_options);
+        let results = match previous {
+            Some(r) => r,
+            None => {
+                let shields = Shields { float: Some(&nets), model: Some(&bytes) };
+                let (rows, results) = run_eval(&frozen.task, &frozen.adversary, &shields, &eval_options)?;
+                write_eval(&eval_dir, &rows, &results)?;
+                results
+            }
+        };
         evaluations.push(results);
     }
     stage("evaluation (AAA and random)", t, &mut times);
-    Ok(SeedOutcome { seed, threshold: sweep.chosen, fidelity: exported.report, evaluations, stage_s: times })
+    Ok(SeedOutcome { seed, threshold: sweep.chosen, fidelity, evaluations, stage_s: times })
 }
 
 /// Run every seed and write `report.md`; returns its path.

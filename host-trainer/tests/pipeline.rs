@@ -39,10 +39,15 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
     let model = std::fs::read(seed.join("nav1-compact.bin")).unwrap();
     shared_model::Model::parse(&model).unwrap();
 
-    // Again: the trained stages are kept, the downstream results are identical.
+    // Again, with the export and the AAA evaluation removed: the trained stages are kept, the
+    // removed ones are redone and come out identical.
     let mtime = |f: &str| std::fs::metadata(seed.join(f)).unwrap().modified().unwrap();
     let before = mtime("task/best.safetensors");
+    let kept = mtime("eval-random/results.json");
+    std::fs::remove_file(seed.join("nav1-compact.bin")).unwrap();
+    std::fs::remove_dir_all(seed.join("eval-aaa")).unwrap();
     run_pipeline(&options).unwrap();
+    assert_eq!(mtime("eval-random/results.json"), kept, "a finished evaluation is reused");
     assert_eq!(mtime("task/best.safetensors"), before);
     assert_eq!(std::fs::read_to_string(seed.join("eval-aaa/results.csv")).unwrap(), first);
     assert_eq!(std::fs::read(seed.join("nav1-compact.bin")).unwrap(), model);
