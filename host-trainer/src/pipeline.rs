@@ -328,12 +328,63 @@ pub fn run_pipeline(options: &PipelineOptions) -> Result<PathBuf> {
     for k in 0..options.seeds {
         outcomes.push(run_seed(options, options.base_seed + k as u64)?);
     }
+    write_seed_plots(options, &outcomes)?;
     let report = render_report(options, &outcomes, started.elapsed().as_secs_f64());
     let path = options.out.join("report.md");
     write_atomic(&path, report.as_bytes())?;
     let json = serde_json::to_string_pretty(&outcomes).map_err(|e| Error::Config(e.to_string()))?;
     write_atomic(&options.out.join("pipeline.json"), json.as_bytes())?;
     Ok(path)
+}
+
+/// Per attack, Safety% and Success-Safety% against the rate, one line per method: the mean over
+/// training seeds of the per-seed means, error bars the standard error across seeds (with one
+/// seed: the per-episode standard error). Written as `OUT/{attack}-safety.svg` and
+/// `OUT/{attack}-success_safety.svg`.
+fn write_seed_plots(options: &PipelineOptions, outcomes: &[SeedOutcome]) -> Result<()> {
+    use crate::plot::{Chart, Series, write_svg};
+    for (k, attack) in [AttackKind::Aaa, AttackKind::Random].into_iter().enumerate() {
+        for (file, label, pick) in [
+            ("safety", "Safety%", (|s: &sim::Summary| s.safety_pct) as fn(&sim::Summary) -> sim::Stat),
+            ("success_safety", "Success-Safety%", |s: &sim::Summary| s.success_safety_pct),
+        ] {
+            let mut series = Vec::new();
+            for method in [Method::Sac, Method::AdvexFloat, Method::AdvexFixed, Method::Ablation] {
+                let mut points = Vec::new();
+                for rate in [0.0, 0.25, 0.5, 0.75, 1.0] {
+                    let stats: Vec<sim::Stat> = outcomes
+                        .iter()
+                        .filter_map(|o| o.evaluations.get(k))
+                        .flat_map(|e| e.rows.iter().filter(|r| r.method == method && r.rate == rate))
+                        .map(|r| pick(&r.summary))
+                        .collect();
+                    if stats.is_empty() {
+                        continue;
+                    }
+                    let across = sim::Stat::of(&stats.iter().map(|s| s.mean).collect::<Vec<_>>());
+                    let err = if stats.len() > 1 { across.std_err } else { stats[0].std_err };
+                    points.push((rate, across.mean, err));
+                }
+                series.push(Series { label: method.name().into(), points, dashed: method == Method::Sac });
+            }
+            let chart = Chart {
+                title: format!(
+                    "{}: {label} under {} perturbation ({} training seed(s), {:?} budget)",
+                    options.env,
+                    attack.name(),
+                    outcomes.len(),
+                    options.budget
+                ),
+                x_label: "perturbation rate".into(),
+                y_label: format!("{label} (mean over seeds ± s.e.)"),
+                series,
+                marker: None,
+                y_range: None,
+            };
+            write_svg(&chart, &options.out.join(format!("{}-{file}.svg", attack.name())))?;
+        }
+    }
+    Ok(())
 }
 
 fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f64) -> String {
@@ -397,13 +448,12 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
                 .collect();
             let _ = writeln!(md, "| {} | {} |", method.name(), cells.join(" | "));
         }
+        let a = attack.name();
+        let _ = writeln!(md, "\n![Safety%]({a}-safety.svg) ![Success-Safety%]({a}-success_safety.svg)");
         for o in outcomes {
-            let d = format!("seed-{}/eval-{}", o.seed, attack.name());
-            let _ = writeln!(
-                md,
-                "\nSeed {}: ![Safety%]({d}/safety.svg) ![Success-Safety%]({d}/success_safety.svg)",
-                o.seed
-            );
+            let d = format!("seed-{}/eval-{a}", o.seed);
+            let _ =
+                writeln!(md, "\nSeed {}: [Safety%]({d}/safety.svg), [Success-Safety%]({d}/success_safety.svg)", o.seed);
         }
     }
     let _ = writeln!(md, "\n## Threshold sweeps\n");

@@ -21,6 +21,9 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
     ] {
         assert!(text.contains(needle), "report lacks `{needle}`:\n{text}");
     }
+    for plot in ["aaa-safety.svg", "aaa-success_safety.svg", "random-safety.svg", "random-success_safety.svg"] {
+        assert!(tmp.path().join(plot).exists(), "missing {plot}");
+    }
     let seed = tmp.path().join("seed-7");
     for f in [
         "task/best.safetensors",
