@@ -285,8 +285,7 @@ fn episode_rows(
     rate: f64,
     records: &[EpisodeRecord],
 ) -> Result<Vec<EpisodeRow>> {
-    let world = sim::World::new(options.env, options.dynamics, 0)?;
-    let spec = *sim::Env::spec(&world);
+    let spec = crate::shield::env_spec(options.env)?;
     Ok(records
         .iter()
         .enumerate()

@@ -92,8 +92,7 @@ pub fn run_scenario(
 
 /// The paper's metrics of a set of episodes.
 pub fn summarize(env: EnvKind, records: &[EpisodeRecord]) -> Result<sim::Summary> {
-    let world = World::new(env, Dynamics::default(), 0)?;
-    let spec = *sim::Env::spec(&world);
+    let spec = crate::shield::env_spec(env)?;
     let metrics: Vec<_> = records.iter().map(|r| sim::metrics::episode_metrics(r, &spec)).collect();
     Ok(sim::Summary::of(&metrics))
 }

@@ -497,10 +497,9 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             let which = adversary_checkpoint
                 .or_else(|| safety_parts.as_ref().map(|(c, _)| c.adversary_checkpoint.clone()))
                 .unwrap_or_else(|| "latest".into());
-            let (task_cfg, task_agent) = host_trainer::train::load_agent(&task_run, "best")?;
-            let (_, adversary_agent) = host_trainer::train::load_agent(&adversary_run, &which)?;
-            let env = task_cfg.env;
-            let (task_agent, adversary_agent) = (std::sync::Arc::new(task_agent), std::sync::Arc::new(adversary_agent));
+            let frozen = host_trainer::safety::Frozen::open(&task_run, &adversary_run, &which, None)?;
+            let env = frozen.env;
+            let (task_agent, adversary_agent) = (frozen.task, frozen.adversary);
             let float = match (&safety_parts, &safety) {
                 (Some((_, agent)), Some(dir)) => {
                     let t = match (&model_bytes, threshold) {

@@ -264,8 +264,7 @@ impl SafetyConfig {
 
 /// Actuator bounds of an environment.
 pub fn action_bounds(env: EnvKind) -> Result<([f64; 2], [f64; 2])> {
-    let world = World::new(env, sim::Dynamics::default(), 0)?;
-    let spec = world.spec();
+    let spec = crate::shield::env_spec(env)?;
     Ok((spec.action_low, spec.action_high))
 }
 
@@ -333,24 +332,21 @@ impl SafetyAgent {
 
     /// The safety action for one state: the mean, or a clipped sample with noise `eps`.
     pub fn act(&self, state: [f64; 2], eps: Option<[f32; 2]>) -> Result<[f64; 2]> {
-        let obs = Tensor::new(&[[state[0] as f32, state[1] as f32]], &self.device)?;
-        let mean: Vec<f32> = self.policy.mean(&obs, true)?.flatten_all()?.to_vec1()?;
-        let mut a = [f64::from(mean[0]), f64::from(mean[1])];
-        if let Some(e) = eps {
-            let std = self.policy.std()?;
-            for d in 0..2 {
-                a[d] += f64::from(std[d] * e[d]);
-            }
-            a = sim::env::clip(a, self.low, self.high);
-        }
-        Ok(a)
+        let actions = match eps {
+            Some(e) => self.act_batch(&[state], Some(&[e]))?,
+            None => self.act_batch(&[state], None)?,
+        };
+        Ok(actions.first().copied().unwrap_or([0.0; 2]))
     }
 
-    /// Clipped sampled actions for a batch of states, with the caller's noise rows.
-    fn act_batch(&self, states: &[[f64; 2]], eps: &[[f32; 2]]) -> Result<Vec<[f64; 2]>> {
+    /// Actions for a batch of states: the means, or clipped samples with the caller's noise rows.
+    fn act_batch(&self, states: &[[f64; 2]], eps: Option<&[[f32; 2]]>) -> Result<Vec<[f64; 2]>> {
         let flat: Vec<f32> = states.iter().flat_map(|s| [s[0] as f32, s[1] as f32]).collect();
         let obs = Tensor::from_vec(flat, (states.len(), 2), &self.device)?;
         let mean: Vec<Vec<f32>> = self.policy.mean(&obs, true)?.to_vec2()?;
+        let Some(eps) = eps else {
+            return Ok(mean.iter().map(|m| [f64::from(m[0]), f64::from(m[1])]).collect());
+        };
         let std = self.policy.std()?;
         Ok(mean
             .iter()
@@ -451,25 +447,39 @@ pub struct Frozen {
     pub task: Arc<Sac>,
     /// The adversary (its critic is the shield).
     pub adversary: Arc<Sac>,
+    /// The environment both were trained on.
+    pub env: EnvKind,
 }
 
 impl Frozen {
     /// Load the task policy's best model and the configured adversary checkpoint.
     pub fn load(config: &SafetyConfig) -> Result<Self> {
-        let (task_cfg, task) = load_agent(Path::new(&config.task_run), "best")?;
-        let (adv_cfg, adversary) = load_agent(Path::new(&config.adversary_run), &config.adversary_checkpoint)?;
+        Self::open(
+            Path::new(&config.task_run),
+            Path::new(&config.adversary_run),
+            &config.adversary_checkpoint,
+            Some(config.env),
+        )
+    }
+
+    /// Load a task run's best model and adversary checkpoint `which`, checking their roles and
+    /// that both were trained on `env` (default: the task run's environment).
+    pub fn open(task_run: &Path, adversary_run: &Path, which: &str, env: Option<EnvKind>) -> Result<Self> {
+        let (task_cfg, task) = load_agent(task_run, "best")?;
+        let (adv_cfg, adversary) = load_agent(adversary_run, which)?;
+        let env = env.unwrap_or(task_cfg.env);
         for (what, cfg) in [("task", &task_cfg), ("adversary", &adv_cfg)] {
-            if cfg.env != config.env {
+            if cfg.env != env {
                 return Err(Error::Config(format!(
-                    "the {what} run was trained on {}, the safety policy is for {}",
-                    cfg.env, config.env
+                    "the {what} run was trained on {}, the shield is for {env}",
+                    cfg.env
                 )));
             }
         }
         if task_cfg.role != crate::config::Role::Task || adv_cfg.role != crate::config::Role::Adversary {
             return Err(Error::Config("--task must be a task-role run and --adversary an adversary-role run".into()));
         }
-        Ok(Self { task: Arc::new(task), adversary: Arc::new(adversary) })
+        Ok(Self { task: Arc::new(task), adversary: Arc::new(adversary), env })
     }
 }
 
@@ -547,7 +557,7 @@ pub fn collect_episode(
             .iter()
             .map(|_| [StandardNormal.sample(&mut rollout_rng), StandardNormal.sample(&mut rollout_rng)])
             .collect();
-        let actions = agent.act_batch(&states, &eps)?;
+        let actions = agent.act_batch(&states, Some(&eps))?;
         let mut still = Vec::with_capacity(live.len());
         for ((&k, s), a) in live.iter().zip(&states).zip(&actions) {
             let out = starts[k].step(*a);

@@ -23,6 +23,11 @@ pub fn reference_threshold(env: EnvKind) -> f64 {
     }
 }
 
+/// Static facts of an environment (bounds, horizon, Success-Safety% constants).
+pub fn env_spec(env: EnvKind) -> Result<sim::EnvSpec> {
+    Ok(*sim::Env::spec(&World::new(env, sim::Dynamics::default(), 0)?))
+}
+
 /// The interface of an environment's shield.
 ///
 /// Navigation declares an unbounded observation space; the shield needs finite bounds (outside
@@ -33,8 +38,7 @@ pub fn reference_threshold(env: EnvKind) -> f64 {
 /// unclipped actions, spec open point 17); actuator bounds and the safety policy's scale are
 /// the environment's. The fail-safe action is zero (stand still / no force).
 pub fn spec_for(env: EnvKind, threshold: f32) -> Result<ShieldSpec> {
-    let world = World::new(env, sim::Dynamics::default(), 0)?;
-    let es = *sim::Env::spec(&world);
+    let es = env_spec(env)?;
     let (obs_low, obs_high) = match env {
         EnvKind::Nav1 | EnvKind::Nav2 => ([-170.0, -120.0], [70.0, 120.0]),
         EnvKind::Maze => (es.obs_low.map(|v| v * 1.1), es.obs_high.map(|v| v * 1.1)),
