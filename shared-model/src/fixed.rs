@@ -7,6 +7,12 @@
 //!
 //! Weights are read in place from the model bytes (little-endian `i16`, row-major `[out][in]`),
 //! so a model in flash is used without copying.
+//!
+//! A layer runs in two steps: accumulators (bias first) for up to [`CHUNK`] rows, then their
+//! requantisation. The first step has a portable kernel and, with the `cortex-m-dsp` feature on
+//! ARM, an `SMLALD` kernel that takes two rows at a time (1.375 instructions per MAC); both
+//! produce the same integers because every product is exact and no `i64` sum can overflow. The
+//! second step takes the 32-bit shortcuts of [`requantize_i32`], each equal to [`round_shift`].
 
 use crate::contract::LayerData;
 
@@ -28,17 +34,6 @@ pub fn round_shift(acc: i64, shift: u8) -> i64 {
 
 /// Largest magnitude of a bias (checked at load): keeps `dot + bias + rounding` inside `i64`.
 pub const BIAS_LIMIT: i64 = 1 << 61;
-
-/// [`round_shift`] for accumulators below `2^62` in magnitude, where the rounding offset cannot
-/// overflow; the same result without the saturation check.
-#[inline]
-fn round_shift_bounded(acc: i64, shift: u8) -> i64 {
-    let shift = u32::from(shift.min(MAX_SHIFT));
-    if shift == 0 {
-        return acc;
-    }
-    acc.wrapping_add(1i64.wrapping_shl(shift.wrapping_sub(1))).wrapping_shr(shift)
-}
 
 /// Saturate to the `i16` range.
 #[inline]
@@ -127,41 +122,133 @@ pub fn channel_shift(layer: &LayerData<'_>, weight_frac: u8) -> u8 {
     s.clamp(0, i32::from(MAX_SHIFT)) as u8
 }
 
-/// Run one layer and hand each output channel's rounded accumulator to `emit`.
+/// `round_shift(acc, shift)` saturated to `i32`, for accumulators below `2^62` in magnitude.
 ///
-/// `x` must hold `layer.in_dim` values; shorter input yields no outputs rather than a panic
-/// (validated models never hit that case).
+/// Uses `floor((acc + 2^(s-1)) / 2^s) = floor((t + 1) / 2) = (t >> 1) + (t & 1)` with
+/// `t = floor(acc / 2^(s-1))`, which cannot overflow, and takes `t` from one 32-bit word
+/// whenever it can: from the high word when `s - 1 >= 32` (the first layer, whose inputs carry
+/// 24 fraction bits), from the low word when the accumulator fits `i32` (every later layer).
+/// Only a wide accumulator with a small shift needs the 64-bit shift. All three paths give
+/// [`round_shift`]'s integer (tested); the DSP kernel runs the same steps in assembly.
 #[inline]
-fn for_each_output<X: Activation>(layer: &LayerData<'_>, x: &[X], mut emit: impl FnMut(i64)) {
-    let in_dim = usize::from(layer.in_dim);
-    if x.len() < in_dim || in_dim == 0 {
-        return;
+pub fn requantize_i32(acc: i64, shift: u8) -> i32 {
+    let shift = shift.min(MAX_SHIFT);
+    if shift == 0 {
+        return saturate_i32(acc);
     }
-    let wide = layer.weight_bytes == 4;
-    let row_bytes = in_dim.saturating_mul(if wide { 4 } else { 2 });
-    let rows = layer.weights.chunks_exact(row_bytes);
-    let biases = layer.bias.chunks_exact(8);
-    for ((row, bias), &w_frac) in rows.zip(biases).zip(layer.weight_frac) {
-        let dot = if wide { dot_wide(row, x) } else { dot_i16(row, x) };
-        let bias = <[u8; 8]>::try_from(bias).map_or(0, i64::from_le_bytes);
-        // |dot| < 2^58 and |bias| <= BIAS_LIMIT (validated), so neither this sum nor the
-        // rounding offset can overflow: plain adds give the saturating ones' result, cheaper.
-        emit(round_shift_bounded(dot.wrapping_add(bias), channel_shift(layer, w_frac)));
+    let lo = acc as i32;
+    let hi = (acc as u64).wrapping_shr(32) as i32;
+    let s1 = u32::from(shift).wrapping_sub(1);
+    let t = if s1 >= 32 {
+        hi.wrapping_shr(s1.wrapping_sub(32))
+    } else if hi == lo.wrapping_shr(31) {
+        lo.wrapping_shr(s1)
+    } else {
+        let t = acc.wrapping_shr(s1);
+        return saturate_i32(t.wrapping_shr(1).wrapping_add(t & 1));
+    };
+    t.wrapping_shr(1).wrapping_add(t & 1)
+}
+
+/// Saturation of a layer's outputs: the last layer's `i32`.
+pub const SAT_I32: u8 = 0;
+/// Saturation of a hidden layer without activation: `i16`.
+pub const SAT_I16: u8 = 1;
+/// Saturation of a hidden layer with ReLU: `0..=i16::MAX` (one `USAT` on ARM).
+pub const SAT_RELU: u8 = 2;
+
+/// [`requantize_i32`], then the saturation `SAT` ([`SAT_I32`], [`SAT_I16`], [`SAT_RELU`]).
+#[inline]
+pub fn requantize<const SAT: u8>(acc: i64, shift: u8) -> i32 {
+    match SAT {
+        SAT_I16 => requantize_narrow(acc, shift).clamp(i32::from(i16::MIN), i32::from(i16::MAX)),
+        SAT_RELU => requantize_narrow(acc, shift).clamp(0, i32::from(i16::MAX)),
+        _ => requantize_i32(acc, shift),
     }
 }
 
-/// `sum_i w[i] * x[i]` for little-endian `i16` weight bytes (see [`Activation::times`] for why
-/// the `i64` sum cannot overflow).
+/// [`requantize_i32`] where only results inside `+-2^30` need to be exact (an `i16` output
+/// saturates long before): a wide accumulator with a small shift (the first layer) is shifted
+/// as two words, and a `t = acc >> (s - 1)` outside `i32` saturates to its sign (`|t| >= 2^31`
+/// means `|result| >= 2^30`).
 #[inline]
-fn dot_i16<X: Activation>(row: &[u8], x: &[X]) -> i64 {
+fn requantize_narrow(acc: i64, shift: u8) -> i32 {
+    let shift = shift.min(MAX_SHIFT);
+    if shift == 0 {
+        return saturate_i32(acc);
+    }
+    let lo = acc as i32;
+    let hi = (acc as u64).wrapping_shr(32) as i32;
+    let s1 = u32::from(shift).wrapping_sub(1);
+    let t = if s1 >= 32 {
+        hi.wrapping_shr(s1.wrapping_sub(32))
+    } else {
+        let carry = if s1 == 0 { 0 } else { (hi as u32).wrapping_shl(32u32.wrapping_sub(s1)) };
+        let t_lo = ((lo as u32).wrapping_shr(s1) | carry) as i32;
+        let t_hi = hi.wrapping_shr(s1);
+        if t_hi != t_lo.wrapping_shr(31) {
+            return if t_hi < 0 { i32::MIN } else { i32::MAX };
+        }
+        t_lo
+    };
+    t.wrapping_shr(1).wrapping_add(t & 1)
+}
+
+/// The little-endian `i64` at `bytes[at..at + 8]` (0 if out of range, which validation excludes).
+#[inline]
+fn read_i64(bytes: &[u8], at: usize) -> i64 {
+    bytes.get(at..at.wrapping_add(8)).and_then(|b| <[u8; 8]>::try_from(b).ok()).map_or(0, i64::from_le_bytes)
+}
+
+/// Rows per accumulate-then-requantise round of a layer: 256 bytes of `i64` accumulators on
+/// the stack, whatever the layer's width.
+const CHUNK: usize = 32;
+
+/// `acc[o] = bias[o] + sum_i w[o][i] x[i]` for the rows of one chunk of a layer with `i16`
+/// weights and activations (every layer after the first); returns how many rows it wrote. Rows
+/// two at a time on ARMv7E-M (each activation pair is loaded once for both rows), the portable
+/// kernel elsewhere and for an odd last row.
+#[inline]
+fn accumulate_i16(rows: &[u8], row_bytes: usize, biases: &[u8], x: &[i16], acc: &mut [i64; CHUNK]) -> usize {
     #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
-    if let Some(x) = X::as_i16(x) {
-        return dsp::dot_i16_pairs(row, x);
+    let mut done = dsp::accumulate_pairs(rows, row_bytes, biases, x, acc);
+    #[cfg(not(all(target_arch = "arm", feature = "cortex-m-dsp")))]
+    let mut done = 0usize;
+    let start_row = done.saturating_mul(row_bytes);
+    let start_bias = done.saturating_mul(8);
+    let (Some(rows), Some(biases), Some(acc)) = (rows.get(start_row..), biases.get(start_bias..), acc.get_mut(done..))
+    else {
+        return done;
+    };
+    for ((row, bias), slot) in rows.chunks_exact(row_bytes).zip(biases.chunks_exact(8)).zip(acc.iter_mut()) {
+        *slot = dot_i16_portable(row, x).wrapping_add(read_i64(bias, 0));
+        done = done.saturating_add(1);
     }
-    dot_i16_portable(row, x)
+    done
 }
 
-/// The portable kernel (and the reference for the DSP one).
+/// [`requantize`] with the unclamped shift `in_frac + w_frac - out_frac`, and the fast path
+/// inline: an accumulator that fits `i32` with a shift in `1..=32` needs one 32-bit shift.
+#[inline(always)]
+fn requantize_channel<const SAT: u8>(acc: i64, shift: i32) -> i32 {
+    let lo = acc as i32;
+    let hi = (acc as u64).wrapping_shr(32) as i32;
+    let s1 = shift.wrapping_sub(1) as u32;
+    if s1 < 32 && hi == lo.wrapping_shr(31) {
+        let t = lo.wrapping_shr(s1);
+        let v = t.wrapping_shr(1).wrapping_add(t & 1);
+        return match SAT {
+            SAT_I16 => v.clamp(i32::from(i16::MIN), i32::from(i16::MAX)),
+            SAT_RELU => v.clamp(0, i32::from(i16::MAX)),
+            _ => v,
+        };
+    }
+    requantize::<SAT>(acc, shift.clamp(0, i32::from(MAX_SHIFT)) as u8)
+}
+
+/// The portable kernel (and the reference for the DSP one): `sum_i w[i] * x[i]` for
+/// little-endian `i16` weight bytes (see [`Activation::times`] for why the `i64` sum cannot
+/// overflow).
 #[inline]
 fn dot_i16_portable<X: Activation>(row: &[u8], x: &[X]) -> i64 {
     row.chunks_exact(2).zip(x).fold(0i64, |acc, (w, &xi)| {
@@ -173,68 +260,105 @@ fn dot_i16_portable<X: Activation>(row: &[u8], x: &[X]) -> i64 {
     })
 }
 
-/// The ARMv7E-M kernel: two MACs per `SMLALD` (signed 16x16 dual multiply, 64-bit
-/// accumulate), weights read as little-endian `i16` pairs, activations as pairs.
+/// The ARMv7E-M kernel: two rows at a time, two MACs per `SMLALD` (signed 16x16 dual multiply,
+/// 64-bit accumulate). Each trip of the inner loop loads eight activations (four words) once and
+/// uses them for both rows: 22 instructions per 16 MACs. The loop over row pairs is in the same
+/// assembly block (its state lives in a 16-byte stack frame), so nothing spills per pair.
 ///
-/// Exactly the portable kernel's integer: every product is exact and the `i64` sum cannot
+/// Exactly the portable kernel's integers: every product is exact and the `i64` sums cannot
 /// overflow, so the order of the additions does not matter. The QEMU parity test checks it.
 #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
 #[allow(unsafe_code)]
 mod dsp {
     use core::arch::asm;
 
-    #[inline(always)]
-    fn smlald(acc: i64, a: u32, b: u32) -> i64 {
-        let mut lo = acc as u32;
-        let mut hi = (acc as u64).wrapping_shr(32) as u32;
-        // SAFETY: SMLALD only reads and writes the named registers.
+    /// Accumulators of the first `2 * pairs` rows (bias included), for rows of a positive whole
+    /// number of 8-term blocks (every hidden width of an exported model); returns the number of
+    /// rows written, 0 when the shape does not qualify.
+    #[inline]
+    pub fn accumulate_pairs(
+        rows: &[u8],
+        row_bytes: usize,
+        biases: &[u8],
+        x: &[i16],
+        acc: &mut super::Accumulators,
+    ) -> usize {
+        let n = row_bytes / 2;
+        let pairs = rows.len().checked_div(row_bytes).unwrap_or(0).min(biases.len() / 8).min(super::CHUNK) / 2;
+        if n == 0 || !n.is_multiple_of(8) || x.len() != n || pairs == 0 {
+            return 0;
+        }
+        // SAFETY: for each of the `pairs` row pairs the block reads `n` activations of `x`,
+        // `2 * row_bytes` bytes of `rows` and 16 bytes of `biases`, and writes 16 bytes of `acc`,
+        // all in bounds (`2 * pairs` rows, biases and accumulators exist, checked above, and `n`
+        // is a positive multiple of 8). It restores `sp` and writes only its named registers.
+        // `LDR` accepts unaligned addresses on ARMv7-M (weights and biases sit at any offset of
+        // the model bytes); `acc` is 8-byte aligned for `STRD`.
         unsafe {
             asm!(
-                "smlald {lo}, {hi}, {a}, {b}",
-                lo = inout(reg) lo,
-                hi = inout(reg) hi,
-                a = in(reg) a,
-                b = in(reg) b,
-                options(pure, nomem, nostack, preserves_flags)
+                "sub sp, sp, #16",
+                "str {xa}, [sp, #0]",
+                "str {xb}, [sp, #4]",
+                "str {wa}, [sp, #8]",
+                "str {wb}, [sp, #12]",
+                "1:",
+                "ldr {xa}, [sp, #4]",
+                "ldr {a0l}, [{xa}], #4",
+                "ldr {a0h}, [{xa}], #4",
+                "ldr {a1l}, [{xa}], #4",
+                "ldr {a1h}, [{xa}], #4",
+                "str {xa}, [sp, #4]",
+                "ldr {xb}, [sp, #0]",
+                "sub {xp}, {x_end}, {xb}",
+                "mov {w0}, {w1}",
+                "add {w1}, {w1}, {xb}",
+                "2:",
+                "ldr {xa}, [{xp}], #4",
+                "ldr {xb}, [{xp}], #4",
+                "ldr {wa}, [{w0}], #4",
+                "ldr {wb}, [{w0}], #4",
+                "smlald {a0l}, {a0h}, {wa}, {xa}",
+                "smlald {a0l}, {a0h}, {wb}, {xb}",
+                "ldr {wa}, [{w1}], #4",
+                "ldr {wb}, [{w1}], #4",
+                "smlald {a1l}, {a1h}, {wa}, {xa}",
+                "smlald {a1l}, {a1h}, {wb}, {xb}",
+                "ldr {xa}, [{xp}], #4",
+                "ldr {xb}, [{xp}], #4",
+                "ldr {wa}, [{w0}], #4",
+                "ldr {wb}, [{w0}], #4",
+                "smlald {a0l}, {a0h}, {wa}, {xa}",
+                "smlald {a0l}, {a0h}, {wb}, {xb}",
+                "ldr {wa}, [{w1}], #4",
+                "ldr {wb}, [{w1}], #4",
+                "smlald {a1l}, {a1h}, {wa}, {xa}",
+                "smlald {a1l}, {a1h}, {wb}, {xb}",
+                "cmp {xp}, {x_end}",
+                "bne 2b",
+                "ldr {xa}, [sp, #8]",
+                "strd {a0l}, {a0h}, [{xa}], #8",
+                "strd {a1l}, {a1h}, [{xa}], #8",
+                "str {xa}, [sp, #8]",
+                "ldr {xa}, [sp, #12]",
+                "subs {xa}, {xa}, #1",
+                "str {xa}, [sp, #12]",
+                "bne 1b",
+                "add sp, sp, #16",
+                x_end = in(reg) x.as_ptr().wrapping_add(n),
+                w1 = inout(reg) rows.as_ptr() => _,
+                xa = inout(reg) row_bytes => _,
+                xb = inout(reg) biases.as_ptr() => _,
+                wa = inout(reg) acc.as_mut_ptr() => _,
+                wb = inout(reg) pairs => _,
+                xp = out(reg) _,
+                w0 = out(reg) _,
+                a0l = out(reg) _,
+                a0h = out(reg) _,
+                a1l = out(reg) _,
+                a1h = out(reg) _,
             );
         }
-        (u64::from(hi).wrapping_shl(32) | u64::from(lo)) as i64
-    }
-
-    #[inline(always)]
-    fn pair(lo: i16, hi: i16) -> u32 {
-        u32::from(lo as u16) | u32::from(hi as u16).wrapping_shl(16)
-    }
-
-    /// `sum w[i] x[i]` over `min(row.len() / 2, x.len())` terms.
-    #[inline]
-    pub fn dot_i16_pairs(row: &[u8], x: &[i16]) -> i64 {
-        let n = (row.len() / 2).min(x.len());
-        let (Some(row), Some(x)) = (row.get(..n.saturating_mul(2)), x.get(..n)) else {
-            return 0;
-        };
-        // Eight MACs per trip (four SMLALD), then at most seven single terms.
-        let mut acc = 0i64;
-        let w16 = row.chunks_exact(16);
-        let x8 = x.chunks_exact(8);
-        let (w_tail, x_tail) = (w16.remainder(), x8.remainder());
-        let word = |w: &[u8], k: usize| -> u32 {
-            w.get(k..k.wrapping_add(4)).and_then(|b| <[u8; 4]>::try_from(b).ok()).map_or(0, u32::from_le_bytes)
-        };
-        for (w, xx) in w16.zip(x8) {
-            if let [x0, x1, x2, x3, x4, x5, x6, x7] = *xx {
-                acc = smlald(acc, word(w, 0), pair(x0, x1));
-                acc = smlald(acc, word(w, 4), pair(x2, x3));
-                acc = smlald(acc, word(w, 8), pair(x4, x5));
-                acc = smlald(acc, word(w, 12), pair(x6, x7));
-            }
-        }
-        for (w, &xi) in w_tail.chunks_exact(2).zip(x_tail) {
-            if let [lo, hi] = *w {
-                acc = acc.wrapping_add(i64::from(i32::from(i16::from_le_bytes([lo, hi])).wrapping_mul(i32::from(xi))));
-            }
-        }
-        acc
+        pairs.saturating_mul(2)
     }
 }
 
@@ -250,24 +374,76 @@ fn dot_wide<X: Activation>(row: &[u8], x: &[X]) -> i64 {
 
 /// A hidden layer: outputs saturate to `i16`, then ReLU if the layer has it.
 pub fn dense_hidden<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i16]) {
-    let mut out = y.iter_mut();
-    let relu = layer.relu;
-    for_each_output(layer, x, |v| {
-        if let Some(slot) = out.next() {
-            let v = saturate_i16(v);
-            *slot = if relu { v.max(0) } else { v };
-        }
-    });
+    hidden_with(layer, x, y, &mut [0; CHUNK]);
 }
 
 /// The last layer of a network: outputs saturate to `i32`, no activation.
 pub fn dense_output<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i32]) {
-    let mut out = y.iter_mut();
-    for_each_output(layer, x, |v| {
-        if let Some(slot) = out.next() {
-            *slot = saturate_i32(v);
+    output_with(layer, x, y, &mut [0; CHUNK]);
+}
+
+fn hidden_with<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i16], acc: &mut Accumulators) {
+    if layer.relu {
+        layer_into::<X, SAT_RELU, i16>(layer, x, y, acc, |v| v as i16);
+    } else {
+        layer_into::<X, SAT_I16, i16>(layer, x, y, acc, |v| v as i16);
+    }
+}
+
+fn output_with<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i32], acc: &mut Accumulators) {
+    layer_into::<X, SAT_I32, i32>(layer, x, y, acc, |v| v);
+}
+
+/// Scratch accumulators of the `i16` layers, allocated once per network evaluation.
+pub type Accumulators = [i64; CHUNK];
+
+/// One layer into `y`. Layers with `i16` weights and activations: accumulators for up to
+/// [`CHUNK`] rows (in `acc`), then their requantisation, chunk after chunk. Other layers (the
+/// first, `i32` inputs): row by row. `x` must hold `layer.in_dim` values; shorter input yields no
+/// outputs rather than a panic (validated models never hit that case).
+#[inline]
+fn layer_into<X: Activation, const SAT: u8, Y>(
+    layer: &LayerData<'_>,
+    x: &[X],
+    y: &mut [Y],
+    acc: &mut Accumulators,
+    cast: fn(i32) -> Y,
+) {
+    let in_dim = usize::from(layer.in_dim);
+    let Some(x) = x.get(..in_dim) else {
+        return;
+    };
+    let wide = layer.weight_bytes == 4;
+    let row_bytes = in_dim.saturating_mul(if wide { 4 } else { 2 });
+    if row_bytes == 0 {
+        return;
+    }
+    let base = i32::from(layer.in_frac).wrapping_sub(i32::from(layer.out_frac));
+    let shift = |f: u8| base.wrapping_add(i32::from(f));
+    if let (false, Some(x)) = (wide, X::as_i16(x)) {
+        let chunks = layer
+            .weights
+            .chunks(row_bytes.saturating_mul(CHUNK))
+            .zip(layer.bias.chunks(8 * CHUNK))
+            .zip(layer.weight_frac.chunks(CHUNK))
+            .zip(y.chunks_mut(CHUNK));
+        for (((rows, biases), fracs), ys) in chunks {
+            let n = accumulate_i16(rows, row_bytes, biases, x, acc);
+            let filled = acc.get(..n).unwrap_or(&[]);
+            for ((&a, &f), slot) in filled.iter().zip(fracs).zip(ys.iter_mut()) {
+                *slot = cast(requantize_channel::<SAT>(a, shift(f)));
+            }
         }
-    });
+        return;
+    }
+    let mut by_row = |dot: fn(&[u8], &[X]) -> i64| {
+        let rows = layer.weights.chunks_exact(row_bytes).zip(layer.bias.chunks_exact(8)).zip(layer.weight_frac);
+        for (((row, bias), &f), slot) in rows.zip(y.iter_mut()) {
+            // |dot| < 2^58 and |bias| <= BIAS_LIMIT (validated): the sum cannot overflow.
+            *slot = cast(requantize_channel::<SAT>(dot(row, x).wrapping_add(read_i64(bias, 0)), shift(f)));
+        }
+    };
+    if wide { by_row(dot_wide) } else { by_row(dot_i16_portable) }
 }
 
 /// Run a whole network on a quantised input (`i32`, see [`INPUT_LIMIT`]).
@@ -288,8 +464,9 @@ pub fn forward<const W: usize>(layers: &[LayerData<'_>], input: &[i32], out: &mu
     let Some(x) = input.get(..usize::from(first.in_dim)) else {
         return false;
     };
+    let mut acc: Accumulators = [0; CHUNK];
     if rest.is_empty() {
-        dense_output(first, x, out);
+        output_with(first, x, out, &mut acc);
         return true;
     }
     let mut a = [0i16; W];
@@ -299,20 +476,20 @@ pub fn forward<const W: usize>(layers: &[LayerData<'_>], input: &[i32], out: &mu
     let Some(y) = src.get_mut(..width) else {
         return false;
     };
-    dense_hidden(first, x, y);
+    hidden_with(first, x, y, &mut acc);
     for layer in rest {
         let Some(x) = src.get(..width) else {
             return false;
         };
         if core::ptr::eq(layer, last) {
-            dense_output(layer, x, out);
+            output_with(layer, x, out, &mut acc);
             return true;
         }
         let out_dim = usize::from(layer.out_dim);
         let Some(y) = dst.get_mut(..out_dim) else {
             return false;
         };
-        dense_hidden(layer, x, y);
+        hidden_with(layer, x, y, &mut acc);
         core::mem::swap(&mut src, &mut dst);
         width = out_dim;
     }
@@ -334,6 +511,34 @@ mod tests {
         assert_eq!(round_shift(i64::MAX, 1), i64::MAX >> 1);
         assert_eq!(round_shift(i64::MIN, 62), -2);
         assert_eq!(round_shift(1, 200), 0);
+    }
+
+    /// Every requantiser path equals the saturating reference on edge and random accumulators.
+    #[test]
+    fn requantizers_match_round_shift() {
+        let mut accs: Vec<i64> = vec![0, 1, -1, 2, -2, 3, -3, i64::from(i32::MAX), i64::from(i32::MIN)];
+        for k in [15, 16, 30, 31, 32, 33, 40, 47, 48, 55, 61] {
+            let p = 1i64 << k;
+            accs.extend([p, -p, p - 1, -p + 1, p + 1, -p - 1, p / 2 * 3, -(p / 2 * 3)]);
+        }
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        for _ in 0..20_000 {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let bits = (state % 62) as u32;
+            accs.push(((state as i64) >> (63 - bits)).clamp(-(BIAS_LIMIT * 2 - 1), BIAS_LIMIT * 2 - 1));
+        }
+        for &acc in &accs {
+            for shift in 0..=70u8 {
+                let exact = round_shift(acc, shift);
+                let sat16 = exact.clamp(-32768, 32767) as i32;
+                assert_eq!(requantize_i32(acc, shift), saturate_i32(exact), "i32 acc {acc} shift {shift}");
+                assert_eq!(requantize::<SAT_I32>(acc, shift), saturate_i32(exact), "acc {acc} shift {shift}");
+                assert_eq!(requantize::<SAT_I16>(acc, shift), sat16, "i16 acc {acc} shift {shift}");
+                assert_eq!(requantize::<SAT_RELU>(acc, shift), sat16.max(0), "relu acc {acc} shift {shift}");
+            }
+        }
     }
 
     #[test]
