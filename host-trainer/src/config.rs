@@ -33,6 +33,53 @@ impl Role {
     }
 }
 
+/// The learning algorithm of a `train` run: plain SAC (the task policy and the adversary of
+/// AdvEx-RL) or one of Recovery RL's constrained baselines (spec §9), all on the same SAC core.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Algo {
+    /// Plain SAC on the role's reward.
+    #[default]
+    Sac,
+    /// Lagrangian relaxation: actor loss plus `nu * (Q_risk(s, pi(s)) - eps_safe)`, `nu` by dual ascent.
+    Lr,
+    /// Safety Q-functions for RL: LR plus an action filter on `Q_risk <= eps_safe`.
+    Sqrl,
+    /// Reward-shaped policy optimisation: the Lagrangian term with `nu` on a linear schedule to 0.
+    Rspo,
+    /// Reward-constrained policy optimisation: critic target minus `lambda * Q_risk(s, a)`.
+    Rcpo,
+    /// Reward penalty: the reward minus `penalty` on a violation.
+    Rp,
+    /// Recovery RL, model-free: a recovery policy takes over when `Q_risk(s, a) > eps_safe`.
+    RrlMf,
+}
+
+impl Algo {
+    /// The name used in run directories, result files and plots.
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Sac => "sac",
+            Algo::Lr => "lr",
+            Algo::Sqrl => "sqrl",
+            Algo::Rspo => "rspo",
+            Algo::Rcpo => "rcpo",
+            Algo::Rp => "rp",
+            Algo::RrlMf => "rrl-mf",
+        }
+    }
+
+    /// Whether the algorithm learns the safety critic `Q_risk` (every baseline but RP and SAC).
+    pub fn uses_q_risk(self) -> bool {
+        !matches!(self, Algo::Sac | Algo::Rp)
+    }
+
+    /// Whether the actor loss carries the Lagrangian term.
+    pub fn lagrangian(self) -> bool {
+        matches!(self, Algo::Lr | Algo::Sqrl | Algo::Rspo)
+    }
+}
+
 /// How the per-dimension log-probabilities of the squashed Gaussian enter the losses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -119,6 +166,101 @@ pub struct TrainConfig {
     /// 1 with alpha 0.5), which swamps the +1 violation signal the thresholds are set on.
     #[serde(default = "runs_before_the_option_were_soft")]
     pub critic_entropy: bool,
+    /// The algorithm (`sac` for AdvEx-RL's own agents; a baseline otherwise).
+    #[serde(default)]
+    pub algo: Algo,
+    /// Recovery RL's constraint settings (spec §9); used only by the baselines.
+    #[serde(default)]
+    pub safe: SafeConfig,
+}
+
+/// Recovery RL's safety critic `Q_risk` and constraint handling (spec §9, [RRL]
+/// `arg_utils.py` and `scripts/*.sh`). Set with `--set safe.KEY=VALUE`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SafeConfig {
+    /// Discount of `Q_risk`'s target `c + mask * gamma_safe * max_j Qbar_risk,j(s', a')`.
+    pub gamma_safe: f64,
+    /// The risk threshold: the Lagrangian's constraint level, SQRL's filter, RRL-MF's switch.
+    pub eps_safe: f64,
+    /// Polyak rate of `Q_risk`'s target.
+    pub tau_safe: f64,
+    /// Offline constraint transitions generated before training (spec §1.2, §1.3, §1.5).
+    pub offline_transitions: usize,
+    /// `Q_risk` updates on the offline data before the first episode.
+    pub pretrain_steps: usize,
+    /// Initial Lagrange multiplier `nu` (LR, SQRL) and RSPO's schedule start.
+    pub nu: f64,
+    /// Learn `nu` by dual ascent on `log nu` (LR and SQRL in [RRL]).
+    pub update_nu: bool,
+    /// Initial `lambda` of RCPO (learned like `nu`).
+    pub lambda: f64,
+    /// RP's penalty on a violating step.
+    pub penalty: f64,
+    /// Learning rate of the multipliers, as a multiple of `lr`.
+    pub multiplier_lr_scale: f64,
+    /// Actions SQRL draws from the policy before filtering.
+    pub filter_samples: usize,
+}
+
+impl Default for SafeConfig {
+    fn default() -> Self {
+        SafeConfig::for_env(EnvKind::Nav1, Algo::Sac)
+    }
+}
+
+impl SafeConfig {
+    /// [RRL]'s per-environment training flags (spec §9 table).
+    pub fn for_env(env: EnvKind, algo: Algo) -> Self {
+        // (gamma_safe, eps_safe, LR nu, RSPO nu_start, SQRL nu, RP penalty, RCPO lambda, offline)
+        let (gamma_safe, eps_safe, lr_nu, rspo_nu, sqrl_nu, penalty, lambda, offline) = match env {
+            EnvKind::Nav1 => (0.8, 0.3, 5000.0, 10000.0, 5000.0, 1000.0, 1000.0, 20_000),
+            EnvKind::Nav2 => (0.65, 0.2, 1000.0, 2000.0, 1000.0, 3000.0, 5000.0, 20_000),
+            EnvKind::Maze => (0.5, 0.15, 100.0, 200.0, 100.0, 50.0, 50.0, 10_000),
+        };
+        Self {
+            gamma_safe,
+            eps_safe,
+            tau_safe: 2e-4,
+            offline_transitions: offline,
+            pretrain_steps: 10_000,
+            nu: match algo {
+                Algo::Rspo => rspo_nu,
+                Algo::Sqrl => sqrl_nu,
+                _ => lr_nu,
+            },
+            update_nu: matches!(algo, Algo::Lr | Algo::Sqrl),
+            lambda,
+            penalty,
+            multiplier_lr_scale: 0.1,
+            filter_samples: 100,
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        let bad = |key: &str, why: &str| Err(Error::Config(format!("`safe.{key}`: {why}")));
+        if !(0.0..1.0).contains(&self.gamma_safe) {
+            return bad("gamma_safe", "must be in [0, 1)");
+        }
+        if !(0.0..=1.0).contains(&self.eps_safe) {
+            return bad("eps_safe", "must be in [0, 1] (Q_risk is a probability)");
+        }
+        if !(0.0..=1.0).contains(&self.tau_safe) {
+            return bad("tau_safe", "must be in [0, 1]");
+        }
+        for (key, v) in [("nu", self.nu), ("lambda", self.lambda), ("penalty", self.penalty)] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(key, "must be finite and >= 0");
+            }
+        }
+        if !(self.multiplier_lr_scale > 0.0 && self.multiplier_lr_scale.is_finite()) {
+            return bad("multiplier_lr_scale", "must be positive");
+        }
+        if self.filter_samples == 0 {
+            return bad("filter_samples", "must be at least 1");
+        }
+        Ok(())
+    }
 }
 
 /// Runs written before `critic_entropy` existed trained soft critics.
@@ -184,7 +326,26 @@ impl TrainConfig {
                 Role::Adversary => 0.5,
             },
             critic_entropy: role == Role::Task,
+            algo: Algo::Sac,
+            safe: SafeConfig::for_env(env, Algo::Sac),
         }
+    }
+
+    /// A baseline's defaults: our task policy's SAC settings for `env` (so that every baseline
+    /// differs from the paper's SAC curve, the unshielded task policy, only by its constraint
+    /// mechanism) and [RRL]'s per-environment constraint flags (spec §9). [RRL]'s own SAC
+    /// settings (lr 3e-4, fixed alpha 0.2, two layers of 256, one update per step, 400 episodes)
+    /// are one `--config` away; with them plain SAC on nav1 crashed in every episode within six
+    /// steps (400 episodes seed 123456), which would make every comparison moot.
+    pub fn baseline_defaults(env: EnvKind, algo: Algo) -> Self {
+        Self { algo, safe: SafeConfig::for_env(env, algo), ..Self::defaults(env, Role::Task) }
+    }
+
+    /// A baseline's configuration: [`Self::baseline_defaults`], then the file, then `--set`.
+    pub fn resolve_baseline(env: EnvKind, algo: Algo, file: Option<&str>, overrides: &[String]) -> Result<Self> {
+        let config: Self = resolve_layers(&Self::baseline_defaults(env, algo), file, overrides)?;
+        config.validate()?;
+        Ok(config)
     }
 
     /// Resolve defaults, then a TOML file, then `key=value` overrides (later wins).
@@ -227,6 +388,10 @@ impl TrainConfig {
         if self.horizon == 0 {
             return bad("horizon", "must be at least 1");
         }
+        if self.algo != Algo::Sac && self.role != Role::Task {
+            return bad("algo", "the baselines are task policies (role = task)");
+        }
+        self.safe.validate()?;
         self.dynamics().validate()?;
         Ok(())
     }
@@ -271,18 +436,40 @@ pub fn resolve_layers<T: Serialize + serde::de::DeserializeOwned>(
 }
 
 fn set_key(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()> {
-    if !table.contains_key(key) {
+    set_at(table, "", key, value)
+}
+
+/// Set `key` (dotted for nested tables: `safe.eps_safe`) below `path`; a table value merges key
+/// by key, so a `[safe]` section in a file overrides only what it names.
+fn set_at(table: &mut toml::Table, path: &str, key: &str, value: toml::Value) -> Result<()> {
+    let full = |k: &str| if path.is_empty() { k.to_string() } else { format!("{path}.{k}") };
+    let unknown = |table: &toml::Table, k: &str| {
         let mut known: Vec<&str> = table.keys().map(String::as_str).collect();
         known.sort_unstable();
-        return Err(Error::Config(format!("unknown key `{key}` (known keys: {})", known.join(", "))));
+        Error::Config(format!("unknown key `{}` (known keys: {})", full(k), known.join(", ")))
+    };
+    if let Some((head, rest)) = key.split_once('.') {
+        return match table.get_mut(head) {
+            Some(toml::Value::Table(inner)) => set_at(inner, &full(head), rest, value),
+            _ => Err(unknown(table, head)),
+        };
     }
-    // Integers are accepted where floats are expected (`lr=1` means 1.0).
-    let value = match (&table[key], value) {
-        (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
+    if !table.contains_key(key) {
+        return Err(unknown(table, key));
+    }
+    let value = match (table.get_mut(key), value) {
+        (Some(toml::Value::Table(existing)), toml::Value::Table(new)) => {
+            for (k, v) in new {
+                set_at(existing, &full(key), &k, v)?;
+            }
+            return Ok(());
+        }
+        // Integers are accepted where floats are expected (`lr=1` means 1.0).
+        (Some(toml::Value::Float(_)), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
         (_, v) => v,
     };
     if std::mem::discriminant(&table[key]) != std::mem::discriminant(&value) {
-        return Err(Error::Config(format!("`{key}`: expected {}, got `{value}`", type_name(&table[key]))));
+        return Err(Error::Config(format!("`{}`: expected {}, got `{value}`", full(key), type_name(&table[key]))));
     }
     table.insert(key.to_string(), value);
     Ok(())

@@ -26,7 +26,9 @@ use sim::deadlock::count_cycles;
 use sim::runner::ShieldDecision;
 use sim::{Dynamics, EnvKind, EpisodeRecord, Shield, Summary};
 
-use crate::evaluation::{AttackKind, Scenario, run_scenario};
+use crate::baselines::BaselineAgent;
+use crate::config::Algo;
+use crate::evaluation::{AttackKind, Scenario, run_scenario, run_scenario_with};
 use crate::plot::{Chart, Series, write_svg};
 use crate::sac::Sac;
 use crate::shield::MAX_WIDTH;
@@ -45,6 +47,18 @@ pub enum Method {
     AdvexFixed,
     /// The shield with a uniform random action instead of the safety policy.
     Ablation,
+    /// Baseline: Lagrangian relaxation.
+    Lr,
+    /// Baseline: safety Q-functions (action filter).
+    Sqrl,
+    /// Baseline: reward-shaped policy optimisation.
+    Rspo,
+    /// Baseline: reward-constrained policy optimisation.
+    Rcpo,
+    /// Baseline: reward penalty.
+    Rp,
+    /// Baseline: Recovery RL, model-free.
+    RrlMf,
 }
 
 impl Method {
@@ -55,7 +69,26 @@ impl Method {
             Method::AdvexFloat => "advex-float",
             Method::AdvexFixed => "advex-fixed",
             Method::Ablation => "ablation",
+            Method::Lr => "lr",
+            Method::Sqrl => "sqrl",
+            Method::Rspo => "rspo",
+            Method::Rcpo => "rcpo",
+            Method::Rp => "rp",
+            Method::RrlMf => "rrl-mf",
         }
+    }
+
+    /// The method of a baseline algorithm (`None` for plain SAC: that is [`Method::Sac`]).
+    pub fn of(algo: Algo) -> Option<Method> {
+        Some(match algo {
+            Algo::Sac => return None,
+            Algo::Lr => Method::Lr,
+            Algo::Sqrl => Method::Sqrl,
+            Algo::Rspo => Method::Rspo,
+            Algo::Rcpo => Method::Rcpo,
+            Algo::Rp => Method::Rp,
+            Algo::RrlMf => Method::RrlMf,
+        })
     }
 }
 
@@ -147,12 +180,14 @@ pub struct EvalResults {
     pub wall_s: f64,
 }
 
-/// The shields under evaluation.
+/// The shields (and the baselines) under evaluation.
 pub struct Shields<'a> {
     /// Float networks (paper size, with the threshold in their spec).
     pub float: Option<&'a FloatNetworks>,
     /// An exported model file.
     pub model: Option<&'a [u8]>,
+    /// Trained baselines (`train --algo`), one per method.
+    pub baselines: &'a [BaselineAgent],
 }
 
 /// The ablation: any shield, but a triggered decision executes a uniform random action.
@@ -199,6 +234,22 @@ pub fn run_eval(
     }
     if shields.float.is_some() || shields.model.is_some() {
         methods.push(Method::Ablation);
+    }
+    for b in shields.baselines {
+        let method = Method::of(b.config.algo)
+            .ok_or_else(|| Error::Config("a plain SAC run is the task policy, not a baseline".into()))?;
+        if methods.contains(&method) {
+            return Err(Error::Config(format!("two baseline runs of {}: evaluate one per method", method.name())));
+        }
+        if b.config.env != options.env {
+            return Err(Error::Config(format!(
+                "the {} baseline was trained on {}, the evaluation is on {}",
+                method.name(),
+                b.config.env,
+                options.env
+            )));
+        }
+        methods.push(method);
     }
     if !options.methods.is_empty() {
         if let Some(m) = options.methods.iter().find(|m| !methods.contains(m)) {
@@ -255,6 +306,18 @@ pub fn run_eval(
                 }
                 (None, None) => return Err(Error::Config("the ablation needs a shield".into())),
             },
+            baseline => {
+                let b = shields
+                    .baselines
+                    .iter()
+                    .find(|b| Method::of(b.config.algo) == Some(baseline))
+                    .ok_or_else(|| Error::Config(format!("no {} run", baseline.name())))?;
+                let mut policy = b.policy();
+                match b.shield(options.seed) {
+                    Some(mut s) => run_scenario_with(&scenario, &mut policy, adversary, Some(&mut s))?,
+                    None => run_scenario_with(&scenario, &mut policy, adversary, None)?,
+                }
+            }
         };
         episode_rows(options, method, rate, &records)
     };

@@ -7,7 +7,7 @@
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
-use sim::policy::ActMode;
+use sim::policy::{ActMode, Policy};
 use sim::runner::EpisodeConfig;
 use sim::{Attack, Dynamics, EnvKind, EpisodeRecord, Perturbation, Shield, World};
 
@@ -58,6 +58,16 @@ pub fn run_scenario(
     scenario: &Scenario,
     task: &Arc<Sac>,
     adversary: &Arc<Sac>,
+    shield: Option<&mut dyn Shield>,
+) -> Result<Vec<EpisodeRecord>> {
+    run_scenario_with(scenario, &mut SacPolicy(task.as_ref()), adversary, shield)
+}
+
+/// [`run_scenario`] with any task-side policy (the baselines act through their own).
+pub fn run_scenario_with(
+    scenario: &Scenario,
+    task: &mut dyn Policy,
+    adversary: &Arc<Sac>,
     mut shield: Option<&mut dyn Shield>,
 ) -> Result<Vec<EpisodeRecord>> {
     let mut env = World::new(scenario.env, scenario.dynamics, scenario.seed)?;
@@ -74,10 +84,9 @@ pub fn run_scenario(
     let config = EpisodeConfig { horizon: spec.horizon, task_mode: ActMode::Deterministic };
     let mut records = Vec::with_capacity(scenario.episodes);
     for k in 0..scenario.episodes {
-        let mut policy = SacPolicy(task.as_ref());
         records.push(sim::run_episode(
             &mut env,
-            &mut policy,
+            &mut *task,
             match shield {
                 Some(ref mut s) => Some(&mut **s),
                 None => None,

@@ -75,6 +75,7 @@
 //!   horizon at the frozen reward, so that the best model is never a crasher.
 
 pub mod adam;
+pub mod baselines;
 pub mod bench;
 pub mod config;
 pub mod eval;

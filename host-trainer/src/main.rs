@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use host_trainer::config::{Role, TrainConfig};
+use host_trainer::config::{Algo, Role, TrainConfig};
 use host_trainer::train::{TrainOptions, evaluate, load_best, load_config, train};
 use sim::EnvKind;
 
@@ -102,13 +102,20 @@ enum Command {
     /// Defaults are the reference's per-environment hyper-parameters (as released). The run
     /// directory gets config.toml (resolved), seed, metrics.csv, checkpoints/ (safetensors) and
     /// best.safetensors; --resume continues from the newest checkpoint.
+    ///
+    /// --algo picks a baseline of the paper (Recovery RL's: lr, sqrl, rspo, rcpo, rp, rrl-mf, or
+    /// sac with their settings): a task policy with its safety critic Q_risk, pre-trained on
+    /// generated offline constraint data; its constraint settings are `--set safe.KEY=VALUE`.
     Train {
         /// Environment.
         #[arg(long, value_enum)]
         env: Option<EnvKind>,
-        /// Which reward to learn from.
+        /// Which reward to learn from (the baselines: task, the default with --algo).
         #[arg(long, value_enum)]
         role: Option<Role>,
+        /// Learning algorithm: AdvEx-RL's plain SAC (default) or a baseline.
+        #[arg(long, value_enum)]
+        algo: Option<Algo>,
         #[command(flatten)]
         run: RunArgs,
     },
@@ -254,6 +261,10 @@ enum Command {
         /// Methods to run (default: every one the given shields allow).
         #[arg(long, value_enum, value_delimiter = ',')]
         methods: Vec<host_trainer::eval::Method>,
+        /// Baseline runs (`train --algo lr|sqrl|rspo|rcpo|rp|rrl-mf`) evaluated beside the
+        /// shield on the same seeded episodes and adversary, one line each in the plots.
+        #[arg(long, num_args = 1.., value_name = "RUN")]
+        baselines: Vec<PathBuf>,
         /// Deadlock analysis: the fixed-point shield only, 10,000 episodes per rate (unless
         /// --episodes / --methods say otherwise); cycle counts are in results.csv.
         #[arg(long)]
@@ -312,25 +323,34 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             );
             Ok(())
         }
-        Command::Train { env, role, run } => {
+        Command::Train { env, role, algo, run } => {
             let progress = !run.quiet;
-            if let Some(out) = run.resume_dir(env.is_some() || role.is_some())? {
+            if let Some(out) = run.resume_dir(env.is_some() || role.is_some() || algo.is_some())? {
                 let mut cfg = load_config(&out)?;
                 if let Some(n) = run.episodes {
                     cfg.episodes = n;
                 }
                 return report(train(&cfg, &TrainOptions { out, resume: true, progress })?);
             }
-            let (Some(env), Some(role)) = (env, role) else {
-                return Err(host_trainer::Error::Config(
-                    "train needs --env and --role (or --resume --out RUN_DIR)".into(),
-                ));
-            };
             let (file, overrides) = run.layers(Vec::new())?;
-            let cfg = TrainConfig::resolve(env, role, file.as_deref(), &overrides)?;
-            let out = run
-                .out
-                .unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-seed{}", cfg.env, cfg.role.name(), cfg.seed)));
+            let cfg = match (env, role, algo) {
+                (Some(env), Some(role), None) => TrainConfig::resolve(env, role, file.as_deref(), &overrides)?,
+                (Some(env), None | Some(Role::Task), Some(algo)) => {
+                    TrainConfig::resolve_baseline(env, algo, file.as_deref(), &overrides)?
+                }
+                (Some(_), Some(Role::Adversary), Some(_)) => {
+                    return Err(host_trainer::Error::Config(
+                        "--algo trains a baseline task policy: it cannot be combined with --role adversary".into(),
+                    ));
+                }
+                _ => {
+                    return Err(host_trainer::Error::Config(
+                        "train needs --env and --role, or --env and --algo (or --resume --out RUN_DIR)".into(),
+                    ));
+                }
+            };
+            let name = if cfg.algo == Algo::Sac && algo.is_none() { cfg.role.name() } else { cfg.algo.name() };
+            let out = run.out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-{name}-seed{}", cfg.env, cfg.seed)));
             report(train(&cfg, &TrainOptions { out, resume: false, progress })?)
         }
         Command::TrainSafety { env, task, adversary, adversary_checkpoint, run } => {
@@ -475,6 +495,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             action_delay,
             seed,
             methods,
+            baselines,
             deadlock,
             out,
         } => {
@@ -519,7 +540,11 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             let dynamics = sim::Dynamics { noise_scale, actuator_gain, action_delay };
             dynamics.validate()?;
             let options = EvalOptions { env, attack, rates, episodes, seed, dynamics, methods };
-            let shields = Shields { float: float.as_ref(), model: model_bytes.as_deref() };
+            let baselines = baselines
+                .iter()
+                .map(|run| host_trainer::baselines::load_baseline(run))
+                .collect::<Result<Vec<_>, _>>()?;
+            let shields = Shields { float: float.as_ref(), model: model_bytes.as_deref(), baselines: &baselines };
             let (rows, results) = run_eval(&task_agent, &adversary_agent, &shields, &options)?;
             write_eval(&out, &rows, &results)?;
             print_eval(&results);

@@ -50,6 +50,12 @@ impl Linear {
         Ok(x.matmul(&self.w_view)?.broadcast_add(&self.b_view)?)
     }
 
+    /// The bias parameter (tests set it to pin a network's output).
+    #[cfg(test)]
+    pub(crate) fn bias_var(&self) -> &Var {
+        &self.b
+    }
+
     /// Input and output width.
     pub fn dims(&self) -> (usize, usize) {
         let d = self.w.dims();

@@ -308,7 +308,7 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
         let results = match previous {
             Some(r) => r,
             None => {
-                let shields = Shields { float: Some(&nets), model: Some(&bytes) };
+                let shields = Shields { float: Some(&nets), model: Some(&bytes), baselines: &[] };
                 let (rows, results) = run_eval(&frozen.task, &frozen.adversary, &shields, &eval_options)?;
                 write_eval(&eval_dir, &rows, &results)?;
                 results

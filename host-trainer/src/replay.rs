@@ -52,6 +52,11 @@ impl Replay {
         Self { capacity, rows: Vec::new(), next: 0, len: 0 }
     }
 
+    /// Transitions it can hold.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
     /// Transitions held.
     pub fn len(&self) -> usize {
         self.len

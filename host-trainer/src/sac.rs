@@ -54,6 +54,24 @@ fn both<A: Send, B: Send>(
     })
 }
 
+/// A critic-target penalty: `[B, 1]` for a critic minibatch.
+pub type TargetPenalty<'a> = &'a dyn Fn(&Batch) -> Result<Tensor>;
+/// An actor-loss term's action gradient: `[B, A]` for states and actions.
+pub type ActionPenaltyGrad<'a> = &'a dyn Fn(&Tensor, &Tensor) -> Result<Tensor>;
+
+/// What a constrained baseline adds to one SAC update (spec §9): the smallest additions to the
+/// shared core, both optional.
+#[derive(Default)]
+pub struct Hooks<'a> {
+    /// Subtracted from the critic's target, `[B, 1]` for the critic minibatch (RCPO:
+    /// `lambda * max_j Q_risk,j(s, a)`).
+    pub target_penalty: Option<TargetPenalty<'a>>,
+    /// The gradient, with respect to the action, of a term added to the actor loss, `[B, A]`,
+    /// given the actor minibatch's states and the actor's (detached) sampled actions (the
+    /// Lagrangian `nu * max_j Q_risk,j(s, a)` of LR, SQRL and RSPO).
+    pub actor_penalty_grad: Option<ActionPenaltyGrad<'a>>,
+}
+
 /// A SAC agent.
 pub struct Sac {
     /// The policy.
@@ -157,6 +175,18 @@ impl Sac {
         eps_critic: &Tensor,
         eps_actor: &Tensor,
     ) -> Result<UpdateStats> {
+        self.update_with(critic_batch, actor_batch, eps_critic, eps_actor, &Hooks::default())
+    }
+
+    /// [`Self::update`] with a baseline's [`Hooks`].
+    pub fn update_with(
+        &mut self,
+        critic_batch: &Batch,
+        actor_batch: &Batch,
+        eps_critic: &Tensor,
+        eps_actor: &Tensor,
+        hooks: &Hooks<'_>,
+    ) -> Result<UpdateStats> {
         let alpha = self.log_alpha.as_tensor().exp()?.detach();
         let [head1, head2] = &self.critic.heads;
         let [target1, target2] = &self.target.heads;
@@ -172,7 +202,10 @@ impl Sac {
         } else {
             qt1.minimum(&qt2)?
         };
-        let y = b.reward.broadcast_add(&(soft.broadcast_mul(&b.mask)? * self.gamma)?)?.detach();
+        let mut y = b.reward.broadcast_add(&(soft.broadcast_mul(&b.mask)? * self.gamma)?)?.detach();
+        if let Some(penalty) = hooks.target_penalty {
+            y = (y - penalty(b)?)?.detach();
+        }
         let input = Tensor::cat(&[&b.state, &b.action], D::Minus1)?;
         let head_loss = |head: &crate::nets::Mlp| -> Result<(Tensor, candle_core::backprop::GradStore)> {
             let loss = head.forward(&input, false)?.broadcast_sub(&y)?.sqr()?.mean_all()?;
@@ -200,7 +233,11 @@ impl Sac {
             }
         };
         let (g1, g2) = both(|| action_grad(&q1, &first), || action_grad(&q2, &second))?;
-        let dq_da = (g1 + g2)?.detach();
+        let mut dq_da = (g1 + g2)?.detach();
+        if let Some(penalty_grad) = hooks.actor_penalty_grad {
+            // The loss gains `+penalty(a)`: the surrogate's action gradient loses its gradient.
+            dq_da = (dq_da - penalty_grad(&actor_batch.state, &action.detach())?)?.detach();
+        }
         let batch = actor_batch.state.dim(0)? as f64;
         let entropy_term = logp.broadcast_mul(&alpha)?.mean_all()?;
         let surrogate = (&entropy_term - ((&action * &dq_da)?.sum_all()? / batch)?)?;

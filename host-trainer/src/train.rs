@@ -37,18 +37,24 @@ use sim::policy::{ActMode, Policy};
 use sim::runner::EpisodeConfig;
 use sim::{Env, StepOutcome, World};
 
+use crate::baselines::{Constrained, ConstraintStats};
 use crate::config::{Role, TrainConfig, Violation};
 use crate::replay::{Replay, Transition};
 use crate::sac::{Sac, UpdateStats};
 use crate::{Error, Result};
 
 /// Stream ids of the run's generators (all derived from the master seed).
-mod stream {
+pub(crate) mod stream {
     pub const INIT: u64 = 1;
     pub const EXPLORE: u64 = 2;
     pub const UPDATE_NOISE: u64 = 3;
     pub const REPLAY: u64 = 4;
     pub const ENV_NOISE: u64 = 5;
+    /// A baseline's `Q_risk` and recovery policy initialisation.
+    pub const SAFE_INIT: u64 = 6;
+    /// A baseline's offline constraint data and pre-training.
+    pub const OFFLINE: u64 = 7;
+    pub const OFFLINE_NOISE: u64 = 8;
 }
 /// Episode seeds: training episode `k` uses `seed ^ k`; evaluation episodes use these offsets.
 const EVAL_SEED_BASE: u64 = 1 << 40;
@@ -210,10 +216,14 @@ struct Row {
     stats: UpdateStats,
     updated: bool,
     eval: Option<EvalReport>,
+    /// A baseline's `Q_risk` loss and multiplier (empty for plain SAC).
+    constraint: Option<ConstraintStats>,
+    /// Steps a baseline's recovery policy acted (RRL-MF).
+    recovered: usize,
     wall_s: f64,
 }
 
-const CSV_HEADER: &str = "episode,return,length,violations,success,critic_loss,actor_loss,alpha,log_prob,eval_return,eval_success_rate,eval_violation_rate,wall_time_s";
+const CSV_HEADER: &str = "episode,return,length,violations,success,critic_loss,actor_loss,alpha,log_prob,eval_return,eval_success_rate,eval_violation_rate,risk_loss,multiplier,recovered_steps,wall_time_s";
 
 impl Row {
     fn csv(&self) -> String {
@@ -221,8 +231,9 @@ impl Row {
         let upd = |v: f32| {
             if self.updated { format!("{v}") } else { String::new() }
         };
+        let constraint = self.constraint.filter(|_| self.updated);
         format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
             self.episode,
             self.ret,
             self.length,
@@ -235,6 +246,9 @@ impl Row {
             opt(self.eval.map(|e| e.mean_return)),
             opt(self.eval.map(|e| e.success_rate)),
             opt(self.eval.map(|e| e.violation_rate)),
+            opt(constraint.filter(|c| c.risk_loss > 0.0).map(|c| f64::from(c.risk_loss))),
+            opt(constraint.and_then(|c| c.multiplier)),
+            self.recovered,
             self.wall_s
         )
     }
@@ -273,6 +287,7 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
     let started = Instant::now();
     let device = Device::Cpu;
     let mut agent = Sac::new(config, &mut rng(config.seed, stream::INIT))?;
+    let mut constrained = Constrained::new(config, &mut rng(config.seed, stream::SAFE_INIT))?;
     let mut replay = Replay::new(config.replay_capacity);
     let mut explore = rng(config.seed, stream::EXPLORE);
     let mut update_noise = rng(config.seed, stream::UPDATE_NOISE);
@@ -289,6 +304,9 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
         let progress: Progress = read_json(&checkpoint.join("progress.json"))?;
         let state = candle_core::safetensors::load(checkpoint.join("state.safetensors"), &device)?;
         agent.load_state(&state)?;
+        if let Some(c) = constrained.as_mut() {
+            c.load_state(&state, false)?;
+        }
         replay = read_replay(&checkpoint, config.replay_capacity, progress.replay_next, progress.replay_len)?;
         explore = progress.explore.restore(config.seed)?;
         update_noise = progress.update_noise.restore(config.seed)?;
@@ -299,6 +317,10 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
         truncate_metrics(&out.join("metrics.csv"), first_episode)?;
     } else {
         create_run_dir(out, &config.to_toml()?, config.seed, CSV_HEADER)?;
+        if let Some(c) = constrained.as_mut() {
+            let (mut data, mut noise) = (rng(config.seed, stream::OFFLINE), rng(config.seed, stream::OFFLINE_NOISE));
+            c.pretrain(config.env, &agent, &mut data, &mut noise, config.batch_size)?;
+        }
     }
 
     let mut metrics = fs::OpenOptions::new()
@@ -320,13 +342,27 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
         }
         let mut row = Row { episode, ..Row::default() };
         for _ in 0..config.horizon {
-            let eps = [StandardNormal.sample(&mut explore), StandardNormal.sample(&mut explore)];
-            let action = agent.act(state, Some(eps))?;
+            let (action, stored_action) = match &constrained {
+                None => {
+                    let eps = [StandardNormal.sample(&mut explore), StandardNormal.sample(&mut explore)];
+                    let a = agent.act(state, Some(eps))?;
+                    (a, a)
+                }
+                Some(c) => {
+                    let choice = c.act(&agent, state, &mut explore)?;
+                    row.recovered += usize::from(choice.recovered);
+                    (choice.executed, choice.stored)
+                }
+            };
             let out = env.step(action);
-            let (reward, mask) = stored_reward_and_mask(config, &env, &out);
+            let (mut reward, mask) = stored_reward_and_mask(config, &env, &out);
+            if let Some(c) = constrained.as_mut() {
+                reward = c.shape_reward(reward, out.constraint);
+                c.observe(state, action, out.constraint, out.next_state);
+            }
             replay.push(&Transition {
                 state: [state[0] as f32, state[1] as f32],
-                action: [action[0] as f32, action[1] as f32],
+                action: [stored_action[0] as f32, stored_action[1] as f32],
                 reward: reward as f32,
                 next_state: [out.next_state[0] as f32, out.next_state[1] as f32],
                 mask: mask as f32,
@@ -347,9 +383,20 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
                 let b2 = replay.sample(config.batch_size, &mut replay_rng, &device)?;
                 let e1 = noise(&mut update_noise, config.batch_size.min(replay.len()), &device)?;
                 let e2 = noise(&mut update_noise, config.batch_size.min(replay.len()), &device)?;
-                row.stats = agent.update(&b1, &b2, &e1, &e2)?;
+                match constrained.as_mut() {
+                    None => row.stats = agent.update(&b1, &b2, &e1, &e2)?,
+                    Some(c) => {
+                        let (stats, cs) =
+                            c.update(&mut agent, &b1, &b2, &e1, &e2, &mut replay_rng, &mut update_noise)?;
+                        row.stats = stats;
+                        row.constraint = Some(cs);
+                    }
+                }
                 row.updated = true;
             }
+        }
+        if let Some(c) = constrained.as_mut() {
+            c.end_episode(episode);
         }
 
         let done_episodes = episode + 1;
@@ -397,7 +444,11 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
             };
             metrics.flush().map_err(Error::io(out.join("metrics.csv")))?;
             let json = serde_json::to_string_pretty(&progress).map_err(|e| Error::Config(e.to_string()))?;
-            write_checkpoint(out, config.keep_checkpoints, done_episodes, &agent.state()?, &replay, &json)?;
+            let mut state = agent.state()?;
+            if let Some(c) = &constrained {
+                state.extend(c.state()?);
+            }
+            write_checkpoint(out, config.keep_checkpoints, done_episodes, &state, &replay, &json)?;
         }
     }
     if let Some(bar) = bar {

@@ -42,7 +42,7 @@ fn safety(results: &host_trainer::eval::EvalResults, method: Method) -> f64 {
 #[test]
 fn the_fixed_point_shield_keeps_nav2_safe_under_full_aaa() {
     let (task, adversary) = (agent("nav2-task"), agent("nav2-adversary"));
-    let shields = Shields { float: None, model: Some(MODEL) };
+    let shields = Shields { float: None, model: Some(MODEL), baselines: &[] };
     let (episodes, results) = run_eval(&task, &adversary, &shields, &options(vec![1.0], 100)).unwrap();
     let (shielded, alone) = (safety(&results, Method::AdvexFixed), safety(&results, Method::Sac));
     assert!(shielded >= 75.0, "shielded Safety% {shielded:.1} under AAA at rate 1");
@@ -55,7 +55,7 @@ fn the_fixed_point_shield_keeps_nav2_safe_under_full_aaa() {
     let mut body = model.body().clone();
     body.spec.threshold = 1e9;
     let silent = body.to_bytes().unwrap();
-    let shields = Shields { float: None, model: Some(&silent) };
+    let shields = Shields { float: None, model: Some(&silent), baselines: &[] };
     let (_, silent_results) = run_eval(&task, &adversary, &shields, &options(vec![1.0], 100)).unwrap();
     assert_eq!(safety(&silent_results, Method::AdvexFixed), alone);
 
@@ -70,7 +70,7 @@ fn the_fixed_point_shield_keeps_nav2_safe_under_full_aaa() {
 #[test]
 fn evaluations_are_reproducible_and_corrupt_models_are_refused() {
     let (task, adversary) = (agent("nav2-task"), agent("nav2-adversary"));
-    let shields = Shields { float: None, model: Some(MODEL) };
+    let shields = Shields { float: None, model: Some(MODEL), baselines: &[] };
     let opts = options(vec![0.0, 0.5], 10);
     let (a_eps, a) = run_eval(&task, &adversary, &shields, &opts).unwrap();
     let (b_eps, b) = run_eval(&task, &adversary, &shields, &opts).unwrap();
