@@ -69,9 +69,12 @@ pub struct Plan {
 
 impl Budget {
     /// The numbers of this budget for `env`. The quick budget shortens what is expensive:
-    /// nav2's task policy (512 wide, 5 updates per episode: 400 of its 1000 episodes) and every
-    /// adversary (600 episodes; maze 500); nav1's task policy (128 wide, 1 update per episode,
-    /// 31 s for its 4000) and the maze's keep their defaults.
+    /// nav2's task policy (512 wide, 5 updates per episode: 400 of its 1000 episodes) and the
+    /// nav1 and maze adversaries (600 and 500 episodes); nav1's task policy (128 wide, 1 update
+    /// per episode, 31 s for its 4000), the maze's, and nav2's adversary keep their defaults.
+    /// (With 600 episodes two of three nav2 adversary critics did not rank the states near the
+    /// block above the rest and no threshold made a shield of them; with its 1000, all three
+    /// did: 100% safe under AAA at rate 1 for seeds 123456 and 123458.)
     pub fn plan(self, env: EnvKind) -> Plan {
         match self {
             Budget::Quick => Plan {
@@ -79,7 +82,11 @@ impl Budget {
                     EnvKind::Nav2 => Some(400),
                     EnvKind::Nav1 | EnvKind::Maze => None,
                 },
-                adversary_episodes: Some(if env == EnvKind::Maze { 500 } else { 600 }),
+                adversary_episodes: match env {
+                    EnvKind::Nav1 => Some(600),
+                    EnvKind::Maze => Some(500),
+                    EnvKind::Nav2 => None,
+                },
                 safety_episodes: 100,
                 sweep_episodes: 20,
                 distill_steps: 20_000,

@@ -224,6 +224,15 @@ fn print_report(elf: &Path, stdout: &str, model: &[u8], vectors: &str) {
         println!("| stack: whole image (boot, main frame) | {} |", summary(stdout, "boot_stack_bytes"));
         println!("| heap | 0 (no allocator) |");
     }
+    // The deployable image without the harness (same build, `src/bin/shield-min.rs`).
+    if let Some(sizes) = section_sizes(&elf.with_file_name("shield-min")) {
+        let get = |name: &str| sizes.iter().find(|(n, _)| n == name).map_or(0, |(_, s)| *s);
+        println!("| shield-min (deployable image, no harness): .text (code) | {} |", get(".text"));
+        println!(
+            "| shield-min: flash without the model (vectors + text + rodata - model) | {} |",
+            get(".vector_table") + get(".text") + get(".rodata") - model.len()
+        );
+    }
 }
 
 fn section_sizes(elf: &Path) -> Option<Vec<(String, usize)>> {
