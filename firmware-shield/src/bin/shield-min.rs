@@ -15,6 +15,8 @@ use core::ptr::{addr_of, addr_of_mut, read_volatile, write_volatile};
 use cortex_m_rt::entry;
 use firmware_shield::{Actuators, Clock, ControlLoop, MAX_ACT_DIM, MAX_OBS_DIM, Reading, Sensors};
 
+// The build script's facts about the embedded model; this image needs only two of them.
+#[allow(dead_code)]
 mod info {
     include!(concat!(env!("OUT_DIR"), "/model_info.rs"));
 }
