@@ -96,6 +96,10 @@ enum Command {
         /// Output directory (default runs/pipeline-ENV-BUDGET).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Also train the paper's six constrained baselines per seed (lr, sqrl, rspo, rcpo, rp,
+        /// rrl-mf, with the task policy's budget) and put them in the evaluation and report.
+        #[arg(long)]
+        baselines: bool,
     },
     /// Train a SAC task policy (task reward) or adversary (adv_reward) into a run directory.
     ///
@@ -305,7 +309,7 @@ enum Command {
 
 fn run(cli: Cli) -> Result<(), host_trainer::Error> {
     match cli.command {
-        Command::Pipeline { env, seeds, seed, budget, out } => {
+        Command::Pipeline { env, seeds, seed, budget, out, baselines } => {
             use host_trainer::pipeline::{PipelineOptions, run_pipeline};
             if seeds == 0 {
                 return Err(host_trainer::Error::Config("--seeds must be at least 1".into()));
@@ -314,7 +318,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                 PathBuf::from(format!("runs/pipeline-{env}-{}", format!("{budget:?}").to_lowercase()))
             });
             let started = std::time::Instant::now();
-            let report = run_pipeline(&PipelineOptions { env, seeds, base_seed: seed, budget, out })?;
+            let report = run_pipeline(&PipelineOptions { env, seeds, base_seed: seed, budget, out, baselines })?;
             println!("{}", std::fs::read_to_string(&report).map_err(host_trainer::Error::io(&report))?);
             eprintln!(
                 "pipeline finished in {:.1} min; report: {}",

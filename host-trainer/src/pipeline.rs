@@ -17,7 +17,8 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use sim::EnvKind;
 
-use crate::config::{Role, TrainConfig};
+use crate::baselines::load_baseline;
+use crate::config::{Algo, Role, TrainConfig};
 use crate::eval::{EvalOptions, EvalResults, Method, Shields, run_eval, write_eval};
 use crate::evaluation::AttackKind;
 use crate::export::{ExportOptions, export, write_export};
@@ -61,6 +62,8 @@ pub struct Plan {
     pub sac_overrides: &'static [&'static str],
     /// Extra settings of the safety run.
     pub safety_overrides: &'static [&'static str],
+    /// Extra settings of the baseline runs (on top of `sac_overrides`).
+    pub baseline_overrides: &'static [&'static str],
     /// Sweep thresholds: first and last, in tenths (step 0.1).
     pub thresholds: (i32, i32),
     /// Compact shield width.
@@ -94,6 +97,7 @@ impl Budget {
                 eval_episodes: 50,
                 sac_overrides: &[],
                 safety_overrides: &[],
+                baseline_overrides: &[],
                 thresholds: (-10, 19),
                 compact_width: 32,
             },
@@ -107,6 +111,7 @@ impl Budget {
                 eval_episodes: 100,
                 sac_overrides: &[],
                 safety_overrides: &[],
+                baseline_overrides: &[],
                 thresholds: (-10, 19),
                 compact_width: 32,
             },
@@ -135,6 +140,7 @@ impl Budget {
                     "horizon=30",
                     "rollout_horizon=20",
                 ],
+                baseline_overrides: &["safe.offline_transitions=300", "safe.pretrain_steps=5", "safe.filter_samples=4"],
                 thresholds: (-2, 2),
                 compact_width: 8,
             },
@@ -155,6 +161,52 @@ pub struct PipelineOptions {
     pub budget: Budget,
     /// Output directory.
     pub out: PathBuf,
+    /// Also train the paper's six constrained baselines per seed (`train --algo`, the task
+    /// policy's budget) and evaluate them beside the shield.
+    pub baselines: bool,
+}
+
+/// The baselines a `--baselines` pipeline trains, in report order.
+pub const BASELINES: [Algo; 6] = [Algo::Lr, Algo::Sqrl, Algo::Rspo, Algo::Rcpo, Algo::Rp, Algo::RrlMf];
+
+/// The methods of a report, in order: AdvEx-RL's four, then any baselines the evaluations hold.
+fn report_methods(outcomes: &[SeedOutcome]) -> Vec<Method> {
+    let mut methods = vec![Method::Sac, Method::AdvexFloat, Method::AdvexFixed, Method::Ablation];
+    for m in BASELINES.iter().filter_map(|&a| Method::of(a)) {
+        if outcomes.iter().flat_map(|o| &o.evaluations).flat_map(|e| &e.rows).any(|r| r.method == m) {
+            methods.push(m);
+        }
+    }
+    methods
+}
+
+/// Train (or finish) the baselines of one seed in `dir/baselines/ALGO`, two at a time.
+fn train_baselines(env: EnvKind, seed: u64, plan: &Plan, dir: &Path) -> Result<Vec<PathBuf>> {
+    let runs: Vec<(Algo, PathBuf)> = BASELINES.iter().map(|&a| (a, dir.join("baselines").join(a.name()))).collect();
+    let one = |(algo, run): &(Algo, PathBuf)| -> Result<()> {
+        discard_if_unresumable(run)?;
+        if run.join("config.toml").exists() {
+            let cfg = load_config(run)?;
+            train(&cfg, &TrainOptions { out: run.clone(), resume: true, progress: false })?;
+            return Ok(());
+        }
+        let mut overrides = vec![format!("seed={seed}")];
+        overrides.extend(plan.sac_overrides.iter().map(|s| s.to_string()));
+        overrides.extend(plan.baseline_overrides.iter().map(|s| s.to_string()));
+        if let Some(n) = plan.task_episodes {
+            overrides.push(format!("episodes={n}"));
+        }
+        let cfg = TrainConfig::resolve_baseline(env, *algo, None, &overrides)?;
+        train(&cfg, &TrainOptions { out: run.clone(), resume: false, progress: false })?;
+        Ok(())
+    };
+    let (a, b) = std::thread::scope(|scope| {
+        let h = scope.spawn(|| runs.iter().skip(1).step_by(2).try_for_each(one));
+        (runs.iter().step_by(2).try_for_each(one), h.join())
+    });
+    a?;
+    b.map_err(|_| Error::Config("baseline training thread panicked".into()))??;
+    Ok(runs.into_iter().map(|(_, r)| r).collect())
 }
 
 /// What one seed produced.
@@ -228,6 +280,15 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
     b.map_err(|_| Error::Config("adversary training thread panicked".into()))??;
     stage("task policy and adversary", t, &mut times);
 
+    let baseline_runs = if options.baselines {
+        let t = Instant::now();
+        let runs = train_baselines(env, seed, &plan, &dir)?;
+        stage("baselines (six, two at a time)", t, &mut times);
+        runs
+    } else {
+        Vec::new()
+    };
+
     let t = Instant::now();
     let safety_dir = dir.join("safety");
     discard_if_unresumable(&safety_dir)?;
@@ -296,6 +357,11 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
     let t = Instant::now();
     let mut nets = paper.clone();
     nets.spec.threshold = sweep.chosen as f32;
+    let baselines = baseline_runs.iter().map(|r| load_baseline(r)).collect::<Result<Vec<_>>>()?;
+    let expected: Vec<Method> = [Method::Sac, Method::AdvexFloat, Method::AdvexFixed, Method::Ablation]
+        .into_iter()
+        .chain(baselines.iter().filter_map(|b| Method::of(b.config.algo)))
+        .collect();
     let mut evaluations = Vec::new();
     for attack in [AttackKind::Aaa, AttackKind::Random] {
         let eval_options = EvalOptions {
@@ -311,11 +377,12 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
         let previous: Option<EvalResults> = std::fs::read_to_string(eval_dir.join("results.json"))
             .ok()
             .and_then(|t| serde_json::from_str(&t).ok())
-            .filter(|r: &EvalResults| r.options == eval_options);
+            .filter(|r: &EvalResults| r.options == eval_options)
+            .filter(|r: &EvalResults| expected.iter().all(|m| r.rows.iter().any(|row| row.method == *m)));
         let results = match previous {
             Some(r) => r,
             None => {
-                let shields = Shields { float: Some(&nets), model: Some(&bytes), baselines: &[] };
+                let shields = Shields { float: Some(&nets), model: Some(&bytes), baselines: &baselines };
                 let (rows, results) = run_eval(&frozen.task, &frozen.adversary, &shields, &eval_options)?;
                 write_eval(&eval_dir, &rows, &results)?;
                 results
@@ -356,7 +423,7 @@ fn write_seed_plots(options: &PipelineOptions, outcomes: &[SeedOutcome]) -> Resu
             ("success_safety", "Success-Safety%", |s: &sim::Summary| s.success_safety_pct),
         ] {
             let mut series = Vec::new();
-            for method in [Method::Sac, Method::AdvexFloat, Method::AdvexFixed, Method::Ablation] {
+            for method in report_methods(outcomes) {
                 let mut points = Vec::new();
                 for rate in [0.0, 0.25, 0.5, 0.75, 1.0] {
                     let stats: Vec<sim::Stat> = outcomes
@@ -433,12 +500,14 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
         let _ = writeln!(md, "\n## {} perturbation\n", attack.name().to_uppercase());
         let _ = writeln!(
             md,
-            "Safety% / Success-Safety% (mean over seeds of the per-seed means; per-seed 95% CIs in `results.csv`).\n"
+            "Safety% / Success-Safety%: mean over training seeds of the per-seed means, with two or more seeds \
+             `± the 95% CI half-width across seeds` (Student t, n - 1 degrees of freedom); per-seed 95% CIs over \
+             episodes are in each seed's `results.csv`.\n"
         );
         let rates = [0.0, 0.25, 0.5, 0.75, 1.0];
         let _ = writeln!(md, "| method | {} |", rates.map(|r| format!("rate {r}")).join(" | "));
         let _ = writeln!(md, "|---|{}", "---|".repeat(rates.len()));
-        for method in [Method::Sac, Method::AdvexFloat, Method::AdvexFixed, Method::Ablation] {
+        for method in report_methods(outcomes) {
             let cells: Vec<String> = rates
                 .iter()
                 .map(|&rate| {
@@ -447,10 +516,15 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
                         .filter_map(|o| o.evaluations.get(k))
                         .flat_map(|e| e.rows.iter().filter(move |r| r.method == method && r.rate == rate))
                         .collect();
-                    let n = rows.len().max(1) as f64;
-                    let s = rows.iter().map(|r| r.summary.safety_pct.mean).sum::<f64>() / n;
-                    let ss = rows.iter().map(|r| r.summary.success_safety_pct.mean).sum::<f64>() / n;
-                    format!("{s:.1} / {ss:.1}")
+                    let across = |pick: fn(&sim::Summary) -> f64| {
+                        let stat = sim::Stat::of(&rows.iter().map(|r| pick(&r.summary)).collect::<Vec<_>>());
+                        if stat.n < 2 {
+                            format!("{:.1}", stat.mean)
+                        } else {
+                            format!("{:.1} ± {:.1}", stat.mean, stat.ci95_high - stat.mean)
+                        }
+                    };
+                    format!("{} / {}", across(|s| s.safety_pct.mean), across(|s| s.success_safety_pct.mean))
                 })
                 .collect();
             let _ = writeln!(md, "| {} | {} |", method.name(), cells.join(" | "));

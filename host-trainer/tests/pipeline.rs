@@ -8,8 +8,14 @@ use sim::EnvKind;
 #[test]
 fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
     let tmp = tempfile::tempdir().unwrap();
-    let options =
-        PipelineOptions { env: EnvKind::Nav1, seeds: 1, base_seed: 7, budget: Budget::Smoke, out: tmp.path().into() };
+    let options = PipelineOptions {
+        env: EnvKind::Nav1,
+        seeds: 1,
+        base_seed: 7,
+        budget: Budget::Smoke,
+        out: tmp.path().into(),
+        baselines: false,
+    };
     let report = run_pipeline(&options).unwrap();
     let text = std::fs::read_to_string(&report).unwrap();
     for needle in [
@@ -54,4 +60,17 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
     assert_eq!(mtime("task/best.safetensors"), before);
     assert_eq!(std::fs::read_to_string(seed.join("eval-aaa/results.csv")).unwrap(), first);
     assert_eq!(std::fs::read(seed.join("nav1-compact.bin")).unwrap(), model);
+
+    // With the baselines: six more runs per seed, the evaluations redone to include them (the
+    // AdvEx-RL rows unchanged: same seeded episodes), one report line each.
+    let report = run_pipeline(&PipelineOptions { baselines: true, ..options }).unwrap();
+    let text = std::fs::read_to_string(&report).unwrap();
+    for algo in ["lr", "sqrl", "rspo", "rcpo", "rp", "rrl-mf"] {
+        assert!(seed.join("baselines").join(algo).join("best.safetensors").exists(), "missing the {algo} run");
+        assert!(text.contains(&format!("| {algo} |")), "report lacks {algo}:\n{text}");
+    }
+    let with = std::fs::read_to_string(seed.join("eval-aaa/results.csv")).unwrap();
+    for line in first.lines() {
+        assert!(with.contains(line), "an AdvEx-RL row changed: {line}");
+    }
 }
