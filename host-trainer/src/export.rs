@@ -428,7 +428,9 @@ fn distill(
     let critic = TwinCritic::new(2, 2, options.compact_width, options.compact_layers, &mut rng, &device)?;
     let (_, high) = crate::safety::action_bounds(config.env)?;
     let max_action = [high[0] as f32, high[1] as f32];
-    let policy = SafetyPolicy::new(2, &max_action, options.compact_policy_width, 2, 0.1, &mut rng, &device)?;
+    let (offset, scale) = crate::shield::policy_input_norm(config.env);
+    let policy = SafetyPolicy::new(2, &max_action, options.compact_policy_width, 2, 0.1, &mut rng, &device)?
+        .with_input_norm(offset, scale)?;
     let mut vars = Vec::new();
     critic.vars("critic", &mut vars);
     let mut opt_critic = Adam::new(vars, AdamConfig::with_lr(1e-3));

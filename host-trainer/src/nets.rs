@@ -242,10 +242,13 @@ impl Actor {
 /// which is exactly what `shared-model` evaluates (`tanh(net(obs)) * max_action`).
 #[derive(Clone)]
 pub struct SafetyPolicy {
-    /// The mean network, before `tanh` (exported as is).
+    /// The mean network, before `tanh` (exported with the input normalisation folded into its
+    /// first layer, see [`Self::input_norm`]).
     pub net: Mlp,
     log_std: Var,
     max_action: Tensor,
+    /// `(offset, scale)`: the network sees `(obs - offset) * scale`.
+    input: Option<([f32; 2], Tensor, Tensor)>,
 }
 
 /// Lower clamp of the safety policy's log-std (the reference's `ln(1e-6)`).
@@ -267,12 +270,33 @@ impl SafetyPolicy {
         let net = Mlp::new(obs_dim, hidden, hidden_layers, act_dim, rng, device)?;
         let log_std = Var::from_tensor(&Tensor::full(init_std.ln() as f32, act_dim, device)?)?;
         let max_action = Tensor::from_slice(max_action, act_dim, device)?;
-        Ok(Self { net, log_std, max_action })
+        Ok(Self { net, log_std, max_action, input: None })
+    }
+
+    /// Feed the network `(obs - offset) * scale` instead of the raw observation. Raw navigation
+    /// coordinates (`x` near -50) drive a freshly initialised `tanh` output into saturation, where
+    /// its gradient vanishes and the policy stays the constant action it started as (measured:
+    /// seed 123457's nav2 safety policy answered `(+1, +1)` everywhere, into the block).
+    pub fn with_input_norm(mut self, offset: [f32; 2], scale: [f32; 2]) -> Result<Self> {
+        let device = self.max_action.device().clone();
+        self.input = Some((scale, Tensor::from_slice(&offset, 2, &device)?, Tensor::from_slice(&scale, 2, &device)?));
+        Ok(self)
+    }
+
+    /// `(offset, scale)` of [`Self::with_input_norm`], if any.
+    pub fn input_norm(&self) -> Option<([f32; 2], [f32; 2])> {
+        let (scale, offset, _) = self.input.as_ref()?;
+        let o: Vec<f32> = offset.to_vec1().ok()?;
+        Some(([o[0], o[1]], *scale))
     }
 
     /// The deterministic action `tanh(net(obs)) * max_action`, `[B, A]`.
     pub fn mean(&self, obs: &Tensor, detached: bool) -> Result<Tensor> {
-        Ok(self.net.forward(obs, detached)?.tanh()?.broadcast_mul(&self.max_action)?)
+        let x = match &self.input {
+            Some((_, offset, scale)) => obs.broadcast_sub(offset)?.broadcast_mul(scale)?,
+            None => obs.clone(),
+        };
+        Ok(self.net.forward(&x, detached)?.tanh()?.broadcast_mul(&self.max_action)?)
     }
 
     /// The clamped log-std `[A]`.

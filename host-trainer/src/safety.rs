@@ -153,6 +153,12 @@ pub struct SafetyConfig {
     pub checkpoint_every: usize,
     /// Checkpoints kept.
     pub keep_checkpoints: usize,
+    /// Feed the safety policy normalised observations (`shield::policy_input_norm`; folded into
+    /// the exported first layer). The reference feeds raw coordinates, which saturate the
+    /// policy's `tanh` from the first step (a deviation, see the README). Runs written before
+    /// the option existed trained without it.
+    #[serde(default)]
+    pub normalize_inputs: bool,
 }
 
 impl SafetyConfig {
@@ -197,6 +203,7 @@ impl SafetyConfig {
             monitor_threshold: reference_threshold(env),
             monitor_rate: 1.0,
             select_by: Selection::Shielded,
+            normalize_inputs: true,
             checkpoint_every: 20,
             keep_checkpoints: 2,
         }
@@ -301,7 +308,7 @@ impl SafetyAgent {
         let device = Device::Cpu;
         let (low, high) = action_bounds(config.env)?;
         let max_action = [high[0] as f32, high[1] as f32];
-        let policy = SafetyPolicy::new(
+        let mut policy = SafetyPolicy::new(
             OBS_DIM,
             &max_action,
             config.hidden,
@@ -310,6 +317,10 @@ impl SafetyAgent {
             rng,
             &device,
         )?;
+        if config.normalize_inputs {
+            let (offset, scale) = crate::shield::policy_input_norm(config.env);
+            policy = policy.with_input_norm(offset, scale)?;
+        }
         let critic = TwinCritic::new(OBS_DIM, 2, config.hidden, config.critic_layers, rng, &device)?;
         let adam = AdamConfig::with_lr(config.lr);
         let mut pv = Vec::new();

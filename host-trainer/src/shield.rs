@@ -98,8 +98,37 @@ pub fn float_networks(
         env: env.model_id(),
         spec: spec_for(env, threshold)?,
         critic: [mlp_layers(&critic.heads[0])?, mlp_layers(&critic.heads[1])?],
-        policy: mlp_layers(&policy.net)?,
+        policy: policy_layers(policy)?,
     })
+}
+
+/// The safety policy's layers as a function of the raw observation: an input normalisation
+/// `(obs - offset) * scale` is folded into the first layer (`w'[o][i] = w[o][i] * scale[i]`,
+/// `b'[o] = b[o] - sum_i w'[o][i] * offset[i]`), so `shared-model` sees one plain MLP.
+pub fn policy_layers(policy: &SafetyPolicy) -> Result<Vec<OwnedLayer>> {
+    let mut layers = mlp_layers(&policy.net)?;
+    if let (Some((offset, scale)), Some(first)) = (policy.input_norm(), layers.first_mut()) {
+        let in_dim = first.in_dim;
+        for o in 0..first.out_dim {
+            let row = &mut first.weights[o * in_dim..(o + 1) * in_dim];
+            let mut shift = 0.0f64;
+            for (i, w) in row.iter_mut().enumerate() {
+                *w *= scale[i];
+                shift += f64::from(*w) * f64::from(offset[i]);
+            }
+            first.bias[o] = (f64::from(first.bias[o]) - shift) as f32;
+        }
+    }
+    Ok(layers)
+}
+
+/// The safety policy's input normalisation for `env`: the working region mapped to about
+/// `[-1, 1]` (Navigation: `x` in `[-50, 0]`, `y` in `[-25, 25]`; the maze: its `+-0.3` arena).
+pub fn policy_input_norm(env: EnvKind) -> ([f32; 2], [f32; 2]) {
+    match env {
+        EnvKind::Nav1 | EnvKind::Nav2 => ([-25.0, 0.0], [1.0 / 25.0, 1.0 / 25.0]),
+        EnvKind::Maze => ([0.0, 0.0], [1.0 / 0.3, 1.0 / 0.3]),
+    }
 }
 
 #[cfg(test)]
@@ -113,7 +142,11 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let dev = Device::Cpu;
         let critic = TwinCritic::new(2, 2, 16, 3, &mut rng, &dev).unwrap();
-        let policy = SafetyPolicy::new(2, &[1.0, 1.0], 16, 2, 0.1, &mut rng, &dev).unwrap();
+        let (offset, scale) = policy_input_norm(EnvKind::Nav2);
+        let policy = SafetyPolicy::new(2, &[1.0, 1.0], 16, 2, 0.1, &mut rng, &dev)
+            .unwrap()
+            .with_input_norm(offset, scale)
+            .unwrap();
         let nets = float_networks(EnvKind::Nav2, &critic, &policy, 0.5).unwrap();
         let views = nets.views();
         let shield = views.shield::<MAX_WIDTH>().unwrap();
