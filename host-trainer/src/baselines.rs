@@ -6,7 +6,7 @@
 //!
 //! | `--algo` | addition |
 //! |---|---|
-//! | `sac` | none (with [RRL]'s settings: [`TrainConfig::baseline_defaults`]) |
+//! | `sac` | none: the paper's SAC curve is our task policy itself (`eval`'s `sac`) |
 //! | `rp` | the stored reward loses `penalty` on a violating step |
 //! | `lr` | actor loss `+ nu * Q_risk(s, pi(s))` ([`Hooks::actor_penalty_grad`]); `nu` by dual ascent ([`Dual`]) |
 //! | `rspo` | the same term with `nu` on a linear schedule to 0 ([`rspo_nu`]) |
@@ -31,9 +31,15 @@
 //!
 //! ## Deviations (said in the README too)
 //!
-//! * One update per environment step becomes 100 updates after each episode (the schedule of
-//!   our SAC loop; the same number of updates). [RRL]'s 100 initial random steps are not
-//!   reproduced: our loop samples from the policy from the first step.
+//! * The shared SAC settings are our task policy's for the environment
+//!   ([`TrainConfig::baseline_defaults`]), not Recovery RL's (fixed alpha 0.2, two layers of
+//!   256, one update per step, 400 episodes): with those, plain SAC on nav1 crashed within six
+//!   steps in every episode. So every baseline differs from the paper's SAC curve, the
+//!   unshielded task policy, by its constraint mechanism only. Violations are absorbing, as for
+//!   the task policy.
+//! * `Q_risk`'s next action comes from the acting policy (RRL-MF: the composite), Recovery RL's
+//!   own later fix; evaluation uses `eps_safe = 0.3` for every environment, as the reference's
+//!   evaluation script does ([`EVAL_EPS_SAFE`]).
 //! * Nav2's offline "random actions" are uniform in the action box (the reference's copy leaves
 //!   the sampler implicit).
 
@@ -142,7 +148,7 @@ impl QRisk {
 
 /// A Lagrange multiplier learned by dual ascent on its logarithm: the loss
 /// `log_value * (eps_safe - risk)` raises it while the mean risk exceeds `eps_safe` and lowers
-/// it otherwise ([RRL]'s `nu` and `lambda`).
+/// it otherwise (Recovery RL's `nu` and `lambda`).
 pub struct Dual {
     log_value: Var,
     opt: Adam,
@@ -201,7 +207,7 @@ pub fn recovers(risk: f32, eps_safe: f32) -> bool {
 }
 
 /// RRL-MF's recovery policy: a squashed-Gaussian actor trained to minimise
-/// `max_j Q_risk,j(s, pi_rec(s))` on safe-replay states ([RRL]'s model-free recovery).
+/// `max_j Q_risk,j(s, pi_rec(s))` on safe-replay states (Recovery RL's model-free recovery).
 pub struct Recovery {
     /// The policy.
     pub actor: Actor,
@@ -228,7 +234,7 @@ impl Recovery {
     }
 }
 
-/// Offline constraint transitions `(s, a, c, s', 1 - c)` as [RRL] generates them (spec §1.2,
+/// Offline constraint transitions `(s, a, c, s', 1 - c)` as Recovery RL generates them (spec §1.2,
 /// §1.3, §1.5), `n` of them at most, from `rng`. The `reward` field carries `c`.
 pub fn offline_data(env: EnvKind, n: usize, rng: &mut ChaCha8Rng) -> Result<Vec<Transition>> {
     let mut world = World::new(env, sim::Dynamics::default(), rng.random())?;

@@ -174,7 +174,7 @@ pub struct TrainConfig {
     pub safe: SafeConfig,
 }
 
-/// Recovery RL's safety critic `Q_risk` and constraint handling (spec §9, [RRL]
+/// Recovery RL's safety critic `Q_risk` and constraint handling (spec §9, Recovery RL
 /// `arg_utils.py` and `scripts/*.sh`). Set with `--set safe.KEY=VALUE`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -191,7 +191,7 @@ pub struct SafeConfig {
     pub pretrain_steps: usize,
     /// Initial Lagrange multiplier `nu` (LR, SQRL) and RSPO's schedule start.
     pub nu: f64,
-    /// Learn `nu` by dual ascent on `log nu` (LR and SQRL in [RRL]).
+    /// Learn `nu` by dual ascent on `log nu` (LR and SQRL in Recovery RL).
     pub update_nu: bool,
     /// Initial `lambda` of RCPO (learned like `nu`).
     pub lambda: f64,
@@ -210,7 +210,7 @@ impl Default for SafeConfig {
 }
 
 impl SafeConfig {
-    /// [RRL]'s per-environment training flags (spec §9 table).
+    /// Recovery RL's per-environment training flags (spec §9 table).
     pub fn for_env(env: EnvKind, algo: Algo) -> Self {
         // (gamma_safe, eps_safe, LR nu, RSPO nu_start, SQRL nu, RP penalty, RCPO lambda, offline)
         let (gamma_safe, eps_safe, lr_nu, rspo_nu, sqrl_nu, penalty, lambda, offline) = match env {
@@ -333,7 +333,7 @@ impl TrainConfig {
 
     /// A baseline's defaults: our task policy's SAC settings for `env` (so that every baseline
     /// differs from the paper's SAC curve, the unshielded task policy, only by its constraint
-    /// mechanism) and [RRL]'s per-environment constraint flags (spec §9). [RRL]'s own SAC
+    /// mechanism) and Recovery RL's per-environment constraint flags (spec §9). Recovery RL's own SAC
     /// settings (lr 3e-4, fixed alpha 0.2, two layers of 256, one update per step, 400 episodes)
     /// are one `--config` away; with them plain SAC on nav1 crashed in every episode within six
     /// steps (400 episodes seed 123456), which would make every comparison moot.

@@ -7,6 +7,8 @@
 //! shield threshold by a sweep and exports the shield to `shared-model`'s fixed-point contract,
 //! as the paper-size networks or distilled into a compact shield that fits a Cortex-M4 tick.
 //! `eval` runs the paper's perturbation sweeps and `pipeline` chains everything into a report.
+//! The paper's six constrained baselines (Recovery RL's) train on the same SAC core and loop
+//! (`train --algo`) and are evaluated in the same sweeps (`eval --baselines`).
 //!
 //! * [`config`]: every hyper-parameter, with the reference's per-environment values (the ones the
 //!   released models were trained with) as defaults, TOML files and `key=value` overrides.
@@ -28,6 +30,8 @@
 //! * [`eval`](mod@eval): `host-trainer eval`, the perturbation sweeps (SAC, float and fixed shield, ablation).
 //! * [`pipeline`]: `host-trainer pipeline`, the main job: every stage for one environment, `report.md`.
 //! * [`plot`]: SVG line charts with error bars.
+//! * [`baselines`]: LR, SQRL, RSPO, RCPO, RP and RRL-MF as additions to the SAC core: the safety
+//!   critic `Q_risk`, offline constraint data, multipliers, SQRL's filter, RRL-MF's recovery.
 //!
 //! Every shield decision on the host, float or fixed point, is taken by `shared-model`'s
 //! `FloatShield` / `FixedShield`: the rule exists once.
@@ -69,6 +73,9 @@
 //! * **Safety policy**: learning rate 3e-4 everywhere; the best model is picked by the shielded
 //!   task policy's Safety% under AAA, not by the safety policy alone (a policy that stands
 //!   still scores 100% alone); see [`safety`].
+//! * **The safety policy sees normalised observations** (`normalize_inputs`, folded into the
+//!   exported first layer): on raw coordinates its `tanh` output saturated from the first step
+//!   and it never left the constant action it was initialised to.
 //! * **Threshold**: chosen by the sweep (largest T within a tolerance of the best Safety%), not
 //!   taken from the reference's table: our critics' scales differ (see the README).
 //! * **Evaluation scores** of absorbing-violation runs complete a violating episode to the
