@@ -850,6 +850,32 @@ mod tests {
     use super::*;
     use crate::config::{Role, TrainConfig};
 
+    /// A fresh safety policy at paper width answers differently in different places and is
+    /// not saturated (its gradient is alive); on raw coordinates it was saturated (nav1:
+    /// `-0.997` at the start; checked by running this test with `normalize_inputs=false`), and
+    /// training could not move it.
+    #[test]
+    fn a_fresh_safety_policy_is_not_saturated() {
+        for env in [EnvKind::Nav1, EnvKind::Nav2, EnvKind::Maze] {
+            let overrides: Vec<String> =
+                ["task_run=\"t\"", "adversary_run=\"a\""].iter().map(|s| s.to_string()).collect();
+            let cfg = SafetyConfig::resolve(env, None, &overrides).unwrap();
+            let agent = SafetyAgent::new(&cfg, &mut ChaCha8Rng::seed_from_u64(5)).unwrap();
+            let states: Vec<[f32; 2]> = match env {
+                EnvKind::Maze => vec![[-0.2, 0.0], [0.0, 0.1], [0.2, -0.1]],
+                _ => vec![[-50.0, 0.0], [-25.0, 8.0], [-5.0, -3.0]],
+            };
+            let max = action_bounds(env).unwrap().1[0] as f32;
+            let flat: Vec<f32> = states.iter().flatten().copied().collect();
+            let obs = Tensor::from_vec(flat, (states.len(), 2), &Device::Cpu).unwrap();
+            let a: Vec<Vec<f32>> = agent.policy.mean(&obs, true).unwrap().to_vec2().unwrap();
+            for row in &a {
+                assert!(row.iter().all(|v| v.abs() < 0.95 * max), "{env}: saturated {a:?}");
+            }
+            assert!(a[0] != a[1] && a[1] != a[2], "{env}: the same action everywhere {a:?}");
+        }
+    }
+
     fn setup(extra: &[&str]) -> (SafetyAgent, Sac, Batch, Tensor, Tensor) {
         let adv_cfg = TrainConfig::resolve(EnvKind::Nav2, Role::Adversary, None, &["hidden=8".into()]).unwrap();
         let adversary = Sac::new(&adv_cfg, &mut ChaCha8Rng::seed_from_u64(1)).unwrap();
