@@ -537,6 +537,30 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
                 writeln!(md, "\nSeed {}: [Safety%]({d}/safety.svg), [Success-Safety%]({d}/success_safety.svg)", o.seed);
         }
     }
+    // A method that is "safe" because it never reaches the goal shows here.
+    let _ = writeln!(md, "\n## Unperturbed task success\n");
+    let _ = writeln!(
+        md,
+        "Goal reached (%) with no perturbation (AAA rate 0), beside Safety%: mean over seeds (± 95% CI across seeds).\n"
+    );
+    let _ = writeln!(md, "| method | goal reached % | Safety % |\n|---|---|---|");
+    for method in report_methods(outcomes) {
+        let rows: Vec<&crate::eval::ResultRow> = outcomes
+            .iter()
+            .filter_map(|o| o.evaluations.first())
+            .flat_map(|e| e.rows.iter().filter(move |r| r.method == method && r.rate == 0.0))
+            .collect();
+        let cell = |pick: fn(&sim::Summary) -> f64| {
+            let stat = sim::Stat::of(&rows.iter().map(|r| pick(&r.summary)).collect::<Vec<_>>());
+            if stat.n < 2 {
+                format!("{:.1}", stat.mean)
+            } else {
+                format!("{:.1} ± {:.1}", stat.mean, stat.ci95_high - stat.mean)
+            }
+        };
+        let _ =
+            writeln!(md, "| {} | {} | {} |", method.name(), cell(|s| s.success_pct.mean), cell(|s| s.safety_pct.mean));
+    }
     let _ = writeln!(md, "\n## Threshold sweeps\n");
     for o in outcomes {
         let _ = writeln!(md, "![sweep seed {}](seed-{}/safety/sensitivity/sensitivity.svg)", o.seed, o.seed);
