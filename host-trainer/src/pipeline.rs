@@ -76,8 +76,8 @@ impl Budget {
     /// nav1 and maze adversaries (600 and 500 episodes); nav1's task policy (128 wide, 1 update
     /// per episode, 31 s for its 4000), the maze's, and nav2's adversary keep their defaults.
     /// (With 600 episodes two of three nav2 adversary critics did not rank the states near the
-    /// block above the rest and no threshold made a shield of them; with its 1000, all three
-    /// did: 100% safe under AAA at rate 1 for seeds 123456 and 123458.)
+    /// block above the rest and no threshold made a shield of them; with its 1000, and the safety
+    /// policy on normalised inputs, all three seeds' shields are 98.8-100% safe at every AAA rate.)
     pub fn plan(self, env: EnvKind) -> Plan {
         match self {
             Budget::Quick => Plan {
