@@ -35,12 +35,6 @@ pub fn round_shift(acc: i64, shift: u8) -> i64 {
 /// Largest magnitude of a bias (checked at load): keeps `dot + bias + rounding` inside `i64`.
 pub const BIAS_LIMIT: i64 = 1 << 61;
 
-/// Saturate to the `i16` range.
-#[inline]
-pub fn saturate_i16(v: i64) -> i16 {
-    v.clamp(i64::from(i16::MIN), i64::from(i16::MAX)) as i16
-}
-
 /// Saturate to the `i32` range.
 #[inline]
 pub fn saturate_i32(v: i64) -> i32 {
@@ -115,11 +109,11 @@ pub fn to_real(value: i32, frac: u8) -> f32 {
     libm::ldexpf(value as f32, i32::from(frac).wrapping_neg())
 }
 
-/// Right shift of output channel `o`: `in_frac + w_frac - out_frac`, clamped to `0..=MAX_SHIFT`.
+/// Right shift of output channel `o`: `in_frac + w_frac - out_frac`, not yet clamped (validated
+/// models keep it in `0..=MAX_SHIFT`; [`requantize`] clamps whatever reaches its general path).
 #[inline]
-pub fn channel_shift(layer: &LayerData<'_>, weight_frac: u8) -> u8 {
-    let s = i32::from(layer.in_frac).saturating_add(i32::from(weight_frac)).saturating_sub(i32::from(layer.out_frac));
-    s.clamp(0, i32::from(MAX_SHIFT)) as u8
+pub fn channel_shift(layer: &LayerData<'_>, weight_frac: u8) -> i32 {
+    i32::from(layer.in_frac).wrapping_add(i32::from(weight_frac)).wrapping_sub(i32::from(layer.out_frac))
 }
 
 /// `round_shift(acc, shift)` saturated to `i32`, for accumulators below `2^62` in magnitude.
@@ -129,7 +123,7 @@ pub fn channel_shift(layer: &LayerData<'_>, weight_frac: u8) -> u8 {
 /// whenever it can: from the high word when `s - 1 >= 32` (the first layer, whose inputs carry
 /// 24 fraction bits), from the low word when the accumulator fits `i32` (every later layer).
 /// Only a wide accumulator with a small shift needs the 64-bit shift. All three paths give
-/// [`round_shift`]'s integer (tested); the DSP kernel runs the same steps in assembly.
+/// [`round_shift`]'s integer (tested).
 #[inline]
 pub fn requantize_i32(acc: i64, shift: u8) -> i32 {
     let shift = shift.min(MAX_SHIFT);
@@ -160,10 +154,16 @@ pub const SAT_RELU: u8 = 2;
 /// [`requantize_i32`], then the saturation `SAT` ([`SAT_I32`], [`SAT_I16`], [`SAT_RELU`]).
 #[inline]
 pub fn requantize<const SAT: u8>(acc: i64, shift: u8) -> i32 {
+    if SAT == SAT_I32 { requantize_i32(acc, shift) } else { saturate::<SAT>(requantize_narrow(acc, shift)) }
+}
+
+/// The saturation `SAT` of a requantised value.
+#[inline(always)]
+fn saturate<const SAT: u8>(v: i32) -> i32 {
     match SAT {
-        SAT_I16 => requantize_narrow(acc, shift).clamp(i32::from(i16::MIN), i32::from(i16::MAX)),
-        SAT_RELU => requantize_narrow(acc, shift).clamp(0, i32::from(i16::MAX)),
-        _ => requantize_i32(acc, shift),
+        SAT_I16 => v.clamp(i32::from(i16::MIN), i32::from(i16::MAX)),
+        SAT_RELU => v.clamp(0, i32::from(i16::MAX)),
+        _ => v,
     }
 }
 
@@ -227,7 +227,7 @@ fn accumulate_i16(rows: &[u8], row_bytes: usize, biases: &[u8], x: &[i16], acc: 
     done
 }
 
-/// [`requantize`] with the unclamped shift `in_frac + w_frac - out_frac`, and the fast path
+/// [`requantize`] with the unclamped [`channel_shift`], and the fast path
 /// inline: an accumulator that fits `i32` with a shift in `1..=32` needs one 32-bit shift.
 #[inline(always)]
 fn requantize_channel<const SAT: u8>(acc: i64, shift: i32) -> i32 {
@@ -236,12 +236,7 @@ fn requantize_channel<const SAT: u8>(acc: i64, shift: i32) -> i32 {
     let s1 = shift.wrapping_sub(1) as u32;
     if s1 < 32 && hi == lo.wrapping_shr(31) {
         let t = lo.wrapping_shr(s1);
-        let v = t.wrapping_shr(1).wrapping_add(t & 1);
-        return match SAT {
-            SAT_I16 => v.clamp(i32::from(i16::MIN), i32::from(i16::MAX)),
-            SAT_RELU => v.clamp(0, i32::from(i16::MAX)),
-            _ => v,
-        };
+        return saturate::<SAT>(t.wrapping_shr(1).wrapping_add(t & 1));
     }
     requantize::<SAT>(acc, shift.clamp(0, i32::from(MAX_SHIFT)) as u8)
 }
@@ -362,7 +357,7 @@ mod dsp {
     }
 }
 
-/// As [`dot_i16`] for 4-byte weights. [`crate::Model::parse`] has checked that every one is
+/// As [`dot_i16_portable`] for 4-byte weights. [`crate::Model::parse`] has checked that every one is
 /// within `+-WIDE_WEIGHT_LIMIT`, which the overflow analysis of [`Activation`] relies on.
 #[inline]
 fn dot_wide<X: Activation>(row: &[u8], x: &[X]) -> i64 {
@@ -418,7 +413,8 @@ fn layer_into<X: Activation, const SAT: u8, Y>(
     if row_bytes == 0 {
         return;
     }
-    let base = i32::from(layer.in_frac).wrapping_sub(i32::from(layer.out_frac));
+    // `channel_shift(layer, f)`, its per-layer part hoisted out of the row loops.
+    let base = channel_shift(layer, 0);
     let shift = |f: u8| base.wrapping_add(i32::from(f));
     if let (false, Some(x)) = (wide, X::as_i16(x)) {
         let chunks = layer
