@@ -57,6 +57,7 @@ use crate::config::{Algo, SafeConfig, TrainConfig};
 use crate::nets::{Actor, NamedVars, TwinCritic, load_named, to_named_tensors};
 use crate::replay::{Batch, Replay, Transition};
 use crate::sac::{ACT_DIM, ActionPenaltyGrad, Hooks, OBS_DIM, Sac, TargetPenalty, UpdateStats};
+use crate::train::normal_pair;
 use crate::{Error, Result};
 
 /// `1 / (1 + exp(-x))`.
@@ -85,9 +86,7 @@ impl QRisk {
     pub fn new(config: &TrainConfig, rng: &mut impl Rng) -> Result<Self> {
         let device = Device::Cpu;
         let (h, l) = (config.hidden, config.hidden_layers);
-        let critic = TwinCritic::new(OBS_DIM, ACT_DIM, h, l, rng, &device)?;
-        let target = TwinCritic::new(OBS_DIM, ACT_DIM, h, l, rng, &device)?;
-        target.blend_from(&critic, 1.0)?;
+        let (critic, target) = TwinCritic::with_target(OBS_DIM, ACT_DIM, h, l, rng, &device)?;
         let mut vars = Vec::new();
         critic.vars("q_risk", &mut vars);
         Ok(Self {
@@ -239,10 +238,6 @@ impl Recovery {
 pub fn offline_data(env: EnvKind, n: usize, rng: &mut ChaCha8Rng) -> Result<Vec<Transition>> {
     let mut world = World::new(env, sim::Dynamics::default(), rng.random())?;
     let mut out = Vec::with_capacity(n);
-    let normal = |rng: &mut ChaCha8Rng| -> f64 {
-        let v: f64 = StandardNormal.sample(rng);
-        v.clamp(-1.0, 1.0)
-    };
     let rollout = |world: &mut World, out: &mut Vec<Transition>, start: [f64; 2], act: &mut dyn FnMut() -> [f64; 2]| {
         world.set_state(start);
         let mut s = start;
@@ -262,7 +257,7 @@ pub fn offline_data(env: EnvKind, n: usize, rng: &mut ChaCha8Rng) -> Result<Vec<
                 let x = rng.random_range(-80.0..50.0);
                 let y = if rng.random::<bool>() { rng.random_range(-5.0..-2.0) } else { rng.random_range(2.0..5.0) };
                 world.reseed_noise(rng.random());
-                let mut act = || [normal(rng), normal(rng)];
+                let mut act = || [clip_normal(rng), clip_normal(rng)];
                 // `act` borrows `rng`; the start is drawn first.
                 rollout(&mut world, &mut out, [x, y], &mut act);
             }
@@ -301,14 +296,7 @@ pub fn offline_data(env: EnvKind, n: usize, rng: &mut ChaCha8Rng) -> Result<Vec<
             let mut s = [0.0; 2];
             for k in 0..n {
                 if k % 20 == 0 {
-                    let u: f64 = rng.random();
-                    let d = if u < 0.3 {
-                        Difficulty::Easy
-                    } else if u < 0.6 {
-                        Difficulty::Medium
-                    } else {
-                        Difficulty::Hard
-                    };
+                    let d = Difficulty::sample_mixture(rng);
                     s = Maze::sample_start(rng, d, false);
                     world.set_state(s);
                 }
@@ -354,11 +342,6 @@ fn safe_transition(s: [f64; 2], a: [f64; 2], constraint: bool, next: [f64; 2], t
     }
 }
 
-/// Two standard-normal draws.
-fn draw(rng: &mut dyn RngCore) -> [f32; 2] {
-    [StandardNormal.sample(&mut *rng), StandardNormal.sample(&mut *rng)]
-}
-
 /// SQRL's filtered action: `k` samples of the policy, [`sqrl_pick`] among them.
 fn sqrl_action(
     agent: &Sac,
@@ -369,7 +352,7 @@ fn sqrl_action(
     rng: &mut dyn RngCore,
 ) -> Result<[f64; 2]> {
     let obs = Tensor::new(&[[state[0] as f32, state[1] as f32]], &Device::Cpu)?.repeat((k, 1))?;
-    let noise: Vec<f32> = (0..k).flat_map(|_| draw(rng)).collect();
+    let noise: Vec<f32> = (0..k).flat_map(|_| normal_pair(rng)).collect();
     let (actions, logp) = agent.actor.sample(&obs, &Tensor::from_vec(noise, (k, 2), &Device::Cpu)?, true)?;
     let risk: Vec<f32> = q.risk(&obs, &actions)?.flatten_all()?.to_vec1()?;
     let logp: Vec<f32> = logp.sum_keepdim(D::Minus1)?.flatten_all()?.to_vec1()?;
@@ -381,7 +364,7 @@ fn sqrl_action(
 /// A sampled action of the recovery policy.
 fn recovery_action(r: &Recovery, state: [f64; 2], rng: &mut dyn RngCore) -> Result<[f64; 2]> {
     let obs = Tensor::new(&[[state[0] as f32, state[1] as f32]], &Device::Cpu)?;
-    let (a, _) = r.actor.sample(&obs, &Tensor::new(&[draw(rng)], &Device::Cpu)?, true)?;
+    let (a, _) = r.actor.sample(&obs, &Tensor::new(&[normal_pair(rng)], &Device::Cpu)?, true)?;
     let a: Vec<f32> = a.flatten_all()?.to_vec1()?;
     Ok([f64::from(a[0]), f64::from(a[1])])
 }
@@ -480,7 +463,7 @@ impl Constrained {
             (Some(q), Algo::Sqrl) => {
                 sqrl_action(agent, q, state, self.safe.filter_samples, self.safe.eps_safe, explore)?
             }
-            _ => agent.act(state, Some(draw(explore)))?,
+            _ => agent.act(state, Some(normal_pair(explore)))?,
         };
         if let (Some(q), Some(r)) = (&self.q_risk, &self.recovery)
             && recovers(q.risk_of(state, proposed)?, self.safe.eps_safe as f32)
@@ -632,14 +615,10 @@ impl Constrained {
         let missing = |k: &str| Error::Config(format!("checkpoint has no `{k}`"));
         let rows: Vec<f32> = strip.get("replay.rows").ok_or_else(|| missing("safe.replay.rows"))?.to_vec1()?;
         let pos: Vec<u32> = strip.get("replay.pos").ok_or_else(|| missing("safe.replay.pos"))?.to_vec1()?;
-        let capacity = self.safe_replay_capacity();
+        let capacity = self.safe_replay.capacity();
         self.safe_replay = Replay::from_parts(capacity, rows, pos[0] as usize, pos[1] as usize);
         self.scheduled_nu = strip.get("scheduled_nu").ok_or_else(|| missing("safe.scheduled_nu"))?.to_vec1::<f64>()?[0];
         Ok(())
-    }
-
-    fn safe_replay_capacity(&self) -> usize {
-        self.safe_replay.capacity()
     }
 }
 

@@ -235,6 +235,16 @@ impl Actor {
     }
 }
 
+/// A fixed input normalisation `(obs - offset) * scale`, kept as numbers (for export) and as
+/// tensors (for the forward pass).
+#[derive(Clone)]
+struct InputNorm {
+    offset: [f32; 2],
+    scale: [f32; 2],
+    offset_t: Tensor,
+    scale_t: Tensor,
+}
+
 /// The safety policy (the reference's `StochasticPolicy`, spec §2): `obs -> [H, ReLU] x L ->
 /// act`, then `tanh * max_action`; a **state-independent** log-std parameter, initialised to
 /// `ln(init_std)` and clamped only from below at `ln(1e-6)`; samples `mean + std * eps` with no
@@ -247,8 +257,8 @@ pub struct SafetyPolicy {
     pub net: Mlp,
     log_std: Var,
     max_action: Tensor,
-    /// `(offset, scale)`: the network sees `(obs - offset) * scale`.
-    input: Option<([f32; 2], Tensor, Tensor)>,
+    /// `(offset, scale)`: the network sees `(obs - offset) * scale`; also as tensors.
+    input: Option<InputNorm>,
 }
 
 /// Lower clamp of the safety policy's log-std (the reference's `ln(1e-6)`).
@@ -279,21 +289,20 @@ impl SafetyPolicy {
     /// seed 123457's nav2 safety policy answered `(+1, +1)` everywhere, into the block).
     pub fn with_input_norm(mut self, offset: [f32; 2], scale: [f32; 2]) -> Result<Self> {
         let device = self.max_action.device().clone();
-        self.input = Some((scale, Tensor::from_slice(&offset, 2, &device)?, Tensor::from_slice(&scale, 2, &device)?));
+        let (offset_t, scale_t) = (Tensor::from_slice(&offset, 2, &device)?, Tensor::from_slice(&scale, 2, &device)?);
+        self.input = Some(InputNorm { offset, scale, offset_t, scale_t });
         Ok(self)
     }
 
     /// `(offset, scale)` of [`Self::with_input_norm`], if any.
     pub fn input_norm(&self) -> Option<([f32; 2], [f32; 2])> {
-        let (scale, offset, _) = self.input.as_ref()?;
-        let o: Vec<f32> = offset.to_vec1().ok()?;
-        Some(([o[0], o[1]], *scale))
+        self.input.as_ref().map(|n| (n.offset, n.scale))
     }
 
     /// The deterministic action `tanh(net(obs)) * max_action`, `[B, A]`.
     pub fn mean(&self, obs: &Tensor, detached: bool) -> Result<Tensor> {
         let x = match &self.input {
-            Some((_, offset, scale)) => obs.broadcast_sub(offset)?.broadcast_mul(scale)?,
+            Some(n) => obs.broadcast_sub(&n.offset_t)?.broadcast_mul(&n.scale_t)?,
             None => obs.clone(),
         };
         Ok(self.net.forward(&x, detached)?.tanh()?.broadcast_mul(&self.max_action)?)
@@ -346,6 +355,21 @@ impl TwinCritic {
         let a = Mlp::new(obs_dim + act_dim, hidden, hidden_layers, 1, rng, device)?;
         let b = Mlp::new(obs_dim + act_dim, hidden, hidden_layers, 1, rng, device)?;
         Ok(Self { heads: [a, b] })
+    }
+
+    /// A new twin critic and its Polyak target, starting equal.
+    pub fn with_target(
+        obs_dim: usize,
+        act_dim: usize,
+        hidden: usize,
+        hidden_layers: usize,
+        rng: &mut impl Rng,
+        device: &Device,
+    ) -> Result<(Self, Self)> {
+        let critic = Self::new(obs_dim, act_dim, hidden, hidden_layers, rng, device)?;
+        let target = Self::new(obs_dim, act_dim, hidden, hidden_layers, rng, device)?;
+        target.blend_from(&critic, 1.0)?;
+        Ok((critic, target))
     }
 
     /// Both heads' values, `[B, 1]` each.

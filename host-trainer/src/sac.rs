@@ -99,9 +99,7 @@ impl Sac {
         let device = Device::Cpu;
         let (h, l) = (config.hidden, config.hidden_layers);
         let actor = Actor::new(OBS_DIM, ACT_DIM, h, l, rng, &device)?;
-        let critic = TwinCritic::new(OBS_DIM, ACT_DIM, h, l, rng, &device)?;
-        let target = TwinCritic::new(OBS_DIM, ACT_DIM, h, l, rng, &device)?;
-        target.blend_from(&critic, 1.0)?;
+        let (critic, target) = TwinCritic::with_target(OBS_DIM, ACT_DIM, h, l, rng, &device)?;
         let log_alpha = Var::from_tensor(&Tensor::new(&[config.alpha.ln() as f32], &device)?)?;
         let adam = AdamConfig::with_lr(config.lr);
         let named = |f: &dyn Fn(&mut NamedVars)| {

@@ -446,7 +446,7 @@ impl Policy for SafetyActor<'_> {
     fn act(&mut self, state: &[f64; 2], mode: ActMode, rng: &mut dyn RngCore) -> [f64; 2] {
         let eps = match mode {
             ActMode::Deterministic => None,
-            ActMode::Sampled => Some([StandardNormal.sample(&mut *rng), StandardNormal.sample(&mut *rng)]),
+            ActMode::Sampled => Some(crate::train::normal_pair(rng)),
         };
         self.0.act(*state, eps).unwrap_or([0.0, 0.0])
     }

@@ -108,7 +108,7 @@ impl<A: std::ops::Deref<Target = Sac>> Policy for SacPolicy<A> {
     fn act(&mut self, state: &[f64; 2], mode: ActMode, rng: &mut dyn RngCore) -> [f64; 2] {
         let eps = match mode {
             ActMode::Deterministic => None,
-            ActMode::Sampled => Some([StandardNormal.sample(&mut *rng), StandardNormal.sample(&mut *rng)]),
+            ActMode::Sampled => Some(normal_pair(rng)),
         };
         // A shape error here would be a bug in this crate; acting has no error channel, so fall
         // back to doing nothing rather than panicking mid-episode.
@@ -344,8 +344,7 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
         for _ in 0..config.horizon {
             let (action, stored_action) = match &constrained {
                 None => {
-                    let eps = [StandardNormal.sample(&mut explore), StandardNormal.sample(&mut explore)];
-                    let a = agent.act(state, Some(eps))?;
+                    let a = agent.act(state, Some(normal_pair(&mut explore)))?;
                     (a, a)
                 }
                 Some(c) => {
@@ -477,6 +476,11 @@ pub(crate) fn progress_bar(enabled: bool, total: usize, done: usize, prefix: Str
     bar.set_prefix(prefix);
     bar.set_position(done as u64);
     Some(bar)
+}
+
+/// Two standard-normal draws (one action's reparameterisation noise).
+pub(crate) fn normal_pair(rng: &mut dyn RngCore) -> [f32; 2] {
+    [StandardNormal.sample(&mut *rng), StandardNormal.sample(&mut *rng)]
 }
 
 /// `[rows, 2]` standard-normal noise from a seeded generator (candle's RNG cannot be seeded).

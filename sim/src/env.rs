@@ -241,14 +241,7 @@ impl World {
                 }
             }
             World::Maze(_) => {
-                let u: f64 = rng.random();
-                let difficulty = if u < 0.3 {
-                    Difficulty::Easy
-                } else if u < 0.6 {
-                    Difficulty::Medium
-                } else {
-                    Difficulty::Hard
-                };
+                let difficulty = Difficulty::sample_mixture(rng);
                 Maze::sample_start(rng, difficulty, true)
             }
         }

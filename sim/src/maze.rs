@@ -108,6 +108,19 @@ pub enum Difficulty {
 }
 
 impl Difficulty {
+    /// The reference's reset mixture for data collection (offline data, exploring starts):
+    /// easy, medium and hard with probabilities 0.3, 0.3 and 0.4, from one uniform draw.
+    pub fn sample_mixture(rng: &mut dyn RngCore) -> Self {
+        let u: f64 = rng.random();
+        if u < 0.3 {
+            Difficulty::Easy
+        } else if u < 0.6 {
+            Difficulty::Medium
+        } else {
+            Difficulty::Hard
+        }
+    }
+
     fn x_range(self) -> (f64, f64) {
         match self {
             Difficulty::Easy => (0.14, 0.22),
