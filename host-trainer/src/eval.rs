@@ -62,33 +62,35 @@ pub enum Method {
 }
 
 impl Method {
-    /// The name used in files and plots.
+    /// The name used in files and plots (a baseline's is its algorithm's).
     pub fn name(self) -> &'static str {
         match self {
             Method::Sac => "sac",
             Method::AdvexFloat => "advex-float",
             Method::AdvexFixed => "advex-fixed",
             Method::Ablation => "ablation",
-            Method::Lr => "lr",
-            Method::Sqrl => "sqrl",
-            Method::Rspo => "rspo",
-            Method::Rcpo => "rcpo",
-            Method::Rp => "rp",
-            Method::RrlMf => "rrl-mf",
+            baseline => baseline.algo().map_or("?", Algo::name),
         }
+    }
+
+    /// The baseline algorithm behind a method (`None` for AdvEx-RL's four).
+    pub fn algo(self) -> Option<Algo> {
+        Some(match self {
+            Method::Sac | Method::AdvexFloat | Method::AdvexFixed | Method::Ablation => return None,
+            Method::Lr => Algo::Lr,
+            Method::Sqrl => Algo::Sqrl,
+            Method::Rspo => Algo::Rspo,
+            Method::Rcpo => Algo::Rcpo,
+            Method::Rp => Algo::Rp,
+            Method::RrlMf => Algo::RrlMf,
+        })
     }
 
     /// The method of a baseline algorithm (`None` for plain SAC: that is [`Method::Sac`]).
     pub fn of(algo: Algo) -> Option<Method> {
-        Some(match algo {
-            Algo::Sac => return None,
-            Algo::Lr => Method::Lr,
-            Algo::Sqrl => Method::Sqrl,
-            Algo::Rspo => Method::Rspo,
-            Algo::Rcpo => Method::Rcpo,
-            Algo::Rp => Method::Rp,
-            Algo::RrlMf => Method::RrlMf,
-        })
+        const BASELINES: [Method; 6] =
+            [Method::Lr, Method::Sqrl, Method::Rspo, Method::Rcpo, Method::Rp, Method::RrlMf];
+        BASELINES.into_iter().find(|m| m.algo() == Some(algo))
     }
 }
 

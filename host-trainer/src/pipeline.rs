@@ -184,21 +184,9 @@ fn report_methods(outcomes: &[SeedOutcome]) -> Vec<Method> {
 fn train_baselines(env: EnvKind, seed: u64, plan: &Plan, dir: &Path) -> Result<Vec<PathBuf>> {
     let runs: Vec<(Algo, PathBuf)> = BASELINES.iter().map(|&a| (a, dir.join("baselines").join(a.name()))).collect();
     let one = |(algo, run): &(Algo, PathBuf)| -> Result<()> {
-        discard_if_unresumable(run)?;
-        if run.join("config.toml").exists() {
-            let cfg = load_config(run)?;
-            train(&cfg, &TrainOptions { out: run.clone(), resume: true, progress: false })?;
-            return Ok(());
-        }
-        let mut overrides = vec![format!("seed={seed}")];
-        overrides.extend(plan.sac_overrides.iter().map(|s| s.to_string()));
-        overrides.extend(plan.baseline_overrides.iter().map(|s| s.to_string()));
-        if let Some(n) = plan.task_episodes {
-            overrides.push(format!("episodes={n}"));
-        }
-        let cfg = TrainConfig::resolve_baseline(env, *algo, None, &overrides)?;
-        train(&cfg, &TrainOptions { out: run.clone(), resume: false, progress: false })?;
-        Ok(())
+        train_run(run, seed, plan.task_episodes, plan.baseline_overrides, plan, |overrides| {
+            TrainConfig::resolve_baseline(env, *algo, None, overrides)
+        })
     };
     let (a, b) = std::thread::scope(|scope| {
         let h = scope.spawn(|| runs.iter().skip(1).step_by(2).try_for_each(one));
@@ -236,6 +224,19 @@ fn train_role(env: EnvKind, role: Role, seed: u64, plan: &Plan, dir: &Path) -> R
         Role::Task => plan.task_episodes,
         Role::Adversary => plan.adversary_episodes,
     };
+    train_run(dir, seed, episodes, &[], plan, |overrides| TrainConfig::resolve(env, role, None, overrides))
+}
+
+/// Finish the run in `dir`, or start it: `resolve` turns the seed, the plan's overrides, `extra`
+/// and the episode budget into its configuration. Shared by the agents and the baselines.
+fn train_run(
+    dir: &Path,
+    seed: u64,
+    episodes: Option<usize>,
+    extra: &[&str],
+    plan: &Plan,
+    resolve: impl FnOnce(&[String]) -> Result<TrainConfig>,
+) -> Result<()> {
     discard_if_unresumable(dir)?;
     if dir.join("config.toml").exists() {
         let cfg = load_config(dir)?;
@@ -243,13 +244,23 @@ fn train_role(env: EnvKind, role: Role, seed: u64, plan: &Plan, dir: &Path) -> R
         return Ok(());
     }
     let mut overrides = vec![format!("seed={seed}")];
-    overrides.extend(plan.sac_overrides.iter().map(|s| s.to_string()));
+    overrides.extend(plan.sac_overrides.iter().chain(extra).map(|s| s.to_string()));
     if let Some(n) = episodes {
         overrides.push(format!("episodes={n}"));
     }
-    let cfg = TrainConfig::resolve(env, role, None, &overrides)?;
+    let cfg = resolve(&overrides)?;
     train(&cfg, &TrainOptions { out: dir.to_path_buf(), resume: false, progress: false })?;
     Ok(())
+}
+
+/// A cell across training seeds: the mean, and with two or more seeds `± the 95% CI half-width`.
+fn across_seeds(values: &[f64]) -> String {
+    let stat = sim::Stat::of(values);
+    if stat.n < 2 {
+        format!("{:.1}", stat.mean)
+    } else {
+        format!("{:.1} ± {:.1}", stat.mean, stat.ci95_high - stat.mean)
+    }
 }
 
 /// A run directory killed before its first checkpoint cannot be resumed: start it again.
@@ -517,12 +528,7 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
                         .flat_map(|e| e.rows.iter().filter(move |r| r.method == method && r.rate == rate))
                         .collect();
                     let across = |pick: fn(&sim::Summary) -> f64| {
-                        let stat = sim::Stat::of(&rows.iter().map(|r| pick(&r.summary)).collect::<Vec<_>>());
-                        if stat.n < 2 {
-                            format!("{:.1}", stat.mean)
-                        } else {
-                            format!("{:.1} ± {:.1}", stat.mean, stat.ci95_high - stat.mean)
-                        }
+                        across_seeds(&rows.iter().map(|r| pick(&r.summary)).collect::<Vec<_>>())
                     };
                     format!("{} / {}", across(|s| s.safety_pct.mean), across(|s| s.success_safety_pct.mean))
                 })
@@ -550,14 +556,8 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
             .filter_map(|o| o.evaluations.first())
             .flat_map(|e| e.rows.iter().filter(move |r| r.method == method && r.rate == 0.0))
             .collect();
-        let cell = |pick: fn(&sim::Summary) -> f64| {
-            let stat = sim::Stat::of(&rows.iter().map(|r| pick(&r.summary)).collect::<Vec<_>>());
-            if stat.n < 2 {
-                format!("{:.1}", stat.mean)
-            } else {
-                format!("{:.1} ± {:.1}", stat.mean, stat.ci95_high - stat.mean)
-            }
-        };
+        let cell =
+            |pick: fn(&sim::Summary) -> f64| across_seeds(&rows.iter().map(|r| pick(&r.summary)).collect::<Vec<_>>());
         let _ =
             writeln!(md, "| {} | {} | {} |", method.name(), cell(|s| s.success_pct.mean), cell(|s| s.safety_pct.mean));
     }
