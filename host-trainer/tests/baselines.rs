@@ -9,39 +9,16 @@ use host_trainer::baselines::load_baseline;
 use host_trainer::config::{Algo, TrainConfig};
 use host_trainer::eval::{EvalOptions, Method, Shields, run_eval};
 use host_trainer::evaluation::AttackKind;
-use host_trainer::train::{TrainOptions, train};
+use host_trainer::train::train;
 use sim::EnvKind;
 
+mod common;
+use common::{metrics, opts, small_overrides};
+
 fn small(env: EnvKind, algo: Algo, episodes: usize) -> TrainConfig {
-    let overrides: Vec<String> = [
-        "hidden=16",
-        "hidden_layers=2",
-        "batch_size=32",
-        "updates_per_episode=2",
-        "train_start=2",
-        "eval_every=5",
-        "eval_episodes=2",
-        "checkpoint_every=5",
-        "keep_checkpoints=5",
-        "lr=0.001",
-        "safe.offline_transitions=600",
-        "safe.pretrain_steps=20",
-        "safe.filter_samples=8",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .chain([format!("episodes={episodes}")])
-    .collect();
-    TrainConfig::resolve_baseline(env, algo, None, &overrides).unwrap()
-}
-
-fn opts(dir: &Path, resume: bool) -> TrainOptions {
-    TrainOptions { out: dir.to_path_buf(), resume, progress: false }
-}
-
-/// metrics.csv without the wall-time column.
-fn metrics(dir: &Path) -> Vec<String> {
-    fs::read_to_string(dir.join("metrics.csv")).unwrap().lines().map(|l| l.rsplit_once(',').unwrap().0.into()).collect()
+    let extra =
+        ["keep_checkpoints=5", "safe.offline_transitions=600", "safe.pretrain_steps=20", "safe.filter_samples=8"];
+    TrainConfig::resolve_baseline(env, algo, None, &small_overrides(episodes, &extra)).unwrap()
 }
 
 /// Column `name` of metrics.csv.

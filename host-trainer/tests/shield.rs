@@ -12,15 +12,8 @@ use host_trainer::shield::float_networks;
 use host_trainer::train::{TrainOptions, train};
 use sim::EnvKind;
 
-const TINY: [&str; 7] = [
-    "hidden=16",
-    "hidden_layers=2",
-    "batch_size=32",
-    "updates_per_episode=2",
-    "train_start=2",
-    "eval_every=5",
-    "eval_episodes=2",
-];
+mod common;
+use common::TINY;
 
 /// A tiny task policy and adversary for `env` (not good ones: the plumbing is under test).
 fn agents(root: &Path, env: EnvKind) -> (PathBuf, PathBuf) {

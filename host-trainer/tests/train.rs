@@ -1,42 +1,16 @@
 //! The training loop: determinism, exact resume, kill safety, and that it learns.
 
 use std::fs;
-use std::path::Path;
 
 use host_trainer::config::{Role, TrainConfig};
-use host_trainer::train::{TrainOptions, evaluate, latest_checkpoint, load_best, train};
+use host_trainer::train::{evaluate, latest_checkpoint, load_best, train};
 use sim::EnvKind;
 
+mod common;
+use common::{metrics, opts, small_overrides};
+
 fn small(env: EnvKind, role: Role, episodes: usize) -> TrainConfig {
-    let overrides: Vec<String> = [
-        "hidden=16",
-        "hidden_layers=2",
-        "batch_size=32",
-        "updates_per_episode=2",
-        "train_start=2",
-        "eval_every=5",
-        "eval_episodes=2",
-        "checkpoint_every=5",
-        "lr=0.001",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .chain([format!("episodes={episodes}")])
-    .collect();
-    TrainConfig::resolve(env, role, None, &overrides).unwrap()
-}
-
-/// metrics.csv without the wall-time column.
-fn metrics(dir: &Path) -> Vec<String> {
-    fs::read_to_string(dir.join("metrics.csv"))
-        .unwrap()
-        .lines()
-        .map(|l| l.rsplit_once(',').unwrap().0.to_string())
-        .collect()
-}
-
-fn opts(dir: &Path, resume: bool) -> TrainOptions {
-    TrainOptions { out: dir.to_path_buf(), resume, progress: false }
+    TrainConfig::resolve(env, role, None, &small_overrides(episodes, &[])).unwrap()
 }
 
 #[test]
