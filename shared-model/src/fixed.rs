@@ -8,11 +8,13 @@
 //! Weights are read in place from the model bytes (little-endian `i16`, row-major `[out][in]`),
 //! so a model in flash is used without copying.
 //!
-//! A layer runs in two steps: accumulators (bias first) for up to [`CHUNK`] rows, then their
-//! requantisation. The first step has a portable kernel and, with the `cortex-m-dsp` feature on
-//! ARM, an `SMLALD` kernel that takes two rows at a time (1.375 instructions per MAC); both
-//! produce the same integers because every product is exact and no `i64` sum can overflow. The
-//! second step takes the 32-bit shortcuts of [`requantize_i32`], each equal to [`round_shift`].
+//! A layer runs in chunks of up to [`CHUNK`] rows, each in two steps: accumulators (bias first),
+//! then their requantisation. The first step has a portable kernel and, with the `cortex-m-dsp`
+//! feature on ARM, assembly kernels: `SMLALD` two rows at a time for the `i16` layers (1.375
+//! instructions per MAC), `SMLAL` with the inputs in registers for a first layer of 2 or 4
+//! inputs. Both produce the same integers because every product is exact and no `i64` sum can
+//! overflow. The second step takes the 32-bit shortcuts of [`requantize_i32`], each equal to
+//! [`round_shift`].
 
 use crate::contract::LayerData;
 
@@ -76,6 +78,11 @@ pub trait Activation: Copy {
         let _ = x;
         None
     }
+    /// The slice as `i32`, when that is what it is (the wide kernel's input).
+    fn as_i32(x: &[Self]) -> Option<&[i32]> {
+        let _ = x;
+        None
+    }
 }
 
 impl Activation for i16 {
@@ -93,6 +100,9 @@ impl Activation for i16 {
 }
 
 impl Activation for i32 {
+    fn as_i32(x: &[Self]) -> Option<&[i32]> {
+        Some(x)
+    }
     #[inline]
     fn times(self, w: i16) -> i64 {
         i64::from(w).wrapping_mul(i64::from(self))
@@ -206,14 +216,48 @@ const CHUNK: usize = 32;
 
 /// `acc[o] = bias[o] + sum_i w[o][i] x[i]` for the rows of one chunk of a layer with `i16`
 /// weights and activations (every layer after the first); returns how many rows it wrote. Rows
-/// two at a time on ARMv7E-M (each activation pair is loaded once for both rows), the portable
-/// kernel elsewhere and for an odd last row.
+/// two at a time on ARMv7E-M (each activation pair is loaded once for both rows) and an odd last
+/// row alone, the portable kernel elsewhere and for shapes the DSP kernels do not take.
 #[inline]
 fn accumulate_i16(rows: &[u8], row_bytes: usize, biases: &[u8], x: &[i16], acc: &mut [i64; CHUNK]) -> usize {
     #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
-    let mut done = dsp::accumulate_pairs(rows, row_bytes, biases, x, acc);
+    let done = dsp::accumulate_pairs(rows, row_bytes, biases, x, acc);
     #[cfg(not(all(target_arch = "arm", feature = "cortex-m-dsp")))]
-    let mut done = 0usize;
+    let done = 0usize;
+    accumulate_rest(rows, row_bytes, biases, acc, done, |row, bias, slot| {
+        #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
+        if dsp::accumulate_row(row, bias, x, slot) {
+            return;
+        }
+        *slot = dot_i16_portable(row, x).wrapping_add(read_i64(bias, 0));
+    })
+}
+
+/// As [`accumulate_i16`] for a layer with 4-byte weights and `i32` activations (the first layer
+/// of a network): on ARMv7E-M the activations of a 2- or 4-input layer stay in registers and
+/// each row is one `SMLAL` per input.
+#[inline]
+fn accumulate_wide(rows: &[u8], row_bytes: usize, biases: &[u8], x: &[i32], acc: &mut [i64; CHUNK]) -> usize {
+    #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
+    let done = dsp::accumulate_wide(rows, row_bytes, biases, x, acc);
+    #[cfg(not(all(target_arch = "arm", feature = "cortex-m-dsp")))]
+    let done = 0usize;
+    accumulate_rest(rows, row_bytes, biases, acc, done, |row, bias, slot| {
+        *slot = dot_wide(row, x).wrapping_add(read_i64(bias, 0));
+    })
+}
+
+/// The rows of a chunk from `done` on, one `row_kernel(row, bias bytes, accumulator)` call
+/// each; returns the number of accumulators written in all.
+#[inline(always)]
+fn accumulate_rest(
+    rows: &[u8],
+    row_bytes: usize,
+    biases: &[u8],
+    acc: &mut [i64; CHUNK],
+    mut done: usize,
+    mut row_kernel: impl FnMut(&[u8], &[u8], &mut i64),
+) -> usize {
     let start_row = done.saturating_mul(row_bytes);
     let start_bias = done.saturating_mul(8);
     let (Some(rows), Some(biases), Some(acc)) = (rows.get(start_row..), biases.get(start_bias..), acc.get_mut(done..))
@@ -221,7 +265,7 @@ fn accumulate_i16(rows: &[u8], row_bytes: usize, biases: &[u8], x: &[i16], acc: 
         return done;
     };
     for ((row, bias), slot) in rows.chunks_exact(row_bytes).zip(biases.chunks_exact(8)).zip(acc.iter_mut()) {
-        *slot = dot_i16_portable(row, x).wrapping_add(read_i64(bias, 0));
+        row_kernel(row, bias, slot);
         done = done.saturating_add(1);
     }
     done
@@ -236,6 +280,42 @@ fn requantize_channel<const SAT: u8>(acc: i64, shift: i32) -> i32 {
     let s1 = shift.wrapping_sub(1) as u32;
     if s1 < 32 && hi == lo.wrapping_shr(31) {
         let t = lo.wrapping_shr(s1);
+        return saturate::<SAT>(t.wrapping_shr(1).wrapping_add(t & 1));
+    }
+    requantize_rare::<SAT>(acc, shift)
+}
+
+/// [`requantize`] with an unclamped shift, out of line: the rare accumulators of the `i16`
+/// layers that do not fit `i32` (keeps the common path of the requantisation loop straight).
+#[cold]
+#[inline(never)]
+fn requantize_rare<const SAT: u8>(acc: i64, shift: i32) -> i32 {
+    requantize::<SAT>(acc, shift.clamp(0, i32::from(MAX_SHIFT)) as u8)
+}
+
+/// [`requantize_channel`] for the wide accumulators of a first layer (inputs with 24 fraction
+/// bits, so `|acc|` is far beyond `i32` and the shift near 32). For an `i16` output,
+/// `t = acc >> (s - 1)` takes two 32-bit shifts: for `1 <= s - 1 <= 31` from both words (and a
+/// `t` outside `i32` saturates to its sign, as in [`requantize_narrow`]), for
+/// `32 <= s - 1 <= 61` from the high word alone; then `(t >> 1) + (t & 1)` as in
+/// [`requantize_i32`]. Equal to [`requantize`] (tested).
+#[inline(always)]
+fn requantize_wide<const SAT: u8>(acc: i64, shift: i32) -> i32 {
+    if SAT != SAT_I32 {
+        let lo = acc as u32;
+        let hi = (acc as u64).wrapping_shr(32) as i32;
+        let s1 = shift.wrapping_sub(1) as u32;
+        let t = if s1.wrapping_sub(1) < 31 {
+            let t = (lo.wrapping_shr(s1) | (hi as u32).wrapping_shl(32u32.wrapping_sub(s1))) as i32;
+            if hi.wrapping_shr(s1) != t.wrapping_shr(31) {
+                return saturate::<SAT>(if hi < 0 { i32::MIN } else { i32::MAX });
+            }
+            t
+        } else if s1.wrapping_sub(32) < 30 {
+            hi.wrapping_shr(s1.wrapping_sub(32))
+        } else {
+            return requantize::<SAT>(acc, shift.clamp(0, i32::from(MAX_SHIFT)) as u8);
+        };
         return saturate::<SAT>(t.wrapping_shr(1).wrapping_add(t & 1));
     }
     requantize::<SAT>(acc, shift.clamp(0, i32::from(MAX_SHIFT)) as u8)
@@ -355,6 +435,124 @@ mod dsp {
         }
         pairs.saturating_mul(2)
     }
+
+    /// One row alone (the odd last row of a layer, e.g. a critic's single output), for rows of
+    /// a positive whole number of 4-term blocks; `false` (nothing written) otherwise.
+    #[inline]
+    pub fn accumulate_row(row: &[u8], bias: &[u8], x: &[i16], slot: &mut i64) -> bool {
+        let n = row.len() / 2;
+        if n == 0 || !n.is_multiple_of(4) || x.len() != n || bias.len() < 8 {
+            return false;
+        }
+        // SAFETY: reads `n` activations, `2 * n` weight bytes and 8 bias bytes, all in bounds
+        // (checked above), and writes the one 8-byte-aligned `i64` behind `slot`.
+        unsafe {
+            asm!(
+                "ldr {lo}, [{b}]",
+                "ldr {hi}, [{b}, #4]",
+                "1:",
+                "ldr {xa}, [{xp}], #4",
+                "ldr {xb}, [{xp}], #4",
+                "ldr {wa}, [{w}], #4",
+                "ldr {wb}, [{w}], #4",
+                "smlald {lo}, {hi}, {wa}, {xa}",
+                "smlald {lo}, {hi}, {wb}, {xb}",
+                "cmp {xp}, {x_end}",
+                "bne 1b",
+                "strd {lo}, {hi}, [{slot}]",
+                x_end = in(reg) x.as_ptr().wrapping_add(n),
+                slot = in(reg) core::ptr::from_mut(slot),
+                b = in(reg) bias.as_ptr(),
+                xp = inout(reg) x.as_ptr() => _,
+                w = inout(reg) row.as_ptr() => _,
+                lo = out(reg) _,
+                hi = out(reg) _,
+                xa = out(reg) _,
+                xb = out(reg) _,
+                wa = out(reg) _,
+                wb = out(reg) _,
+            );
+        }
+        true
+    }
+
+    /// Accumulators of a chunk's rows (bias included) for a layer of 4-byte weights and two or
+    /// four `i32` inputs, which stay in registers: one `SMLAL` (32 x 32 + 64 bits) per weight.
+    /// Returns the number of rows written, 0 for any other shape.
+    #[inline]
+    pub fn accumulate_wide(
+        rows: &[u8],
+        row_bytes: usize,
+        biases: &[u8],
+        x: &[i32],
+        acc: &mut super::Accumulators,
+    ) -> usize {
+        let count = rows.len().checked_div(row_bytes).unwrap_or(0).min(biases.len() / 8).min(super::CHUNK);
+        if count == 0 || x.len().saturating_mul(4) != row_bytes {
+            return 0;
+        }
+        // SAFETY (both blocks): for each of `count` rows the block reads `row_bytes` weight bytes
+        // and 8 bias bytes and writes one 8-byte-aligned accumulator, all in bounds (`count`
+        // rows, biases and accumulators exist, checked above); `x` has the 2 or 4 values read.
+        match *x {
+            [x0, x1, x2, x3] => unsafe {
+                asm!(
+                    "1:",
+                    "ldr {lo}, [{b}], #4",
+                    "ldr {hi}, [{b}], #4",
+                    "ldr {w0}, [{w}], #4",
+                    "ldr {w1}, [{w}], #4",
+                    "smlal {lo}, {hi}, {w0}, {x0}",
+                    "smlal {lo}, {hi}, {w1}, {x1}",
+                    "ldr {w0}, [{w}], #4",
+                    "ldr {w1}, [{w}], #4",
+                    "smlal {lo}, {hi}, {w0}, {x2}",
+                    "smlal {lo}, {hi}, {w1}, {x3}",
+                    "strd {lo}, {hi}, [{a}], #8",
+                    "subs {n}, {n}, #1",
+                    "bne 1b",
+                    x0 = in(reg) x0,
+                    x1 = in(reg) x1,
+                    x2 = in(reg) x2,
+                    x3 = in(reg) x3,
+                    b = inout(reg) biases.as_ptr() => _,
+                    w = inout(reg) rows.as_ptr() => _,
+                    a = inout(reg) acc.as_mut_ptr() => _,
+                    n = inout(reg) count => _,
+                    lo = out(reg) _,
+                    hi = out(reg) _,
+                    w0 = out(reg) _,
+                    w1 = out(reg) _,
+                );
+            },
+            [x0, x1] => unsafe {
+                asm!(
+                    "1:",
+                    "ldr {lo}, [{b}], #4",
+                    "ldr {hi}, [{b}], #4",
+                    "ldr {w0}, [{w}], #4",
+                    "ldr {w1}, [{w}], #4",
+                    "smlal {lo}, {hi}, {w0}, {x0}",
+                    "smlal {lo}, {hi}, {w1}, {x1}",
+                    "strd {lo}, {hi}, [{a}], #8",
+                    "subs {n}, {n}, #1",
+                    "bne 1b",
+                    x0 = in(reg) x0,
+                    x1 = in(reg) x1,
+                    b = inout(reg) biases.as_ptr() => _,
+                    w = inout(reg) rows.as_ptr() => _,
+                    a = inout(reg) acc.as_mut_ptr() => _,
+                    n = inout(reg) count => _,
+                    lo = out(reg) _,
+                    hi = out(reg) _,
+                    w0 = out(reg) _,
+                    w1 = out(reg) _,
+                );
+            },
+            _ => return 0,
+        }
+        count
+    }
 }
 
 /// As [`dot_i16_portable`] for 4-byte weights. [`crate::Model::parse`] has checked that every one is
@@ -416,21 +614,18 @@ fn layer_into<X: Activation, const SAT: u8, Y>(
     // `channel_shift(layer, f)`, its per-layer part hoisted out of the row loops.
     let base = channel_shift(layer, 0);
     let shift = |f: u8| base.wrapping_add(i32::from(f));
-    if let (false, Some(x)) = (wide, X::as_i16(x)) {
-        let chunks = layer
-            .weights
-            .chunks(row_bytes.saturating_mul(CHUNK))
-            .zip(layer.bias.chunks(8 * CHUNK))
-            .zip(layer.weight_frac.chunks(CHUNK))
-            .zip(y.chunks_mut(CHUNK));
-        for (((rows, biases), fracs), ys) in chunks {
-            let n = accumulate_i16(rows, row_bytes, biases, x, acc);
-            let filled = acc.get(..n).unwrap_or(&[]);
-            for ((&a, &f), slot) in filled.iter().zip(fracs).zip(ys.iter_mut()) {
-                *slot = cast(requantize_channel::<SAT>(a, shift(f)));
-            }
+    match (wide, X::as_i16(x), X::as_i32(x)) {
+        (false, Some(x), _) => {
+            let accumulate =
+                |rows: &[u8], biases: &[u8], acc: &mut Accumulators| accumulate_i16(rows, row_bytes, biases, x, acc);
+            return by_chunk(layer, row_bytes, y, acc, accumulate, |a, f| cast(requantize_channel::<SAT>(a, shift(f))));
         }
-        return;
+        (true, _, Some(x)) => {
+            let accumulate =
+                |rows: &[u8], biases: &[u8], acc: &mut Accumulators| accumulate_wide(rows, row_bytes, biases, x, acc);
+            return by_chunk(layer, row_bytes, y, acc, accumulate, |a, f| cast(requantize_wide::<SAT>(a, shift(f))));
+        }
+        _ => {}
     }
     let mut by_row = |dot: fn(&[u8], &[X]) -> i64| {
         let rows = layer.weights.chunks_exact(row_bytes).zip(layer.bias.chunks_exact(8)).zip(layer.weight_frac);
@@ -442,12 +637,70 @@ fn layer_into<X: Activation, const SAT: u8, Y>(
     if wide { by_row(dot_wide) } else { by_row(dot_i16_portable) }
 }
 
+/// A layer chunk after chunk: `accumulate(rows, biases, acc)` fills up to [`CHUNK`]
+/// accumulators and returns how many, `requantize(acc, weight_frac)` turns each into an output.
+#[inline(always)]
+fn by_chunk<Y>(
+    layer: &LayerData<'_>,
+    row_bytes: usize,
+    y: &mut [Y],
+    acc: &mut Accumulators,
+    accumulate: impl Fn(&[u8], &[u8], &mut Accumulators) -> usize,
+    requantize: impl Fn(i64, u8) -> Y,
+) {
+    let chunks = layer
+        .weights
+        .chunks(row_bytes.saturating_mul(CHUNK))
+        .zip(layer.bias.chunks(8 * CHUNK))
+        .zip(layer.weight_frac.chunks(CHUNK))
+        .zip(y.chunks_mut(CHUNK));
+    for (((rows, biases), fracs), ys) in chunks {
+        let n = accumulate(rows, biases, acc);
+        for ((&a, &f), slot) in acc.get(..n).unwrap_or(&[]).iter().zip(fracs).zip(ys.iter_mut()) {
+            *slot = requantize(a, f);
+        }
+    }
+}
+
+/// The working memory of [`forward_with`]: the accumulators and two activation buffers of
+/// width `W`. One per decision serves every network evaluated in it (zeroing it is not free:
+/// about 190 instructions on a Cortex-M4 for `W = 32`).
+#[derive(Debug, Clone)]
+pub struct Scratch<const W: usize> {
+    acc: Accumulators,
+    a: [i16; W],
+    b: [i16; W],
+}
+
+impl<const W: usize> Scratch<W> {
+    /// Zeroed scratch.
+    pub const fn new() -> Self {
+        Self { acc: [0; CHUNK], a: [0; W], b: [0; W] }
+    }
+}
+
+impl<const W: usize> Default for Scratch<W> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 /// Run a whole network on a quantised input (`i32`, see [`INPUT_LIMIT`]).
 ///
 /// `W` is the scratch width: every hidden layer must be at most `W` wide (checked when a
-/// [`crate::FixedShield`] is built). Two `[i16; W]` buffers live on the stack.
-/// Returns `false` (and leaves `out` untouched) if a shape does not fit.
+/// [`crate::FixedShield`] is built). Returns `false` (and leaves `out` untouched) if a shape does
+/// not fit.
 pub fn forward<const W: usize>(layers: &[LayerData<'_>], input: &[i32], out: &mut [i32]) -> bool {
+    forward_with(&mut Scratch::<W>::new(), layers, input, out)
+}
+
+/// [`forward`] in caller-provided scratch (whatever it holds is overwritten before it is read).
+pub fn forward_with<const W: usize>(
+    scratch: &mut Scratch<W>,
+    layers: &[LayerData<'_>],
+    input: &[i32],
+    out: &mut [i32],
+) -> bool {
     let Some(last) = layers.last() else {
         return false;
     };
@@ -460,32 +713,30 @@ pub fn forward<const W: usize>(layers: &[LayerData<'_>], input: &[i32], out: &mu
     let Some(x) = input.get(..usize::from(first.in_dim)) else {
         return false;
     };
-    let mut acc: Accumulators = [0; CHUNK];
+    let Scratch { acc, a, b } = scratch;
     if rest.is_empty() {
-        output_with(first, x, out, &mut acc);
+        output_with(first, x, out, acc);
         return true;
     }
-    let mut a = [0i16; W];
-    let mut b = [0i16; W];
-    let (mut src, mut dst) = (&mut a, &mut b);
+    let (mut src, mut dst) = (a, b);
     let mut width = usize::from(first.out_dim);
     let Some(y) = src.get_mut(..width) else {
         return false;
     };
-    hidden_with(first, x, y, &mut acc);
+    hidden_with(first, x, y, acc);
     for layer in rest {
         let Some(x) = src.get(..width) else {
             return false;
         };
         if core::ptr::eq(layer, last) {
-            output_with(layer, x, out, &mut acc);
+            output_with(layer, x, out, acc);
             return true;
         }
         let out_dim = usize::from(layer.out_dim);
         let Some(y) = dst.get_mut(..out_dim) else {
             return false;
         };
-        hidden_with(layer, x, y, &mut acc);
+        hidden_with(layer, x, y, acc);
         core::mem::swap(&mut src, &mut dst);
         width = out_dim;
     }
@@ -533,6 +784,11 @@ mod tests {
                 assert_eq!(requantize::<SAT_I32>(acc, shift), saturate_i32(exact), "acc {acc} shift {shift}");
                 assert_eq!(requantize::<SAT_I16>(acc, shift), sat16, "i16 acc {acc} shift {shift}");
                 assert_eq!(requantize::<SAT_RELU>(acc, shift), sat16.max(0), "relu acc {acc} shift {shift}");
+                let s = i32::from(shift);
+                assert_eq!(requantize_wide::<SAT_I32>(acc, s), saturate_i32(exact), "wide acc {acc} shift {shift}");
+                assert_eq!(requantize_wide::<SAT_I16>(acc, s), sat16, "wide i16 acc {acc} shift {shift}");
+                assert_eq!(requantize_wide::<SAT_RELU>(acc, s), sat16.max(0), "wide relu acc {acc} shift {shift}");
+                assert_eq!(requantize_channel::<SAT_RELU>(acc, s), sat16.max(0), "channel acc {acc} shift {shift}");
             }
         }
     }

@@ -202,7 +202,10 @@ impl<'a, const W: usize> FixedShield<'a, W> {
         let used = input.get(..obs.len().saturating_add(action.len()))?;
         let [head_a, head_b] = &body.critic;
         let (mut qa, mut qb) = ([0i32; 1], [0i32; 1]);
-        if !fixed::forward::<W>(head_a, used, &mut qa) || !fixed::forward::<W>(head_b, used, &mut qb) {
+        let mut scratch = fixed::Scratch::<W>::new();
+        if !fixed::forward_with(&mut scratch, head_a, used, &mut qa)
+            || !fixed::forward_with(&mut scratch, head_b, used, &mut qb)
+        {
             return None;
         }
         Some(qa[0].min(qb[0]))
