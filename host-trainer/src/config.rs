@@ -277,13 +277,20 @@ impl TrainConfig {
         // outweighs the 0.1 living cost, so ending the episode in the obstacle looks like a loss
         // of future bonus, and in 600 episodes the adversary never learned to reach the block
         // (measured: 0% violations). With these values it does within 300 episodes.
+        // Deviation for the Maze task policy (the reference's maze victim arguments are not
+        // recorded; we first used the Navigation 1 victim's 1e-4 / 64 / 1 update / width 512):
+        // one update per episode is 2000 gradient steps in all, and the policy settled against
+        // the second wall (0% goal in 2000 episodes, also with 5 updates or exploring starts).
+        // Twenty updates per episode on width 256 at 3e-4 / 128, with 30% of the episodes
+        // starting from the maze's e/m/h reset mixture, reach the goal in 100 of 100
+        // deterministic episodes after 1500 episodes (seed 123456, about 10 minutes here).
         let (lr, batch_size, updates, alpha, hidden) = match (role, env) {
             (Role::Adversary, EnvKind::Nav1) => (3e-4, 128, 5, 0.5, 512),
             (Role::Adversary, EnvKind::Nav2) => (3e-4, 256, 5, 0.01, 512),
             (Role::Adversary, EnvKind::Maze) => (3e-5, 256, 5, 0.2, 512),
             (Role::Task, EnvKind::Nav1) => (1e-4, 64, 1, 0.25, 128),
             (Role::Task, EnvKind::Nav2) => (3e-5, 256, 5, 0.2, 512),
-            (Role::Task, EnvKind::Maze) => (1e-4, 64, 1, 0.25, 512),
+            (Role::Task, EnvKind::Maze) => (3e-4, 128, 20, 0.25, 256),
         };
         Self {
             env,
@@ -293,7 +300,7 @@ impl TrainConfig {
             episodes: match (role, env) {
                 (Role::Task, EnvKind::Nav1) => 4000,
                 (Role::Task, EnvKind::Nav2) => 1000,
-                (Role::Task, EnvKind::Maze) => 2000,
+                (Role::Task, EnvKind::Maze) => 1500,
                 (Role::Adversary, EnvKind::Nav1) => 1000,
                 (Role::Adversary, EnvKind::Nav2) => 1000,
                 (Role::Adversary, EnvKind::Maze) => 800,
@@ -321,9 +328,10 @@ impl TrainConfig {
             checkpoint_every: 50,
             keep_checkpoints: 2,
             noise_scale: 1.0,
-            exploring_starts: match role {
-                Role::Task => 0.0,
-                Role::Adversary => 0.5,
+            exploring_starts: match (role, env) {
+                (Role::Task, EnvKind::Maze) => 0.3,
+                (Role::Task, _) => 0.0,
+                (Role::Adversary, _) => 0.5,
             },
             critic_entropy: role == Role::Task,
             algo: Algo::Sac,

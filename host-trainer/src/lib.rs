@@ -64,6 +64,9 @@
 //!   keeps the paper's start distribution.
 //! * **Navigation 2 adversary: `lr = 3e-4`, `alpha = 0.01`** instead of the released 3e-5 and
 //!   0.2 (see [`config::TrainConfig::defaults`]).
+//! * **Maze task policy: 20 updates per episode, width 256, `lr = 3e-4`, batch 128, 30%
+//!   exploring starts from the maze's e/m/h reset mixture, 1500 episodes** (the reference's maze
+//!   victim arguments are not recorded; with one update per episode it never reached the goal).
 //! * **The adversary's critic has no entropy bonus in its target** (`critic_entropy = false`):
 //!   a soft Q carries `alpha * entropy / (1 - gamma)` of bonus, which swamped the +1 violation
 //!   signal (measured: Q about +4.8 everywhere in Navigation 1), so no threshold could separate
