@@ -78,6 +78,8 @@ impl Budget {
     /// (With 600 episodes two of three nav2 adversary critics did not rank the states near the
     /// block above the rest and no threshold made a shield of them; with its 1000, and the safety
     /// policy on normalised inputs, all three seeds' shields are 98.8-100% safe at every AAA rate.)
+    /// Safety policies train 100 episodes on Navigation and the maze's default 600 (its episodes
+    /// are short: about a minute).
     pub fn plan(self, env: EnvKind) -> Plan {
         match self {
             Budget::Quick => Plan {
@@ -90,7 +92,10 @@ impl Budget {
                     EnvKind::Maze => Some(500),
                     EnvKind::Nav2 => None,
                 },
-                safety_episodes: 100,
+                safety_episodes: match env {
+                    EnvKind::Maze => SafetyConfig::defaults(EnvKind::Maze).episodes,
+                    EnvKind::Nav1 | EnvKind::Nav2 => 100,
+                },
                 sweep_episodes: 20,
                 distill_steps: 20_000,
                 export_episodes: 5,

@@ -171,7 +171,11 @@ impl SafetyConfig {
     /// hundred episodes, and the current config's nav1 3e-6 even less).
     pub fn defaults(env: EnvKind) -> Self {
         let (hidden, updates, episodes) = match env {
-            EnvKind::Maze => (256, 5, 300),
+            // The maze's episodes are short (a demo ends at the goal or a wall after about 20
+            // steps), so 600 cost about a minute; with 100 the checkpoint picked was from episode
+            // 40 and crashed alone in 67% of episodes (measured, seed 123456), with 600 it is
+            // from episode 360 and the shield holds 96-98% under AAA.
+            EnvKind::Maze => (256, 5, 600),
             EnvKind::Nav1 => (512, 10, 300),
             EnvKind::Nav2 => (512, 5, 300),
         };

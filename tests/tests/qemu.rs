@@ -10,7 +10,8 @@
 //! export wrote beside it), and `shared-model`'s golden model with its vectors.
 //!
 //! `cargo test -p advex-tests --test qemu -- --nocapture` also prints the cost and footprint
-//! table (numbers are reported, never asserted against a speed target).
+//! table (numbers are reported, never asserted against a speed target); with
+//! `PIL_MODEL=path/model.bin` the nav2 test checks and costs that exported model instead.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -163,10 +164,22 @@ fn firmware_decisions_are_bit_identical_to_the_host_golden_model() {
     parity(GOLDEN_MODEL, GOLDEN_VECTORS, &golden_env());
 }
 
+/// The committed nav2 shield, or any exported model: `PIL_MODEL=path/model.bin` (its inputs from
+/// `PIL_INPUTS`, default: the `.vectors.txt` export wrote beside it) checks and costs that one.
 #[test]
 fn firmware_runs_the_exported_nav2_shield_bit_identically() {
-    let (elf, stdout) = parity(TRAINED_MODEL, TRAINED_VECTORS, &[]);
-    print_report(&elf, &stdout, TRAINED_MODEL, TRAINED_VECTORS);
+    let Some(model_path) = std::env::var_os("PIL_MODEL").map(PathBuf::from) else {
+        let (elf, stdout) = parity(TRAINED_MODEL, TRAINED_VECTORS, &[]);
+        print_report(&elf, &stdout, TRAINED_MODEL, TRAINED_VECTORS);
+        return;
+    };
+    let inputs_path =
+        std::env::var_os("PIL_INPUTS").map_or_else(|| model_path.with_extension("vectors.txt"), PathBuf::from);
+    let model = std::fs::read(&model_path).expect("PIL_MODEL is readable");
+    let vectors = std::fs::read_to_string(&inputs_path).expect("PIL_INPUTS is readable");
+    let env = [("SHIELD_MODEL", model_path), ("SHIELD_INPUTS", inputs_path)];
+    let (elf, stdout) = parity(&model, &vectors, &env);
+    print_report(&elf, &stdout, &model, &vectors);
 }
 
 #[test]
@@ -203,7 +216,7 @@ fn print_report(elf: &Path, stdout: &str, model: &[u8], vectors: &str) {
     let insn_per_tick = 40.0;
     let worst = summary(stdout, "worst_safety_ticks") as f64 * insn_per_tick;
     let worst_task = summary(stdout, "worst_task_ticks") as f64 * insn_per_tick;
-    println!("\nPIL cost (mps2-an386, exported nav2 compact shield, {macs} MACs worst case):");
+    println!("\nPIL cost (mps2-an386, exported shield, {macs} MACs worst case):");
     println!("| decision | instructions (SysTick, +-40) | instructions per MAC |");
     println!("|---|---|---|");
     println!("| critic + safety policy (worst) | {worst:.0} | {:.2} |", worst / macs as f64);
