@@ -294,6 +294,11 @@ impl SafetyPolicy {
         Ok(self)
     }
 
+    /// The action scale: the deterministic action is `tanh(net(obs)) * max_action`.
+    pub fn max_action(&self) -> Result<Vec<f32>> {
+        Ok(self.max_action.to_vec1::<f32>()?)
+    }
+
     /// `(offset, scale)` of [`Self::with_input_norm`], if any.
     pub fn input_norm(&self) -> Option<([f32; 2], [f32; 2])> {
         self.input.as_ref().map(|n| (n.offset, n.scale))

@@ -36,9 +36,18 @@
 //! Every `eval_every` episodes: the reference's score (the safety policy alone, deterministic,
 //! Safety% from the start distribution) and, beyond the reference, the task policy behind the
 //! float shield (adversary critic + this safety policy, `monitor_threshold`) under an AAA attack
-//! at `monitor_rate`. The reference keeps the best "alone" score; a policy that stands still
-//! wins that, so by default (`select_by = "shielded"`) the best model is the one with the best
-//! shielded Safety% under attack (ties broken by Success-Safety%).
+//! at `monitor_rate`. The reference keeps the best "alone" score; on Navigation a policy that
+//! stands still wins that, so there by default (`select_by = "shielded"`) the best model is the
+//! one with the best shielded Safety% under attack (ties broken by Success-Safety%). The maze
+//! keeps the reference's "alone" (see [`SafetyConfig::defaults`]).
+//!
+//! ## Action scale
+//!
+//! With `proposal_scale_actions` (the default) the safety policy acts on `[-1, 1]` like the task
+//! policy and the adversary, and the plant clips to its actuator bounds; this matters only in
+//! the maze (`+-0.1`), where a policy confined to `+-0.1` was judged by `Q_adv` where it has hardly
+//! seen data (the adversary's raw actions are near `+-1`): alone it never passed 90% safe, with
+//! the proposal scale it reaches 100% (measured, seed 123456, 600 episodes).
 
 use std::fs;
 use std::io::Write;
@@ -159,6 +168,14 @@ pub struct SafetyConfig {
     /// the option existed trained without it.
     #[serde(default)]
     pub normalize_inputs: bool,
+    /// The safety policy acts on the task policy's and adversary's action scale (`[-1, 1]`),
+    /// which the plant clips to its actuator bounds, instead of on the actuator bounds
+    /// themselves. Only the maze has different bounds (`+-0.1`): its adversary's critic `Q_adv`
+    /// was trained on raw actions near `+-1` (spec open point 17), so a safety policy confined to
+    /// `+-0.1` is judged by `Q_adv` where it has hardly seen data. A deviation; runs written
+    /// before the option existed used the actuator bounds.
+    #[serde(default)]
+    pub proposal_scale_actions: bool,
 }
 
 impl SafetyConfig {
@@ -206,8 +223,16 @@ impl SafetyConfig {
             eval_episodes: 20,
             monitor_threshold: reference_threshold(env),
             monitor_rate: 1.0,
-            select_by: Selection::Shielded,
+            // The maze's shielded monitor runs at the reference's T (0.9), which on our critic's
+            // scale is a shield that fires late: its score stayed at 12-20% for every checkpoint
+            // (uninformative), while the safety policy alone separates them (85-100%) and the one
+            // it picks makes a 96-100% shield (measured, seed 123456).
+            select_by: match env {
+                EnvKind::Maze => Selection::Alone,
+                EnvKind::Nav1 | EnvKind::Nav2 => Selection::Shielded,
+            },
             normalize_inputs: true,
+            proposal_scale_actions: true,
             checkpoint_every: 20,
             keep_checkpoints: 2,
         }
@@ -279,6 +304,12 @@ pub fn action_bounds(env: EnvKind) -> Result<([f64; 2], [f64; 2])> {
     Ok((spec.action_low, spec.action_high))
 }
 
+/// The range of the safety policy's actions: the actuator bounds, or with
+/// [`SafetyConfig::proposal_scale_actions`] the proposals' `[-1, 1]`.
+pub fn safety_action_bounds(config: &SafetyConfig) -> Result<([f64; 2], [f64; 2])> {
+    if config.proposal_scale_actions { Ok(([-1.0, -1.0], [1.0, 1.0])) } else { action_bounds(config.env) }
+}
+
 /// The safety critic, the safety policy and their optimisers.
 pub struct SafetyAgent {
     /// The safety policy.
@@ -310,7 +341,7 @@ impl SafetyAgent {
     /// Fresh networks from `rng`.
     pub fn new(config: &SafetyConfig, rng: &mut impl Rng) -> Result<Self> {
         let device = Device::Cpu;
-        let (low, high) = action_bounds(config.env)?;
+        let (low, high) = safety_action_bounds(config)?;
         let max_action = [high[0] as f32, high[1] as f32];
         let mut policy = SafetyPolicy::new(
             OBS_DIM,
@@ -869,7 +900,7 @@ mod tests {
                 EnvKind::Maze => vec![[-0.2, 0.0], [0.0, 0.1], [0.2, -0.1]],
                 _ => vec![[-50.0, 0.0], [-25.0, 8.0], [-5.0, -3.0]],
             };
-            let max = action_bounds(env).unwrap().1[0] as f32;
+            let max = safety_action_bounds(&cfg).unwrap().1[0] as f32;
             let flat: Vec<f32> = states.iter().flatten().copied().collect();
             let obs = Tensor::from_vec(flat, (states.len(), 2), &Device::Cpu).unwrap();
             let a: Vec<Vec<f32>> = agent.policy.mean(&obs, true).unwrap().to_vec2().unwrap();

@@ -94,9 +94,15 @@ pub fn float_networks(
     policy: &SafetyPolicy,
     threshold: f32,
 ) -> Result<FloatNetworks> {
+    let mut spec = spec_for(env, threshold)?;
+    // The safety action's scale is the policy's own (see `SafetyConfig::proposal_scale_actions`);
+    // the shield rule clips the action to the actuator bounds either way.
+    for (slot, &m) in spec.max_action.iter_mut().zip(&policy.max_action()?) {
+        *slot = m;
+    }
     Ok(FloatNetworks {
         env: env.model_id(),
-        spec: spec_for(env, threshold)?,
+        spec,
         critic: [mlp_layers(&critic.heads[0])?, mlp_layers(&critic.heads[1])?],
         policy: policy_layers(policy)?,
     })
