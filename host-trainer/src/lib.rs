@@ -73,9 +73,10 @@
 //!   safe from unsafe actions. The actor keeps its entropy-regularised objective.
 //! * **The shield uses the adversary's latest checkpoint** by default, not its "best" (picked by
 //!   the actor's violation rate, which saturates while the critic is still untrained).
-//! * **Safety policy**: learning rate 3e-4 everywhere; the best model is picked by the shielded
-//!   task policy's Safety% under AAA, not by the safety policy alone (a policy that stands
-//!   still scores 100% alone); see [`safety`].
+//! * **Safety policy**: learning rate 3e-4 everywhere; on Navigation the best model is picked by
+//!   the shielded task policy's Safety% under AAA, not by the safety policy alone (a policy that
+//!   stands still scores 100% alone), the maze keeps "alone"; it acts on the proposals' `[-1, 1]`
+//!   scale, clipped by the plant (the maze's actuators take `+-0.1`); see [`safety`].
 //! * **The safety policy sees normalised observations** (`normalize_inputs`, folded into the
 //!   exported first layer): on raw coordinates its `tanh` output saturated from the first step
 //!   and it never left the constant action it was initialised to.
