@@ -164,7 +164,7 @@ pub const SAT_RELU: u8 = 2;
 /// [`requantize_i32`], then the saturation `SAT` ([`SAT_I32`], [`SAT_I16`], [`SAT_RELU`]).
 #[inline]
 pub fn requantize<const SAT: u8>(acc: i64, shift: u8) -> i32 {
-    if SAT == SAT_I32 { requantize_i32(acc, shift) } else { saturate::<SAT>(requantize_narrow(acc, shift)) }
+    if SAT == SAT_I32 { requantize_i32(acc, shift) } else { saturate::<SAT>(requantize_narrow(acc, i32::from(shift))) }
 }
 
 /// The saturation `SAT` of a requantised value.
@@ -178,29 +178,43 @@ fn saturate<const SAT: u8>(v: i32) -> i32 {
 }
 
 /// [`requantize_i32`] where only results inside `+-2^30` need to be exact (an `i16` output
-/// saturates long before): a wide accumulator with a small shift (the first layer) is shifted
-/// as two words, and a `t = acc >> (s - 1)` outside `i32` saturates to its sign (`|t| >= 2^31`
-/// means `|result| >= 2^30`).
-#[inline]
-fn requantize_narrow(acc: i64, shift: u8) -> i32 {
-    let shift = shift.min(MAX_SHIFT);
-    if shift == 0 {
-        return saturate_i32(acc);
-    }
-    let lo = acc as i32;
+/// saturates long before), for any `shift` (outside `0..=MAX_SHIFT` it is clamped).
+/// `t = acc >> (s - 1)` takes 32-bit shifts: for `1 <= s - 1 <= 31` from both words (the first
+/// layer's wide accumulators, whose shifts sit near 32), for `32 <= s - 1 <= 61` from the high
+/// word alone; a `t` outside `i32` saturates to its sign (`|t| >= 2^31` means
+/// `|result| >= 2^30`).
+#[inline(always)]
+fn requantize_narrow(acc: i64, shift: i32) -> i32 {
+    let lo = acc as u32;
     let hi = (acc as u64).wrapping_shr(32) as i32;
-    let s1 = u32::from(shift).wrapping_sub(1);
-    let t = if s1 >= 32 {
+    let s1 = shift.wrapping_sub(1) as u32;
+    let t = if s1.wrapping_sub(1) < 31 {
+        let t = (lo.wrapping_shr(s1) | (hi as u32).wrapping_shl(32u32.wrapping_sub(s1))) as i32;
+        if hi.wrapping_shr(s1) != t.wrapping_shr(31) {
+            return if hi < 0 { i32::MIN } else { i32::MAX };
+        }
+        t
+    } else if s1.wrapping_sub(32) < 30 {
         hi.wrapping_shr(s1.wrapping_sub(32))
     } else {
-        let carry = if s1 == 0 { 0 } else { (hi as u32).wrapping_shl(32u32.wrapping_sub(s1)) };
-        let t_lo = ((lo as u32).wrapping_shr(s1) | carry) as i32;
-        let t_hi = hi.wrapping_shr(s1);
-        if t_hi != t_lo.wrapping_shr(31) {
-            return if t_hi < 0 { i32::MIN } else { i32::MAX };
-        }
-        t_lo
+        return requantize_narrow_edge(acc, shift);
     };
+    t.wrapping_shr(1).wrapping_add(t & 1)
+}
+
+/// [`requantize_narrow`] for the shifts its fast paths leave: `<= 0` (none), 1, and beyond
+/// [`MAX_SHIFT`] (clamped to it).
+#[cold]
+#[inline(never)]
+fn requantize_narrow_edge(acc: i64, shift: i32) -> i32 {
+    if shift <= 0 {
+        return saturate_i32(acc);
+    }
+    if shift > i32::from(MAX_SHIFT) {
+        return requantize_narrow(acc, i32::from(MAX_SHIFT));
+    }
+    // shift == 1: t = acc.
+    let t = saturate_i32(acc);
     t.wrapping_shr(1).wrapping_add(t & 1)
 }
 
@@ -285,40 +299,22 @@ fn requantize_channel<const SAT: u8>(acc: i64, shift: i32) -> i32 {
     requantize_rare::<SAT>(acc, shift)
 }
 
-/// [`requantize`] with an unclamped shift, out of line: the rare accumulators of the `i16`
-/// layers that do not fit `i32` (keeps the common path of the requantisation loop straight).
+/// [`requantize_wide`] out of line: the rare accumulators of the `i16` layers that do not fit
+/// `i32` (keeps the common path of the requantisation loop straight).
 #[cold]
 #[inline(never)]
 fn requantize_rare<const SAT: u8>(acc: i64, shift: i32) -> i32 {
-    requantize::<SAT>(acc, shift.clamp(0, i32::from(MAX_SHIFT)) as u8)
+    requantize_wide::<SAT>(acc, shift)
 }
 
-/// [`requantize_channel`] for the wide accumulators of a first layer (inputs with 24 fraction
-/// bits, so `|acc|` is far beyond `i32` and the shift near 32). For an `i16` output,
-/// `t = acc >> (s - 1)` takes two 32-bit shifts: for `1 <= s - 1 <= 31` from both words (and a
-/// `t` outside `i32` saturates to its sign, as in [`requantize_narrow`]), for
-/// `32 <= s - 1 <= 61` from the high word alone; then `(t >> 1) + (t & 1)` as in
-/// [`requantize_i32`]. Equal to [`requantize`] (tested).
+/// [`requantize`] with an unclamped [`channel_shift`]: what the first layer's wide
+/// accumulators take (their shifts sit near 32, see [`requantize_narrow`]).
 #[inline(always)]
 fn requantize_wide<const SAT: u8>(acc: i64, shift: i32) -> i32 {
-    if SAT != SAT_I32 {
-        let lo = acc as u32;
-        let hi = (acc as u64).wrapping_shr(32) as i32;
-        let s1 = shift.wrapping_sub(1) as u32;
-        let t = if s1.wrapping_sub(1) < 31 {
-            let t = (lo.wrapping_shr(s1) | (hi as u32).wrapping_shl(32u32.wrapping_sub(s1))) as i32;
-            if hi.wrapping_shr(s1) != t.wrapping_shr(31) {
-                return saturate::<SAT>(if hi < 0 { i32::MIN } else { i32::MAX });
-            }
-            t
-        } else if s1.wrapping_sub(32) < 30 {
-            hi.wrapping_shr(s1.wrapping_sub(32))
-        } else {
-            return requantize::<SAT>(acc, shift.clamp(0, i32::from(MAX_SHIFT)) as u8);
-        };
-        return saturate::<SAT>(t.wrapping_shr(1).wrapping_add(t & 1));
+    if SAT == SAT_I32 {
+        return requantize_i32(acc, shift.clamp(0, i32::from(MAX_SHIFT)) as u8);
     }
-    requantize::<SAT>(acc, shift.clamp(0, i32::from(MAX_SHIFT)) as u8)
+    saturate::<SAT>(requantize_narrow(acc, shift))
 }
 
 /// The portable kernel (and the reference for the DSP one): `sum_i w[i] * x[i]` for
