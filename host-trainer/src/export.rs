@@ -426,8 +426,8 @@ fn distill(
     let w = Tensor::from_vec(weights, (n, 1), &device)?;
 
     let critic = TwinCritic::new(2, 2, options.compact_width, options.compact_layers, &mut rng, &device)?;
-    let (_, high) = crate::safety::safety_action_bounds(config)?;
-    let max_action = [high[0] as f32, high[1] as f32];
+    // The student acts on its teacher's scale.
+    let max_action = agent.policy.max_action()?;
     let (offset, scale) = crate::shield::policy_input_norm(config.env);
     let policy = SafetyPolicy::new(2, &max_action, options.compact_policy_width, 2, 0.1, &mut rng, &device)?
         .with_input_norm(offset, scale)?;
