@@ -1,9 +1,9 @@
 //! Adam over candle `Var`s with its moments in plain `f32` buffers.
 //!
 //! Why not `candle_nn::AdamW`: its moments are private (no exact resume) and each step allocates
-//! a dozen temporary tensors per parameter. Here a step reads each gradient once, updates
-//! parameter, first and second moment in one loop, and writes the parameter back with
-//! `Var::set`. The arithmetic is PyTorch's `Adam` (bias-corrected, `eps` added to the corrected
+//! a dozen temporary tensors per parameter. Here a step reads each gradient once and updates
+//! parameter, first and second moment in one loop, the parameter in place
+//! ([`crate::cpu_slices`]). The arithmetic is PyTorch's `Adam` (bias-corrected, `eps` added to the corrected
 //! root), with no weight decay.
 
 use std::collections::HashMap;
@@ -38,6 +38,39 @@ struct Slot {
     var: Var,
     m: Vec<f32>,
     v: Vec<f32>,
+}
+
+/// One step's coefficients, shared by every slot.
+struct StepCoefficients {
+    step_size: f32,
+    b1: f32,
+    b2: f32,
+    inv_sqrt_bias2: f32,
+    eps: f32,
+}
+
+impl Slot {
+    /// Update the parameter and its moments in place, in one pass.
+    fn apply(&mut self, grad: &Tensor, k: &StepCoefficients) -> Result<()> {
+        if grad.elem_count() != self.m.len() {
+            return Err(crate::Error::Config(format!(
+                "Adam: gradient of `{}` has {} elements, the parameter {}",
+                self.name,
+                grad.elem_count(),
+                self.m.len()
+            )));
+        }
+        let grad = grad.contiguous()?;
+        let (m, v) = (&mut self.m, &mut self.v);
+        crate::cpu_slices::modify_with(self.var.as_tensor(), &grad, |param, grad| {
+            for (((p, g), m), v) in param.iter_mut().zip(grad).zip(m.iter_mut()).zip(v.iter_mut()) {
+                *m = k.b1 * *m + (1.0 - k.b1) * g;
+                *v = k.b2 * *v + (1.0 - k.b2) * g * g;
+                *p -= k.step_size * *m / (v.sqrt() * k.inv_sqrt_bias2 + k.eps);
+            }
+        })?;
+        Ok(())
+    }
 }
 
 /// Adam over a named set of variables.
@@ -78,30 +111,63 @@ impl Adam {
     /// One update from gradients spread over several stores (e.g. one per critic head computed
     /// on its own thread); each variable takes its gradient from the first store that has it.
     pub fn step_from(&mut self, stores: &[&GradStore]) -> Result<()> {
+        let k = self.begin_step();
+        for slot in &mut self.slots {
+            if let Some(grad) = stores.iter().find_map(|g| g.get(slot.var.as_tensor())) {
+                slot.apply(grad, &k)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// One update from gradients given in slot order (one per variable, as passed to
+    /// [`Self::new`]). With `split`, the slots are updated on two threads, cut where the
+    /// parameter count halves (for a twin critic: between the heads).
+    pub fn step_grads(&mut self, grads: &[Tensor], split: bool) -> Result<()> {
+        if grads.len() != self.slots.len() {
+            return Err(crate::Error::Config(format!(
+                "Adam: {} gradients for {} parameters",
+                grads.len(),
+                self.slots.len()
+            )));
+        }
+        let k = self.begin_step();
+        let run = |slots: &mut [Slot], grads: &[Tensor]| -> Result<()> {
+            slots.iter_mut().zip(grads).try_for_each(|(slot, g)| slot.apply(g, &k))
+        };
+        if !split {
+            return run(&mut self.slots, grads);
+        }
+        let total: usize = self.slots.iter().map(|s| s.m.len()).sum();
+        let mut seen = 0;
+        let cut = self
+            .slots
+            .iter()
+            .position(|s| {
+                seen += s.m.len();
+                2 * seen >= total
+            })
+            .map_or(self.slots.len(), |i| i + 1);
+        let (first, second) = self.slots.split_at_mut(cut);
+        let (g1, g2) = grads.split_at(cut);
+        crate::sac::both(|| run(first, g1), || run(second, g2))?;
+        Ok(())
+    }
+
+    /// Count the step and return its bias-corrected coefficients.
+    fn begin_step(&mut self) -> StepCoefficients {
         self.steps += 1;
         let c = self.config;
         let t = self.steps as i32;
         let bias1 = 1.0 - c.beta1.powi(t);
         let bias2 = 1.0 - c.beta2.powi(t);
-        let step_size = (c.lr / bias1) as f32;
-        let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
-        let inv_sqrt_bias2 = (1.0 / bias2.sqrt()) as f32;
-        let eps = c.eps as f32;
-        for slot in &mut self.slots {
-            let Some(grad) = stores.iter().find_map(|g| g.get(slot.var.as_tensor())) else {
-                continue;
-            };
-            let grad: Vec<f32> = grad.flatten_all()?.to_vec1()?;
-            let mut param: Vec<f32> = slot.var.as_tensor().flatten_all()?.to_vec1()?;
-            for (((p, g), m), v) in param.iter_mut().zip(&grad).zip(slot.m.iter_mut()).zip(slot.v.iter_mut()) {
-                *m = b1 * *m + (1.0 - b1) * g;
-                *v = b2 * *v + (1.0 - b2) * g * g;
-                *p -= step_size * *m / (v.sqrt() * inv_sqrt_bias2 + eps);
-            }
-            let shape = slot.var.shape().clone();
-            slot.var.set(&Tensor::from_vec(param, shape, slot.var.device())?)?;
+        StepCoefficients {
+            step_size: (c.lr / bias1) as f32,
+            b1: c.beta1 as f32,
+            b2: c.beta2 as f32,
+            inv_sqrt_bias2: (1.0 / bias2.sqrt()) as f32,
+            eps: c.eps as f32,
         }
-        Ok(())
     }
 
     /// Moments and step count as named tensors, for a checkpoint (`prefix.m.NAME`, ...).

@@ -1,8 +1,11 @@
 //! `host-trainer bench`: SAC updates per second and training-loop env steps per second.
 //!
 //! Shapes: the paper's adversary (3 hidden layers of 512, batch 256), the candle probe's
-//! (2 x 256) and a compact one (2 x 64), so that each row can be set beside the PyTorch script in
-//! `shared/tools/torch-sac-bench` run in the same sitting (`sac_torch.py update T H N L`).
+//! (2 x 256) and a compact one (2 x 64). Each row times the fused update (the default) beside
+//! candle's autograd in the same run, and, given a Python with PyTorch (`--torch-python`),
+//! `shared/tools/torch-sac-bench/sac_torch.py update 2 H N L` right after it: the same
+//! networks, batch and update, two threads. This VM is noisy; measurements alternate and each
+//! is the median of five blocks.
 
 use std::time::Instant;
 
@@ -13,7 +16,7 @@ use rand_distr::{Distribution, StandardNormal};
 use sim::{Env, EnvKind, World};
 
 use crate::Result;
-use crate::config::{Role, TrainConfig};
+use crate::config::{Gradients, Role, TrainConfig};
 use crate::replay::{Replay, Transition};
 use crate::sac::Sac;
 use crate::train::noise;
@@ -34,8 +37,15 @@ pub struct UpdateRow {
 }
 
 /// Time `updates` SAC updates (after a short warm-up) on random transitions.
-pub fn bench_updates(hidden: usize, layers: usize, batch: usize, updates: usize) -> Result<UpdateRow> {
+pub fn bench_updates(
+    hidden: usize,
+    layers: usize,
+    batch: usize,
+    updates: usize,
+    gradients: Gradients,
+) -> Result<UpdateRow> {
     let mut config = TrainConfig::defaults(EnvKind::Nav2, Role::Adversary);
+    config.gradients = gradients;
     config.hidden = hidden;
     config.hidden_layers = layers;
     config.batch_size = batch;
@@ -104,19 +114,64 @@ pub fn bench_env_steps(kind: EnvKind, hidden: usize, steps: usize) -> Result<(f6
     Ok((with_policy, plant))
 }
 
+/// Where the PyTorch side of the comparison comes from.
+#[derive(Debug, Clone)]
+pub struct TorchBench {
+    /// A Python interpreter with `torch` installed.
+    pub python: std::path::PathBuf,
+    /// `sac_torch.py` of `shared/tools/torch-sac-bench`.
+    pub script: std::path::PathBuf,
+}
+
+/// PyTorch's updates per second for one shape, from `sac_torch.py update 2 H N L` (two threads).
+pub fn torch_updates(torch: &TorchBench, hidden: usize, layers: usize, updates: usize) -> Result<f64> {
+    let out = std::process::Command::new(&torch.python)
+        .arg(&torch.script)
+        .args(["update", "2", &hidden.to_string(), &updates.to_string(), &layers.to_string()])
+        .output()
+        .map_err(crate::Error::io(&torch.python))?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let rate = stdout.split_whitespace().find_map(|w| w.strip_prefix("upd_per_s=")).and_then(|v| v.parse::<f64>().ok());
+    rate.ok_or_else(|| {
+        crate::Error::Config(format!(
+            "{} {}: no `upd_per_s=` in its output (exit {}): {}",
+            torch.python.display(),
+            torch.script.display(),
+            out.status,
+            String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("")
+        ))
+    })
+}
+
 /// Run the whole benchmark and print a table; `quick` shortens every measurement.
-pub fn run(quick: bool) -> Result<String> {
+pub fn run(quick: bool, torch: Option<&TorchBench>) -> Result<String> {
     let scale = if quick { 1 } else { 4 };
     let mut out = String::new();
     out.push_str(&format!("threads: RAYON_NUM_THREADS={}\n\n", std::env::var("RAYON_NUM_THREADS").unwrap_or_default()));
     out.push_str(
-        "| network (hidden x layers) | batch | updates | updates/s (median of 5 blocks) |\n|---|---|---|---|\n",
+        "| network (hidden x layers) | batch | updates | fused, updates/s | autograd, updates/s | fused / autograd | PyTorch 2 threads, updates/s | fused / PyTorch |\n|---|---|---|---|---|---|---|---|\n",
     );
     for (h, l, n) in [(512, 3, 10 * scale), (256, 2, 25 * scale), (64, 2, 100 * scale)] {
-        let row = bench_updates(h, l, 256, n)?;
+        let fused = bench_updates(h, l, 256, n, Gradients::Fused)?;
+        let autograd = bench_updates(h, l, 256, n, Gradients::Autograd)?;
+        let (torch_rate, torch_ratio) = match torch {
+            // PyTorch times one block after 20 warm-up updates: at least 100 timed ones, so that
+            // its figure is not a short block's.
+            Some(t) => {
+                let rate = torch_updates(t, h, l, fused.updates.max(100))?;
+                (format!("{rate:.1}"), format!("{:.2}", fused.per_second / rate))
+            }
+            None => ("(no --torch-python)".to_string(), "-".to_string()),
+        };
         out.push_str(&format!(
-            "| {} x {} | {} | {} | {:.1} |\n",
-            row.hidden, row.layers, row.batch, row.updates, row.per_second
+            "| {} x {} | {} | {} | {:.1} | {:.1} | {:.2} | {torch_rate} | {torch_ratio} |\n",
+            fused.hidden,
+            fused.layers,
+            fused.batch,
+            fused.updates,
+            fused.per_second,
+            autograd.per_second,
+            fused.per_second / autograd.per_second
         ));
     }
     out.push_str("\n| env | policy (3 x 512) + plant, steps/s | plant alone, steps/s |\n|---|---|---|\n");

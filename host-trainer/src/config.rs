@@ -90,6 +90,18 @@ pub enum LogProb {
     PerDimension,
 }
 
+/// How an SAC update computes its gradients (same maths, see [`crate::fused`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Gradients {
+    /// The passes written out ([`crate::fused`]): the default, about twice as fast at the
+    /// paper's sizes.
+    Fused,
+    /// candle's autograd: the reference the fused passes are tested against, and what every
+    /// run recorded before `gradients` existed used (so that they resume exactly).
+    Autograd,
+}
+
 /// What a constraint violation means for bootstrapping.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -169,6 +181,9 @@ pub struct TrainConfig {
     /// The algorithm (`sac` for AdvEx-RL's own agents; a baseline otherwise).
     #[serde(default)]
     pub algo: Algo,
+    /// How the update computes gradients: `fused` (default) or `autograd`.
+    #[serde(default = "runs_before_the_option_used_autograd")]
+    pub gradients: Gradients,
     /// Recovery RL's constraint settings (spec §9); used only by the baselines.
     #[serde(default)]
     pub safe: SafeConfig,
@@ -263,6 +278,11 @@ impl SafeConfig {
     }
 }
 
+/// Runs written before `gradients` existed ran candle's autograd.
+fn runs_before_the_option_used_autograd() -> Gradients {
+    Gradients::Autograd
+}
+
 /// Runs written before `critic_entropy` existed trained soft critics.
 fn runs_before_the_option_were_soft() -> bool {
     true
@@ -335,6 +355,7 @@ impl TrainConfig {
             },
             critic_entropy: role == Role::Task,
             algo: Algo::Sac,
+            gradients: Gradients::Fused,
             safe: SafeConfig::for_env(env, Algo::Sac),
         }
     }

@@ -304,6 +304,13 @@ enum Command {
         /// Shorter measurements.
         #[arg(long)]
         quick: bool,
+        /// A Python with PyTorch: adds PyTorch's update rate for each shape, run right after ours
+        /// (e.g. a venv's `bin/python`).
+        #[arg(long, value_name = "PYTHON")]
+        torch_python: Option<PathBuf>,
+        /// The PyTorch benchmark script.
+        #[arg(long, value_name = "FILE", default_value = "../shared/tools/torch-sac-bench/sac_torch.py")]
+        torch_script: PathBuf,
     },
 }
 
@@ -585,8 +592,15 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             );
             Ok(())
         }
-        Command::Bench { quick } => {
-            print!("{}", host_trainer::bench::run(quick)?);
+        Command::Bench { quick, torch_python, torch_script } => {
+            if !torch_script.is_file() && torch_python.is_some() {
+                return Err(host_trainer::Error::Config(format!(
+                    "--torch-script {}: no such file",
+                    torch_script.display()
+                )));
+            }
+            let torch = torch_python.map(|python| host_trainer::bench::TorchBench { python, script: torch_script });
+            print!("{}", host_trainer::bench::run(quick, torch.as_ref())?);
             Ok(())
         }
     }

@@ -10,7 +10,7 @@ use std::f64::consts::PI;
 use candle_core::{D, Device, Tensor, Var};
 use rand::Rng;
 
-use crate::Result;
+use crate::{Result, cpu_slices};
 
 /// Named parameters, in a fixed order (safetensors names, optimiser slots).
 pub type NamedVars = Vec<(String, Var)>;
@@ -50,6 +50,16 @@ impl Linear {
         Ok(x.matmul(&self.w_view)?.broadcast_add(&self.b_view)?)
     }
 
+    /// The weights `[in, out]`, detached (the fused update computes their gradient itself).
+    pub(crate) fn weight(&self) -> &Tensor {
+        &self.w_view
+    }
+
+    /// The bias `[out]`, detached.
+    pub(crate) fn bias(&self) -> &Tensor {
+        &self.b_view
+    }
+
     /// The bias parameter (tests set it to pin a network's output).
     #[cfg(test)]
     pub(crate) fn bias_var(&self) -> &Var {
@@ -74,13 +84,15 @@ impl Linear {
 
     /// Copy `other`'s parameters (hard) or blend them in (`tau`): `self = (1 - tau) self + tau other`.
     fn blend_from(&self, other: &Linear, tau: f64) -> Result<()> {
+        let (keep, take) = ((1.0 - tau) as f32, tau as f32);
         for (mine, theirs) in [(&self.w, &other.w), (&self.b, &other.b)] {
-            let next = if tau >= 1.0 {
-                theirs.as_tensor().copy()?
+            if tau >= 1.0 {
+                mine.set(theirs.as_tensor())?;
             } else {
-                ((mine.as_tensor() * (1.0 - tau))? + (theirs.as_tensor() * tau)?)?
-            };
-            mine.set(&next)?;
+                cpu_slices::modify_with(mine.as_tensor(), theirs.as_tensor(), |p, o| {
+                    p.iter_mut().zip(o).for_each(|(p, o)| *p = *p * keep + o * take);
+                })?;
+            }
         }
         Ok(())
     }
@@ -174,6 +186,11 @@ impl Actor {
         let mean = Linear::new(hidden, act_dim, rng, device)?;
         let log_std = Linear::new(hidden, act_dim, rng, device)?;
         Ok(Self { trunk, mean, log_std })
+    }
+
+    /// Trunk, mean head and log-std head (the fused update walks them itself).
+    pub(crate) fn parts(&self) -> (&Mlp, &Linear, &Linear) {
+        (&self.trunk, &self.mean, &self.log_std)
     }
 
     fn features(&self, obs: &Tensor, detached: bool) -> Result<Tensor> {

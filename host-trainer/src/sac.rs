@@ -17,7 +17,9 @@ use candle_core::{D, Device, Tensor, Var};
 use rand::Rng;
 
 use crate::adam::{Adam, AdamConfig};
-use crate::config::{LogProb, TrainConfig};
+use crate::config::{Gradients, LogProb, TrainConfig};
+use crate::cpu_slices::read;
+use crate::fused;
 use crate::nets::{Actor, NamedVars, TwinCritic, load_named, to_named_tensors};
 use crate::replay::Batch;
 use crate::{Error, Result};
@@ -42,7 +44,7 @@ pub struct UpdateStats {
 
 /// Run two independent computations on two threads (the critic heads); the first runs on the
 /// calling thread.
-fn both<A: Send, B: Send>(
+pub(crate) fn both<A: Send, B: Send>(
     a: impl FnOnce() -> Result<A> + Send,
     b: impl FnOnce() -> Result<B> + Send,
 ) -> Result<(A, B)> {
@@ -89,6 +91,7 @@ pub struct Sac {
     log_prob: LogProb,
     automatic_entropy: bool,
     critic_entropy: bool,
+    gradients: Gradients,
     target_entropy: f64,
     device: Device,
 }
@@ -123,6 +126,7 @@ impl Sac {
             log_prob: config.log_prob,
             automatic_entropy: config.automatic_entropy,
             critic_entropy: config.critic_entropy,
+            gradients: config.gradients,
             target_entropy: -(ACT_DIM as f64),
             device,
         })
@@ -178,6 +182,165 @@ impl Sac {
 
     /// [`Self::update`] with a baseline's [`Hooks`].
     pub fn update_with(
+        &mut self,
+        critic_batch: &Batch,
+        actor_batch: &Batch,
+        eps_critic: &Tensor,
+        eps_actor: &Tensor,
+        hooks: &Hooks<'_>,
+    ) -> Result<UpdateStats> {
+        match self.gradients {
+            Gradients::Fused => self.update_fused(critic_batch, actor_batch, eps_critic, eps_actor, hooks),
+            Gradients::Autograd => self.update_autograd(critic_batch, actor_batch, eps_critic, eps_actor, hooks),
+        }
+    }
+
+    /// The number of log-probability terms the losses average over, per sample.
+    fn log_prob_terms(&self) -> f32 {
+        match self.log_prob {
+            LogProb::Summed => 1.0,
+            LogProb::PerDimension => ACT_DIM as f32,
+        }
+    }
+
+    /// The update with the passes of [`crate::fused`]: the same steps as
+    /// [`Self::update_autograd`], scheduled on two threads.
+    fn update_fused(
+        &mut self,
+        critic_batch: &Batch,
+        actor_batch: &Batch,
+        eps_critic: &Tensor,
+        eps_actor: &Tensor,
+        hooks: &Hooks<'_>,
+    ) -> Result<UpdateStats> {
+        let alpha = self.alpha()?;
+        let [head1, head2] = &self.critic.heads;
+        let [target1, target2] = &self.target.heads;
+        let b = critic_batch;
+
+        // The next-state sample for the critic's target and the actor's own sample do not
+        // depend on the critic step: both first.
+        let actor = &self.actor;
+        let (next, sample) = both(
+            || fused::actor_sample(actor, &b.next_state, eps_critic),
+            || fused::actor_sample(actor, &actor_batch.state, eps_actor),
+        )?;
+
+        // 1. Critic.
+        let next_input = Tensor::cat(&[&b.next_state, &next.action], D::Minus1)?;
+        let (qt1, qt2) =
+            both(|| fused::forward(target1, &next_input, false), || fused::forward(target2, &next_input, false))?;
+        let entropy_weight = if self.critic_entropy { alpha } else { 0.0 };
+        let terms = self.log_prob_terms();
+        let gamma = self.gamma as f32;
+        let rows = b.reward.dim(0)?;
+        let mut y = vec![0f32; rows];
+        read(qt1.output(), |q1| {
+            read(qt2.output(), |q2| {
+                read(&next.log_prob, |lp| {
+                    read(&b.reward, |r| {
+                        read(&b.mask, |m| {
+                            for i in 0..rows {
+                                // Per-dimension log-probs broadcast against the [B, 1] value
+                                // and are averaged by the loss: their mean is what counts for
+                                // the gradient (the reported loss leaves out their spread).
+                                let lp: f32 = lp[i * ACT_DIM..(i + 1) * ACT_DIM].iter().sum::<f32>() / terms;
+                                let soft = q1[i].min(q2[i]) - entropy_weight * lp;
+                                y[i] = r[i] + soft * m[i] * gamma;
+                            }
+                        })
+                    })
+                })
+            })
+        })?????;
+        let mut y = Tensor::from_vec(y, (rows, 1), &self.device)?;
+        if let Some(penalty) = hooks.target_penalty {
+            y = (y - penalty(b)?)?.contiguous()?;
+        }
+        let input = Tensor::cat(&[&b.state, &b.action], D::Minus1)?;
+        let regression = |head: &crate::nets::Mlp| -> Result<(f32, Vec<Tensor>)> {
+            let trace = fused::forward(head, &input, false)?;
+            let (loss, d_q) = read(trace.output(), |q| {
+                read(&y, |y| {
+                    let mut loss = 0f32;
+                    let d: Vec<f32> = q
+                        .iter()
+                        .zip(y)
+                        .map(|(q, y)| {
+                            loss += (q - y) * (q - y);
+                            2.0 * (q - y) / rows as f32
+                        })
+                        .collect();
+                    (loss / rows as f32, d)
+                })
+            })??;
+            let d_q = Tensor::from_vec(d_q, (rows, 1), &self.device)?;
+            let wanted = fused::Wanted { params: true, input: false, two_threads: false, relu_last: false };
+            Ok((loss, fused::backward(head, &trace, d_q, wanted)?.params))
+        };
+        let ((loss1, mut grads), (loss2, grads2)) = both(|| regression(head1), || regression(head2))?;
+        grads.extend(grads2);
+        self.opt_critic.step_grads(&grads, true)?;
+
+        // 2. Actor, against the updated critic.
+        let action = &sample.action;
+        let actor_input = Tensor::cat(&[&actor_batch.state, action], D::Minus1)?;
+        let (t1, t2) =
+            both(|| fused::forward(head1, &actor_input, false), || fused::forward(head2, &actor_input, false))?;
+        let (q1, q2) = (read(t1.output(), <[f32]>::to_vec)?, read(t2.output(), <[f32]>::to_vec)?);
+        let actor_rows = q1.len();
+        // Rows where head 1 is the minimum take its gradient, the others head 2's.
+        let pick = |first: bool| -> Result<Tensor> {
+            let p: Vec<f32> = q1.iter().zip(&q2).map(|(a, b)| if (a <= b) == first { 1.0 } else { 0.0 }).collect();
+            Ok(Tensor::from_vec(p, (actor_rows, 1), &self.device)?)
+        };
+        let to_input = fused::Wanted { params: false, input: true, two_threads: false, relu_last: false };
+        let (g1, g2) = both(
+            || fused::backward(head1, &t1, pick(true)?, to_input),
+            || fused::backward(head2, &t2, pick(false)?, to_input),
+        )?;
+        let input_grad = |g: fused::Gradients| g.input.ok_or_else(|| Error::Config("no input gradient".into()));
+        let (g1, g2) = (input_grad(g1)?, input_grad(g2)?);
+        let mut dq_da = (g1.narrow(1, OBS_DIM, ACT_DIM)? + g2.narrow(1, OBS_DIM, ACT_DIM)?)?;
+        if let Some(penalty_grad) = hooks.actor_penalty_grad {
+            // The loss gains `+penalty(a)`: the surrogate's action gradient loses its gradient.
+            dq_da = (dq_da - penalty_grad(&actor_batch.state, action)?)?;
+        }
+        let dq_da = dq_da.contiguous()?;
+        let coef = alpha / (actor_rows as f32 * terms);
+        let actor_grads = fused::actor_backward(&self.actor, &sample, &dq_da, coef)?;
+        self.opt_actor.step_grads(&actor_grads, true)?;
+        let (logp_mean, actor_loss) = read(&sample.log_prob, |lp| {
+            let mut loss = 0f64;
+            let mut logp_sum = 0f64;
+            for i in 0..actor_rows {
+                let row = &lp[i * ACT_DIM..(i + 1) * ACT_DIM];
+                let lp = row.iter().sum::<f32>() / terms;
+                logp_sum += f64::from(lp);
+                loss += f64::from(alpha * lp - q1[i].min(q2[i]));
+            }
+            (logp_sum / actor_rows as f64, loss / actor_rows as f64)
+        })?;
+
+        // 3. Temperature: d/d log_alpha of -mean(log_alpha * (log pi + target)).
+        if self.automatic_entropy {
+            let grad = -(logp_mean + self.target_entropy) as f32;
+            self.opt_alpha.step_grads(&[Tensor::new(&[grad], &self.device)?], false)?;
+        }
+
+        // 4. Target critic, one head per thread.
+        both(|| target1.blend_from(head1, self.tau), || target2.blend_from(head2, self.tau))?;
+
+        Ok(UpdateStats {
+            critic_loss: loss1 + loss2,
+            actor_loss: actor_loss as f32,
+            alpha: self.alpha()?,
+            log_prob: logp_mean as f32,
+        })
+    }
+
+    /// The update on candle's autograd (`gradients = "autograd"`).
+    fn update_autograd(
         &mut self,
         critic_batch: &Batch,
         actor_batch: &Batch,
@@ -327,5 +490,80 @@ impl Sac {
         self.actor.vars("actor", &mut v);
         self.critic.vars("critic", &mut v);
         load_named(&v, &tensors)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Role;
+    use crate::replay::{Replay, Transition};
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    use sim::EnvKind;
+
+    /// The fused passes and candle's autograd make the same updates: three updates from the
+    /// same start, with and without the entropy bonus in the target, per-dimension or summed
+    /// log-probs, and a baseline's hooks; every parameter compared.
+    #[test]
+    fn fused_update_matches_autograd() {
+        let device = Device::Cpu;
+        let penalty = |b: &Batch| -> Result<Tensor> { Ok((b.state.narrow(1, 0, 1)? * 0.3)?) };
+        let penalty_grad = |s: &Tensor, a: &Tensor| -> Result<Tensor> { Ok(((s * 0.2)? + (a * 0.5)?)?) };
+        for (critic_entropy, log_prob, hooked) in
+            [(true, LogProb::Summed, false), (false, LogProb::PerDimension, false), (true, LogProb::Summed, true)]
+        {
+            let mut config = TrainConfig::defaults(EnvKind::Nav1, Role::Task);
+            (config.hidden, config.critic_entropy, config.log_prob) = (24, critic_entropy, log_prob);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+            let mut replay = Replay::new(64);
+            let mut n = || -> f32 { StandardNormal.sample(&mut rng) };
+            for _ in 0..64 {
+                let t = Transition {
+                    state: [n(), n()],
+                    action: [n().tanh(), n().tanh()],
+                    reward: n(),
+                    next_state: [n(), n()],
+                    mask: if n() > 1.5 { 0.0 } else { 1.0 },
+                };
+                replay.push(&t);
+            }
+            let agent = |gradients| {
+                let mut c = config.clone();
+                c.gradients = gradients;
+                Sac::new(&c, &mut rand_chacha::ChaCha8Rng::seed_from_u64(5)).unwrap()
+            };
+            let (mut fused, mut reference) = (agent(Gradients::Fused), agent(Gradients::Autograd));
+            let hooks = if hooked {
+                Hooks { target_penalty: Some(&penalty), actor_penalty_grad: Some(&penalty_grad) }
+            } else {
+                Hooks::default()
+            };
+            for _ in 0..3 {
+                let (b1, b2) =
+                    (replay.sample(32, &mut rng, &device).unwrap(), replay.sample(32, &mut rng, &device).unwrap());
+                let (e1, e2) = (
+                    crate::train::noise(&mut rng, 32, &device).unwrap(),
+                    crate::train::noise(&mut rng, 32, &device).unwrap(),
+                );
+                let a = fused.update_with(&b1, &b2, &e1, &e2, &hooks).unwrap();
+                let b = reference.update_with(&b1, &b2, &e1, &e2, &hooks).unwrap();
+                assert!((a.actor_loss - b.actor_loss).abs() < 1e-4 * b.actor_loss.abs().max(1.0), "{a:?} {b:?}");
+                assert!((a.alpha - b.alpha).abs() < 1e-6 && (a.log_prob - b.log_prob).abs() < 1e-4, "{a:?} {b:?}");
+                if log_prob == LogProb::Summed {
+                    assert!((a.critic_loss - b.critic_loss).abs() < 1e-4 * b.critic_loss.max(1.0), "{a:?} {b:?}");
+                }
+            }
+            for ((name, x), (_, y)) in fused.vars().iter().zip(&reference.vars()) {
+                let (x, y) = (
+                    x.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                    y.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                );
+                // Three Adam steps of 3e-4 move a weight by about 1e-3: agreement to 2e-6 is
+                // far below the step and far above float noise.
+                let worst = x.iter().zip(&y).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                assert!(worst < 2e-6, "{name}: differs by {worst} ({critic_entropy}, {log_prob:?}, hooks {hooked})");
+            }
+        }
     }
 }
