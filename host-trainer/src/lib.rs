@@ -17,6 +17,9 @@
 //! * [`adam`]: Adam written over plain `f32` buffers, so that its moments can be checkpointed
 //!   (exact resume) and each step is one pass instead of candle's dozen temporaries.
 //! * [`sac`]: one SAC update (critic, actor, temperature, Polyak), the reference's schedule.
+//! * [`fused`]: that update's forward and backward passes written out (the default; about twice
+//!   candle's autograd and ahead of PyTorch at the paper's sizes), tested against the autograd one.
+//! * [`cpu_slices`]: read or change a candle CPU tensor in place (fused passes, Adam, Polyak).
 //! * [`replay`]: the uniform replay buffer, sampled without replacement.
 //! * [`train`]: the training loop behind `host-trainer train`: run directories, `metrics.csv`,
 //!   atomic checkpoints, resume, evaluation and the best model, progress bar.

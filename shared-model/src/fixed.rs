@@ -15,6 +15,12 @@
 //! inputs. Both produce the same integers because every product is exact and no `i64` sum can
 //! overflow. The second step takes the 32-bit shortcuts of [`requantize_i32`], each equal to
 //! [`round_shift`].
+//!
+//! A hidden ReLU layer on ARM first tries one more kernel, `dsp::relu_quads`: four rows at a time
+//! in 32-bit accumulators (`SMLAD`, 1.25 instructions per MAC) with the requantisation fused in.
+//! Its sums are the `i64` ones unless an `SMLAD` overflowed (the hardware's sticky Q flag says so)
+//! or a bias does not fit `i32`; then the chunk is redone by the 64-bit kernels. Which path ran
+//! never shows in the integers (QEMU parity tests, one of them on a model built to overflow).
 
 use crate::contract::LayerData;
 
@@ -432,6 +438,175 @@ mod dsp {
         pairs.saturating_mul(2)
     }
 
+    /// A ReLU layer's chunk, four rows at a time, with 32-bit accumulators and the
+    /// requantisation fused in: one `SMLAD` (two 16 x 16 products plus a 32-bit accumulate) per
+    /// weight pair, each activation word loaded once for the four rows (20 instructions per 16
+    /// MACs), then per row `t = acc >> (s - 1)`, `(t >> 1) + (t & 1)`, `USAT #15`: exactly
+    /// [`super::requantize_channel`] for `SAT_RELU`, because
+    ///
+    /// * the 32-bit sums are the `i64` ones: every bias of the chunk fits `i32` (checked per row)
+    ///   and no `SMLAD` left `i32`, which it reports in the sticky Q flag (cleared before each
+    ///   quad's sums, read after them: the `USAT`s set it too);
+    /// * for an accumulator in `i32`, `ASR` by a register (which shifts by its low byte, and by
+    ///   32 or more gives the sign) yields `round_shift`'s integer for every `s - 1` in
+    ///   `0..=254` (for `s >= 33` both are 0); other shifts are refused per row.
+    ///
+    /// Otherwise it returns `false` and the caller runs the 64-bit kernel on the chunk (whatever
+    /// this one wrote is overwritten), so the integers never depend on which path ran. Takes
+    /// rows of a positive whole number of 4-term blocks and chunks of a positive multiple of 4
+    /// rows; `false` (nothing written) for other shapes.
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    pub fn relu_quads(
+        rows: &[u8],
+        row_bytes: usize,
+        biases: &[u8],
+        fracs: &[u8],
+        base: i32,
+        x: &[i16],
+        y: &mut [i16],
+    ) -> bool {
+        let n = row_bytes / 2;
+        let count = rows.len().checked_div(row_bytes).unwrap_or(0).min(biases.len() / 8).min(fracs.len()).min(y.len());
+        if n == 0 || !n.is_multiple_of(4) || x.len() != n || count == 0 || !count.is_multiple_of(4) {
+            return false;
+        }
+        let status: u32;
+        // SAFETY: for each of the `count / 4` row quads the block reads `n` activations of `x`
+        // (`n` a positive multiple of 4), `4 * row_bytes` bytes of `rows`, 32 bytes of `biases`
+        // and 4 of `fracs`, and writes 4 outputs of `y`, all in bounds (checked above). It
+        // restores `sp` and writes only its named registers and the flags (Q included, which
+        // nothing else reads). `LDR` accepts the unaligned addresses of weights and biases inside
+        // the model bytes on ARMv7-M (`LDRD` would fault).
+        unsafe {
+            asm!(
+                "sub sp, sp, #24",
+                "str {a0}, [sp, #0]",
+                "str {a1}, [sp, #4]",
+                "str {a2}, [sp, #8]",
+                "str {a3}, [sp, #12]",
+                "str {xp}, [sp, #16]",
+                "str {xv}, [sp, #20]",
+                "movs {t}, #0",
+                "msr APSR_nzcvq, {t}",
+                "1:",
+                "ldr {t}, [sp, #0]",
+                "ldr {a0}, [{t}], #4",
+                "ldr {xv}, [{t}], #4",
+                "cmp {xv}, {a0}, asr #31",
+                "bne 8f",
+                "ldr {a1}, [{t}], #4",
+                "ldr {xv}, [{t}], #4",
+                "cmp {xv}, {a1}, asr #31",
+                "bne 8f",
+                "ldr {a2}, [{t}], #4",
+                "ldr {xv}, [{t}], #4",
+                "cmp {xv}, {a2}, asr #31",
+                "bne 8f",
+                "ldr {a3}, [{t}], #4",
+                "ldr {xv}, [{t}], #4",
+                "cmp {xv}, {a3}, asr #31",
+                "bne 8f",
+                "str {t}, [sp, #0]",
+                "ldr {xp}, [sp, #12]",
+                "add {wp2}, {wp}, {off}, lsl #1",
+                "2:",
+                "ldr {xv}, [{xp}], #4",
+                "ldr {t}, [{wp}, {off}]",
+                "smlad {a1}, {t}, {xv}, {a1}",
+                "ldr {t}, [{wp2}, {off}]",
+                "smlad {a3}, {t}, {xv}, {a3}",
+                "ldr {t}, [{wp}], #4",
+                "smlad {a0}, {t}, {xv}, {a0}",
+                "ldr {t}, [{wp2}], #4",
+                "smlad {a2}, {t}, {xv}, {a2}",
+                "ldr {xv}, [{xp}], #4",
+                "ldr {t}, [{wp}, {off}]",
+                "smlad {a1}, {t}, {xv}, {a1}",
+                "ldr {t}, [{wp2}, {off}]",
+                "smlad {a3}, {t}, {xv}, {a3}",
+                "ldr {t}, [{wp}], #4",
+                "smlad {a0}, {t}, {xv}, {a0}",
+                "ldr {t}, [{wp2}], #4",
+                "smlad {a2}, {t}, {xv}, {a2}",
+                "cmp {xp}, {x_end}",
+                "bne 2b",
+                // Overflow check now: the `USAT`s below set Q too (on saturation).
+                "mrs {t}, apsr",
+                "tst {t}, #0x08000000",
+                "bne 8f",
+                // Row 0 of the quad has advanced one row, row 2 (wp2) three: the next quad
+                // starts one row after wp2.
+                "add {wp}, {wp2}, {off}",
+                "ldr {xp}, [sp, #16]",
+                "ldr {wp2}, [sp, #4]",
+                "ldr {xv}, [sp, #20]",
+                "ldrb {t}, [{xp}], #1",
+                "add {t}, {t}, {xv}",
+                "cmp {t}, #254",
+                "bhi 8f",
+                "asr {a0}, {a0}, {t}",
+                "and {t}, {a0}, #1",
+                "add {a0}, {t}, {a0}, asr #1",
+                "usat {a0}, #15, {a0}",
+                "strh {a0}, [{wp2}], #2",
+                "ldrb {t}, [{xp}], #1",
+                "add {t}, {t}, {xv}",
+                "cmp {t}, #254",
+                "bhi 8f",
+                "asr {a1}, {a1}, {t}",
+                "and {t}, {a1}, #1",
+                "add {a1}, {t}, {a1}, asr #1",
+                "usat {a1}, #15, {a1}",
+                "strh {a1}, [{wp2}], #2",
+                "ldrb {t}, [{xp}], #1",
+                "add {t}, {t}, {xv}",
+                "cmp {t}, #254",
+                "bhi 8f",
+                "asr {a2}, {a2}, {t}",
+                "and {t}, {a2}, #1",
+                "add {a2}, {t}, {a2}, asr #1",
+                "usat {a2}, #15, {a2}",
+                "strh {a2}, [{wp2}], #2",
+                "ldrb {t}, [{xp}], #1",
+                "add {t}, {t}, {xv}",
+                "cmp {t}, #254",
+                "bhi 8f",
+                "asr {a3}, {a3}, {t}",
+                "and {t}, {a3}, #1",
+                "add {a3}, {t}, {a3}, asr #1",
+                "usat {a3}, #15, {a3}",
+                "strh {a3}, [{wp2}], #2",
+                "str {xp}, [sp, #16]",
+                "str {wp2}, [sp, #4]",
+                "movs {t}, #0",
+                "msr APSR_nzcvq, {t}",
+                "ldr {t}, [sp, #8]",
+                "subs {t}, {t}, #1",
+                "str {t}, [sp, #8]",
+                "bne 1b",
+                "movs {t}, #0",
+                "b 9f",
+                "8:",
+                "movs {t}, #1",
+                "9:",
+                "add sp, sp, #24",
+                x_end = in(reg) x.as_ptr().wrapping_add(n),
+                off = in(reg) row_bytes,
+                wp = inout(reg) rows.as_ptr() => _,
+                a0 = inout(reg) biases.as_ptr() => _,
+                a1 = inout(reg) y.as_mut_ptr() => _,
+                a2 = inout(reg) count / 4 => _,
+                a3 = inout(reg) x.as_ptr() => _,
+                xp = inout(reg) fracs.as_ptr() => _,
+                xv = inout(reg) base.wrapping_sub(1) => _,
+                wp2 = out(reg) _,
+                t = out(reg) status,
+            );
+        }
+        status == 0
+    }
+
     /// One row alone (the odd last row of a layer, e.g. a critic's single output), for rows of
     /// a positive whole number of 4-term blocks; `false` (nothing written) otherwise.
     #[inline]
@@ -572,6 +747,12 @@ pub fn dense_output<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i32]
 }
 
 fn hidden_with<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i16], acc: &mut Accumulators) {
+    #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
+    if let Some(x) = X::as_i16(x)
+        && relu_layer_dsp(layer, x, y, acc)
+    {
+        return;
+    }
     if layer.relu {
         layer_into::<X, SAT_RELU, i16>(layer, x, y, acc, |v| v as i16);
     } else {
@@ -631,6 +812,40 @@ fn layer_into<X: Activation, const SAT: u8, Y>(
         }
     };
     if wide { by_row(dot_wide) } else { by_row(dot_i16_portable) }
+}
+
+/// A hidden ReLU layer of `i16` weights on ARMv7E-M: each chunk through the 32-bit kernel with
+/// its requantisation fused in ([`dsp::relu_quads`]) when that kernel's sums are exact, else
+/// (overflow, an unusual shape or shift) through the 64-bit kernel. Returns `false` if the layer
+/// is not of that kind (nothing written).
+#[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
+#[inline(always)]
+fn relu_layer_dsp(layer: &LayerData<'_>, x: &[i16], y: &mut [i16], acc: &mut Accumulators) -> bool {
+    let in_dim = usize::from(layer.in_dim);
+    if !layer.relu || layer.weight_bytes != 2 || x.len() < in_dim {
+        return false;
+    }
+    let Some(x) = x.get(..in_dim) else {
+        return false;
+    };
+    let row_bytes = in_dim.saturating_mul(2);
+    let base = channel_shift(layer, 0);
+    let chunks = layer
+        .weights
+        .chunks(row_bytes.saturating_mul(CHUNK))
+        .zip(layer.bias.chunks(8 * CHUNK))
+        .zip(layer.weight_frac.chunks(CHUNK))
+        .zip(y.chunks_mut(CHUNK));
+    for (((rows, biases), fracs), ys) in chunks {
+        if dsp::relu_quads(rows, row_bytes, biases, fracs, base, x, ys) {
+            continue;
+        }
+        let n = accumulate_i16(rows, row_bytes, biases, x, acc);
+        for ((&a, &f), slot) in acc.get(..n).unwrap_or(&[]).iter().zip(fracs).zip(ys.iter_mut()) {
+            *slot = requantize_channel::<SAT_RELU>(a, base.wrapping_add(i32::from(f))) as i16;
+        }
+    }
+    true
 }
 
 /// A layer chunk after chunk: `accumulate(rows, biases, acc)` fills up to [`CHUNK`]

@@ -182,6 +182,67 @@ fn firmware_runs_the_exported_nav2_shield_bit_identically() {
     print_report(&elf, &stdout, &model, &vectors);
 }
 
+/// The golden networks quantised with far too little headroom (hidden ranges at 30% of their
+/// calibrated maxima): activations saturate and many hidden sums leave `i32`, so the firmware's
+/// 32-bit kernel must hand those chunks to the 64-bit one. Every decision still equals the host's.
+#[test]
+fn firmware_falls_back_to_64_bit_sums_bit_identically() {
+    use shared_model::golden::{golden_inputs, golden_networks};
+    use shared_model::quantize::{CalibrationPoint, QuantizeOptions, quantize};
+    let inputs = golden_inputs();
+    let calibration: Vec<CalibrationPoint> =
+        inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.to_vec(), action: a.to_vec() }).collect();
+    let options = QuantizeOptions { hidden_headroom: 0.3, ..QuantizeOptions::default() };
+    let provenance = shared_model::Provenance { seed: 7, config_digest: 0, description: "overflow test" };
+    let build_model =
+        |threshold: f32| quantize(&golden_networks(threshold), &calibration, provenance, &options).unwrap();
+    // Threshold at the median fixed-point Q, so that both task and safety decisions occur.
+    let probe = build_model(0.0);
+    let shield = FixedShield::<GOLDEN_WIDTH>::new(Model::parse(&probe).unwrap()).unwrap();
+    let mut qs: Vec<i32> = inputs.iter().filter_map(|(o, a)| shield.q_fixed(o, a)).collect();
+    qs.sort_unstable();
+    let q_frac = shield.model().q_frac();
+    let median = shared_model::fixed::to_real(qs[qs.len() / 2], q_frac);
+    let model = build_model(median);
+
+    // How many inputs take the fallback: a hidden sum of the first critic head outside i32.
+    let parsed = Model::parse(&model).unwrap();
+    let body = parsed.body();
+    let (first, second) = (&body.critic[0][0], &body.critic[0][1]);
+    let map = &body.critic_input;
+    let overflowing = inputs
+        .iter()
+        .filter(|(o, a)| {
+            let x: Vec<i32> = o
+                .iter()
+                .chain(a)
+                .zip(map.offset.iter().zip(&map.scale))
+                .map(|(&v, (&off, &sc))| shared_model::fixed::quantize_input(v, off, sc, map.frac))
+                .collect();
+            let mut h = vec![0i16; usize::from(first.out_dim)];
+            shared_model::fixed::dense_hidden(first, &x, &mut h);
+            let n = usize::from(second.in_dim);
+            (0..usize::from(second.out_dim)).any(|r| {
+                let row = &second.weights[2 * n * r..2 * n * (r + 1)];
+                let bias = i64::from_le_bytes(second.bias[8 * r..8 * r + 8].try_into().unwrap());
+                let dot: i64 = row
+                    .chunks_exact(2)
+                    .zip(&h)
+                    .map(|(w, &x)| i64::from(i16::from_le_bytes([w[0], w[1]])) * i64::from(x))
+                    .sum();
+                i32::try_from(dot + bias).is_err()
+            })
+        })
+        .count();
+    assert!(overflowing > 50 && overflowing < inputs.len() - 50, "{overflowing} of {} inputs overflow", inputs.len());
+
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("overflow.bin");
+    std::fs::write(&path, &model).unwrap();
+    let env = [("SHIELD_MODEL", path), ("SHIELD_INPUTS", root().join("shared-model/tests/golden/vectors.txt"))];
+    parity(&model, GOLDEN_VECTORS, &env);
+}
+
 #[test]
 fn stm32f405_fits_the_compact_shield_and_refuses_the_paper_size_one() {
     let elf = build("board-stm32f405", &[]).expect("compact shield builds for the STM32F405");
