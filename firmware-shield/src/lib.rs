@@ -40,6 +40,7 @@
     )
 )]
 
+use shared_model::fixed::Scratch;
 pub use shared_model::{Decision, FailReason, FixedShield, MAX_ACT_DIM, MAX_OBS_DIM, Model, Source};
 
 /// A monotonic tick counter (SysTick, a timer peripheral, or a test double).
@@ -148,6 +149,8 @@ enum Mode<'a, const W: usize> {
 /// The control loop around one shield.
 pub struct ControlLoop<'a, const W: usize> {
     mode: Mode<'a, W>,
+    /// Kept across ticks: zeroing it every decision would cost about 160 instructions.
+    scratch: Scratch<W>,
     fallback: [f32; MAX_ACT_DIM],
     fallback_len: usize,
     budget: u32,
@@ -169,6 +172,7 @@ impl<'a, const W: usize> ControlLoop<'a, W> {
         }
         Self {
             mode,
+            scratch: Scratch::new(),
             fallback: fb,
             fallback_len: fallback.len().min(MAX_ACT_DIM),
             budget,
@@ -219,7 +223,7 @@ impl<'a, const W: usize> ControlLoop<'a, W> {
             }
         };
         let start = clock.now();
-        let d = shield.decide(obs, proposed);
+        let d = shield.decide_in(&mut self.scratch, obs, proposed);
         let elapsed = clock.now().wrapping_sub(start);
         if elapsed > self.budget {
             self.counters.overrun = self.counters.overrun.saturating_add(1);

@@ -62,7 +62,7 @@ pub const INPUT_LIMIT: i32 = 1 << 30;
 #[inline]
 pub fn quantize_input(value: f32, offset: f32, scale: f32, frac: u8) -> i32 {
     let normalised = (value - offset) * scale;
-    let scaled = libm::ldexpf(normalised, i32::from(frac));
+    let scaled = scale_pow2(normalised, i32::from(frac));
     (libm::roundf(scaled) as i32).clamp(INPUT_LIMIT.wrapping_neg(), INPUT_LIMIT)
 }
 
@@ -122,7 +122,19 @@ impl Activation for i32 {
 /// Real value of a fixed-point number: `value * 2^-frac`.
 #[inline]
 pub fn to_real(value: i32, frac: u8) -> f32 {
-    libm::ldexpf(value as f32, i32::from(frac).wrapping_neg())
+    scale_pow2(value as f32, i32::from(frac).wrapping_neg())
+}
+
+/// `x * 2^n`, exactly `libm::ldexpf(x, n)`: for `n` in the normal exponent range one multiply by
+/// the exact power of two (correctly rounded, as `ldexpf`), which on the Cortex-M4F is one `VMUL`
+/// instead of a library call; `ldexpf` itself outside it.
+#[inline]
+pub fn scale_pow2(x: f32, n: i32) -> f32 {
+    if (-126..=127).contains(&n) {
+        x * f32::from_bits((n.wrapping_add(127) as u32).wrapping_shl(23))
+    } else {
+        libm::ldexpf(x, n)
+    }
 }
 
 /// Right shift of output channel `o`: `in_frac + w_frac - out_frac`, not yet clamped (validated
@@ -1001,6 +1013,20 @@ mod tests {
                 assert_eq!(requantize_wide::<SAT_RELU>(acc, s), sat16.max(0), "wide relu acc {acc} shift {shift}");
                 assert_eq!(requantize_channel::<SAT_RELU>(acc, s), sat16.max(0), "channel acc {acc} shift {shift}");
             }
+        }
+    }
+
+    #[test]
+    fn scale_pow2_is_ldexpf() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        for _ in 0..100_000 {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let x = f32::from_bits(state as u32);
+            let n = ((state >> 32) % 300) as i32 - 150;
+            let (ours, reference) = (scale_pow2(x, n), libm::ldexpf(x, n));
+            assert!(ours.to_bits() == reference.to_bits() || (ours.is_nan() && reference.is_nan()), "{x:e} {n}");
         }
     }
 

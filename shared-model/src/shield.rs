@@ -85,11 +85,13 @@ struct CriticValue {
 
 /// What a shield backend provides; the rule itself lives in [`decide_with`].
 trait Backend {
+    /// Working memory of one decision (the fixed backend's accumulators and activations).
+    type Scratch;
     fn spec(&self) -> &ShieldSpec;
     /// Only called with validated, in-range inputs of the right length.
-    fn critic(&self, obs: &[f32], action: &[f32]) -> Option<CriticValue>;
+    fn critic(&self, scratch: &mut Self::Scratch, obs: &[f32], action: &[f32]) -> Option<CriticValue>;
     /// The safety policy's deterministic action, before clipping.
-    fn safety_action(&self, obs: &[f32]) -> Option<[f32; MAX_ACT_DIM]>;
+    fn safety_action(&self, scratch: &mut Self::Scratch, obs: &[f32]) -> Option<[f32; MAX_ACT_DIM]>;
 }
 
 fn check_inputs(spec: &ShieldSpec, obs: &[f32], action: &[f32]) -> Result<(), FailReason> {
@@ -116,7 +118,10 @@ fn check_inputs(spec: &ShieldSpec, obs: &[f32], action: &[f32]) -> Result<(), Fa
 fn clipped(spec: &ShieldSpec, values: impl IntoIterator<Item = f32>) -> ActionVec {
     let mut out = [0f32; MAX_ACT_DIM];
     for ((slot, v), (lo, hi)) in out.iter_mut().zip(values).zip(spec.action_low.iter().zip(&spec.action_high)) {
-        *slot = v.max(*lo).min(*hi);
+        // Comparisons rather than `f32::max`/`min` (library calls on the Cortex-M4F): the same
+        // values, a NaN still becomes `lo`, and a signed zero keeps its sign on every target.
+        let v = if v >= *lo { v } else { *lo };
+        *slot = if v <= *hi { v } else { *hi };
     }
     ActionVec::from_prefix(out, spec.act_len())
 }
@@ -131,18 +136,18 @@ fn fail_safe(spec: &ShieldSpec, reason: FailReason) -> Decision {
     }
 }
 
-fn decide_with<B: Backend>(backend: &B, obs: &[f32], action: &[f32]) -> Decision {
+fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], action: &[f32]) -> Decision {
     let spec = backend.spec();
     if let Err(reason) = check_inputs(spec, obs, action) {
         return fail_safe(spec, reason);
     }
     // Validated backends always produce values; `None` would be a broken invariant, and even
     // then the answer is the fail-safe action rather than a panic.
-    let Some(q) = backend.critic(obs, action) else {
+    let Some(q) = backend.critic(scratch, obs, action) else {
         return fail_safe(spec, FailReason::DimensionMismatch);
     };
     let (values, source) = if q.fires {
-        match backend.safety_action(obs) {
+        match backend.safety_action(scratch, obs) {
             Some(safe) => (safe, Source::Safety),
             None => return fail_safe(spec, FailReason::DimensionMismatch),
         }
@@ -167,8 +172,9 @@ fn quantize_inputs<'v>(map: &InputMap, values: impl Iterator<Item = &'v f32>) ->
 
 /// The deployable shield: integer inference on a validated [`Model`].
 ///
-/// `W` is the scratch width (the widest layer it accepts); the decision uses two `[i16; W]`
-/// buffers on the stack and nothing else. `decide` takes `&self`, allocates nothing and cannot
+/// `W` is the scratch width (the widest layer it accepts); the decision uses one
+/// [`fixed::Scratch`] (accumulators and two `[i16; W]` buffers), on the stack or the caller's
+/// ([`Self::decide_in`]), and nothing else. `decide` takes `&self`, allocates nothing and cannot
 /// panic.
 #[derive(Debug, Clone)]
 pub struct FixedShield<'a, const W: usize> {
@@ -191,20 +197,29 @@ impl<'a, const W: usize> FixedShield<'a, W> {
 
     /// One shield step. See the module docs for the rule.
     pub fn decide(&self, obs: &[f32], task_action: &[f32]) -> Decision {
-        decide_with(self, obs, task_action)
+        self.decide_in(&mut fixed::Scratch::new(), obs, task_action)
+    }
+
+    /// [`Self::decide`] in the caller's scratch, kept across decisions (a control loop): saves
+    /// zeroing it each time. Whatever it holds is overwritten before it is read, so the decision
+    /// is the same.
+    pub fn decide_in(&self, scratch: &mut fixed::Scratch<W>, obs: &[f32], task_action: &[f32]) -> Decision {
+        decide_with(self, scratch, obs, task_action)
     }
 
     /// `min(Q1, Q2)` in fixed point for already-validated inputs, or `None` on a shape mismatch.
     pub fn q_fixed(&self, obs: &[f32], action: &[f32]) -> Option<i32> {
+        self.q_fixed_in(&mut fixed::Scratch::new(), obs, action)
+    }
+
+    fn q_fixed_in(&self, scratch: &mut fixed::Scratch<W>, obs: &[f32], action: &[f32]) -> Option<i32> {
         let body = self.model.body();
         let map = &body.critic_input;
         let input = quantize_inputs(map, obs.iter().chain(action));
         let used = input.get(..obs.len().saturating_add(action.len()))?;
         let [head_a, head_b] = &body.critic;
         let (mut qa, mut qb) = ([0i32; 1], [0i32; 1]);
-        let mut scratch = fixed::Scratch::<W>::new();
-        if !fixed::forward_with(&mut scratch, head_a, used, &mut qa)
-            || !fixed::forward_with(&mut scratch, head_b, used, &mut qb)
+        if !fixed::forward_with(scratch, head_a, used, &mut qa) || !fixed::forward_with(scratch, head_b, used, &mut qb)
         {
             return None;
         }
@@ -212,22 +227,24 @@ impl<'a, const W: usize> FixedShield<'a, W> {
     }
 
     /// The safety policy's pre-`tanh` mean in fixed point, or `None` on a shape mismatch.
-    fn policy_mean(&self, obs: &[f32]) -> Option<[i32; MAX_ACT_DIM]> {
+    fn policy_mean(&self, scratch: &mut fixed::Scratch<W>, obs: &[f32]) -> Option<[i32; MAX_ACT_DIM]> {
         let body = self.model.body();
         let map = &body.policy_input;
         let input = quantize_inputs(map, obs.iter());
         let mut mean = [0i32; MAX_ACT_DIM];
-        fixed::forward::<W>(&body.policy, input.get(..obs.len())?, &mut mean).then_some(mean)
+        fixed::forward_with(scratch, &body.policy, input.get(..obs.len())?, &mut mean).then_some(mean)
     }
 }
 
 impl<const W: usize> Backend for FixedShield<'_, W> {
+    type Scratch = fixed::Scratch<W>;
+
     fn spec(&self) -> &ShieldSpec {
         self.model.spec()
     }
 
-    fn critic(&self, obs: &[f32], action: &[f32]) -> Option<CriticValue> {
-        let q = self.q_fixed(obs, action)?;
+    fn critic(&self, scratch: &mut Self::Scratch, obs: &[f32], action: &[f32]) -> Option<CriticValue> {
+        let q = self.q_fixed_in(scratch, obs, action)?;
         Some(CriticValue {
             real: fixed::to_real(q, self.model.q_frac()),
             fixed: Some(q),
@@ -235,13 +252,13 @@ impl<const W: usize> Backend for FixedShield<'_, W> {
         })
     }
 
-    fn safety_action(&self, obs: &[f32]) -> Option<[f32; MAX_ACT_DIM]> {
-        let mean = self.policy_mean(obs)?;
+    fn safety_action(&self, scratch: &mut Self::Scratch, obs: &[f32]) -> Option<[f32; MAX_ACT_DIM]> {
+        let mean = self.policy_mean(scratch, obs)?;
         let frac = self.model.body().policy.last().map_or(0, |l| l.out_frac);
         let mut out = [0f32; MAX_ACT_DIM];
         for ((slot, &m), &scale) in out.iter_mut().zip(&mean).zip(&self.model.spec().max_action) {
             let t = tanh::tanh_q15(m, frac);
-            *slot = libm::ldexpf(f32::from(t), -15) * scale;
+            *slot = fixed::scale_pow2(f32::from(t), -15) * scale;
         }
         Some(out)
     }
@@ -273,7 +290,7 @@ impl<'a, const W: usize> FloatShield<'a, W> {
 
     /// One shield step with the float networks.
     pub fn decide(&self, obs: &[f32], task_action: &[f32]) -> Decision {
-        decide_with(self, obs, task_action)
+        decide_with(self, &mut (), obs, task_action)
     }
 
     /// `min(Q1, Q2)` in `f32` (raw inputs, as trained).
@@ -297,16 +314,18 @@ impl<'a, const W: usize> FloatShield<'a, W> {
 }
 
 impl<const W: usize> Backend for FloatShield<'_, W> {
+    type Scratch = ();
+
     fn spec(&self) -> &ShieldSpec {
         &self.spec
     }
 
-    fn critic(&self, obs: &[f32], action: &[f32]) -> Option<CriticValue> {
+    fn critic(&self, _: &mut (), obs: &[f32], action: &[f32]) -> Option<CriticValue> {
         let q = self.q_value(obs, action)?;
         Some(CriticValue { real: q, fixed: None, fires: q >= self.spec.threshold })
     }
 
-    fn safety_action(&self, obs: &[f32]) -> Option<[f32; MAX_ACT_DIM]> {
+    fn safety_action(&self, _: &mut (), obs: &[f32]) -> Option<[f32; MAX_ACT_DIM]> {
         let mean = self.policy_mean(obs)?;
         let mut out = [0f32; MAX_ACT_DIM];
         for ((slot, &m), &scale) in out.iter_mut().zip(&mean).zip(&self.spec.max_action) {
