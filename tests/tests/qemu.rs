@@ -282,6 +282,17 @@ fn print_report(elf: &Path, stdout: &str, model: &[u8], vectors: &str) {
     println!("|---|---|---|");
     println!("| critic + safety policy (worst) | {worst:.0} | {:.2} |", worst / macs as f64);
     println!("| critic only, task action kept (worst) | {worst_task:.0} | - |");
+    // QEMU models no cycles: `firmware-shield/pcprof.sh` measures the decision code's cycles per
+    // instruction with the shared pcprof plugin's Cortex-M4 cost model (1.37 for the committed
+    // 3-layer shield, 1.39 for a 2-layer one, session 5); the upper value is used here.
+    const CPI: f64 = 1.40;
+    for (what, insn) in [("worst decision", worst), ("critic only", worst_task)] {
+        let cycles = insn * CPI;
+        println!(
+            "| est. Cortex-M4 cycles, {what} (CPI {CPI}) | {cycles:.0} ({:.1} us at 168 MHz) | - |",
+            cycles / 168.0
+        );
+    }
     if let Some(sizes) = section_sizes(elf) {
         let get = |name: &str| sizes.iter().find(|(n, _)| n == name).map_or(0, |(_, s)| *s);
         let flash = get(".vector_table") + get(".text") + get(".rodata") + get(".data");
