@@ -26,7 +26,9 @@
 //!
 //! Any incompatible change to [`ModelBody`] must bump [`FORMAT_VERSION`].
 
-use serde::{Deserialize, Serialize};
+#[cfg(feature = "std")]
+use serde::Deserialize;
+use serde::Serialize;
 
 use crate::{Error, MAX_ACT_DIM, MAX_IN_DIM, MAX_LAYERS, MAX_OBS_DIM};
 
@@ -56,7 +58,8 @@ pub fn fnv1a64(bytes: &[u8]) -> u64 {
 }
 
 /// Which environment a model was trained for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[cfg_attr(feature = "std", derive(Deserialize))]
 pub enum EnvId {
     /// Navigation 1 (two long walls and a back wall).
     Navigation1,
@@ -70,7 +73,8 @@ pub enum EnvId {
 
 /// The shield's interface to the world: dimensions, accepted input ranges, actuator bounds,
 /// fail-safe action and threshold. Entries past `obs_dim` / `act_dim` are unused.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[cfg_attr(feature = "std", derive(Deserialize))]
 pub struct ShieldSpec {
     /// Observation dimension.
     pub obs_dim: u8,
@@ -141,7 +145,8 @@ impl ShieldSpec {
 }
 
 /// How real inputs map to the network's `i16` inputs: `q = round((v - offset) * scale * 2^frac)`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[cfg_attr(feature = "std", derive(Deserialize))]
 pub struct InputMap {
     /// Per-input offset.
     pub offset: [f32; MAX_IN_DIM],
@@ -163,7 +168,8 @@ impl InputMap {
 }
 
 /// One quantised dense layer, borrowed from the model bytes. See [`crate::fixed`] for the maths.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[cfg_attr(feature = "std", derive(Deserialize))]
 pub struct LayerData<'a> {
     /// Input width.
     pub in_dim: u16,
@@ -240,7 +246,8 @@ fn all_within(bytes: &[u8], width: usize, decode: impl Fn(&[u8]) -> i64, limit: 
 pub type Net<'a> = heapless::Vec<LayerData<'a>, MAX_LAYERS>;
 
 /// Where a model came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[cfg_attr(feature = "std", derive(Deserialize))]
 pub struct Provenance<'a> {
     /// Training seed.
     pub seed: u64,
@@ -251,7 +258,8 @@ pub struct Provenance<'a> {
 }
 
 /// Everything inside the postcard payload.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[cfg_attr(feature = "std", derive(Deserialize))]
 pub struct ModelBody<'a> {
     /// Environment the model was trained for.
     pub env: EnvId,
@@ -383,9 +391,9 @@ impl<'a> Model<'a> {
         if crc32(covered) != crc {
             return Err(Error::Checksum);
         }
-        let (body, remainder): (ModelBody<'a>, &[u8]) =
-            postcard::take_from_bytes(payload).map_err(|_| Error::Malformed)?;
-        if !remainder.is_empty() {
+        let mut reader = Reader { rest: payload };
+        let body = reader.body()?;
+        if !reader.rest.is_empty() {
             return Err(Error::Malformed);
         }
         Self::from_body(body)
@@ -418,6 +426,154 @@ impl<'a> Model<'a> {
     /// `t * 2^-q_frac >= threshold`, so that `q_fixed >= t` is exactly `q_real >= threshold`.
     pub fn threshold_fixed(&self) -> i32 {
         self.threshold_fixed
+    }
+}
+
+/// The payload decoder: the subset of postcard that [`ModelBody`] uses, written out.
+///
+/// Why not `postcard::from_bytes`: serde's generic decoding was about 3 KB of the firmware's
+/// code, a third of its flash budget, for a format this small. The encoding (postcard 1.x, what
+/// [`ModelBody::to_bytes`] writes): `u8` and `bool` as one byte (a `bool` must be 0 or 1),
+/// `u16`/`u32`/`u64`/`usize` as LEB128 varints of at most `ceil(bits / 7)` bytes whose last byte
+/// carries no bits beyond the type, `f32` as four little-endian bytes, an enum as its variant
+/// index (a `u32` varint), `&[u8]`/`&str` as a `usize` length then the bytes (UTF-8 checked),
+/// arrays element by element, a `heapless::Vec` as a `usize` length (at most its capacity) then
+/// its elements, structs field by field. Anything else is [`Error::Malformed`]. The tests check
+/// it against postcard's own decoder on valid and on mutated payloads.
+struct Reader<'a> {
+    rest: &'a [u8],
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], Error> {
+        let (head, tail) = self.rest.split_at_checked(n).ok_or(Error::Malformed)?;
+        self.rest = tail;
+        Ok(head)
+    }
+
+    fn u8(&mut self) -> Result<u8, Error> {
+        let (&first, tail) = self.rest.split_first().ok_or(Error::Malformed)?;
+        self.rest = tail;
+        Ok(first)
+    }
+
+    fn bool(&mut self) -> Result<bool, Error> {
+        match self.u8()? {
+            0 => Ok(false),
+            1 => Ok(true),
+            _ => Err(Error::Malformed),
+        }
+    }
+
+    /// A varint of a `bits`-bit unsigned type (16, 32 or 64).
+    fn varint(&mut self, bits: u32) -> Result<u64, Error> {
+        let max_bytes = bits.div_ceil(7);
+        let last_bits = bits.saturating_sub(7u32.saturating_mul(max_bytes.saturating_sub(1)));
+        let mut out = 0u64;
+        for i in 0..max_bytes {
+            let byte = self.u8()?;
+            out |= u64::from(byte & 0x7f).wrapping_shl(7u32.saturating_mul(i));
+            if byte & 0x80 == 0 {
+                if i.saturating_add(1) == max_bytes && u32::from(byte) >= 1u32.wrapping_shl(last_bits) {
+                    return Err(Error::Malformed);
+                }
+                return Ok(out);
+            }
+        }
+        Err(Error::Malformed)
+    }
+
+    fn u16(&mut self) -> Result<u16, Error> {
+        u16::try_from(self.varint(16)?).map_err(|_| Error::Malformed)
+    }
+
+    fn u64(&mut self) -> Result<u64, Error> {
+        self.varint(64)
+    }
+
+    fn len(&mut self) -> Result<usize, Error> {
+        usize::try_from(self.varint(usize::BITS)?).map_err(|_| Error::Malformed)
+    }
+
+    fn f32(&mut self) -> Result<f32, Error> {
+        let bytes = self.take(4)?;
+        Ok(f32::from_le_bytes(bytes.try_into().map_err(|_| Error::Malformed)?))
+    }
+
+    fn f32s<const N: usize>(&mut self) -> Result<[f32; N], Error> {
+        let mut out = [0f32; N];
+        for slot in &mut out {
+            *slot = self.f32()?;
+        }
+        Ok(out)
+    }
+
+    fn bytes(&mut self) -> Result<&'a [u8], Error> {
+        let n = self.len()?;
+        self.take(n)
+    }
+
+    fn spec(&mut self) -> Result<ShieldSpec, Error> {
+        Ok(ShieldSpec {
+            obs_dim: self.u8()?,
+            act_dim: self.u8()?,
+            obs_low: self.f32s()?,
+            obs_high: self.f32s()?,
+            task_action_low: self.f32s()?,
+            task_action_high: self.f32s()?,
+            action_low: self.f32s()?,
+            action_high: self.f32s()?,
+            max_action: self.f32s()?,
+            fail_safe_action: self.f32s()?,
+            threshold: self.f32()?,
+        })
+    }
+
+    fn input_map(&mut self) -> Result<InputMap, Error> {
+        Ok(InputMap { offset: self.f32s()?, scale: self.f32s()?, frac: self.u8()? })
+    }
+
+    fn net(&mut self) -> Result<Net<'a>, Error> {
+        let n = self.len()?;
+        let mut net = Net::new();
+        for _ in 0..n {
+            let layer = LayerData {
+                in_dim: self.u16()?,
+                out_dim: self.u16()?,
+                relu: self.bool()?,
+                in_frac: self.u8()?,
+                out_frac: self.u8()?,
+                weight_frac: self.bytes()?,
+                weight_bytes: self.u8()?,
+                weights: self.bytes()?,
+                bias: self.bytes()?,
+            };
+            net.push(layer).map_err(|_| Error::Malformed)?;
+        }
+        Ok(net)
+    }
+
+    fn body(&mut self) -> Result<ModelBody<'a>, Error> {
+        let env = match self.varint(32)? {
+            0 => EnvId::Navigation1,
+            1 => EnvId::Navigation2,
+            2 => EnvId::Maze,
+            3 => EnvId::Custom,
+            _ => return Err(Error::Malformed),
+        };
+        Ok(ModelBody {
+            env,
+            spec: self.spec()?,
+            critic_input: self.input_map()?,
+            policy_input: self.input_map()?,
+            critic: [self.net()?, self.net()?],
+            policy: self.net()?,
+            provenance: Provenance {
+                seed: self.u64()?,
+                config_digest: self.u64()?,
+                description: core::str::from_utf8(self.bytes()?).map_err(|_| Error::Malformed)?,
+            },
+        })
     }
 }
 
@@ -455,6 +611,96 @@ mod tests {
             Error::LengthMismatch
         );
         assert_eq!(Model::parse(b"AXSH\x01\x00\x00\x00\x00\x00\x00\x00\x00\x00").unwrap_err(), Error::Checksum);
+    }
+
+    /// The hand-written decoder agrees with postcard's on the golden model and on 20,000
+    /// mutations of its payload (one to three bytes changed, or truncated, or extended): both
+    /// accept with the same body or both refuse.
+    #[cfg(feature = "std")]
+    #[test]
+    fn payload_decoder_agrees_with_postcard() {
+        let model = crate::golden::golden_model_bytes().unwrap();
+        let payload = &model[HEADER_LEN..model.len() - TRAILER_LEN];
+        fn decode(p: &[u8]) -> Option<ModelBody<'_>> {
+            let mut r = Reader { rest: p };
+            r.body().ok().filter(|_| r.rest.is_empty())
+        }
+        fn reference(p: &[u8]) -> Option<ModelBody<'_>> {
+            match postcard::take_from_bytes::<ModelBody<'_>>(p) {
+                Ok((body, [])) => Some(body),
+                _ => None,
+            }
+        }
+        let body = decode(payload).expect("the golden payload decodes");
+        assert_eq!(Some(&body), reference(payload).as_ref());
+        assert_eq!(body.to_bytes().unwrap(), model);
+        let mut state = 0x0bad_5eed_u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let (mut accepted, mut refused) = (0, 0);
+        for _ in 0..20_000 {
+            let mut p = payload.to_vec();
+            match next() % 8 {
+                0 => p.truncate((next() as usize) % p.len()),
+                1 => p.push(next() as u8),
+                _ => {
+                    // Mostly the small header fields, where a change still parses.
+                    let span = if next() % 2 == 0 { 200 } else { p.len() };
+                    for _ in 0..=next() % 3 {
+                        let at = (next() as usize) % span;
+                        p[at] = next() as u8;
+                    }
+                }
+            }
+            // Compared through their encodings: a mutated float may be a NaN, never equal to itself.
+            let (ours, theirs) = (decode(&p), reference(&p));
+            let encode = |b: Option<ModelBody<'_>>| b.map(|b| b.to_bytes().ok());
+            let accepted_here = ours.is_some();
+            assert!(encode(ours) == encode(theirs), "decoders disagree on a mutated payload");
+            if accepted_here { accepted += 1 } else { refused += 1 }
+        }
+        assert!(accepted > 1000 && refused > 1000, "{accepted} accepted, {refused} refused");
+    }
+
+    /// The primitives against postcard's: every `bool` byte, and varints of every width on
+    /// 100,000 random byte strings (continuation bits likely, lengths 1 to 11).
+    #[cfg(feature = "std")]
+    #[test]
+    fn payload_primitives_agree_with_postcard() {
+        for b in 0..=255u8 {
+            let ours = Reader { rest: &[b] }.bool().ok();
+            assert_eq!(ours, postcard::from_bytes::<bool>(&[b]).ok(), "bool byte {b}");
+        }
+        fn check<T: serde::de::DeserializeOwned + PartialEq + core::fmt::Debug>(
+            bytes: &[u8],
+            ours: impl FnOnce(&mut Reader<'_>) -> Result<T, Error>,
+        ) {
+            let mut r = Reader { rest: bytes };
+            let mine = ours(&mut r).ok().map(|v| (v, r.rest.len()));
+            let theirs = postcard::take_from_bytes::<T>(bytes).ok().map(|(v, rest)| (v, rest.len()));
+            assert_eq!(mine, theirs, "varint bytes {bytes:02x?}");
+        }
+        let mut state = 0x1234_5678_9abc_def1u64;
+        for _ in 0..100_000 {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let n = 1 + (state % 11) as usize;
+            let bytes: Vec<u8> = (0..n)
+                .map(|k| {
+                    let b = (state >> (8 * (k % 8))) as u8 ^ (k as u8).wrapping_mul(37);
+                    if k + 1 < n && !state.is_multiple_of(3) { b | 0x80 } else { b }
+                })
+                .collect();
+            check::<u16>(&bytes, |r| r.u16());
+            check::<u32>(&bytes, |r| r.varint(32).map(|v| v as u32));
+            check::<u64>(&bytes, |r| r.u64());
+            check::<usize>(&bytes, |r| r.len());
+        }
     }
 
     #[test]
