@@ -502,10 +502,17 @@ impl<'a> Reader<'a> {
 
     fn f32s<const N: usize>(&mut self) -> Result<[f32; N], Error> {
         let mut out = [0f32; N];
-        for slot in &mut out {
+        self.fill(&mut out)?;
+        Ok(out)
+    }
+
+    /// One out-of-line loop for every float array (the spec has eight, inlined they cost flash).
+    #[inline(never)]
+    fn fill(&mut self, out: &mut [f32]) -> Result<(), Error> {
+        for slot in out {
             *slot = self.f32()?;
         }
-        Ok(out)
+        Ok(())
     }
 
     fn bytes(&mut self) -> Result<&'a [u8], Error> {
