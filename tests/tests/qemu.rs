@@ -5,9 +5,11 @@
 //! STM32F405 build on `netduinoplus2`) with `-icount shift=0`, and compares every decision with
 //! `shared-model` on the host. Needs `qemu-system-arm` (`.ci/run` installs it).
 //!
-//! Two models: the firmware's default, a trained Navigation 2 compact shield exported by
+//! Models: the firmware's default, a trained Navigation 2 compact shield exported by
 //! `host-trainer export` (`firmware-shield/models/`, with the held-out rollout inputs the
-//! export wrote beside it), and `shared-model`'s golden model with its vectors.
+//! export wrote beside it), its 2-layer sibling (`nav2-compact2.bin`, `export --compact-layers
+//! 2`), `shared-model`'s golden model with its vectors, and that model quantised so that its
+//! hidden sums overflow `i32` (the 64-bit fallback of the 32-bit kernel).
 //!
 //! `cargo test -p advex-tests --test qemu -- --nocapture` also prints the cost and footprint
 //! table (numbers are reported, never asserted against a speed target); with
@@ -37,8 +39,30 @@ fn target_dir() -> PathBuf {
     root().join("target/pil")
 }
 
-/// Build the image; `Err(stderr)` if cargo fails.
+/// Build the image; `Err(stderr)` if cargo fails. Tests run in parallel and build different
+/// models into one target directory: the build and a copy of its images into a directory of
+/// their own happen under one lock, so no test runs an image another test's build replaced.
 fn build(features: &str, env: &[(&str, PathBuf)]) -> Result<PathBuf, String> {
+    static BUILD: std::sync::Mutex<usize> = std::sync::Mutex::new(0);
+    let mut count = BUILD.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    *count += 1;
+    if *count == 1 {
+        // Images of earlier runs of this test binary.
+        let _ = std::fs::remove_dir_all(target_dir().join("images"));
+    }
+    let built = build_unlocked(features, env)?;
+    let dir = target_dir().join(format!("images/{}-{}", std::process::id(), *count));
+    std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
+    for name in ["shield-pil", "shield-min"] {
+        let from = built.with_file_name(name);
+        if from.exists() {
+            std::fs::copy(&from, dir.join(name)).map_err(|e| format!("{}: {e}", from.display()))?;
+        }
+    }
+    Ok(dir.join("shield-pil"))
+}
+
+fn build_unlocked(features: &str, env: &[(&str, PathBuf)]) -> Result<PathBuf, String> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let mut cmd = Command::new(cargo);
     cmd.current_dir(root())
@@ -241,6 +265,18 @@ fn firmware_falls_back_to_64_bit_sums_bit_identically() {
     std::fs::write(&path, &model).unwrap();
     let env = [("SHIELD_MODEL", path), ("SHIELD_INPUTS", root().join("shared-model/tests/golden/vectors.txt"))];
     parity(&model, GOLDEN_VECTORS, &env);
+}
+
+/// The 2-layer compact shield (`export --compact-layers 2`, the one within the 17,000-cycle
+/// budget): parity and its cost table.
+#[test]
+fn firmware_runs_the_two_layer_nav2_shield_bit_identically() {
+    let dir = root().join("firmware-shield/models");
+    let (model, vectors) = (dir.join("nav2-compact2.bin"), dir.join("nav2-compact2.vectors.txt"));
+    let bytes = std::fs::read(&model).unwrap();
+    let text = std::fs::read_to_string(&vectors).unwrap();
+    let (elf, stdout) = parity(&bytes, &text, &[("SHIELD_MODEL", model), ("SHIELD_INPUTS", vectors)]);
+    print_report(&elf, &stdout, &bytes, &text);
 }
 
 #[test]
