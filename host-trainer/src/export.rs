@@ -232,8 +232,11 @@ pub fn export(
         safety_config.adversary_run,
         safety_config.adversary_checkpoint
     );
-    let provenance =
-        Provenance { seed: safety_config.seed, config_digest: safety_config.digest()?, description: &description };
+    let provenance = Provenance {
+        seed: safety_config.seed,
+        config_digest: safety_config.digest()?,
+        description: description.as_bytes(),
+    };
     let bytes = quantize(&exported, &calibration, provenance, &quantize_options).map_err(model_err)?;
 
     let report = evaluate_export(env, &bytes, &exported, &paper, &report_points, task, adversary, options)?;

@@ -253,8 +253,10 @@ pub struct Provenance<'a> {
     pub seed: u64,
     /// [`fnv1a64`] of the resolved training configuration text.
     pub config_digest: u64,
-    /// Free text: the tool and version that wrote the model, and what it contains.
-    pub description: &'a str,
+    /// Free text (UTF-8 by convention): the tool that wrote the model and what it contains.
+    /// Bytes rather than `&str`: the shield never reads it, and checking UTF-8 on the firmware
+    /// cost 368 bytes of flash. The encoding is a `&str`'s (a length, then the bytes).
+    pub description: &'a [u8],
 }
 
 /// Everything inside the postcard payload.
@@ -436,7 +438,7 @@ impl<'a> Model<'a> {
 /// [`ModelBody::to_bytes`] writes): `u8` and `bool` as one byte (a `bool` must be 0 or 1),
 /// `u16`/`u32`/`u64`/`usize` as LEB128 varints of at most `ceil(bits / 7)` bytes whose last byte
 /// carries no bits beyond the type, `f32` as four little-endian bytes, an enum as its variant
-/// index (a `u32` varint), `&[u8]`/`&str` as a `usize` length then the bytes (UTF-8 checked),
+/// index (a `u32` varint), `&[u8]` as a `usize` length then the bytes,
 /// arrays element by element, a `heapless::Vec` as a `usize` length (at most its capacity) then
 /// its elements, structs field by field. Anything else is [`Error::Malformed`]. The tests check
 /// it against postcard's own decoder on valid and on mutated payloads.
@@ -575,11 +577,7 @@ impl<'a> Reader<'a> {
             policy_input: self.input_map()?,
             critic: [self.net()?, self.net()?],
             policy: self.net()?,
-            provenance: Provenance {
-                seed: self.u64()?,
-                config_digest: self.u64()?,
-                description: core::str::from_utf8(self.bytes()?).map_err(|_| Error::Malformed)?,
-            },
+            provenance: Provenance { seed: self.u64()?, config_digest: self.u64()?, description: self.bytes()? },
         })
     }
 }
