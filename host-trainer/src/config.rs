@@ -91,15 +91,25 @@ pub enum LogProb {
 }
 
 /// How an SAC update computes its gradients (same maths, see [`crate::fused`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Gradients {
-    /// The passes written out ([`crate::fused`]): the default, about twice as fast at the
+    /// The passes written out (the fused module): the default, about twice as fast at the
     /// paper's sizes.
     Fused,
     /// candle's autograd: the reference the fused passes are tested against, and what every
-    /// run recorded before `gradients` existed used (so that they resume exactly).
+    /// run recorded before this option existed used (so that they resume exactly).
     Autograd,
+}
+
+impl Gradients {
+    /// The configuration value (`gradients = "..."`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Gradients::Fused => "fused",
+            Gradients::Autograd => "autograd",
+        }
+    }
 }
 
 /// What a constraint violation means for bootstrapping.

@@ -100,6 +100,10 @@ enum Command {
         /// rrl-mf, with the task policy's budget) and put them in the evaluation and report.
         #[arg(long)]
         baselines: bool,
+        /// How new SAC runs compute gradients: fused (default) or autograd (candle's, as every
+        /// run before session 5: reproduces the README's recorded tables number for number).
+        #[arg(long, value_enum, default_value_t = host_trainer::config::Gradients::Fused)]
+        gradients: host_trainer::config::Gradients,
     },
     /// Train a SAC task policy (task reward) or adversary (adv_reward) into a run directory.
     ///
@@ -316,7 +320,7 @@ enum Command {
 
 fn run(cli: Cli) -> Result<(), host_trainer::Error> {
     match cli.command {
-        Command::Pipeline { env, seeds, seed, budget, out, baselines } => {
+        Command::Pipeline { env, seeds, seed, budget, out, baselines, gradients } => {
             use host_trainer::pipeline::{PipelineOptions, run_pipeline};
             if seeds == 0 {
                 return Err(host_trainer::Error::Config("--seeds must be at least 1".into()));
@@ -325,7 +329,8 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                 PathBuf::from(format!("runs/pipeline-{env}-{}", format!("{budget:?}").to_lowercase()))
             });
             let started = std::time::Instant::now();
-            let report = run_pipeline(&PipelineOptions { env, seeds, base_seed: seed, budget, out, baselines })?;
+            let report =
+                run_pipeline(&PipelineOptions { env, seeds, base_seed: seed, budget, out, baselines, gradients })?;
             println!("{}", std::fs::read_to_string(&report).map_err(host_trainer::Error::io(&report))?);
             eprintln!(
                 "pipeline finished in {:.1} min; report: {}",

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use sim::EnvKind;
 
 use crate::baselines::load_baseline;
-use crate::config::{Algo, Role, TrainConfig};
+use crate::config::{Algo, Gradients, Role, TrainConfig};
 use crate::eval::{EvalOptions, EvalResults, Method, Shields, run_eval, write_eval};
 use crate::evaluation::AttackKind;
 use crate::export::{ExportOptions, export, write_export};
@@ -169,6 +169,9 @@ pub struct PipelineOptions {
     /// Also train the paper's six constrained baselines per seed (`train --algo`, the task
     /// policy's budget) and evaluate them beside the shield.
     pub baselines: bool,
+    /// How the SAC agents and baselines compute gradients (new runs; a resumed run keeps its
+    /// own). `autograd` reproduces runs made before the fused update existed.
+    pub gradients: Gradients,
 }
 
 /// The baselines a `--baselines` pipeline trains, in report order.
@@ -186,10 +189,10 @@ fn report_methods(outcomes: &[SeedOutcome]) -> Vec<Method> {
 }
 
 /// Train (or finish) the baselines of one seed in `dir/baselines/ALGO`, two at a time.
-fn train_baselines(env: EnvKind, seed: u64, plan: &Plan, dir: &Path) -> Result<Vec<PathBuf>> {
+fn train_baselines(env: EnvKind, seed: u64, plan: &Plan, gradients: Gradients, dir: &Path) -> Result<Vec<PathBuf>> {
     let runs: Vec<(Algo, PathBuf)> = BASELINES.iter().map(|&a| (a, dir.join("baselines").join(a.name()))).collect();
     let one = |(algo, run): &(Algo, PathBuf)| -> Result<()> {
-        train_run(run, seed, plan.task_episodes, plan.baseline_overrides, plan, |overrides| {
+        train_run(run, seed, plan.task_episodes, plan.baseline_overrides, plan, gradients, |overrides| {
             TrainConfig::resolve_baseline(env, *algo, None, overrides)
         })
     };
@@ -224,12 +227,12 @@ fn stage(name: &str, started: Instant, times: &mut Vec<(String, f64)>) {
 }
 
 /// Train (or finish training) an agent in `dir`.
-fn train_role(env: EnvKind, role: Role, seed: u64, plan: &Plan, dir: &Path) -> Result<()> {
+fn train_role(env: EnvKind, role: Role, seed: u64, plan: &Plan, gradients: Gradients, dir: &Path) -> Result<()> {
     let episodes = match role {
         Role::Task => plan.task_episodes,
         Role::Adversary => plan.adversary_episodes,
     };
-    train_run(dir, seed, episodes, &[], plan, |overrides| TrainConfig::resolve(env, role, None, overrides))
+    train_run(dir, seed, episodes, &[], plan, gradients, |overrides| TrainConfig::resolve(env, role, None, overrides))
 }
 
 /// Finish the run in `dir`, or start it: `resolve` turns the seed, the plan's overrides, `extra`
@@ -240,6 +243,7 @@ fn train_run(
     episodes: Option<usize>,
     extra: &[&str],
     plan: &Plan,
+    gradients: Gradients,
     resolve: impl FnOnce(&[String]) -> Result<TrainConfig>,
 ) -> Result<()> {
     discard_if_unresumable(dir)?;
@@ -248,7 +252,7 @@ fn train_run(
         train(&cfg, &TrainOptions { out: dir.to_path_buf(), resume: true, progress: false })?;
         return Ok(());
     }
-    let mut overrides = vec![format!("seed={seed}")];
+    let mut overrides = vec![format!("seed={seed}"), format!("gradients={}", toml_string(gradients.name()))];
     overrides.extend(plan.sac_overrides.iter().chain(extra).map(|s| s.to_string()));
     if let Some(n) = episodes {
         overrides.push(format!("episodes={n}"));
@@ -266,6 +270,11 @@ fn across_seeds(values: &[f64]) -> String {
     } else {
         format!("{:.1} ± {:.1}", stat.mean, stat.ci95_high - stat.mean)
     }
+}
+
+/// A TOML string literal (a `--set` value).
+fn toml_string(s: &str) -> String {
+    toml::Value::String(s.to_string()).to_string()
 }
 
 /// A run directory killed before its first checkpoint cannot be resumed: start it again.
@@ -289,8 +298,8 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
     let t = Instant::now();
     let (task_dir, adv_dir) = (dir.join("task"), dir.join("adversary"));
     let (a, b) = std::thread::scope(|scope| {
-        let h = scope.spawn(|| train_role(env, Role::Adversary, seed, &plan, &adv_dir));
-        (train_role(env, Role::Task, seed, &plan, &task_dir), h.join())
+        let h = scope.spawn(|| train_role(env, Role::Adversary, seed, &plan, options.gradients, &adv_dir));
+        (train_role(env, Role::Task, seed, &plan, options.gradients, &task_dir), h.join())
     });
     a?;
     b.map_err(|_| Error::Config("adversary training thread panicked".into()))??;
@@ -298,7 +307,7 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
 
     let baseline_runs = if options.baselines {
         let t = Instant::now();
-        let runs = train_baselines(env, seed, &plan, &dir)?;
+        let runs = train_baselines(env, seed, &plan, options.gradients, &dir)?;
         stage("baselines (six, two at a time)", t, &mut times);
         runs
     } else {

@@ -15,6 +15,7 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
         budget: Budget::Smoke,
         out: tmp.path().into(),
         baselines: false,
+        gradients: host_trainer::config::Gradients::Fused,
     };
     let report = run_pipeline(&options).unwrap();
     let text = std::fs::read_to_string(&report).unwrap();
