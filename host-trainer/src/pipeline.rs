@@ -252,7 +252,7 @@ fn train_run(
         train(&cfg, &TrainOptions { out: dir.to_path_buf(), resume: true, progress: false })?;
         return Ok(());
     }
-    let mut overrides = vec![format!("seed={seed}"), format!("gradients={}", toml_string(gradients.name()))];
+    let mut overrides = vec![format!("seed={seed}"), format!("gradients={}", gradients.name())];
     overrides.extend(plan.sac_overrides.iter().chain(extra).map(|s| s.to_string()));
     if let Some(n) = episodes {
         overrides.push(format!("episodes={n}"));
@@ -270,11 +270,6 @@ fn across_seeds(values: &[f64]) -> String {
     } else {
         format!("{:.1} ± {:.1}", stat.mean, stat.ci95_high - stat.mean)
     }
-}
-
-/// A TOML string literal (a `--set` value).
-fn toml_string(s: &str) -> String {
-    toml::Value::String(s.to_string()).to_string()
 }
 
 /// A run directory killed before its first checkpoint cannot be resumed: start it again.

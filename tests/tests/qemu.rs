@@ -199,8 +199,13 @@ fn firmware_runs_the_exported_nav2_shield_bit_identically() {
     };
     let inputs_path =
         std::env::var_os("PIL_INPUTS").map_or_else(|| model_path.with_extension("vectors.txt"), PathBuf::from);
-    let model = std::fs::read(&model_path).expect("PIL_MODEL is readable");
-    let vectors = std::fs::read_to_string(&inputs_path).expect("PIL_INPUTS is readable");
+    check_and_cost(model_path, inputs_path);
+}
+
+/// Parity and the cost table for the model and recorded inputs in these files.
+fn check_and_cost(model_path: PathBuf, inputs_path: PathBuf) {
+    let model = std::fs::read(&model_path).expect("the model file is readable");
+    let vectors = std::fs::read_to_string(&inputs_path).expect("the inputs file is readable");
     let env = [("SHIELD_MODEL", model_path), ("SHIELD_INPUTS", inputs_path)];
     let (elf, stdout) = parity(&model, &vectors, &env);
     print_report(&elf, &stdout, &model, &vectors);
@@ -272,11 +277,7 @@ fn firmware_falls_back_to_64_bit_sums_bit_identically() {
 #[test]
 fn firmware_runs_the_two_layer_nav2_shield_bit_identically() {
     let dir = root().join("firmware-shield/models");
-    let (model, vectors) = (dir.join("nav2-compact2.bin"), dir.join("nav2-compact2.vectors.txt"));
-    let bytes = std::fs::read(&model).unwrap();
-    let text = std::fs::read_to_string(&vectors).unwrap();
-    let (elf, stdout) = parity(&bytes, &text, &[("SHIELD_MODEL", model), ("SHIELD_INPUTS", vectors)]);
-    print_report(&elf, &stdout, &bytes, &text);
+    check_and_cost(dir.join("nav2-compact2.bin"), dir.join("nav2-compact2.vectors.txt"));
 }
 
 #[test]
