@@ -176,6 +176,10 @@ pub struct EvalResults {
     pub options: EvalOptions,
     /// Shield threshold used.
     pub threshold: Option<f64>,
+    /// CRC-32 of the exported model file evaluated (`None`: no model, or results written before
+    /// this was recorded). A pipeline reuses results only for the same model.
+    #[serde(default)]
+    pub model_crc32: Option<u32>,
     /// Per method and rate.
     pub rows: Vec<ResultRow>,
     /// Wall time, seconds.
@@ -341,7 +345,9 @@ pub fn run_eval(
         .map(|(&(method, rate), eps)| summarize_rows(method, options.attack, rate, eps))
         .collect();
     let episodes = per_job.into_iter().flatten().collect();
-    Ok((episodes, EvalResults { options: options.clone(), threshold, rows, wall_s: started.elapsed().as_secs_f64() }))
+    let model_crc32 = shields.model.map(shared_model::contract::crc32);
+    let wall_s = started.elapsed().as_secs_f64();
+    Ok((episodes, EvalResults { options: options.clone(), threshold, model_crc32, rows, wall_s }))
 }
 
 fn episode_rows(

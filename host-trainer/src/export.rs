@@ -64,7 +64,9 @@ pub struct ExportOptions {
     pub size: Size,
     /// Hidden width of the compact critic heads.
     pub compact_width: usize,
-    /// Hidden layers of each compact critic head.
+    /// Hidden layers of each compact critic head. Two by default: a 2 x 32 head keeps a whole
+    /// Cortex-M4 decision under 17,000 cycles (3 x 32 needs about 22,800), at an agreement with the
+    /// paper-size float shield of 98.0-99.9% over the Results runs (README, "The 2-layer shield").
     pub compact_layers: usize,
     /// Hidden width of the compact safety policy (two hidden layers).
     pub compact_policy_width: usize,
@@ -86,7 +88,7 @@ impl Default for ExportOptions {
             threshold: 0.5,
             size: Size::Compact,
             compact_width: 32,
-            compact_layers: 3,
+            compact_layers: 2,
             compact_policy_width: 32,
             mac_budget: 7_500,
             distill_steps: 40_000,

@@ -202,8 +202,9 @@ enum Command {
         /// Hidden width of the compact critic heads.
         #[arg(long, default_value_t = 32)]
         compact_width: usize,
-        /// Hidden layers of each compact critic head.
-        #[arg(long, default_value_t = 3)]
+        /// Hidden layers of each compact critic head (2 fits the 17,000-cycle decision budget on a
+        /// Cortex-M4; 3 is ~22,800 cycles).
+        #[arg(long, default_value_t = 2)]
         compact_layers: usize,
         /// Hidden width of the compact safety policy (two hidden layers).
         #[arg(long, default_value_t = 32)]

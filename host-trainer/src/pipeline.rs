@@ -398,6 +398,8 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
             .ok()
             .and_then(|t| serde_json::from_str(&t).ok())
             .filter(|r: &EvalResults| r.options == eval_options)
+            // A new export (other options, other training) invalidates the fixed shield's rows.
+            .filter(|r: &EvalResults| r.model_crc32 == Some(shared_model::contract::crc32(&bytes)))
             .filter(|r: &EvalResults| expected.iter().all(|m| r.rows.iter().any(|row| row.method == *m)));
         let results = match previous {
             Some(r) => r,

@@ -62,6 +62,20 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
     assert_eq!(std::fs::read_to_string(seed.join("eval-aaa/results.csv")).unwrap(), first);
     assert_eq!(std::fs::read(seed.join("nav1-compact.bin")).unwrap(), model);
 
+    // Results recorded for another model file are redone, not reused.
+    let random_csv = std::fs::read_to_string(seed.join("eval-random/results.csv")).unwrap();
+    let results_path = seed.join("eval-random/results.json");
+    let mut results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&results_path).unwrap()).unwrap();
+    assert_eq!(results["model_crc32"], shared_model::contract::crc32(&model));
+    results["model_crc32"] = (shared_model::contract::crc32(&model) ^ 1).into();
+    std::fs::write(&results_path, serde_json::to_string(&results).unwrap()).unwrap();
+    let tampered = std::fs::read_to_string(&results_path).unwrap();
+    run_pipeline(&options).unwrap();
+    let redone = std::fs::read_to_string(&results_path).unwrap();
+    assert_ne!(redone, tampered, "results of another model were reused");
+    assert_eq!(std::fs::read_to_string(seed.join("eval-random/results.csv")).unwrap(), random_csv);
+
     // With the baselines: six more runs per seed, the evaluations redone to include them (the
     // AdvEx-RL rows unchanged: same seeded episodes), one report line each.
     let report = run_pipeline(&PipelineOptions { baselines: true, ..options }).unwrap();

@@ -6,10 +6,11 @@
 //! `shared-model` on the host. Needs `qemu-system-arm` (`.ci/run` installs it).
 //!
 //! Models: the firmware's default, a trained Navigation 2 compact shield exported by
-//! `host-trainer export` (`firmware-shield/models/`, with the held-out rollout inputs the
-//! export wrote beside it), its 2-layer sibling (`nav2-compact2.bin`, `export --compact-layers
-//! 2`), `shared-model`'s golden model with its vectors, and that model quantised so that its
-//! hidden sums overflow `i32` (the 64-bit fallback of the 32-bit kernel).
+//! `host-trainer export` (`firmware-shield/models/nav2-compact.bin`, 2 hidden layers per critic
+//! head, with the held-out rollout inputs the export wrote beside it), its 3-layer sibling
+//! (`nav2-compact3.bin`, `export --compact-layers 3`), `shared-model`'s golden model with its
+//! vectors, and that model quantised so that its hidden sums overflow `i32` (the 64-bit fallback
+//! of the 32-bit kernel).
 //!
 //! `cargo test -p advex-tests --test qemu -- --nocapture` also prints the cost and footprint
 //! table (numbers are reported, never asserted against a speed target); with
@@ -272,12 +273,12 @@ fn firmware_falls_back_to_64_bit_sums_bit_identically() {
     parity(&model, GOLDEN_VECTORS, &env);
 }
 
-/// The 2-layer compact shield (`export --compact-layers 2`, the one within the 17,000-cycle
-/// budget): parity and its cost table.
+/// The 3-layer compact shield (`export --compact-layers 3`, the default before session 6; over
+/// the 17,000-cycle budget): parity and its cost table.
 #[test]
-fn firmware_runs_the_two_layer_nav2_shield_bit_identically() {
+fn firmware_runs_the_three_layer_nav2_shield_bit_identically() {
     let dir = root().join("firmware-shield/models");
-    check_and_cost(dir.join("nav2-compact2.bin"), dir.join("nav2-compact2.vectors.txt"));
+    check_and_cost(dir.join("nav2-compact3.bin"), dir.join("nav2-compact3.vectors.txt"));
 }
 
 #[test]
