@@ -8,19 +8,27 @@
 //! Weights are read in place from the model bytes (little-endian `i16`, row-major `[out][in]`),
 //! so a model in flash is used without copying.
 //!
-//! A layer runs in chunks of up to [`CHUNK`] rows, each in two steps: accumulators (bias first),
-//! then their requantisation. The first step has a portable kernel and, with the `cortex-m-dsp`
-//! feature on ARM, assembly kernels: `SMLALD` two rows at a time for the `i16` layers (1.375
-//! instructions per MAC), `SMLAL` with the inputs in registers for a first layer of 2 or 4
-//! inputs. Both produce the same integers because every product is exact and no `i64` sum can
-//! overflow. The second step takes the 32-bit shortcuts of [`requantize_i32`], each equal to
-//! [`round_shift`].
+//! Every layer, whatever its kind (network input or hidden activations, 2- or 4-byte weights,
+//! hidden or last), runs through one function, `run_layer`, in chunks of up to `CHUNK` rows:
+//! accumulators (bias first, `accumulate`), then their requantisation (`requantize_chunk`, the
+//! 32-bit shortcuts of [`requantize_i32`] and `requantize_narrow`, each equal to
+//! [`round_shift`]). The kinds differ only inside those two, so the firmware carries one copy of
+//! the chunk loop: the whole kernel is about 2.7 KB of Cortex-M4 code.
 //!
-//! A hidden ReLU layer on ARM first tries one more kernel, `dsp::relu_quads`: four rows at a time
-//! in 32-bit accumulators (`SMLAD`, 1.25 instructions per MAC) with the requantisation fused in.
-//! Its sums are the `i64` ones unless an `SMLAD` overflowed (the hardware's sticky Q flag says so)
-//! or a bias does not fit `i32`; then the chunk is redone by the 64-bit kernels. Which path ran
-//! never shows in the integers (QEMU parity tests, one of them on a model built to overflow).
+//! On ARM with the `cortex-m-dsp` feature a chunk of a ReLU layer first tries a fused assembly
+//! kernel that writes the layer's outputs directly:
+//! * `dsp::relu_quads` (`i16` activations and weights): four rows at a time in 32-bit
+//!   accumulators, one `SMLAD` per weight pair (1.25 instructions per MAC). Its sums are the
+//!   `i64` ones unless an `SMLAD` overflowed (the hardware's sticky Q flag says so) or a bias does
+//!   not fit `i32`;
+//! * `dsp::wide_relu` (the first layer: two or four `i32` inputs in registers, 4-byte weights):
+//!   one `SMLAL` per weight into a 64-bit accumulator, requantised from the registers.
+//!
+//! When a fused kernel refuses a chunk (overflow, an unusual shape or shift) the generic path
+//! redoes it; the generic accumulation runs row by row (`SMLALD` for `i16` rows on ARM, portable
+//! `dot` otherwise). Which path ran never shows in the integers: every product is exact and no
+//! `i64` sum can overflow (see [`Acts`]); QEMU parity tests check it, one on a model built to
+//! overflow.
 
 use crate::contract::LayerData;
 
@@ -69,53 +77,46 @@ pub fn quantize_input(value: f32, offset: f32, scale: f32, frac: u8) -> i32 {
 /// Largest magnitude of a 4-byte weight; a model with a larger one is refused at load.
 pub const WIDE_WEIGHT_LIMIT: i32 = 1 << 24;
 
-/// An activation type a layer can consume: `i16` between hidden layers, `i32` at the input.
+/// The activations a layer reads: the network's quantised input (`i32`, see [`INPUT_LIMIT`]) or
+/// a hidden layer's outputs (`i16`).
 ///
 /// Overflow analysis of the `i64` accumulator: `i16 x i16 <= 2^30`, `i16 x wide <= 2^39`,
-/// `i32 x i16 <= 2^45`, `i32 x wide <= 2^54`. Hidden layers have at most 65535 inputs (`< 2^16`,
-/// sums below `2^55`) and input layers at most 12 (`< 2^4`, sums below `2^58`): no overflow.
-pub trait Activation: Copy {
-    /// `self * w` for an `i16` weight.
-    fn times(self, w: i16) -> i64;
-    /// `self * w` for a wide weight (at most [`WIDE_WEIGHT_LIMIT`] in magnitude).
-    fn times_wide(self, w: i32) -> i64;
-    /// The slice as `i16`, when that is what it is (the DSP kernel's input).
-    fn as_i16(x: &[Self]) -> Option<&[i16]> {
-        let _ = x;
-        None
-    }
-    /// The slice as `i32`, when that is what it is (the wide kernel's input).
-    fn as_i32(x: &[Self]) -> Option<&[i32]> {
-        let _ = x;
-        None
+/// `i32 x i16 <= 2^45`, `i32 x wide <= 2^54` (wide weights are at most [`WIDE_WEIGHT_LIMIT`]).
+/// Hidden layers have at most 65535 inputs (`< 2^16`, sums below `2^55`) and input layers at
+/// most 12 (`< 2^4`, sums below `2^58`): no overflow, so every kernel may add in any order.
+#[derive(Debug, Clone, Copy)]
+pub enum Acts<'a> {
+    /// The quantised network input.
+    Input(&'a [i32]),
+    /// A hidden layer's outputs.
+    Hidden(&'a [i16]),
+}
+
+impl<'a> Acts<'a> {
+    /// The first `n` values, if there are that many.
+    fn first(self, n: usize) -> Option<Self> {
+        match self {
+            Self::Input(x) => x.get(..n).map(Self::Input),
+            Self::Hidden(x) => x.get(..n).map(Self::Hidden),
+        }
     }
 }
 
+/// A slice of activations a layer can consume: `i16` between hidden layers, `i32` at the input.
+pub trait Activation: Copy {
+    /// The slice as [`Acts`].
+    fn acts(x: &[Self]) -> Acts<'_>;
+}
+
 impl Activation for i16 {
-    fn as_i16(x: &[Self]) -> Option<&[i16]> {
-        Some(x)
-    }
-    #[inline]
-    fn times(self, w: i16) -> i64 {
-        i64::from(i32::from(w).wrapping_mul(i32::from(self)))
-    }
-    #[inline]
-    fn times_wide(self, w: i32) -> i64 {
-        i64::from(w).wrapping_mul(i64::from(self))
+    fn acts(x: &[Self]) -> Acts<'_> {
+        Acts::Hidden(x)
     }
 }
 
 impl Activation for i32 {
-    fn as_i32(x: &[Self]) -> Option<&[i32]> {
-        Some(x)
-    }
-    #[inline]
-    fn times(self, w: i16) -> i64 {
-        i64::from(w).wrapping_mul(i64::from(self))
-    }
-    #[inline]
-    fn times_wide(self, w: i32) -> i64 {
-        i64::from(w).wrapping_mul(i64::from(self))
+    fn acts(x: &[Self]) -> Acts<'_> {
+        Acts::Input(x)
     }
 }
 
@@ -206,14 +207,16 @@ fn requantize_narrow(acc: i64, shift: i32) -> i32 {
     let lo = acc as u32;
     let hi = (acc as u64).wrapping_shr(32) as i32;
     let s1 = shift.wrapping_sub(1) as u32;
-    let t = if s1.wrapping_sub(1) < 31 {
+    // The high-word case first: the first layer's shifts (the hot caller on the Cortex-M4) sit
+    // just above 32.
+    let t = if s1.wrapping_sub(32) < 30 {
+        hi.wrapping_shr(s1.wrapping_sub(32))
+    } else if s1.wrapping_sub(1) < 31 {
         let t = (lo.wrapping_shr(s1) | (hi as u32).wrapping_shl(32u32.wrapping_sub(s1))) as i32;
         if hi.wrapping_shr(s1) != t.wrapping_shr(31) {
             return if hi < 0 { i32::MIN } else { i32::MAX };
         }
         t
-    } else if s1.wrapping_sub(32) < 30 {
-        hi.wrapping_shr(s1.wrapping_sub(32))
     } else {
         return requantize_narrow_edge(acc, shift);
     };
@@ -246,215 +249,119 @@ fn read_i64(bytes: &[u8], at: usize) -> i64 {
 /// the stack, whatever the layer's width.
 const CHUNK: usize = 32;
 
-/// `acc[o] = bias[o] + sum_i w[o][i] x[i]` for the rows of one chunk of a layer with `i16`
-/// weights and activations (every layer after the first); returns how many rows it wrote. Rows
-/// two at a time on ARMv7E-M (each activation pair is loaded once for both rows) and an odd last
-/// row alone, the portable kernel elsewhere and for shapes the DSP kernels do not take.
-#[inline]
-fn accumulate_i16(rows: &[u8], row_bytes: usize, biases: &[u8], x: &[i16], acc: &mut [i64; CHUNK]) -> usize {
-    #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
-    let done = dsp::accumulate_pairs(rows, row_bytes, biases, x, acc);
-    #[cfg(not(all(target_arch = "arm", feature = "cortex-m-dsp")))]
-    let done = 0usize;
-    accumulate_rest(rows, row_bytes, biases, acc, done, |row, bias, slot| {
-        #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
-        if dsp::accumulate_row(row, bias, x, slot) {
-            return;
-        }
-        *slot = dot_i16_portable(row, x).wrapping_add(read_i64(bias, 0));
-    })
-}
-
-/// As [`accumulate_i16`] for a layer with 4-byte weights and `i32` activations (the first layer
-/// of a network): on ARMv7E-M the activations of a 2- or 4-input layer stay in registers and
-/// each row is one `SMLAL` per input.
-#[inline]
-fn accumulate_wide(rows: &[u8], row_bytes: usize, biases: &[u8], x: &[i32], acc: &mut [i64; CHUNK]) -> usize {
-    #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
-    let done = dsp::accumulate_wide(rows, row_bytes, biases, x, acc);
-    #[cfg(not(all(target_arch = "arm", feature = "cortex-m-dsp")))]
-    let done = 0usize;
-    accumulate_rest(rows, row_bytes, biases, acc, done, |row, bias, slot| {
-        *slot = dot_wide(row, x).wrapping_add(read_i64(bias, 0));
-    })
-}
-
-/// The rows of a chunk from `done` on, one `row_kernel(row, bias bytes, accumulator)` call
-/// each; returns the number of accumulators written in all.
-#[inline(always)]
-fn accumulate_rest(
+/// `acc[k] = bias[k] + sum_i w[k][i] x[i]` for the rows of one chunk of a layer (`rows` and
+/// `biases` hold the chunk's weight rows and bias bytes); returns how many accumulators it wrote.
+///
+/// Row by row: on ARMv7E-M with `cortex-m-dsp` an `i16 x i16` row of whole 4-term blocks takes
+/// `SMLALD` (`dsp::accumulate_row`), every other row, and every target without the feature,
+/// the portable [`dot`]. Both
+/// give the same integers (see [`Acts`]: no sum can overflow).
+#[inline(never)]
+fn accumulate(
     rows: &[u8],
     row_bytes: usize,
+    weight_bytes: u8,
     biases: &[u8],
-    acc: &mut [i64; CHUNK],
-    mut done: usize,
-    mut row_kernel: impl FnMut(&[u8], &[u8], &mut i64),
+    x: Acts<'_>,
+    acc: &mut Accumulators,
 ) -> usize {
-    let start_row = done.saturating_mul(row_bytes);
-    let start_bias = done.saturating_mul(8);
-    let (Some(rows), Some(biases), Some(acc)) = (rows.get(start_row..), biases.get(start_bias..), acc.get_mut(done..))
-    else {
-        return done;
-    };
+    let mut written = 0usize;
     for ((row, bias), slot) in rows.chunks_exact(row_bytes).zip(biases.chunks_exact(8)).zip(acc.iter_mut()) {
-        row_kernel(row, bias, slot);
-        done = done.saturating_add(1);
+        #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
+        if let Acts::Hidden(x) = x
+            && weight_bytes == 2
+            && dsp::accumulate_row(row, bias, x, slot)
+        {
+            written = written.saturating_add(1);
+            continue;
+        }
+        // |dot| < 2^58 and |bias| <= BIAS_LIMIT (validated): the sum cannot overflow.
+        *slot = dot(row, weight_bytes, x).wrapping_add(read_i64(bias, 0));
+        written = written.saturating_add(1);
     }
-    done
+    written
 }
 
-/// [`requantize`] with the unclamped [`channel_shift`], and the fast path
-/// inline: an accumulator that fits `i32` with a shift in `1..=32` needs one 32-bit shift.
-#[inline(always)]
-fn requantize_channel<const SAT: u8>(acc: i64, shift: i32) -> i32 {
-    let lo = acc as i32;
-    let hi = (acc as u64).wrapping_shr(32) as i32;
-    let s1 = shift.wrapping_sub(1) as u32;
-    if s1 < 32 && hi == lo.wrapping_shr(31) {
-        let t = lo.wrapping_shr(s1);
-        return saturate::<SAT>(t.wrapping_shr(1).wrapping_add(t & 1));
+/// The portable kernel (and the reference for the DSP ones): `sum_i w[i] * x[i]` for a row of
+/// little-endian weights of `weight_bytes` bytes (2: `i16`, 4: `i32`).
+fn dot(row: &[u8], weight_bytes: u8, x: Acts<'_>) -> i64 {
+    fn sum<const B: usize, X: Copy + Into<i64>>(row: &[u8], x: &[X]) -> i64 {
+        row.chunks_exact(B).zip(x).fold(0i64, |acc, (w, &xi)| {
+            let w = match (B, w) {
+                (2, &[lo, hi]) => i64::from(i16::from_le_bytes([lo, hi])),
+                (4, &[b0, b1, b2, b3]) => i64::from(i32::from_le_bytes([b0, b1, b2, b3])),
+                _ => 0,
+            };
+            acc.wrapping_add(w.wrapping_mul(xi.into()))
+        })
     }
-    requantize_rare::<SAT>(acc, shift)
+    match (weight_bytes, x) {
+        (2, Acts::Hidden(x)) => sum::<2, i16>(row, x),
+        (2, Acts::Input(x)) => sum::<2, i32>(row, x),
+        (_, Acts::Hidden(x)) => sum::<4, i16>(row, x),
+        (_, Acts::Input(x)) => sum::<4, i32>(row, x),
+    }
 }
 
-/// [`requantize_wide`] out of line: the rare accumulators of the `i16` layers that do not fit
-/// `i32` (keeps the common path of the requantisation loop straight).
-#[cold]
+/// Where a layer's outputs go.
+enum Outs<'a> {
+    /// A hidden layer's `i16` outputs (ReLU or not, as the layer says).
+    Hidden(&'a mut [i16]),
+    /// The last layer's `i32` outputs.
+    Last(&'a mut [i32]),
+}
+
+impl Outs<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Self::Hidden(y) => y.len(),
+            Self::Last(y) => y.len(),
+        }
+    }
+}
+
+/// Requantise a chunk's accumulators into `out[start..]`: the last layer's through
+/// [`requantize_i32`] (its shifts clamped as [`requantize`] does), a hidden layer's through the
+/// narrow requantiser and the `i16` (or ReLU) saturation.
 #[inline(never)]
-fn requantize_rare<const SAT: u8>(acc: i64, shift: i32) -> i32 {
-    requantize_wide::<SAT>(acc, shift)
-}
-
-/// [`requantize`] with an unclamped [`channel_shift`]: what the first layer's wide
-/// accumulators take (their shifts sit near 32, see [`requantize_narrow`]).
-#[inline(always)]
-fn requantize_wide<const SAT: u8>(acc: i64, shift: i32) -> i32 {
-    if SAT == SAT_I32 {
-        return requantize_i32(acc, shift.clamp(0, i32::from(MAX_SHIFT)) as u8);
+fn requantize_chunk(acc: &[i64], fracs: &[u8], base: i32, relu: bool, out: &mut Outs<'_>, start: usize) {
+    let shift = |f: u8| base.wrapping_add(i32::from(f));
+    match out {
+        Outs::Last(y) => {
+            for ((&a, &f), slot) in acc.iter().zip(fracs).zip(y.get_mut(start..).unwrap_or(&mut [])) {
+                *slot = requantize_i32(a, shift(f).clamp(0, i32::from(MAX_SHIFT)) as u8);
+            }
+        }
+        Outs::Hidden(y) => {
+            let y = y.get_mut(start..).unwrap_or(&mut []);
+            if relu {
+                for ((&a, &f), slot) in acc.iter().zip(fracs).zip(y) {
+                    *slot = saturate::<SAT_RELU>(requantize_narrow(a, shift(f))) as i16;
+                }
+            } else {
+                for ((&a, &f), slot) in acc.iter().zip(fracs).zip(y) {
+                    *slot = saturate::<SAT_I16>(requantize_narrow(a, shift(f))) as i16;
+                }
+            }
+        }
     }
-    saturate::<SAT>(requantize_narrow(acc, shift))
 }
 
-/// The portable kernel (and the reference for the DSP one): `sum_i w[i] * x[i]` for
-/// little-endian `i16` weight bytes (see [`Activation::times`] for why the `i64` sum cannot
-/// overflow).
-#[inline]
-fn dot_i16_portable<X: Activation>(row: &[u8], x: &[X]) -> i64 {
-    row.chunks_exact(2).zip(x).fold(0i64, |acc, (w, &xi)| {
-        let w = match *w {
-            [lo, hi] => i16::from_le_bytes([lo, hi]),
-            _ => 0,
-        };
-        acc.wrapping_add(xi.times(w))
-    })
-}
-
-/// The ARMv7E-M kernel: two rows at a time, two MACs per `SMLALD` (signed 16x16 dual multiply,
-/// 64-bit accumulate). Each trip of the inner loop loads eight activations (four words) once and
-/// uses them for both rows: 22 instructions per 16 MACs. The loop over row pairs is in the same
-/// assembly block (its state lives in a 16-byte stack frame), so nothing spills per pair.
+/// The ARMv7E-M kernels: the two fused ReLU-layer kernels and one `SMLALD` row (two 16x16
+/// products, 64-bit accumulate).
 ///
 /// Exactly the portable kernel's integers: every product is exact and the `i64` sums cannot
-/// overflow, so the order of the additions does not matter. The QEMU parity test checks it.
+/// overflow, so the order of the additions does not matter. The QEMU parity tests check it.
 #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
 #[allow(unsafe_code)]
 mod dsp {
     use core::arch::asm;
 
-    /// Accumulators of the first `2 * pairs` rows (bias included), for rows of a positive whole
-    /// number of 8-term blocks (every hidden width of an exported model); returns the number of
-    /// rows written, 0 when the shape does not qualify.
-    #[inline]
-    pub fn accumulate_pairs(
-        rows: &[u8],
-        row_bytes: usize,
-        biases: &[u8],
-        x: &[i16],
-        acc: &mut super::Accumulators,
-    ) -> usize {
-        let n = row_bytes / 2;
-        let pairs = rows.len().checked_div(row_bytes).unwrap_or(0).min(biases.len() / 8).min(super::CHUNK) / 2;
-        if n == 0 || !n.is_multiple_of(8) || x.len() != n || pairs == 0 {
-            return 0;
-        }
-        // SAFETY: for each of the `pairs` row pairs the block reads `n` activations of `x`,
-        // `2 * row_bytes` bytes of `rows` and 16 bytes of `biases`, and writes 16 bytes of `acc`,
-        // all in bounds (`2 * pairs` rows, biases and accumulators exist, checked above, and `n`
-        // is a positive multiple of 8). It restores `sp` and writes only its named registers.
-        // `LDR` accepts unaligned addresses on ARMv7-M (weights and biases sit at any offset of
-        // the model bytes); `acc` is 8-byte aligned for `STRD`.
-        unsafe {
-            asm!(
-                "sub sp, sp, #16",
-                "str {xa}, [sp, #0]",
-                "str {xb}, [sp, #4]",
-                "str {wa}, [sp, #8]",
-                "str {wb}, [sp, #12]",
-                "1:",
-                "ldr {xa}, [sp, #4]",
-                "ldr {a0l}, [{xa}], #4",
-                "ldr {a0h}, [{xa}], #4",
-                "ldr {a1l}, [{xa}], #4",
-                "ldr {a1h}, [{xa}], #4",
-                "str {xa}, [sp, #4]",
-                "ldr {xb}, [sp, #0]",
-                "sub {xp}, {x_end}, {xb}",
-                "mov {w0}, {w1}",
-                "add {w1}, {w1}, {xb}",
-                "2:",
-                "ldr {xa}, [{xp}], #4",
-                "ldr {xb}, [{xp}], #4",
-                "ldr {wa}, [{w0}], #4",
-                "ldr {wb}, [{w0}], #4",
-                "smlald {a0l}, {a0h}, {wa}, {xa}",
-                "smlald {a0l}, {a0h}, {wb}, {xb}",
-                "ldr {wa}, [{w1}], #4",
-                "ldr {wb}, [{w1}], #4",
-                "smlald {a1l}, {a1h}, {wa}, {xa}",
-                "smlald {a1l}, {a1h}, {wb}, {xb}",
-                "ldr {xa}, [{xp}], #4",
-                "ldr {xb}, [{xp}], #4",
-                "ldr {wa}, [{w0}], #4",
-                "ldr {wb}, [{w0}], #4",
-                "smlald {a0l}, {a0h}, {wa}, {xa}",
-                "smlald {a0l}, {a0h}, {wb}, {xb}",
-                "ldr {wa}, [{w1}], #4",
-                "ldr {wb}, [{w1}], #4",
-                "smlald {a1l}, {a1h}, {wa}, {xa}",
-                "smlald {a1l}, {a1h}, {wb}, {xb}",
-                "cmp {xp}, {x_end}",
-                "bne 2b",
-                "ldr {xa}, [sp, #8]",
-                "strd {a0l}, {a0h}, [{xa}], #8",
-                "strd {a1l}, {a1h}, [{xa}], #8",
-                "str {xa}, [sp, #8]",
-                "ldr {xa}, [sp, #12]",
-                "subs {xa}, {xa}, #1",
-                "str {xa}, [sp, #12]",
-                "bne 1b",
-                "add sp, sp, #16",
-                x_end = in(reg) x.as_ptr().wrapping_add(n),
-                w1 = inout(reg) rows.as_ptr() => _,
-                xa = inout(reg) row_bytes => _,
-                xb = inout(reg) biases.as_ptr() => _,
-                wa = inout(reg) acc.as_mut_ptr() => _,
-                wb = inout(reg) pairs => _,
-                xp = out(reg) _,
-                w0 = out(reg) _,
-                a0l = out(reg) _,
-                a0h = out(reg) _,
-                a1l = out(reg) _,
-                a1h = out(reg) _,
-            );
-        }
-        pairs.saturating_mul(2)
-    }
-
     /// A ReLU layer's chunk, four rows at a time, with 32-bit accumulators and the
     /// requantisation fused in: one `SMLAD` (two 16 x 16 products plus a 32-bit accumulate) per
     /// weight pair, each activation word loaded once for the four rows (20 instructions per 16
     /// MACs), then per row `t = acc >> (s - 1)`, `(t >> 1) + (t & 1)`, `USAT #15`: exactly
-    /// [`super::requantize_channel`] for `SAT_RELU`, because
+    /// [`super::requantize`] for `SAT_RELU`, because
     ///
     /// * the 32-bit sums are the `i64` ones: every bias of the chunk fits `i32` (checked per row)
     ///   and no `SMLAD` left `i32`, which it reports in the sticky Q flag (cleared before each
@@ -659,53 +566,117 @@ mod dsp {
         true
     }
 
-    /// Accumulators of a chunk's rows (bias included) for a layer of 4-byte weights and two or
-    /// four `i32` inputs, which stay in registers: one `SMLAL` (32 x 32 + 64 bits) per weight.
-    /// Returns the number of rows written, 0 for any other shape.
+    /// The requantisation tail of [`wide_relu`]'s row loop, shared by its two blocks: the
+    /// accumulator `hi:lo` of one row to its ReLU output, exactly `saturate::<SAT_RELU>(
+    /// requantize_narrow(acc, shift))`. `s1 = shift - 1` from the row's weight fraction and the
+    /// layer's base (the high half of `cb`); for `32 <= s1 <= 61`, `t = hi >> (s1 - 32)`; for
+    /// `1 <= s1 <= 31`, `t` from both words (`x0` lent as a temporary on the stack) and a `t`
+    /// outside `i32` saturates to the sign of `hi`; any other shift leaves with `s = 0` (the
+    /// caller redoes the chunk). Then `(t >> 1) + (t & 1)` and `USAT #15`. The row count is the
+    /// low half of `cb`.
+    macro_rules! wide_relu_tail {
+        () => {
+            concat!(
+                "ldrb {s}, [{f}], #1\n",
+                "add {s}, {s}, {cb}, asr #16\n",
+                "sub {s}, {s}, #32\n",
+                "cmp {s}, #30\n",
+                "bhs 3f\n",
+                "asr {lo}, {hi}, {s}\n",
+                "4:\n",
+                "and {s}, {lo}, #1\n",
+                "add {lo}, {s}, {lo}, asr #1\n",
+                "usat {lo}, #15, {lo}\n",
+                "5:\n",
+                "strh {lo}, [{y}], #2\n",
+                "sub {cb}, {cb}, #1\n",
+                "lsls {s}, {cb}, #16\n",
+                "bne 1b\n",
+                "movs {s}, #1\n",
+                "b 6f\n",
+                "3:\n",
+                "push {{{x0}}}\n",
+                "adds {x0}, {s}, #31\n",
+                "cmp {x0}, #31\n",
+                "bhs 7f\n",
+                "add {s}, {s}, #32\n",
+                "lsr {lo}, {lo}, {s}\n",
+                "rsb {x0}, {s}, #32\n",
+                "lsl {x0}, {hi}, {x0}\n",
+                "orr {lo}, {lo}, {x0}\n",
+                "asr {x0}, {hi}, {s}\n",
+                "cmp {x0}, {lo}, asr #31\n",
+                "pop {{{x0}}}\n",
+                "beq 4b\n",
+                // |t| >= 2^31: the result is 0 for a negative accumulator, i16::MAX otherwise.
+                "asr {lo}, {hi}, #31\n",
+                "mvn {lo}, {lo}\n",
+                "lsr {lo}, {lo}, #17\n",
+                "b 5b\n",
+                "7:\n",
+                "pop {{{x0}}}\n",
+                "movs {s}, #0\n",
+                "6:\n",
+            )
+        };
+    }
+
+    /// A first layer's chunk (4-byte weights, two or four `i32` inputs, ReLU) with the
+    /// requantisation fused in: per row the bias, one `SMLAL` per weight with the inputs in
+    /// registers, then [`wide_relu_tail`] straight from the accumulator registers. Exactly the
+    /// generic path's outputs (`accumulate`, then `requantize_chunk`); `false` if the shape does
+    /// not qualify or a shift is outside `2..=62` (then the caller runs the generic path on the
+    /// chunk, overwriting whatever this one wrote).
     #[inline]
-    pub fn accumulate_wide(
+    #[allow(clippy::too_many_arguments)]
+    pub fn wide_relu(
         rows: &[u8],
         row_bytes: usize,
         biases: &[u8],
+        fracs: &[u8],
+        base: i32,
         x: &[i32],
-        acc: &mut super::Accumulators,
-    ) -> usize {
-        let count = rows.len().checked_div(row_bytes).unwrap_or(0).min(biases.len() / 8).min(super::CHUNK);
-        if count == 0 || x.len().saturating_mul(4) != row_bytes {
-            return 0;
+        y: &mut [i16],
+    ) -> bool {
+        let count = rows.len().checked_div(row_bytes).unwrap_or(0).min(biases.len() / 8).min(fracs.len()).min(y.len());
+        if count == 0 || count > super::CHUNK || x.len().saturating_mul(4) != row_bytes {
+            return false;
         }
-        // SAFETY (both blocks): for each of `count` rows the block reads `row_bytes` weight bytes
-        // and 8 bias bytes and writes one 8-byte-aligned accumulator, all in bounds (`count`
-        // rows, biases and accumulators exist, checked above); `x` has the 2 or 4 values read.
+        // Low half: rows left; high half: `base - 1` (a small signed number).
+        let cb = (base.wrapping_sub(1) as u32).wrapping_shl(16).wrapping_add(count as u32);
+        let ok: u32;
+        // SAFETY (both blocks): for each of `count` rows the block reads `row_bytes` weight bytes,
+        // 8 bias bytes and one fraction byte and writes one `i16` of `y`, all in bounds (checked
+        // above); `x` has the 2 or 4 values read. It pushes and pops one register, restoring
+        // `sp`, and writes only its named registers and the flags. `LDR` accepts the unaligned
+        // addresses of weights and biases inside the model bytes on ARMv7-M.
         match *x {
             [x0, x1, x2, x3] => unsafe {
                 asm!(
                     "1:",
                     "ldr {lo}, [{b}], #4",
                     "ldr {hi}, [{b}], #4",
-                    "ldr {w0}, [{w}], #4",
-                    "ldr {w1}, [{w}], #4",
-                    "smlal {lo}, {hi}, {w0}, {x0}",
-                    "smlal {lo}, {hi}, {w1}, {x1}",
-                    "ldr {w0}, [{w}], #4",
-                    "ldr {w1}, [{w}], #4",
-                    "smlal {lo}, {hi}, {w0}, {x2}",
-                    "smlal {lo}, {hi}, {w1}, {x3}",
-                    "strd {lo}, {hi}, [{a}], #8",
-                    "subs {n}, {n}, #1",
-                    "bne 1b",
+                    "ldr {s}, [{w}], #4",
+                    "smlal {lo}, {hi}, {s}, {x0}",
+                    "ldr {s}, [{w}], #4",
+                    "smlal {lo}, {hi}, {s}, {x1}",
+                    "ldr {s}, [{w}], #4",
+                    "smlal {lo}, {hi}, {s}, {x2}",
+                    "ldr {s}, [{w}], #4",
+                    "smlal {lo}, {hi}, {s}, {x3}",
+                    wide_relu_tail!(),
                     x0 = in(reg) x0,
                     x1 = in(reg) x1,
                     x2 = in(reg) x2,
                     x3 = in(reg) x3,
                     b = inout(reg) biases.as_ptr() => _,
                     w = inout(reg) rows.as_ptr() => _,
-                    a = inout(reg) acc.as_mut_ptr() => _,
-                    n = inout(reg) count => _,
+                    f = inout(reg) fracs.as_ptr() => _,
+                    y = inout(reg) y.as_mut_ptr() => _,
+                    cb = inout(reg) cb => _,
                     lo = out(reg) _,
                     hi = out(reg) _,
-                    w0 = out(reg) _,
-                    w1 = out(reg) _,
+                    s = out(reg) ok,
                 );
             },
             [x0, x1] => unsafe {
@@ -713,175 +684,94 @@ mod dsp {
                     "1:",
                     "ldr {lo}, [{b}], #4",
                     "ldr {hi}, [{b}], #4",
-                    "ldr {w0}, [{w}], #4",
-                    "ldr {w1}, [{w}], #4",
-                    "smlal {lo}, {hi}, {w0}, {x0}",
-                    "smlal {lo}, {hi}, {w1}, {x1}",
-                    "strd {lo}, {hi}, [{a}], #8",
-                    "subs {n}, {n}, #1",
-                    "bne 1b",
+                    "ldr {s}, [{w}], #4",
+                    "smlal {lo}, {hi}, {s}, {x0}",
+                    "ldr {s}, [{w}], #4",
+                    "smlal {lo}, {hi}, {s}, {x1}",
+                    wide_relu_tail!(),
                     x0 = in(reg) x0,
                     x1 = in(reg) x1,
                     b = inout(reg) biases.as_ptr() => _,
                     w = inout(reg) rows.as_ptr() => _,
-                    a = inout(reg) acc.as_mut_ptr() => _,
-                    n = inout(reg) count => _,
+                    f = inout(reg) fracs.as_ptr() => _,
+                    y = inout(reg) y.as_mut_ptr() => _,
+                    cb = inout(reg) cb => _,
                     lo = out(reg) _,
                     hi = out(reg) _,
-                    w0 = out(reg) _,
-                    w1 = out(reg) _,
+                    s = out(reg) ok,
                 );
             },
-            _ => return 0,
+            _ => return false,
         }
-        count
+        ok != 0
     }
-}
-
-/// As [`dot_i16_portable`] for 4-byte weights. [`crate::Model::parse`] has checked that every one is
-/// within `+-WIDE_WEIGHT_LIMIT`, which the overflow analysis of [`Activation`] relies on.
-#[inline]
-fn dot_wide<X: Activation>(row: &[u8], x: &[X]) -> i64 {
-    row.chunks_exact(4).zip(x).fold(0i64, |acc, (w, &xi)| {
-        let w = <[u8; 4]>::try_from(w).map_or(0, i32::from_le_bytes);
-        acc.wrapping_add(xi.times_wide(w))
-    })
 }
 
 /// A hidden layer: outputs saturate to `i16`, then ReLU if the layer has it.
 pub fn dense_hidden<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i16]) {
-    hidden_with(layer, x, y, &mut [0; CHUNK]);
+    run_layer(layer, X::acts(x), Outs::Hidden(y), &mut [0; CHUNK]);
 }
 
 /// The last layer of a network: outputs saturate to `i32`, no activation.
 pub fn dense_output<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i32]) {
-    output_with(layer, x, y, &mut [0; CHUNK]);
+    run_layer(layer, X::acts(x), Outs::Last(y), &mut [0; CHUNK]);
 }
 
-fn hidden_with<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i16], acc: &mut Accumulators) {
-    #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
-    if let Some(x) = X::as_i16(x)
-        && relu_layer_dsp(layer, x, y, acc)
-    {
-        return;
-    }
-    if layer.relu {
-        layer_into::<X, SAT_RELU, i16>(layer, x, y, acc, |v| v as i16);
-    } else {
-        layer_into::<X, SAT_I16, i16>(layer, x, y, acc, |v| v as i16);
-    }
-}
-
-fn output_with<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i32], acc: &mut Accumulators) {
-    layer_into::<X, SAT_I32, i32>(layer, x, y, acc, |v| v);
-}
-
-/// Scratch accumulators of the `i16` layers, allocated once per network evaluation.
+/// Scratch accumulators of one chunk of rows.
 pub type Accumulators = [i64; CHUNK];
 
-/// One layer into `y`. Layers with `i16` weights and activations: accumulators for up to
-/// [`CHUNK`] rows (in `acc`), then their requantisation, chunk after chunk. Other layers (the
-/// first, `i32` inputs): row by row. `x` must hold `layer.in_dim` values; shorter input yields no
-/// outputs rather than a panic (validated models never hit that case).
-#[inline]
-fn layer_into<X: Activation, const SAT: u8, Y>(
-    layer: &LayerData<'_>,
-    x: &[X],
-    y: &mut [Y],
-    acc: &mut Accumulators,
-    cast: fn(i32) -> Y,
-) {
+/// One layer into `out`, [`CHUNK`] rows at a time: accumulators (bias first), then their
+/// requantisation. On ARMv7E-M a chunk of a ReLU layer of `i16` weights first tries the fused
+/// 32-bit kernel ([`dsp::relu_quads`]), whose integers are the 64-bit path's whenever it
+/// accepts the chunk. `x` must hold `layer.in_dim` values and `out` at most `layer.out_dim`
+/// outputs are written; shorter input yields no outputs rather than a panic (validated models
+/// never hit that case).
+///
+/// One function for every kind of layer (input or hidden activations, 2- or 4-byte weights,
+/// hidden or last): the kinds differ only inside [`accumulate`] and [`requantize_chunk`], so
+/// the firmware carries one copy of the chunk loop.
+fn run_layer(layer: &LayerData<'_>, x: Acts<'_>, mut out: Outs<'_>, acc: &mut Accumulators) {
     let in_dim = usize::from(layer.in_dim);
-    let Some(x) = x.get(..in_dim) else {
+    let Some(x) = x.first(in_dim) else {
         return;
     };
-    let wide = layer.weight_bytes == 4;
-    let row_bytes = in_dim.saturating_mul(if wide { 4 } else { 2 });
+    let row_bytes = in_dim.saturating_mul(usize::from(layer.weight_bytes));
     if row_bytes == 0 {
         return;
     }
     // `channel_shift(layer, f)`, its per-layer part hoisted out of the row loops.
     let base = channel_shift(layer, 0);
-    let shift = |f: u8| base.wrapping_add(i32::from(f));
-    match (wide, X::as_i16(x), X::as_i32(x)) {
-        (false, Some(x), _) => {
-            let accumulate =
-                |rows: &[u8], biases: &[u8], acc: &mut Accumulators| accumulate_i16(rows, row_bytes, biases, x, acc);
-            return by_chunk(layer, row_bytes, y, acc, accumulate, |a, f| cast(requantize_channel::<SAT>(a, shift(f))));
+    let rows = usize::from(layer.out_dim).min(out.len());
+    // The arrays still to run, a chunk split off the front of each per round (validated sizes:
+    // no product here can wrap, and a short array ends the layer instead of panicking).
+    let (mut weights, mut biases, mut fracs) = (layer.weights, layer.bias, layer.weight_frac);
+    let mut start = 0;
+    while start < rows {
+        let n = rows.wrapping_sub(start).min(CHUNK);
+        let (Some((w, w_rest)), Some((b, b_rest)), Some((f, f_rest))) = (
+            weights.split_at_checked(n.wrapping_mul(row_bytes)),
+            biases.split_at_checked(n.wrapping_mul(8)),
+            fracs.split_at_checked(n),
+        ) else {
+            return;
+        };
+        (weights, biases, fracs) = (w_rest, b_rest, f_rest);
+        #[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
+        if let (Outs::Hidden(y), true) = (&mut out, layer.relu) {
+            let y = y.get_mut(start..).unwrap_or(&mut []);
+            let fused = match (x, layer.weight_bytes) {
+                (Acts::Hidden(x), 2) => dsp::relu_quads(w, row_bytes, b, f, base, x, y),
+                (Acts::Input(x), 4) => dsp::wide_relu(w, row_bytes, b, f, base, x, y),
+                _ => false,
+            };
+            if fused {
+                start = start.wrapping_add(n);
+                continue;
+            }
         }
-        (true, _, Some(x)) => {
-            let accumulate =
-                |rows: &[u8], biases: &[u8], acc: &mut Accumulators| accumulate_wide(rows, row_bytes, biases, x, acc);
-            return by_chunk(layer, row_bytes, y, acc, accumulate, |a, f| cast(requantize_wide::<SAT>(a, shift(f))));
-        }
-        _ => {}
-    }
-    let mut by_row = |dot: fn(&[u8], &[X]) -> i64| {
-        let rows = layer.weights.chunks_exact(row_bytes).zip(layer.bias.chunks_exact(8)).zip(layer.weight_frac);
-        for (((row, bias), &f), slot) in rows.zip(y.iter_mut()) {
-            // |dot| < 2^58 and |bias| <= BIAS_LIMIT (validated): the sum cannot overflow.
-            *slot = cast(requantize_channel::<SAT>(dot(row, x).wrapping_add(read_i64(bias, 0)), shift(f)));
-        }
-    };
-    if wide { by_row(dot_wide) } else { by_row(dot_i16_portable) }
-}
-
-/// A hidden ReLU layer of `i16` weights on ARMv7E-M: each chunk through the 32-bit kernel with
-/// its requantisation fused in ([`dsp::relu_quads`]) when that kernel's sums are exact, else
-/// (overflow, an unusual shape or shift) through the 64-bit kernel. Returns `false` if the layer
-/// is not of that kind (nothing written).
-#[cfg(all(target_arch = "arm", feature = "cortex-m-dsp"))]
-#[inline(always)]
-fn relu_layer_dsp(layer: &LayerData<'_>, x: &[i16], y: &mut [i16], acc: &mut Accumulators) -> bool {
-    let in_dim = usize::from(layer.in_dim);
-    if !layer.relu || layer.weight_bytes != 2 || x.len() < in_dim {
-        return false;
-    }
-    let Some(x) = x.get(..in_dim) else {
-        return false;
-    };
-    let row_bytes = in_dim.saturating_mul(2);
-    let base = channel_shift(layer, 0);
-    let chunks = layer
-        .weights
-        .chunks(row_bytes.saturating_mul(CHUNK))
-        .zip(layer.bias.chunks(8 * CHUNK))
-        .zip(layer.weight_frac.chunks(CHUNK))
-        .zip(y.chunks_mut(CHUNK));
-    for (((rows, biases), fracs), ys) in chunks {
-        if dsp::relu_quads(rows, row_bytes, biases, fracs, base, x, ys) {
-            continue;
-        }
-        let n = accumulate_i16(rows, row_bytes, biases, x, acc);
-        for ((&a, &f), slot) in acc.get(..n).unwrap_or(&[]).iter().zip(fracs).zip(ys.iter_mut()) {
-            *slot = requantize_channel::<SAT_RELU>(a, base.wrapping_add(i32::from(f))) as i16;
-        }
-    }
-    true
-}
-
-/// A layer chunk after chunk: `accumulate(rows, biases, acc)` fills up to [`CHUNK`]
-/// accumulators and returns how many, `requantize(acc, weight_frac)` turns each into an output.
-#[inline(always)]
-fn by_chunk<Y>(
-    layer: &LayerData<'_>,
-    row_bytes: usize,
-    y: &mut [Y],
-    acc: &mut Accumulators,
-    accumulate: impl Fn(&[u8], &[u8], &mut Accumulators) -> usize,
-    requantize: impl Fn(i64, u8) -> Y,
-) {
-    let chunks = layer
-        .weights
-        .chunks(row_bytes.saturating_mul(CHUNK))
-        .zip(layer.bias.chunks(8 * CHUNK))
-        .zip(layer.weight_frac.chunks(CHUNK))
-        .zip(y.chunks_mut(CHUNK));
-    for (((rows, biases), fracs), ys) in chunks {
-        let n = accumulate(rows, biases, acc);
-        for ((&a, &f), slot) in acc.get(..n).unwrap_or(&[]).iter().zip(fracs).zip(ys.iter_mut()) {
-            *slot = requantize(a, f);
-        }
+        let written = accumulate(w, row_bytes, layer.weight_bytes, b, x, acc);
+        requantize_chunk(acc.get(..written).unwrap_or(&[]), f, base, layer.relu, &mut out, start);
+        start = start.wrapping_add(n);
     }
 }
 
@@ -924,46 +814,33 @@ pub fn forward_with<const W: usize>(
     input: &[i32],
     out: &mut [i32],
 ) -> bool {
-    let Some(last) = layers.last() else {
+    let Some((last, hidden)) = layers.split_last() else {
         return false;
     };
-    if out.len() < usize::from(last.out_dim) {
+    let in_dim = layers.first().map_or(0, |l| usize::from(l.in_dim));
+    if out.len() < usize::from(last.out_dim) || input.len() < in_dim {
         return false;
     }
-    let Some((first, rest)) = layers.split_first() else {
-        return false;
-    };
-    let Some(x) = input.get(..usize::from(first.in_dim)) else {
-        return false;
-    };
     let Scratch { acc, a, b } = scratch;
-    if rest.is_empty() {
-        output_with(first, x, out, acc);
-        return true;
-    }
-    let (mut src, mut dst) = (a, b);
-    let mut width = usize::from(first.out_dim);
-    let Some(y) = src.get_mut(..width) else {
-        return false;
-    };
-    hidden_with(first, x, y, acc);
-    for layer in rest {
-        let Some(x) = src.get(..width) else {
-            return false;
-        };
-        if core::ptr::eq(layer, last) {
-            output_with(layer, x, out, acc);
-            return true;
-        }
+    // Hidden layer k writes buffer `a` for even k, `b` for odd k, and reads the other one.
+    let mut width = 0;
+    for (k, layer) in hidden.iter().enumerate() {
+        let (src, dst) = if k % 2 == 0 { (&*b, &mut *a) } else { (&*a, &mut *b) };
+        let x = if k == 0 { Acts::Input(input) } else { Acts::Hidden(src.get(..width).unwrap_or(&[])) };
         let out_dim = usize::from(layer.out_dim);
         let Some(y) = dst.get_mut(..out_dim) else {
             return false;
         };
-        hidden_with(layer, x, y, acc);
-        core::mem::swap(&mut src, &mut dst);
+        run_layer(layer, x, Outs::Hidden(y), acc);
         width = out_dim;
     }
-    false
+    let x = match hidden.len() {
+        0 => Acts::Input(input),
+        n if n % 2 == 1 => Acts::Hidden(a.get(..width).unwrap_or(&[])),
+        _ => Acts::Hidden(b.get(..width).unwrap_or(&[])),
+    };
+    run_layer(last, x, Outs::Last(out), acc);
+    true
 }
 
 #[cfg(test)]
@@ -1007,11 +884,6 @@ mod tests {
                 assert_eq!(requantize::<SAT_I32>(acc, shift), saturate_i32(exact), "acc {acc} shift {shift}");
                 assert_eq!(requantize::<SAT_I16>(acc, shift), sat16, "i16 acc {acc} shift {shift}");
                 assert_eq!(requantize::<SAT_RELU>(acc, shift), sat16.max(0), "relu acc {acc} shift {shift}");
-                let s = i32::from(shift);
-                assert_eq!(requantize_wide::<SAT_I32>(acc, s), saturate_i32(exact), "wide acc {acc} shift {shift}");
-                assert_eq!(requantize_wide::<SAT_I16>(acc, s), sat16, "wide i16 acc {acc} shift {shift}");
-                assert_eq!(requantize_wide::<SAT_RELU>(acc, s), sat16.max(0), "wide relu acc {acc} shift {shift}");
-                assert_eq!(requantize_channel::<SAT_RELU>(acc, s), sat16.max(0), "channel acc {acc} shift {shift}");
             }
         }
     }
@@ -1073,5 +945,95 @@ mod tests {
         let mut z = [0i32; 2];
         dense_output(&l, &x, &mut z);
         assert_eq!(z, [32, -52]);
+    }
+
+    /// Every kind of layer (input or hidden activations, 2- or 4-byte weights, ReLU, plain
+    /// hidden or last; widths across the chunk size) equals the plain `i64` dot product, shift and
+    /// saturation of the module's definition.
+    #[test]
+    fn every_layer_kind_matches_the_definition() {
+        let mut state = 0x6a09_e667_f3bc_c908u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for case in 0..400 {
+            let in_dim = 1 + (next() % 40) as usize;
+            let out_dim = 1 + (next() % 70) as usize;
+            let weight_bytes = if next() % 2 == 0 { 2u8 } else { 4 };
+            let input_acts = next() % 2 == 0;
+            let kind = next() % 3; // 0: ReLU hidden, 1: plain hidden, 2: last
+            let in_frac = (next() % 16) as u8;
+            let out_frac = (next() % 16) as u8;
+            let weights: Vec<i64> = (0..in_dim * out_dim)
+                .map(|_| {
+                    let r = next() as i64;
+                    if weight_bytes == 2 { i64::from(r as i16) } else { r % i64::from(WIDE_WEIGHT_LIMIT) }
+                })
+                .collect();
+            let weight_bytes_le: Vec<u8> = weights
+                .iter()
+                .flat_map(|&w| {
+                    if weight_bytes == 2 {
+                        (w as i16).to_le_bytes().to_vec()
+                    } else {
+                        (w as i32).to_le_bytes().to_vec()
+                    }
+                })
+                .collect();
+            let biases: Vec<i64> = (0..out_dim).map(|_| (next() as i64) >> (20 + next() % 40)).collect();
+            let bias_le: Vec<u8> = biases.iter().flat_map(|b| b.to_le_bytes()).collect();
+            let fracs: Vec<u8> = (0..out_dim).map(|_| (next() % 24) as u8).collect();
+            let layer = LayerData {
+                in_dim: in_dim as u16,
+                out_dim: out_dim as u16,
+                relu: kind == 0,
+                in_frac,
+                out_frac,
+                weight_frac: &fracs,
+                weight_bytes,
+                weights: &weight_bytes_le,
+                bias: &bias_le,
+            };
+            let x16: Vec<i16> = (0..in_dim).map(|_| next() as i16).collect();
+            let x32: Vec<i32> = (0..in_dim).map(|_| (next() as i32) >> (1 + next() % 8)).collect();
+            let xs: Vec<i64> = if input_acts {
+                x32.iter().map(|&v| i64::from(v)).collect()
+            } else {
+                x16.iter().map(|&v| i64::from(v)).collect()
+            };
+            let expected: Vec<i64> = (0..out_dim)
+                .map(|o| {
+                    let dot: i64 = (0..in_dim).map(|i| weights[o * in_dim + i] * xs[i]).sum();
+                    let shift = i32::from(in_frac) + i32::from(fracs[o]) - i32::from(out_frac);
+                    let exact = round_shift(dot + biases[o], shift.clamp(0, i32::from(MAX_SHIFT)) as u8);
+                    match kind {
+                        0 => exact.clamp(0, 32767),
+                        1 => exact.clamp(-32768, 32767),
+                        _ => exact.clamp(i64::from(i32::MIN), i64::from(i32::MAX)),
+                    }
+                })
+                .collect();
+            let got: Vec<i64> = if kind == 2 {
+                let mut y = vec![0i32; out_dim];
+                if input_acts {
+                    dense_output(&layer, &x32, &mut y)
+                } else {
+                    dense_output(&layer, &x16, &mut y)
+                }
+                y.into_iter().map(i64::from).collect()
+            } else {
+                let mut y = vec![0i16; out_dim];
+                if input_acts {
+                    dense_hidden(&layer, &x32, &mut y)
+                } else {
+                    dense_hidden(&layer, &x16, &mut y)
+                }
+                y.into_iter().map(i64::from).collect()
+            };
+            assert_eq!(got, expected, "case {case}: {in_dim} -> {out_dim}, {weight_bytes}-byte weights, kind {kind}");
+        }
     }
 }
