@@ -237,7 +237,7 @@ pub fn export(
     let provenance = Provenance {
         seed: safety_config.seed,
         config_digest: safety_config.digest()?,
-        description: description.as_bytes(),
+        description: Some(description.as_bytes()),
     };
     let bytes = quantize(&exported, &calibration, provenance, &quantize_options).map_err(model_err)?;
 

@@ -23,7 +23,7 @@ fn networks(width: usize, seed: u64) -> FloatNetworks {
 
 fn bench(c: &mut Criterion) {
     let mut group = c.benchmark_group("decide");
-    let provenance = Provenance { seed: 0, config_digest: 0, description: b"bench" };
+    let provenance = Provenance { seed: 0, config_digest: 0, description: Some(b"bench") };
     let inputs: Vec<([f32; 2], [f32; 2])> = {
         let mut rng = SplitMix64(3);
         (0..256)

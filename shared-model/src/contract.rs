@@ -121,13 +121,15 @@ impl ShieldSpec {
         if n > MAX_OBS_DIM || m > MAX_ACT_DIM {
             return Err(Error::CapacityExceeded);
         }
-        let range_ok = |lo: &[f32], hi: &[f32], k: usize| {
+        let ranges = [
+            (&self.obs_low[..], &self.obs_high[..], n),
+            (&self.task_action_low, &self.task_action_high, m),
+            (&self.action_low, &self.action_high, m),
+        ];
+        let range_ok = |(lo, hi, k): (&[f32], &[f32], usize)| {
             lo.iter().zip(hi).take(k).all(|(l, h)| l.is_finite() && h.is_finite() && l < h)
         };
-        if !range_ok(&self.obs_low, &self.obs_high, n)
-            || !range_ok(&self.task_action_low, &self.task_action_high, m)
-            || !range_ok(&self.action_low, &self.action_high, m)
-        {
+        if !ranges.into_iter().all(range_ok) {
             return Err(Error::BadSpec);
         }
         let fail_safe_ok = self
@@ -255,8 +257,29 @@ pub struct Provenance<'a> {
     pub config_digest: u64,
     /// Free text (UTF-8 by convention): the tool that wrote the model and what it contains.
     /// Bytes rather than `&str`: the shield never reads it, and checking UTF-8 on the firmware
-    /// cost 368 bytes of flash. The encoding is a `&str`'s (a length, then the bytes).
-    pub description: &'a [u8],
+    /// cost 368 bytes of flash. The encoding is a `&str`'s (a length, then the bytes); `None`
+    /// is written as empty text and a decoded model always has `Some`. An `Option` so that
+    /// [`ModelBody::EMPTY`] is all zero bytes (the firmware clears it instead of copying a
+    /// kilobyte-sized constant from flash).
+    #[serde(serialize_with = "serialize_text")]
+    #[cfg_attr(feature = "std", serde(borrow, deserialize_with = "deserialize_text"))]
+    pub description: Option<&'a [u8]>,
+}
+
+impl Provenance<'_> {
+    /// The description's bytes (empty when there is none).
+    pub fn description(&self) -> &[u8] {
+        self.description.unwrap_or(&[])
+    }
+}
+
+fn serialize_text<S: serde::Serializer>(text: &Option<&[u8]>, serializer: S) -> Result<S::Ok, S::Error> {
+    serializer.serialize_bytes(text.unwrap_or(&[]))
+}
+
+#[cfg(feature = "std")]
+fn deserialize_text<'de: 'a, 'a, D: serde::Deserializer<'de>>(deserializer: D) -> Result<Option<&'a [u8]>, D::Error> {
+    <&'de [u8] as Deserialize<'de>>::deserialize(deserializer).map(Some)
 }
 
 /// Everything inside the postcard payload.
@@ -283,6 +306,29 @@ pub struct ModelBody<'a> {
 }
 
 impl ModelBody<'_> {
+    /// Nothing decoded yet (fails validation): what the payload decoder fills in place.
+    pub const EMPTY: ModelBody<'static> = ModelBody {
+        env: EnvId::Navigation1,
+        spec: ShieldSpec {
+            obs_dim: 0,
+            act_dim: 0,
+            obs_low: [0.0; MAX_OBS_DIM],
+            obs_high: [0.0; MAX_OBS_DIM],
+            task_action_low: [0.0; MAX_ACT_DIM],
+            task_action_high: [0.0; MAX_ACT_DIM],
+            action_low: [0.0; MAX_ACT_DIM],
+            action_high: [0.0; MAX_ACT_DIM],
+            max_action: [0.0; MAX_ACT_DIM],
+            fail_safe_action: [0.0; MAX_ACT_DIM],
+            threshold: 0.0,
+        },
+        critic_input: InputMap { offset: [0.0; MAX_IN_DIM], scale: [0.0; MAX_IN_DIM], frac: 0 },
+        policy_input: InputMap { offset: [0.0; MAX_IN_DIM], scale: [0.0; MAX_IN_DIM], frac: 0 },
+        critic: [Net::new(), Net::new()],
+        policy: Net::new(),
+        provenance: Provenance { seed: 0, config_digest: 0, description: None },
+    };
+
     /// Full validation: spec, input maps, every layer, the chain of shapes and scales.
     pub fn validate(&self) -> Result<(), Error> {
         self.spec.validate()?;
@@ -393,20 +439,28 @@ impl<'a> Model<'a> {
         if crc32(covered) != crc {
             return Err(Error::Checksum);
         }
+        let mut model = Self { body: ModelBody::EMPTY, threshold_fixed: 0 };
         let mut reader = Reader { rest: payload };
-        let body = reader.body()?;
+        reader.body_into(&mut model.body)?;
         if !reader.rest.is_empty() {
             return Err(Error::Malformed);
         }
-        Self::from_body(body)
+        model.validate()?;
+        Ok(model)
     }
 
     /// Validate an in-memory body (the quantiser's output) without a round trip through bytes.
     pub fn from_body(body: ModelBody<'a>) -> Result<Self, Error> {
-        body.validate()?;
-        let q_frac = body.critic[0].last().map_or(0, |l| l.out_frac);
-        let threshold_fixed = threshold_to_fixed(body.spec.threshold, q_frac);
-        Ok(Self { body, threshold_fixed })
+        let mut model = Self { body, threshold_fixed: 0 };
+        model.validate()?;
+        Ok(model)
+    }
+
+    /// Validate the body and derive the fixed-point threshold.
+    fn validate(&mut self) -> Result<(), Error> {
+        self.body.validate()?;
+        self.threshold_fixed = threshold_to_fixed(self.body.spec.threshold, self.q_frac());
+        Ok(())
     }
 
     /// The decoded contents.
@@ -502,12 +556,6 @@ impl<'a> Reader<'a> {
         Ok(f32::from_le_bytes(bytes.try_into().map_err(|_| Error::Malformed)?))
     }
 
-    fn f32s<const N: usize>(&mut self) -> Result<[f32; N], Error> {
-        let mut out = [0f32; N];
-        self.fill(&mut out)?;
-        Ok(out)
-    }
-
     /// One out-of-line loop for every float array (the spec has eight, inlined they cost flash).
     #[inline(never)]
     fn fill(&mut self, out: &mut [f32]) -> Result<(), Error> {
@@ -522,29 +570,40 @@ impl<'a> Reader<'a> {
         self.take(n)
     }
 
-    fn spec(&mut self) -> Result<ShieldSpec, Error> {
-        Ok(ShieldSpec {
-            obs_dim: self.u8()?,
-            act_dim: self.u8()?,
-            obs_low: self.f32s()?,
-            obs_high: self.f32s()?,
-            task_action_low: self.f32s()?,
-            task_action_high: self.f32s()?,
-            action_low: self.f32s()?,
-            action_high: self.f32s()?,
-            max_action: self.f32s()?,
-            fail_safe_action: self.f32s()?,
-            threshold: self.f32()?,
-        })
+    // The decoders below write into the caller's value instead of returning one: a `ModelBody`
+    // is about 1 KB, and every `Result` of it moved through `?` was a copy (the firmware spent
+    // kilobytes of flash on those copies).
+
+    fn spec_into(&mut self, spec: &mut ShieldSpec) -> Result<(), Error> {
+        spec.obs_dim = self.u8()?;
+        spec.act_dim = self.u8()?;
+        for array in [
+            &mut spec.obs_low[..],
+            &mut spec.obs_high,
+            &mut spec.task_action_low,
+            &mut spec.task_action_high,
+            &mut spec.action_low,
+            &mut spec.action_high,
+            &mut spec.max_action,
+            &mut spec.fail_safe_action,
+        ] {
+            self.fill(array)?;
+        }
+        spec.threshold = self.f32()?;
+        Ok(())
     }
 
-    fn input_map(&mut self) -> Result<InputMap, Error> {
-        Ok(InputMap { offset: self.f32s()?, scale: self.f32s()?, frac: self.u8()? })
+    fn input_map_into(&mut self, map: &mut InputMap) -> Result<(), Error> {
+        self.fill(&mut map.offset)?;
+        self.fill(&mut map.scale)?;
+        map.frac = self.u8()?;
+        Ok(())
     }
 
-    fn net(&mut self) -> Result<Net<'a>, Error> {
+    #[inline(never)]
+    fn net_into(&mut self, net: &mut Net<'a>) -> Result<(), Error> {
         let n = self.len()?;
-        let mut net = Net::new();
+        net.clear();
         for _ in 0..n {
             let layer = LayerData {
                 in_dim: self.u16()?,
@@ -559,26 +618,27 @@ impl<'a> Reader<'a> {
             };
             net.push(layer).map_err(|_| Error::Malformed)?;
         }
-        Ok(net)
+        Ok(())
     }
 
-    fn body(&mut self) -> Result<ModelBody<'a>, Error> {
-        let env = match self.varint(32)? {
+    fn body_into(&mut self, body: &mut ModelBody<'a>) -> Result<(), Error> {
+        body.env = match self.varint(32)? {
             0 => EnvId::Navigation1,
             1 => EnvId::Navigation2,
             2 => EnvId::Maze,
             3 => EnvId::Custom,
             _ => return Err(Error::Malformed),
         };
-        Ok(ModelBody {
-            env,
-            spec: self.spec()?,
-            critic_input: self.input_map()?,
-            policy_input: self.input_map()?,
-            critic: [self.net()?, self.net()?],
-            policy: self.net()?,
-            provenance: Provenance { seed: self.u64()?, config_digest: self.u64()?, description: self.bytes()? },
-        })
+        self.spec_into(&mut body.spec)?;
+        self.input_map_into(&mut body.critic_input)?;
+        self.input_map_into(&mut body.policy_input)?;
+        let [head_a, head_b] = &mut body.critic;
+        self.net_into(head_a)?;
+        self.net_into(head_b)?;
+        self.net_into(&mut body.policy)?;
+        body.provenance =
+            Provenance { seed: self.u64()?, config_digest: self.u64()?, description: Some(self.bytes()?) };
+        Ok(())
     }
 }
 
@@ -628,7 +688,8 @@ mod tests {
         let payload = &model[HEADER_LEN..model.len() - TRAILER_LEN];
         fn decode(p: &[u8]) -> Option<ModelBody<'_>> {
             let mut r = Reader { rest: p };
-            r.body().ok().filter(|_| r.rest.is_empty())
+            let mut body = ModelBody::EMPTY;
+            r.body_into(&mut body).ok().filter(|_| r.rest.is_empty()).map(|()| body)
         }
         fn reference(p: &[u8]) -> Option<ModelBody<'_>> {
             match postcard::take_from_bytes::<ModelBody<'_>>(p) {

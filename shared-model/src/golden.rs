@@ -129,7 +129,7 @@ pub fn golden_model_bytes() -> Result<Vec<u8>, Error> {
     let provenance = Provenance {
         seed: GOLDEN_SEED,
         config_digest: crate::contract::fnv1a64(b"golden: critic 4-32-32-32-1 x2, policy 2-32-32-2"),
-        description: b"shared-model golden vectors",
+        description: Some(b"shared-model golden vectors"),
     };
     quantize(&networks, &calibration, provenance, &QuantizeOptions::default())
 }

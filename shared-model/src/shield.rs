@@ -161,10 +161,12 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
     Decision { action: clipped(spec, values), source, q_value: Some(q.real), q_fixed: q.fixed, fail_reason: None }
 }
 
-/// Quantise network inputs through their input map (unused slots stay 0).
-fn quantize_inputs<'v>(map: &InputMap, values: impl Iterator<Item = &'v f32>) -> [i32; MAX_IN_DIM] {
+/// Quantise network inputs, `head` then `tail`, through their input map (unused slots stay 0).
+/// One out-of-line copy serves the critic (observation, action) and the policy (observation).
+#[inline(never)]
+fn quantize_inputs(map: &InputMap, head: &[f32], tail: &[f32]) -> [i32; MAX_IN_DIM] {
     let mut input = [0i32; MAX_IN_DIM];
-    for ((slot, &v), (&o, &s)) in input.iter_mut().zip(values).zip(map.offset.iter().zip(&map.scale)) {
+    for ((slot, &v), (&o, &s)) in input.iter_mut().zip(head.iter().chain(tail)).zip(map.offset.iter().zip(&map.scale)) {
         *slot = fixed::quantize_input(v, o, s, map.frac);
     }
     input
@@ -215,7 +217,7 @@ impl<'a, const W: usize> FixedShield<'a, W> {
     fn q_fixed_in(&self, scratch: &mut fixed::Scratch<W>, obs: &[f32], action: &[f32]) -> Option<i32> {
         let body = self.model.body();
         let map = &body.critic_input;
-        let input = quantize_inputs(map, obs.iter().chain(action));
+        let input = quantize_inputs(map, obs, action);
         let used = input.get(..obs.len().saturating_add(action.len()))?;
         let [head_a, head_b] = &body.critic;
         let (mut qa, mut qb) = ([0i32; 1], [0i32; 1]);
@@ -230,7 +232,7 @@ impl<'a, const W: usize> FixedShield<'a, W> {
     fn policy_mean(&self, scratch: &mut fixed::Scratch<W>, obs: &[f32]) -> Option<[i32; MAX_ACT_DIM]> {
         let body = self.model.body();
         let map = &body.policy_input;
-        let input = quantize_inputs(map, obs.iter());
+        let input = quantize_inputs(map, obs, &[]);
         let mut mean = [0i32; MAX_ACT_DIM];
         fixed::forward_with(scratch, &body.policy, input.get(..obs.len())?, &mut mean).then_some(mean)
     }

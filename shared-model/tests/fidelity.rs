@@ -17,7 +17,7 @@ use shared_model::golden::{nav_like_spec, random_mlp};
 use shared_model::quantize::{CalibrationPoint, FloatNetworks, QuantizeOptions, SplitMix64, quantize};
 use shared_model::{EnvId, FixedShield, Model, Provenance, Source};
 
-const PROVENANCE: Provenance<'static> = Provenance { seed: 7, config_digest: 0, description: b"fidelity test" };
+const PROVENANCE: Provenance<'static> = Provenance { seed: 7, config_digest: 0, description: Some(b"fidelity test") };
 
 fn inputs(n: usize, seed: u64) -> Vec<([f32; 2], [f32; 2])> {
     let mut rng = SplitMix64(seed);

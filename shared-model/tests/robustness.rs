@@ -78,7 +78,7 @@ proptest! {
         let critic_b = vec![layer(4, 8, true, 0), layer(8, 1, false, 3)];
         let policy = vec![layer(2, 8, true, 1), layer(8, 2, false, 2)];
         let networks = FloatNetworks { env: EnvId::Custom, spec: nav_like_spec(0.0), critic: [critic_a, critic_b], policy };
-        let provenance = Provenance { seed, config_digest: 0, description: b"" };
+        let provenance = Provenance { seed, config_digest: 0, description: Some(b"") };
         let options = QuantizeOptions { random_samples: 64, ..QuantizeOptions::default() };
         let bytes = quantize(&networks, &[], provenance, &options);
         let bytes = match bytes {
@@ -143,7 +143,7 @@ fn provenance_round_trips() {
     let model = Model::parse(MODEL).unwrap();
     let p = model.body().provenance;
     assert_eq!(p.seed, shared_model::golden::GOLDEN_SEED);
-    assert_eq!(p.description, b"shared-model golden vectors");
+    assert_eq!(p.description(), b"shared-model golden vectors");
     assert_eq!(model.body().env, EnvId::Custom);
     assert_eq!(model.body().macs(), 2 * (4 * 32 + 32 * 32 * 2 + 32) + (2 * 32 + 32 * 32 + 32 * 2));
 }

@@ -20,7 +20,7 @@ fn constant_networks(spec: ShieldSpec, q: f32, mean: [f32; 2]) -> FloatNetworks 
 }
 
 fn model_bytes(networks: &FloatNetworks) -> Vec<u8> {
-    let provenance = Provenance { seed: 1, config_digest: 2, description: b"shield rule test" };
+    let provenance = Provenance { seed: 1, config_digest: 2, description: Some(b"shield rule test") };
     quantize(networks, &[], provenance, &QuantizeOptions { random_samples: 16, ..QuantizeOptions::default() }).unwrap()
 }
 

@@ -223,7 +223,7 @@ fn firmware_falls_back_to_64_bit_sums_bit_identically() {
     let calibration: Vec<CalibrationPoint> =
         inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.to_vec(), action: a.to_vec() }).collect();
     let options = QuantizeOptions { hidden_headroom: 0.3, ..QuantizeOptions::default() };
-    let provenance = shared_model::Provenance { seed: 7, config_digest: 0, description: b"overflow test" };
+    let provenance = shared_model::Provenance { seed: 7, config_digest: 0, description: Some(b"overflow test") };
     let build_model =
         |threshold: f32| quantize(&golden_networks(threshold), &calibration, provenance, &options).unwrap();
     // Threshold at the median fixed-point Q, so that both task and safety decisions occur.
@@ -304,7 +304,7 @@ fn paper_size_model() -> Vec<u8> {
     let critic = [random_mlp(&[4, 512, 512, 512, 1], &mut rng), random_mlp(&[4, 512, 512, 512, 1], &mut rng)];
     let policy = random_mlp(&[2, 512, 512, 2], &mut rng);
     let nets = FloatNetworks { env: shared_model::EnvId::Custom, spec: nav_like_spec(0.0), critic, policy };
-    let provenance = shared_model::Provenance { seed: 5, config_digest: 0, description: b"paper-size test" };
+    let provenance = shared_model::Provenance { seed: 5, config_digest: 0, description: Some(b"paper-size test") };
     quantize(&nets, &[], provenance, &QuantizeOptions { random_samples: 32, ..QuantizeOptions::default() }).unwrap()
 }
 
