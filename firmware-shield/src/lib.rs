@@ -5,7 +5,7 @@
 //! with a [`Status`]. This crate adds only what a controller needs around the shield rule (which
 //! lives in `shared-model` and nowhere else):
 //!
-//! * **Boot-time validation**: [`ControlLoop::boot`] parses and validates the model (magic,
+//! * **Boot-time validation**: [`ControlLoop::load`] parses and validates the model (magic,
 //!   version, length, CRC, every shape and scale) and checks that it fits the loop's scratch
 //!   width. A model that fails leaves the loop in a permanent fail-safe mode that actuates the
 //!   board's own fallback action and counts every tick; it never panics or hangs.
@@ -139,16 +139,12 @@ impl TickOutput {
     }
 }
 
-// No heap to box the shield into, and the loop holds exactly one `Mode` for its lifetime.
-#[allow(clippy::large_enum_variant)]
-enum Mode<'a, const W: usize> {
-    Ready(FixedShield<'a, W>),
-    Disabled(shared_model::Error),
-}
-
 /// The control loop around one shield.
 pub struct ControlLoop<'a, const W: usize> {
-    mode: Mode<'a, W>,
+    /// `None` when the model failed validation at boot (`model_error` says why). Built in place
+    /// ([`FixedShield::parse_into`]): the model is never copied.
+    shield: Option<FixedShield<'a, W>>,
+    model_error: shared_model::Error,
     /// Kept across ticks: zeroing it every decision would cost about 160 instructions.
     scratch: Scratch<W>,
     fallback: [f32; MAX_ACT_DIM],
@@ -158,20 +154,18 @@ pub struct ControlLoop<'a, const W: usize> {
 }
 
 impl<'a, const W: usize> ControlLoop<'a, W> {
-    /// Validate `model_bytes` and build the loop. `fallback` is the board's own safe action,
-    /// used only when the model is unusable; `budget` is the longest acceptable decision in
-    /// clock ticks.
-    pub fn boot(model_bytes: &'a [u8], fallback: &[f32], budget: u32) -> Self {
-        let mode = match Model::parse(model_bytes).and_then(FixedShield::<W>::new) {
-            Ok(shield) => Mode::Ready(shield),
-            Err(e) => Mode::Disabled(e),
-        };
+    /// A loop without a model yet (every tick actuates `fallback` and counts a model fault until
+    /// [`Self::load`] succeeds). `fallback` is the board's own safe action, used only when the
+    /// model is unusable; `budget` is the longest acceptable decision in clock ticks.
+    pub fn new(fallback: &[f32], budget: u32) -> Self {
         let mut fb = [0f32; MAX_ACT_DIM];
         for (slot, &v) in fb.iter_mut().zip(fallback) {
             *slot = v;
         }
         Self {
-            mode,
+            shield: None,
+            // What parsing no bytes at all reports.
+            model_error: shared_model::Error::Truncated,
             scratch: Scratch::new(),
             fallback: fb,
             fallback_len: fallback.len().min(MAX_ACT_DIM),
@@ -180,20 +174,34 @@ impl<'a, const W: usize> ControlLoop<'a, W> {
         }
     }
 
+    /// Boot-time validation: parse and validate `model_bytes` into this loop, in place (the model
+    /// is never copied; a firmware's `main` does `new`, then `load`). On an error the loop stays
+    /// in fail-safe mode and [`Self::model_error`] says why.
+    pub fn load(&mut self, model_bytes: &'a [u8]) {
+        if let Err(e) = FixedShield::parse_into(&mut self.shield, model_bytes) {
+            self.model_error = e;
+        }
+    }
+
+    /// [`Self::new`] then [`Self::load`], returning the loop by value (which moves the model once;
+    /// fine on a host, a firmware uses the two steps).
+    pub fn boot(model_bytes: &'a [u8], fallback: &[f32], budget: u32) -> Self {
+        let mut this = Self::new(fallback, budget);
+        this.load(model_bytes);
+        this
+    }
+
     /// The boot-time validation result.
     pub fn model_error(&self) -> Option<shared_model::Error> {
-        match self.mode {
-            Mode::Ready(_) => None,
-            Mode::Disabled(e) => Some(e),
+        match self.shield {
+            Some(_) => None,
+            None => Some(self.model_error),
         }
     }
 
     /// The shield, when the model validated.
     pub fn shield(&self) -> Option<&FixedShield<'a, W>> {
-        match &self.mode {
-            Mode::Ready(s) => Some(s),
-            Mode::Disabled(_) => None,
-        }
+        self.shield.as_ref()
     }
 
     /// Counters since boot.
@@ -202,25 +210,21 @@ impl<'a, const W: usize> ControlLoop<'a, W> {
     }
 
     fn fail_safe_action(&self) -> ([f32; MAX_ACT_DIM], usize) {
-        match &self.mode {
-            Mode::Ready(shield) => {
+        match &self.shield {
+            Some(shield) => {
                 let spec = shield.model().spec();
                 (spec.fail_safe_action, spec.act_len())
             }
-            Mode::Disabled(_) => (self.fallback, self.fallback_len),
+            None => (self.fallback, self.fallback_len),
         }
     }
 
     /// One decision, timed with `clock`.
     pub fn step(&mut self, obs: &[f32], proposed: &[f32], clock: &impl Clock) -> TickOutput {
         self.counters.ticks = self.counters.ticks.saturating_add(1);
-        let shield = match &self.mode {
-            Mode::Ready(shield) => shield,
-            Mode::Disabled(e) => {
-                let e = *e;
-                self.counters.model_fault = self.counters.model_fault.saturating_add(1);
-                return self.fail_safe(Status::FailSafe(FailCause::Model(e)), None, 0);
-            }
+        let Some(shield) = &self.shield else {
+            self.counters.model_fault = self.counters.model_fault.saturating_add(1);
+            return self.fail_safe(Status::FailSafe(FailCause::Model(self.model_error)), None, 0);
         };
         let start = clock.now();
         let d = shield.decide_in(&mut self.scratch, obs, proposed);

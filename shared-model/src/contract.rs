@@ -414,6 +414,19 @@ pub struct Model<'a> {
 impl<'a> Model<'a> {
     /// Parse and fully validate a model file. Never panics, whatever the bytes.
     pub fn parse(bytes: &'a [u8]) -> Result<Self, Error> {
+        let mut model = Self::UNLOADED;
+        model.load(bytes)?;
+        Ok(model)
+    }
+
+    /// Nothing loaded: all zero bytes, so that a firmware's slot for a model is cleared rather
+    /// than copied from flash. Never escapes this crate unvalidated.
+    pub(crate) const UNLOADED: Model<'static> = Model { body: ModelBody::EMPTY, threshold_fixed: 0 };
+
+    /// [`Self::parse`] into `self`, whatever it held: the decoder writes the body in place, so a
+    /// firmware builds its (kilobyte-sized) model where it will stay instead of moving it. On an
+    /// error `self` is left partly written and must not be used: callers discard it.
+    pub(crate) fn load(&mut self, bytes: &'a [u8]) -> Result<(), Error> {
         let (header, rest) = bytes.split_at_checked(HEADER_LEN).ok_or(Error::Truncated)?;
         let (magic, rest_header) = header.split_at_checked(4).ok_or(Error::Truncated)?;
         if magic != MAGIC {
@@ -439,14 +452,12 @@ impl<'a> Model<'a> {
         if crc32(covered) != crc {
             return Err(Error::Checksum);
         }
-        let mut model = Self { body: ModelBody::EMPTY, threshold_fixed: 0 };
         let mut reader = Reader { rest: payload };
-        reader.body_into(&mut model.body)?;
+        reader.body_into(&mut self.body)?;
         if !reader.rest.is_empty() {
             return Err(Error::Malformed);
         }
-        model.validate()?;
-        Ok(model)
+        self.validate()
     }
 
     /// Validate an in-memory body (the quantiser's output) without a round trip through bytes.

@@ -333,15 +333,11 @@ fn requantize_chunk(acc: &[i64], fracs: &[u8], base: i32, relu: bool, out: &mut 
             }
         }
         Outs::Hidden(y) => {
-            let y = y.get_mut(start..).unwrap_or(&mut []);
-            if relu {
-                for ((&a, &f), slot) in acc.iter().zip(fracs).zip(y) {
-                    *slot = saturate::<SAT_RELU>(requantize_narrow(a, shift(f))) as i16;
-                }
-            } else {
-                for ((&a, &f), slot) in acc.iter().zip(fracs).zip(y) {
-                    *slot = saturate::<SAT_I16>(requantize_narrow(a, shift(f))) as i16;
-                }
+            // One loop for both saturations: on the Cortex-M4 the fused kernels take the ReLU
+            // layers of exported models, so this loop's speed matters little there.
+            let low = if relu { 0 } else { i32::from(i16::MIN) };
+            for ((&a, &f), slot) in acc.iter().zip(fracs).zip(y.get_mut(start..).unwrap_or(&mut [])) {
+                *slot = requantize_narrow(a, shift(f)).clamp(low, i32::from(i16::MAX)) as i16;
             }
         }
     }

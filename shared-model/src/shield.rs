@@ -186,10 +186,24 @@ pub struct FixedShield<'a, const W: usize> {
 impl<'a, const W: usize> FixedShield<'a, W> {
     /// Wrap a validated model; fails with [`Error::CapacityExceeded`] if a layer is wider than `W`.
     pub fn new(model: Model<'a>) -> Result<Self, Error> {
-        if model.body().max_width() > W {
-            return Err(Error::CapacityExceeded);
-        }
+        Self::check_width(&model)?;
         Ok(Self { model })
+    }
+
+    fn check_width(model: &Model<'_>) -> Result<(), Error> {
+        if model.body().max_width() > W { Err(Error::CapacityExceeded) } else { Ok(()) }
+    }
+
+    /// Parse, validate and wrap `bytes` directly into `slot` (`Some` on success, `None` on an
+    /// error): what a firmware does at boot. Unlike `FixedShield::new(Model::parse(bytes)?)` it
+    /// never moves the model (about 1 KB): no copies, and no `memcpy` in the image for them.
+    pub fn parse_into(slot: &mut Option<Self>, bytes: &'a [u8]) -> Result<(), Error> {
+        let shield = slot.insert(Self { model: Model::UNLOADED });
+        let result = shield.model.load(bytes).and_then(|()| Self::check_width(&shield.model));
+        if result.is_err() {
+            *slot = None;
+        }
+        result
     }
 
     /// The model behind the shield.

@@ -52,12 +52,11 @@ impl Sensors for Board {
 
 impl Actuators for Board {
     fn write(&mut self, action: &[f32]) {
-        let mut out = [0.0; 2];
-        for (slot, v) in out.iter_mut().zip(action) {
-            *slot = *v;
+        let block = addr_of_mut!(ACTUATOR_BLOCK).cast::<f32>();
+        for (k, &v) in action.iter().take(2).enumerate() {
+            // SAFETY: `k < 2`, inside a static only this loop writes; the board reads it.
+            unsafe { write_volatile(block.add(k), v) };
         }
-        // SAFETY: a static only this loop writes; the board reads it.
-        unsafe { write_volatile(addr_of_mut!(ACTUATOR_BLOCK), out) };
     }
 }
 
@@ -82,7 +81,8 @@ fn main() -> ! {
         write_volatile(SYST_RVR, 0x00FF_FFFF);
         write_volatile(SYST_CSR, 0b101);
     }
-    let mut ctl = ControlLoop::<{ info::WIDTH }>::boot(MODEL, &[0.0, 0.0], info::SYSTICK_HZ / 1000);
+    let mut ctl = ControlLoop::<{ info::WIDTH }>::new(&[0.0, 0.0], info::SYSTICK_HZ / 1000);
+    ctl.load(MODEL);
     let mut board = Board;
     loop {
         ctl.tick(&mut Board, &mut board, &Board);

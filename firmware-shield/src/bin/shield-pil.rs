@@ -233,7 +233,8 @@ fn main() -> ! {
     paint_stack();
     let mut out = hio::hstdout().ok();
     let mut line = Line::new();
-    let mut ctl = ControlLoop::<{ info::WIDTH }>::boot(MODEL, &[0.0, 0.0], PERIOD_TICKS);
+    let mut ctl = ControlLoop::<{ info::WIDTH }>::new(&[0.0, 0.0], PERIOD_TICKS);
+    ctl.load(MODEL);
     line.text("BOOT board=");
     line.text(info::BOARD);
     line.field("model_bytes", info::MODEL_BYTES as i64);
