@@ -657,9 +657,9 @@ impl<'a> Reader<'a> {
 ///
 /// In `f32`: scaling by a power of two is exact (barring overflow, which saturates anyway), and
 /// `ceilf` is exact, so this equals the real-number result, without pulling soft `f64` into
-/// the firmware.
+/// the firmware (`frac` is a validated output scale, inside [`crate::fixed::scale_pow2`]'s range).
 pub fn threshold_to_fixed(threshold: f32, frac: u8) -> i32 {
-    let t = libm::ceilf(libm::ldexpf(threshold, i32::from(frac)));
+    let t = libm::ceilf(crate::fixed::scale_pow2(threshold, i32::from(frac)));
     // 2^31 is exactly representable; `as` saturates and maps NaN (refused at validation) to 0.
     if t >= 2_147_483_648.0 { i32::MAX } else { t as i32 }
 }

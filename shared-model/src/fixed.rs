@@ -126,16 +126,15 @@ pub fn to_real(value: i32, frac: u8) -> f32 {
     scale_pow2(value as f32, i32::from(frac).wrapping_neg())
 }
 
-/// `x * 2^n`, exactly `libm::ldexpf(x, n)`: for `n` in the normal exponent range one multiply by
-/// the exact power of two (correctly rounded, as `ldexpf`), which on the Cortex-M4F is one `VMUL`
-/// instead of a library call; `ldexpf` itself outside it.
+/// `x * 2^n` for `n` in `-126..=127`, exactly `libm::ldexpf(x, n)` there: one multiply by the
+/// exact power of two (correctly rounded, as `ldexpf`), which on the Cortex-M4F is one `VMUL`
+/// instead of a library call. Every caller scales by a model's fraction bits (at most
+/// [`crate::contract::MAX_FRAC`], validated at load), far inside that range; an `n` outside it is
+/// clamped to it (so the firmware carries no `ldexpf`).
 #[inline]
 pub fn scale_pow2(x: f32, n: i32) -> f32 {
-    if (-126..=127).contains(&n) {
-        x * f32::from_bits((n.wrapping_add(127) as u32).wrapping_shl(23))
-    } else {
-        libm::ldexpf(x, n)
-    }
+    let n = n.clamp(-126, 127);
+    x * f32::from_bits((n.wrapping_add(127) as u32).wrapping_shl(23))
 }
 
 /// Right shift of output channel `o`: `in_frac + w_frac - out_frac`, not yet clamped (validated
@@ -885,16 +884,20 @@ mod tests {
     }
 
     #[test]
-    fn scale_pow2_is_ldexpf() {
+    fn scale_pow2_is_ldexpf_in_range_and_clamps_outside() {
         let mut state = 0x2545_f491_4f6c_dd1du64;
         for _ in 0..100_000 {
             state ^= state << 13;
             state ^= state >> 7;
             state ^= state << 17;
             let x = f32::from_bits(state as u32);
-            let n = ((state >> 32) % 300) as i32 - 150;
+            let n = ((state >> 32) % 254) as i32 - 126;
             let (ours, reference) = (scale_pow2(x, n), libm::ldexpf(x, n));
             assert!(ours.to_bits() == reference.to_bits() || (ours.is_nan() && reference.is_nan()), "{x:e} {n}");
+            // Outside the range: clamped.
+            let far = n.signum() * 200;
+            let (ours, clamped) = (scale_pow2(x, far), libm::ldexpf(x, far.clamp(-126, 127)));
+            assert!(ours.to_bits() == clamped.to_bits() || (ours.is_nan() && clamped.is_nan()), "{x:e} {far}");
         }
     }
 

@@ -165,11 +165,15 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
 /// One out-of-line copy serves the critic (observation, action) and the policy (observation).
 #[inline(never)]
 fn quantize_inputs(map: &InputMap, head: &[f32], tail: &[f32]) -> [i32; MAX_IN_DIM] {
-    let mut input = [0i32; MAX_IN_DIM];
-    for ((slot, &v), (&o, &s)) in input.iter_mut().zip(head.iter().chain(tail)).zip(map.offset.iter().zip(&map.scale)) {
-        *slot = fixed::quantize_input(v, o, s, map.frac);
-    }
-    input
+    // Built element by element (no zeroing pass first, which on the firmware is a `memclr` call).
+    let (offsets, scales) = (&map.offset, &map.scale);
+    core::array::from_fn(|k| {
+        let value = if k < head.len() { head.get(k) } else { tail.get(k.wrapping_sub(head.len())) };
+        match (value, offsets.get(k), scales.get(k)) {
+            (Some(&v), Some(&o), Some(&s)) => fixed::quantize_input(v, o, s, map.frac),
+            _ => 0,
+        }
+    })
 }
 
 /// The deployable shield: integer inference on a validated [`Model`].
