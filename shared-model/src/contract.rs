@@ -532,22 +532,24 @@ impl<'a> Reader<'a> {
         }
     }
 
-    /// A varint of a `bits`-bit unsigned type (16, 32 or 64).
+    /// A varint of a `bits`-bit unsigned type (16, 32 or 64): 7 bits per byte, low first, at
+    /// most `ceil(bits / 7)` bytes, none carrying bits beyond the type.
     fn varint(&mut self, bits: u32) -> Result<u64, Error> {
-        let max_bytes = bits.div_ceil(7);
-        let last_bits = bits.saturating_sub(7u32.saturating_mul(max_bytes.saturating_sub(1)));
         let mut out = 0u64;
-        for i in 0..max_bytes {
+        let mut shift = 0u32;
+        loop {
             let byte = self.u8()?;
-            out |= u64::from(byte & 0x7f).wrapping_shl(7u32.saturating_mul(i));
+            let low = u64::from(byte & 0x7f);
+            let room = bits.checked_sub(shift).ok_or(Error::Malformed)?;
+            if room == 0 || (room < 7 && low.wrapping_shr(room) != 0) {
+                return Err(Error::Malformed);
+            }
+            out |= low.wrapping_shl(shift);
             if byte & 0x80 == 0 {
-                if i.saturating_add(1) == max_bytes && u32::from(byte) >= 1u32.wrapping_shl(last_bits) {
-                    return Err(Error::Malformed);
-                }
                 return Ok(out);
             }
+            shift = shift.wrapping_add(7);
         }
-        Err(Error::Malformed)
     }
 
     fn u16(&mut self) -> Result<u16, Error> {
@@ -659,9 +661,12 @@ impl<'a> Reader<'a> {
 /// `ceilf` is exact, so this equals the real-number result, without pulling soft `f64` into
 /// the firmware (`frac` is a validated output scale, inside [`crate::fixed::scale_pow2`]'s range).
 pub fn threshold_to_fixed(threshold: f32, frac: u8) -> i32 {
-    let t = libm::ceilf(crate::fixed::scale_pow2(threshold, i32::from(frac)));
-    // 2^31 is exactly representable; `as` saturates and maps NaN (refused at validation) to 0.
-    if t >= 2_147_483_648.0 { i32::MAX } else { t as i32 }
+    let t = crate::fixed::scale_pow2(threshold, i32::from(frac));
+    // The ceiling without `ceilf` (flash on the firmware): `as` truncates towards zero, saturates
+    // and maps NaN (refused at validation) to 0; truncation is the ceiling except for a positive
+    // non-integer, one below it. `i as f32` is exact wherever `t` has a fraction (|t| < 2^24).
+    let truncated = t as i32;
+    if (truncated as f32) < t { truncated.saturating_add(1) } else { truncated }
 }
 
 #[cfg(test)]
@@ -674,6 +679,21 @@ mod tests {
         assert_eq!(threshold_to_fixed(0.8, 16), 52429); // 0.8 * 65536 = 52428.8
         assert_eq!(threshold_to_fixed(-0.8, 16), -52428);
         assert_eq!(threshold_to_fixed(1e30, 16), i32::MAX);
+        // Against `ceilf` (then saturated) on random values of every magnitude.
+        let mut state = 0x1234_5678_9abc_def1u64;
+        for _ in 0..200_000 {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let t = f32::from_bits(state as u32);
+            if !t.is_finite() {
+                continue;
+            }
+            let frac = (state >> 40) as u8 % 31;
+            let c = libm::ceilf(crate::fixed::scale_pow2(t, i32::from(frac)));
+            let expected = if c >= 2_147_483_648.0 { i32::MAX } else { c as i32 };
+            assert_eq!(threshold_to_fixed(t, frac), expected, "{t:e} at {frac}");
+        }
     }
 
     #[test]
