@@ -45,7 +45,10 @@ pub const MAX_FRAC: u8 = 40;
 /// Largest fraction-bit count of the quantised network inputs.
 pub const MAX_INPUT_FRAC: u8 = 30;
 
-const CRC: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+// Bitwise, without the 1 KB lookup table: a model is checked once, at boot (the 10 KB compact
+// shield: 562,000 more instructions than with the table, about 4 ms at 168 MHz, measured with
+// firmware-shield/pcprof.sh), and the table was a tenth of the firmware's non-weight flash.
+const CRC: crc::Crc<u32, crc::NoTable> = crc::Crc::<u32, crc::NoTable>::new(&crc::CRC_32_ISO_HDLC);
 
 /// CRC-32 (ISO-HDLC) of `bytes`.
 pub fn crc32(bytes: &[u8]) -> u32 {
