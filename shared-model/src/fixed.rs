@@ -13,7 +13,7 @@
 //! accumulators (bias first, `accumulate`), then their requantisation (`requantize_chunk`, the
 //! 32-bit shortcuts of [`requantize_i32`] and `requantize_narrow`, each equal to
 //! [`round_shift`]). The kinds differ only inside those two, so the firmware carries one copy of
-//! the chunk loop: the whole kernel is about 2.7 KB of Cortex-M4 code.
+//! the chunk loop: the whole kernel is about 2.6 KB of Cortex-M4 code.
 //!
 //! On ARM with the `cortex-m-dsp` feature a chunk of a ReLU layer first tries a fused assembly
 //! kernel that writes the layer's outputs directly:

@@ -9,8 +9,9 @@
 //! `host-trainer export` (`firmware-shield/models/nav2-compact.bin`, 2 hidden layers per critic
 //! head, with the held-out rollout inputs the export wrote beside it), its 3-layer sibling
 //! (`nav2-compact3.bin`, `export --compact-layers 3`), `shared-model`'s golden model with its
-//! vectors, and that model quantised so that its hidden sums overflow `i32` (the 64-bit fallback
-//! of the 32-bit kernel).
+//! vectors, that model quantised so that its hidden sums overflow `i32` (the 64-bit fallback
+//! of the 32-bit kernel), and that model with first-layer shifts at the fused first-layer
+//! kernel's edges (its two-word path, its saturation, and the shifts it hands back).
 //!
 //! `cargo test -p advex-tests --test qemu -- --nocapture` also prints the cost and footprint
 //! table (numbers are reported, never asserted against a speed target); with
@@ -268,6 +269,55 @@ fn firmware_falls_back_to_64_bit_sums_bit_identically() {
 
     let tmp = tempfile::tempdir().unwrap();
     let path = tmp.path().join("overflow.bin");
+    std::fs::write(&path, &model).unwrap();
+    let env = [("SHIELD_MODEL", path), ("SHIELD_INPUTS", root().join("shared-model/tests/golden/vectors.txt"))];
+    parity(&model, GOLDEN_VECTORS, &env);
+}
+
+/// First layers whose requantisation shifts leave the fused first-layer kernel's common case
+/// (shifts of 33 to 62, from the accumulator's high word): the golden model with its network
+/// inputs at 10 fraction bits instead of 24, the critic heads' first-layer shifts cycling through
+/// 2, 17, 31 and 32 (the kernel's two-word path and its saturation check) and 33 and 39, and the
+/// policy's including 1 (which the kernel refuses, handing the chunk to the generic path). Every
+/// decision equals the host's.
+#[test]
+fn firmware_first_layer_shift_edges_are_bit_identical() {
+    const IN_FRAC: i32 = 10;
+    let golden = Model::parse(GOLDEN_MODEL).unwrap();
+    let shifted_fracs = |layer: &shared_model::contract::LayerData<'_>, shifts: &[i32]| -> Vec<u8> {
+        (0..usize::from(layer.out_dim))
+            .map(|r| u8::try_from(shifts[r % shifts.len()] + i32::from(layer.out_frac) - IN_FRAC).expect("a fraction"))
+            .collect()
+    };
+    let body = golden.body();
+    let critic_fracs = [
+        shifted_fracs(&body.critic[0][0], &[2, 17, 31, 32, 33, 39]),
+        shifted_fracs(&body.critic[1][0], &[39, 32, 31, 17, 2, 33]),
+    ];
+    let policy_fracs = shifted_fracs(&body.policy[0], &[17, 1, 31]);
+    let build_model = |threshold: f32| {
+        let mut body = golden.body().clone();
+        body.critic_input.frac = IN_FRAC as u8;
+        body.policy_input.frac = IN_FRAC as u8;
+        for (head, fracs) in body.critic.iter_mut().zip(&critic_fracs) {
+            head[0].in_frac = IN_FRAC as u8;
+            head[0].weight_frac = fracs;
+        }
+        body.policy[0].in_frac = IN_FRAC as u8;
+        body.policy[0].weight_frac = &policy_fracs;
+        body.spec.threshold = threshold;
+        body.to_bytes().expect("a valid model")
+    };
+    // Threshold at the median fixed-point Q, so that both task and safety decisions occur.
+    let probe = build_model(0.0);
+    let shield = FixedShield::<GOLDEN_WIDTH>::new(Model::parse(&probe).unwrap()).unwrap();
+    let inputs = shared_model::golden::golden_inputs();
+    let mut qs: Vec<i32> = inputs.iter().filter_map(|(o, a)| shield.q_fixed(o, a)).collect();
+    qs.sort_unstable();
+    let model = build_model(shared_model::fixed::to_real(qs[qs.len() / 2], shield.model().q_frac()));
+
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("shift-edges.bin");
     std::fs::write(&path, &model).unwrap();
     let env = [("SHIELD_MODEL", path), ("SHIELD_INPUTS", root().join("shared-model/tests/golden/vectors.txt"))];
     parity(&model, GOLDEN_VECTORS, &env);
