@@ -21,7 +21,9 @@
 //!
 //! `#![no_std]`, no heap, no panics on the control path (the same clippy lints as
 //! `shared-model`). The scratch width `W` is a const generic: the loop's stack use is fixed at
-//! compile time.
+//! compile time. The model (about 1 KB decoded) is parsed straight into the loop
+//! ([`ControlLoop::new`], then [`ControlLoop::load`]) and never moved: a firmware built that way
+//! carries no `memcpy` and boots in about 2 KB of stack.
 //!
 //! ## The PIL image
 //!
