@@ -44,15 +44,17 @@ fn target_dir() -> PathBuf {
 /// Build the image; `Err(stderr)` if cargo fails. Tests run in parallel and build different
 /// models into one target directory: the build and a copy of its images into a directory of
 /// their own happen under one lock, so no test runs an image another test's build replaced.
+static BUILD: std::sync::Mutex<usize> = std::sync::Mutex::new(0);
+
 fn build(features: &str, env: &[(&str, PathBuf)]) -> Result<PathBuf, String> {
-    static BUILD: std::sync::Mutex<usize> = std::sync::Mutex::new(0);
     let mut count = BUILD.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
     *count += 1;
     if *count == 1 {
         // Images of earlier runs of this test binary.
         let _ = std::fs::remove_dir_all(target_dir().join("images"));
     }
-    let built = build_unlocked(features, env)?;
+    cargo_firmware("build", features, env)?;
+    let built = target_dir().join("thumbv7em-none-eabihf/firmware/shield-pil");
     let dir = target_dir().join(format!("images/{}-{}", std::process::id(), *count));
     std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
     for name in ["shield-pil", "shield-min"] {
@@ -64,12 +66,14 @@ fn build(features: &str, env: &[(&str, PathBuf)]) -> Result<PathBuf, String> {
     Ok(dir.join("shield-pil"))
 }
 
-fn build_unlocked(features: &str, env: &[(&str, PathBuf)]) -> Result<PathBuf, String> {
+/// `cargo SUBCOMMAND` (build, run) of the firmware image with `features`; its stdout, or
+/// `Err(stderr)` if it fails. Callers hold the `BUILD` lock.
+fn cargo_firmware(subcommand: &str, features: &str, env: &[(&str, PathBuf)]) -> Result<String, String> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let mut cmd = Command::new(cargo);
     cmd.current_dir(root())
         .args([
-            "build",
+            subcommand,
             "-q",
             "--profile",
             "firmware",
@@ -87,9 +91,21 @@ fn build_unlocked(features: &str, env: &[(&str, PathBuf)]) -> Result<PathBuf, St
     }
     let out = cmd.output().map_err(|e| format!("cannot run cargo: {e}"))?;
     if !out.status.success() {
-        return Err(String::from_utf8_lossy(&out.stderr).into_owned());
+        return Err(format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)));
     }
-    Ok(target_dir().join("thumbv7em-none-eabihf/firmware/shield-pil"))
+    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+/// The README's PIL command, `cargo run -p firmware-shield --profile firmware --features qemu
+/// --target thumbv7em-none-eabihf`: cargo picks the PIL image and runs it through the runner
+/// (`.cargo/config.toml`: QEMU's mps2-an386), which boots the committed model and exits 0.
+#[test]
+fn cargo_run_runs_the_pil_image_in_qemu() {
+    let _lock = BUILD.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let stdout = cargo_firmware("run", "qemu", &[]).expect("cargo run succeeds (image exit code 0)");
+    assert!(stdout.lines().any(|l| l.starts_with("BOOT ") && l.contains("valid=1")), "{stdout}");
+    assert_eq!(summary(&stdout, "model_fault"), 0);
+    assert_eq!(summary(&stdout, "ticks"), TRAINED_VECTORS.lines().count() as i64);
 }
 
 /// Run an image; returns (stdout, exit code).
