@@ -382,6 +382,7 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
         .into_iter()
         .chain(baselines.iter().filter_map(|b| Method::of(b.config.algo)))
         .collect();
+    let model_crc32 = Some(shared_model::contract::crc32(&bytes));
     let mut evaluations = Vec::new();
     for attack in [AttackKind::Aaa, AttackKind::Random] {
         let eval_options = EvalOptions {
@@ -399,7 +400,7 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
             .and_then(|t| serde_json::from_str(&t).ok())
             .filter(|r: &EvalResults| r.options == eval_options)
             // A new export (other options, other training) invalidates the fixed shield's rows.
-            .filter(|r: &EvalResults| r.model_crc32 == Some(shared_model::contract::crc32(&bytes)))
+            .filter(|r: &EvalResults| r.model_crc32 == model_crc32)
             .filter(|r: &EvalResults| expected.iter().all(|m| r.rows.iter().any(|row| row.method == *m)));
         let results = match previous {
             Some(r) => r,

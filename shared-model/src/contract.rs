@@ -310,7 +310,7 @@ pub struct ModelBody<'a> {
 
 impl ModelBody<'_> {
     /// Nothing decoded yet (fails validation): what the payload decoder fills in place.
-    pub const EMPTY: ModelBody<'static> = ModelBody {
+    pub(crate) const EMPTY: ModelBody<'static> = ModelBody {
         env: EnvId::Navigation1,
         spec: ShieldSpec {
             obs_dim: 0,
@@ -685,9 +685,7 @@ mod tests {
         // Against `ceilf` (then saturated) on random values of every magnitude.
         let mut state = 0x1234_5678_9abc_def1u64;
         for _ in 0..200_000 {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
+            crate::xorshift64(&mut state);
             let t = f32::from_bits(state as u32);
             if !t.is_finite() {
                 continue;
@@ -735,12 +733,7 @@ mod tests {
         assert_eq!(Some(&body), reference(payload).as_ref());
         assert_eq!(body.to_bytes().unwrap(), model);
         let mut state = 0x0bad_5eed_u64;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
+        let mut next = move || crate::xorshift64(&mut state);
         let (mut accepted, mut refused) = (0, 0);
         for _ in 0..20_000 {
             let mut p = payload.to_vec();
@@ -786,9 +779,7 @@ mod tests {
         }
         let mut state = 0x1234_5678_9abc_def1u64;
         for _ in 0..100_000 {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
+            crate::xorshift64(&mut state);
             let n = 1 + (state % 11) as usize;
             let bytes: Vec<u8> = (0..n)
                 .map(|k| {

@@ -172,27 +172,28 @@ pub fn requantize_i32(acc: i64, shift: u8) -> i32 {
     t.wrapping_shr(1).wrapping_add(t & 1)
 }
 
-/// Saturation of a layer's outputs: the last layer's `i32`.
-pub const SAT_I32: u8 = 0;
-/// Saturation of a hidden layer without activation: `i16`.
-pub const SAT_I16: u8 = 1;
-/// Saturation of a hidden layer with ReLU: `0..=i16::MAX` (one `USAT` on ARM).
-pub const SAT_RELU: u8 = 2;
-
-/// [`requantize_i32`], then the saturation `SAT` ([`SAT_I32`], [`SAT_I16`], [`SAT_RELU`]).
-#[inline]
-pub fn requantize<const SAT: u8>(acc: i64, shift: u8) -> i32 {
-    if SAT == SAT_I32 { requantize_i32(acc, shift) } else { saturate::<SAT>(requantize_narrow(acc, i32::from(shift))) }
+/// How a layer's outputs saturate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Saturation {
+    /// The last layer's `i32`.
+    I32,
+    /// A hidden layer without activation: `i16`.
+    I16,
+    /// A hidden layer with ReLU: `0..=i16::MAX` (one `USAT` on ARM).
+    Relu,
 }
 
-/// The saturation `SAT` of a requantised value.
-#[inline(always)]
-fn saturate<const SAT: u8>(v: i32) -> i32 {
-    match SAT {
-        SAT_I16 => v.clamp(i32::from(i16::MIN), i32::from(i16::MAX)),
-        SAT_RELU => v.clamp(0, i32::from(i16::MAX)),
-        _ => v,
-    }
+/// `round_shift(acc, shift)` with `shift` clamped to `0..=MAX_SHIFT`, saturated as `sat` says:
+/// every layer's requantisation ([`requantize_i32`] for the last layer, `requantize_narrow` for
+/// hidden ones), and the reference the fused assembly kernels are held to.
+#[inline]
+pub fn requantize(acc: i64, shift: i32, sat: Saturation) -> i32 {
+    let low = match sat {
+        Saturation::I32 => return requantize_i32(acc, shift.clamp(0, i32::from(MAX_SHIFT)) as u8),
+        Saturation::I16 => i32::from(i16::MIN),
+        Saturation::Relu => 0,
+    };
+    requantize_narrow(acc, shift).clamp(low, i32::from(i16::MAX))
 }
 
 /// [`requantize_i32`] where only results inside `+-2^30` need to be exact (an `i16` output
@@ -319,24 +320,23 @@ impl Outs<'_> {
     }
 }
 
-/// Requantise a chunk's accumulators into `out[start..]`: the last layer's through
-/// [`requantize_i32`] (its shifts clamped as [`requantize`] does), a hidden layer's through the
-/// narrow requantiser and the `i16` (or ReLU) saturation.
+/// Requantise a chunk's accumulators into `out[start..]` ([`requantize`]: `i32` for the last
+/// layer, `i16` or ReLU for a hidden one).
 #[inline(never)]
 fn requantize_chunk(acc: &[i64], fracs: &[u8], base: i32, relu: bool, out: &mut Outs<'_>, start: usize) {
     let shift = |f: u8| base.wrapping_add(i32::from(f));
     match out {
         Outs::Last(y) => {
             for ((&a, &f), slot) in acc.iter().zip(fracs).zip(y.get_mut(start..).unwrap_or(&mut [])) {
-                *slot = requantize_i32(a, shift(f).clamp(0, i32::from(MAX_SHIFT)) as u8);
+                *slot = requantize(a, shift(f), Saturation::I32);
             }
         }
         Outs::Hidden(y) => {
             // One loop for both saturations: on the Cortex-M4 the fused kernels take the ReLU
             // layers of exported models, so this loop's speed matters little there.
-            let low = if relu { 0 } else { i32::from(i16::MIN) };
+            let sat = if relu { Saturation::Relu } else { Saturation::I16 };
             for ((&a, &f), slot) in acc.iter().zip(fracs).zip(y.get_mut(start..).unwrap_or(&mut [])) {
-                *slot = requantize_narrow(a, shift(f)).clamp(low, i32::from(i16::MAX)) as i16;
+                *slot = requantize(a, shift(f), sat) as i16;
             }
         }
     }
@@ -356,7 +356,7 @@ mod dsp {
     /// requantisation fused in: one `SMLAD` (two 16 x 16 products plus a 32-bit accumulate) per
     /// weight pair, each activation word loaded once for the four rows (20 instructions per 16
     /// MACs), then per row `t = acc >> (s - 1)`, `(t >> 1) + (t & 1)`, `USAT #15`: exactly
-    /// [`super::requantize`] for `SAT_RELU`, because
+    /// [`super::requantize`] with `Saturation::Relu`, because
     ///
     /// * the 32-bit sums are the `i64` ones: every bias of the chunk fits `i32` (checked per row)
     ///   and no `SMLAD` left `i32`, which it reports in the sticky Q flag (cleared before each
@@ -562,8 +562,8 @@ mod dsp {
     }
 
     /// The requantisation tail of [`wide_relu`]'s row loop, shared by its two blocks: the
-    /// accumulator `hi:lo` of one row to its ReLU output, exactly `saturate::<SAT_RELU>(
-    /// requantize_narrow(acc, shift))`. `s1 = shift - 1` from the row's weight fraction and the
+    /// accumulator `hi:lo` of one row to its ReLU output, exactly `requantize(acc, shift,
+    /// Saturation::Relu)`. `s1 = shift - 1` from the row's weight fraction and the
     /// layer's base (the high half of `cb`); for `32 <= s1 <= 61`, `t = hi >> (s1 - 32)`; for
     /// `1 <= s1 <= 31`, `t` from both words (`x0` lent as a temporary on the stack) and a `t`
     /// outside `i32` saturates to the sign of `hi`; any other shift leaves with `s = 0` (the
@@ -865,9 +865,7 @@ mod tests {
         }
         let mut state = 0x9e37_79b9_7f4a_7c15u64;
         for _ in 0..20_000 {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
+            crate::xorshift64(&mut state);
             let bits = (state % 62) as u32;
             accs.push(((state as i64) >> (63 - bits)).clamp(-(BIAS_LIMIT * 2 - 1), BIAS_LIMIT * 2 - 1));
         }
@@ -876,9 +874,10 @@ mod tests {
                 let exact = round_shift(acc, shift);
                 let sat16 = exact.clamp(-32768, 32767) as i32;
                 assert_eq!(requantize_i32(acc, shift), saturate_i32(exact), "i32 acc {acc} shift {shift}");
-                assert_eq!(requantize::<SAT_I32>(acc, shift), saturate_i32(exact), "acc {acc} shift {shift}");
-                assert_eq!(requantize::<SAT_I16>(acc, shift), sat16, "i16 acc {acc} shift {shift}");
-                assert_eq!(requantize::<SAT_RELU>(acc, shift), sat16.max(0), "relu acc {acc} shift {shift}");
+                let s = i32::from(shift);
+                assert_eq!(requantize(acc, s, Saturation::I32), saturate_i32(exact), "acc {acc} shift {shift}");
+                assert_eq!(requantize(acc, s, Saturation::I16), sat16, "i16 acc {acc} shift {shift}");
+                assert_eq!(requantize(acc, s, Saturation::Relu), sat16.max(0), "relu acc {acc} shift {shift}");
             }
         }
     }
@@ -887,9 +886,7 @@ mod tests {
     fn scale_pow2_is_ldexpf_in_range_and_clamps_outside() {
         let mut state = 0x2545_f491_4f6c_dd1du64;
         for _ in 0..100_000 {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
+            crate::xorshift64(&mut state);
             let x = f32::from_bits(state as u32);
             let n = ((state >> 32) % 254) as i32 - 126;
             let (ours, reference) = (scale_pow2(x, n), libm::ldexpf(x, n));
@@ -952,12 +949,7 @@ mod tests {
     #[test]
     fn every_layer_kind_matches_the_definition() {
         let mut state = 0x6a09_e667_f3bc_c908u64;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
+        let mut next = move || crate::xorshift64(&mut state);
         for case in 0..400 {
             let in_dim = 1 + (next() % 40) as usize;
             let out_dim = 1 + (next() % 70) as usize;

@@ -243,14 +243,7 @@ fn firmware_falls_back_to_64_bit_sums_bit_identically() {
     let provenance = shared_model::Provenance { seed: 7, config_digest: 0, description: Some(b"overflow test") };
     let build_model =
         |threshold: f32| quantize(&golden_networks(threshold), &calibration, provenance, &options).unwrap();
-    // Threshold at the median fixed-point Q, so that both task and safety decisions occur.
-    let probe = build_model(0.0);
-    let shield = FixedShield::<GOLDEN_WIDTH>::new(Model::parse(&probe).unwrap()).unwrap();
-    let mut qs: Vec<i32> = inputs.iter().filter_map(|(o, a)| shield.q_fixed(o, a)).collect();
-    qs.sort_unstable();
-    let q_frac = shield.model().q_frac();
-    let median = shared_model::fixed::to_real(qs[qs.len() / 2], q_frac);
-    let model = build_model(median);
+    let model = at_median_threshold(build_model);
 
     // How many inputs take the fallback: a hidden sum of the first critic head outside i32.
     let parsed = Model::parse(&model).unwrap();
@@ -283,11 +276,27 @@ fn firmware_falls_back_to_64_bit_sums_bit_identically() {
         .count();
     assert!(overflowing > 50 && overflowing < inputs.len() - 50, "{overflowing} of {} inputs overflow", inputs.len());
 
+    parity_on_golden_inputs(&model);
+}
+
+/// `build_model(T)` with `T` at the median fixed-point Q of `build_model(0)` on the golden inputs,
+/// so that both task and safety decisions occur.
+fn at_median_threshold(build_model: impl Fn(f32) -> Vec<u8>) -> Vec<u8> {
+    let probe = build_model(0.0);
+    let shield = FixedShield::<GOLDEN_WIDTH>::new(Model::parse(&probe).unwrap()).unwrap();
+    let inputs = shared_model::golden::golden_inputs();
+    let mut qs: Vec<i32> = inputs.iter().filter_map(|(o, a)| shield.q_fixed(o, a)).collect();
+    qs.sort_unstable();
+    build_model(shared_model::fixed::to_real(qs[qs.len() / 2], shield.model().q_frac()))
+}
+
+/// Parity of `model` (written to a temporary file for the image) on the golden vectors.
+fn parity_on_golden_inputs(model: &[u8]) {
     let tmp = tempfile::tempdir().unwrap();
-    let path = tmp.path().join("overflow.bin");
-    std::fs::write(&path, &model).unwrap();
+    let path = tmp.path().join("model.bin");
+    std::fs::write(&path, model).unwrap();
     let env = [("SHIELD_MODEL", path), ("SHIELD_INPUTS", root().join("shared-model/tests/golden/vectors.txt"))];
-    parity(&model, GOLDEN_VECTORS, &env);
+    parity(model, GOLDEN_VECTORS, &env);
 }
 
 /// First layers whose requantisation shifts leave the fused first-layer kernel's common case
@@ -324,19 +333,7 @@ fn firmware_first_layer_shift_edges_are_bit_identical() {
         body.spec.threshold = threshold;
         body.to_bytes().expect("a valid model")
     };
-    // Threshold at the median fixed-point Q, so that both task and safety decisions occur.
-    let probe = build_model(0.0);
-    let shield = FixedShield::<GOLDEN_WIDTH>::new(Model::parse(&probe).unwrap()).unwrap();
-    let inputs = shared_model::golden::golden_inputs();
-    let mut qs: Vec<i32> = inputs.iter().filter_map(|(o, a)| shield.q_fixed(o, a)).collect();
-    qs.sort_unstable();
-    let model = build_model(shared_model::fixed::to_real(qs[qs.len() / 2], shield.model().q_frac()));
-
-    let tmp = tempfile::tempdir().unwrap();
-    let path = tmp.path().join("shift-edges.bin");
-    std::fs::write(&path, &model).unwrap();
-    let env = [("SHIELD_MODEL", path), ("SHIELD_INPUTS", root().join("shared-model/tests/golden/vectors.txt"))];
-    parity(&model, GOLDEN_VECTORS, &env);
+    parity_on_golden_inputs(&at_median_threshold(build_model));
 }
 
 /// The 3-layer compact shield (`export --compact-layers 3`, the default before session 6; over
