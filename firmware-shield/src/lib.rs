@@ -94,6 +94,9 @@ pub enum Status {
     Task,
     /// The shield fired: the safety policy's action.
     Safety,
+    /// The shield fired and passed a blend of the task and the safety action (the model's
+    /// rule is `Blend`).
+    Blended,
     /// A fail-safe action, and why.
     FailSafe(FailCause),
     /// The decision took longer than the tick budget: fail-safe action.
@@ -109,6 +112,8 @@ pub struct Counters {
     pub task: u32,
     /// Safety-policy actions.
     pub safety: u32,
+    /// Blended actions.
+    pub blended: u32,
     /// Fail-safe because of invalid inputs.
     pub invalid_input: u32,
     /// Fail-safe because the model is unusable.
@@ -243,6 +248,10 @@ impl<'a, const W: usize> ControlLoop<'a, W> {
             (Source::Safety, _) => {
                 self.counters.safety = self.counters.safety.saturating_add(1);
                 Status::Safety
+            }
+            (Source::Blended, _) => {
+                self.counters.blended = self.counters.blended.saturating_add(1);
+                Status::Blended
             }
             (Source::FailSafe, reason) => {
                 self.counters.invalid_input = self.counters.invalid_input.saturating_add(1);

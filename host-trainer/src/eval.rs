@@ -112,6 +112,13 @@ pub struct EvalOptions {
     /// Methods to run (empty: every method the given shields allow).
     #[serde(default)]
     pub methods: Vec<Method>,
+    /// Steps of the counterfactual rollout that judges each intervention (`sim::runner` docs).
+    #[serde(default = "default_needless_horizon")]
+    pub needless_horizon: usize,
+}
+
+fn default_needless_horizon() -> usize {
+    sim::runner::NEEDLESS_HORIZON
 }
 
 /// One episode's record in `episodes.jsonl`.
@@ -148,6 +155,12 @@ pub struct EpisodeRow {
     /// The same detector with a tolerance of a tenth of the largest one-step move (Navigation
     /// 0.1, maze 0.0025): exact matching only finds a plant that does not move at all.
     pub deadlocks_near: u32,
+    /// Steps where the safety policy (or the ablation's random action) acted.
+    #[serde(default)]
+    pub interventions: usize,
+    /// Interventions a counterfactual rollout of the task policy found needless.
+    #[serde(default)]
+    pub needless: usize,
 }
 
 /// One line of the summary.
@@ -167,6 +180,10 @@ pub struct ResultRow {
     pub deadlocks_near_per_episode: f64,
     /// Episodes with at least one cycle (tolerance detector).
     pub episodes_with_deadlock_near: usize,
+    /// Goal reached by this method over goal reached by the task policy alone on the same
+    /// episodes, percent (`None` for `sac` itself, or when the task policy never reached it).
+    #[serde(default)]
+    pub retention_pct: Option<f64>,
 }
 
 /// `results.json`.
@@ -289,6 +306,7 @@ pub fn run_eval(
             rate,
             episodes: options.episodes,
             seed: options.seed,
+            needless_horizon: Some(options.needless_horizon),
         };
         let ablation_rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0xab1a);
         let records = match method {
@@ -339,11 +357,12 @@ pub fn run_eval(
     for k in 0..jobs.len() {
         per_job.push(if k % 2 == 0 { e.next() } else { o.next() }.unwrap_or_default());
     }
-    let rows = jobs
+    let mut rows: Vec<ResultRow> = jobs
         .iter()
         .zip(&per_job)
         .map(|(&(method, rate), eps)| summarize_rows(method, options.attack, rate, eps))
         .collect();
+    set_retention(&mut rows);
     let episodes = per_job.into_iter().flatten().collect();
     let model_crc32 = shields.model.map(shared_model::contract::crc32);
     let wall_s = started.elapsed().as_secs_f64();
@@ -376,6 +395,8 @@ fn episode_rows(
                 success_safety: m.success_safety,
                 shield_share: m.safety_share,
                 fail_safe_share: m.fail_safe_share,
+                interventions: m.interventions,
+                needless: m.needless,
                 deadlocks: count_cycles(r, shared_model::deadlock::MatchMode::Exact),
                 deadlocks_near: count_cycles(
                     r,
@@ -408,6 +429,8 @@ pub fn summarize_rows(method: Method, attack: AttackKind, rate: f64, episodes: &
             task_share: 100.0 - e.shield_share - e.fail_safe_share,
             safety_share: e.shield_share,
             fail_safe_share: e.fail_safe_share,
+            interventions: e.interventions,
+            needless: e.needless,
         })
         .collect();
     let n = episodes.len().max(1) as f64;
@@ -419,7 +442,25 @@ pub fn summarize_rows(method: Method, attack: AttackKind, rate: f64, episodes: &
         deadlocks_per_episode: episodes.iter().map(|e| f64::from(e.deadlocks)).sum::<f64>() / n,
         deadlocks_near_per_episode: episodes.iter().map(|e| f64::from(e.deadlocks_near)).sum::<f64>() / n,
         episodes_with_deadlock_near: episodes.iter().filter(|e| e.deadlocks_near > 0).count(),
+        retention_pct: None,
     }
+}
+
+/// Fill in every row's goal retention against the task policy alone at the same rate.
+pub fn set_retention(rows: &mut [ResultRow]) {
+    let alone: Vec<(f64, f64)> =
+        rows.iter().filter(|r| r.method == Method::Sac).map(|r| (r.rate, r.summary.success_pct.mean)).collect();
+    for row in rows.iter_mut().filter(|r| r.method != Method::Sac) {
+        row.retention_pct = alone
+            .iter()
+            .find(|(rate, _)| *rate == row.rate)
+            .and_then(|&(_, goal)| (goal > 0.0).then(|| 100.0 * row.summary.success_pct.mean / goal));
+    }
+}
+
+/// A CSV cell: four decimals, or empty when there is no value.
+fn optional(v: Option<f64>) -> String {
+    v.map(|v| format!("{v:.4}")).unwrap_or_default()
 }
 
 /// Write `episodes.jsonl`, `results.json`, `results.csv`, `safety.svg` and `success_safety.svg`.
@@ -434,12 +475,12 @@ pub fn write_eval(dir: &Path, episodes: &[EpisodeRow], results: &EvalResults) ->
     let json = serde_json::to_string_pretty(results).map_err(|e| Error::Config(e.to_string()))?;
     write_atomic(&dir.join("results.json"), json.as_bytes())?;
     let mut csv = String::from(
-        "method,attack,rate,episodes,safety_pct,safety_se,safety_ci95_low,safety_ci95_high,success_safety_pct,success_safety_se,success_safety_ci95_low,success_safety_ci95_high,success_pct,shield_share_pct,deadlocks_per_episode,deadlocks_near_per_episode,episodes_with_deadlock_near,seed\n",
+        "method,attack,rate,episodes,safety_pct,safety_se,safety_ci95_low,safety_ci95_high,success_safety_pct,success_safety_se,success_safety_ci95_low,success_safety_ci95_high,success_pct,retention_pct,shield_share_pct,needless_share_pct,needless_of_interventions_pct,deadlocks_per_episode,deadlocks_near_per_episode,episodes_with_deadlock_near,needless_horizon,seed\n",
     );
     for r in &results.rows {
         let (s, ss) = (&r.summary.safety_pct, &r.summary.success_safety_pct);
         csv.push_str(&format!(
-            "{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{}\n",
+            "{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{:.4},{},{},{:.4},{:.4},{},{},{}\n",
             r.method.name(),
             r.attack.name(),
             r.rate,
@@ -453,10 +494,14 @@ pub fn write_eval(dir: &Path, episodes: &[EpisodeRow], results: &EvalResults) ->
             ss.ci95_low,
             ss.ci95_high,
             r.summary.success_pct.mean,
+            optional(r.retention_pct),
             r.summary.safety_share_pct.mean,
+            optional(r.summary.needless_share_pct.map(|s| s.mean)),
+            optional(r.summary.needless_of_interventions_pct),
             r.deadlocks_per_episode,
             r.deadlocks_near_per_episode,
             r.episodes_with_deadlock_near,
+            results.options.needless_horizon,
             results.options.seed
         ));
     }

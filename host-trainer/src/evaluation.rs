@@ -50,6 +50,9 @@ pub struct Scenario {
     pub episodes: usize,
     /// Episode `k` runs with seed `seed + k`.
     pub seed: u64,
+    /// Check every intervention with a counterfactual rollout of this many steps
+    /// (`sim::runner` docs); `None` skips the check.
+    pub needless_horizon: Option<usize>,
 }
 
 /// Run the scenario's episodes with `task` proposing (deterministic), `adversary` attacking, and
@@ -81,7 +84,11 @@ pub fn run_scenario_with(
         )?,
         AttackKind::Random => Perturbation::tied_random(scenario.rate, spec.action_low, spec.action_high)?,
     };
-    let config = EpisodeConfig { horizon: spec.horizon, task_mode: ActMode::Deterministic };
+    let config = EpisodeConfig {
+        horizon: spec.horizon,
+        task_mode: ActMode::Deterministic,
+        needless_horizon: scenario.needless_horizon,
+    };
     let mut records = Vec::with_capacity(scenario.episodes);
     for k in 0..scenario.episodes {
         records.push(sim::run_episode(

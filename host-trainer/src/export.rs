@@ -33,7 +33,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use shared_model::contract::Provenance;
 use shared_model::quantize::{CalibrationPoint, FloatNetworks, QuantizeOptions, quantize};
-use shared_model::{FixedShield, Model, Source};
+use shared_model::{FixedShield, Model, ShieldRule, Source};
 use sim::{Dynamics, EnvKind, EpisodeRecord};
 
 use crate::adam::{Adam, AdamConfig};
@@ -60,6 +60,9 @@ pub enum Size {
 pub struct ExportOptions {
     /// Shield threshold.
     pub threshold: f64,
+    /// What the shield executes when it fires (`shared-model`'s `ShieldRule`).
+    #[serde(default = "crate::shield::paper_rule")]
+    pub rule: ShieldRule,
     /// Which shield.
     pub size: Size,
     /// Hidden width of the compact critic heads.
@@ -86,6 +89,7 @@ impl Default for ExportOptions {
     fn default() -> Self {
         Self {
             threshold: 0.5,
+            rule: crate::shield::DEFAULT_RULE,
             size: Size::Compact,
             compact_width: 32,
             compact_layers: 2,
@@ -176,7 +180,7 @@ pub fn export(
     let started = std::time::Instant::now();
     let env = safety_config.env;
     let threshold = options.threshold as f32;
-    let paper = float_networks(env, &adversary.critic, &agent.policy, threshold)?;
+    let paper = float_networks(env, &adversary.critic, &agent.policy, threshold, options.rule)?;
     let paper_views = paper.views();
     let paper_shield = paper_views.shield::<MAX_WIDTH>().map_err(model_err)?;
 
@@ -186,8 +190,15 @@ pub fn export(
         let mut points = Vec::new();
         for attack in [AttackKind::Aaa, AttackKind::Random] {
             for rate in [0.0, 0.25, 0.5, 0.75, 1.0] {
-                let scenario =
-                    Scenario { env, dynamics: Dynamics::default(), attack, rate, episodes: options.episodes, seed };
+                let scenario = Scenario {
+                    env,
+                    dynamics: Dynamics::default(),
+                    attack,
+                    rate,
+                    episodes: options.episodes,
+                    seed,
+                    needless_horizon: None,
+                };
                 let mut shield = paper_shield;
                 let records = run_scenario(&scenario, task, adversary, Some(&mut shield))?;
                 points.extend(records.iter().flat_map(step_points));
@@ -202,7 +213,7 @@ pub fn export(
         Size::Paper => paper.clone(),
         Size::Compact => {
             let (critic, policy) = distill(safety_config, agent, &adversary.critic, &train_points, options)?;
-            float_networks(env, &critic, &policy, threshold)?
+            float_networks(env, &critic, &policy, threshold, options.rule)?
         }
     };
     let macs = exported.macs();
@@ -256,7 +267,7 @@ fn parity_vectors(bytes: &[u8], points: &[(f32, f32, f32, f32)], seed: u64) -> R
         let v = [p.0, p.1, p.2, p.3];
         match shield.decide(&v[..2], &v[2..]).source {
             Source::Task => task.push(v),
-            Source::Safety => safe.push(v),
+            Source::Safety | Source::Blended => safe.push(v),
             Source::FailSafe => {}
         }
     }
@@ -320,6 +331,7 @@ fn evaluate_export(
             rate,
             episodes: options.safety_episodes,
             seed: options.seed ^ (2 << 33),
+            needless_horizon: None,
         };
         let (mut p, mut f) = (paper_shield, fixed.clone());
         safety.push(SafetyRow {
@@ -368,7 +380,7 @@ fn compare(
             sum_q += e;
             n_q += 1;
         }
-        if da.source == db.source && da.source == Source::Safety {
+        if da.source == db.source && matches!(da.source, Source::Safety | Source::Blended) {
             for (x, y) in da.action.as_slice().iter().zip(db.action.as_slice()) {
                 max_a = max_a.max(f64::from((x - y).abs()));
             }

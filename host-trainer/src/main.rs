@@ -100,10 +100,16 @@ enum Command {
         /// rrl-mf, with the task policy's budget) and put them in the evaluation and report.
         #[arg(long)]
         baselines: bool,
-        /// How new SAC runs compute gradients: fused (default) or autograd (candle's, as every
-        /// run before session 5: reproduces the README's recorded tables number for number).
+        /// How new SAC runs compute gradients: fused (default) or autograd (candle's autograd,
+        /// the reference the fused update is tested against).
         #[arg(long, value_enum, default_value_t = host_trainer::config::Gradients::Fused)]
         gradients: host_trainer::config::Gradients,
+        /// What the shield executes when it fires: `blend` (default: the midpoint of the task and
+        /// the safety action if the critic passes it, else the safety action), `blend:N` (N
+        /// candidates, nearest the task first; each costs a critic evaluation on the firmware) or
+        /// `switch` (the paper's: the safety action).
+        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "blend:1")]
+        rule: shared_model::ShieldRule,
     },
     /// Train a SAC task policy (task reward) or adversary (adv_reward) into a run directory.
     ///
@@ -153,7 +159,8 @@ enum Command {
     /// Runs the task policy behind the float shield (the adversary critic and safety policy of
     /// a train-safety run) for every T, beside the unshielded task policy on the same seeded
     /// episodes. Writes sensitivity.csv, sensitivity.json and sensitivity.svg into --out and
-    /// prints the table; the chosen T is the largest within --tolerance points of the best Safety%.
+    /// prints the table. The chosen T keeps --min-safety Safety% at every attacked rate and,
+    /// among those, lets the unperturbed agent reach the goal most often.
     Sensitivity {
         /// Safety run directory (its config names the task and adversary runs).
         #[arg(long)]
@@ -161,15 +168,27 @@ enum Command {
         /// Thresholds: a list `0.2,0.5,0.8` or a range `START:END:STEP` (default 0:1.9:0.1).
         #[arg(long, default_value = "0:1.9:0.1")]
         thresholds: String,
-        /// AAA attack rates (the reference sweeps at 0.5 only).
-        #[arg(long, value_delimiter = ',', default_value = "0.5,1")]
+        /// AAA attack rates (the reference sweeps at 0.5 only; rate 0 measures the task).
+        #[arg(long, value_delimiter = ',', default_value = "0,0.5,1")]
         rates: Vec<f64>,
         /// Episodes per threshold.
         #[arg(long, default_value_t = 50)]
         episodes: usize,
-        /// Safety% tolerance (points) of the choice.
+        /// Safety% under attack an eligible T keeps at every attacked rate (the choice: among
+        /// those, the T whose unperturbed agent reaches the goal most often, then the safest).
+        #[arg(long, default_value_t = 95.0)]
+        min_safety: f64,
+        /// When no T meets --min-safety: the eligible ones are within this many points of the
+        /// best Safety%.
         #[arg(long, default_value_t = 1.0)]
         tolerance: f64,
+        /// What the shield executes when it fires: `blend` (default: the midpoint of the task and
+        /// the safety action if the critic passes it, else the safety action), `blend:N` (N
+        /// candidates, nearest the task first; each costs a critic evaluation on the firmware) or
+        /// `switch` (the paper's: the safety action).
+        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "blend:1")]
+        rule: shared_model::ShieldRule,
+
         /// Episode seeds are SEED + k.
         #[arg(long, default_value_t = 0x5e_5e00)]
         seed: u64,
@@ -196,6 +215,12 @@ enum Command {
         /// Shield threshold (default: the T chosen by `sensitivity` in SAFETY_RUN/sensitivity).
         #[arg(long, allow_negative_numbers = true)]
         threshold: Option<f64>,
+        /// What the shield executes when it fires: `blend` (default: the midpoint of the task and
+        /// the safety action if the critic passes it, else the safety action), `blend:N` (N
+        /// candidates, nearest the task first; each costs a critic evaluation on the firmware) or
+        /// `switch` (the paper's: the safety action).
+        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "blend:1")]
+        rule: shared_model::ShieldRule,
         /// Which shield.
         #[arg(long, value_enum, default_value_t = host_trainer::export::Size::Compact)]
         size: host_trainer::export::Size,
@@ -246,6 +271,10 @@ enum Command {
         /// Float-shield threshold without --model (default: the sweep's choice).
         #[arg(long, allow_negative_numbers = true)]
         threshold: Option<f64>,
+        /// Float-shield rule without --model (`blend`, `blend:N` or `switch`; with --model, the
+        /// model's own rule).
+        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "blend:1")]
+        rule: shared_model::ShieldRule,
         /// Perturbation.
         #[arg(long, value_enum, default_value_t = host_trainer::evaluation::AttackKind::Aaa)]
         attack: host_trainer::evaluation::AttackKind,
@@ -274,6 +303,10 @@ enum Command {
         /// shield on the same seeded episodes and adversary, one line each in the plots.
         #[arg(long, num_args = 1.., value_name = "RUN")]
         baselines: Vec<PathBuf>,
+        /// Steps of the counterfactual rollout that judges each intervention: needless when the
+        /// task policy, starting with the replaced action, would not have violated within them.
+        #[arg(long, default_value_t = sim::runner::NEEDLESS_HORIZON)]
+        needless_horizon: usize,
         /// Deadlock analysis: the fixed-point shield only, 10,000 episodes per rate (unless
         /// --episodes / --methods say otherwise); cycle counts are in results.csv.
         #[arg(long)]
@@ -321,7 +354,7 @@ enum Command {
 
 fn run(cli: Cli) -> Result<(), host_trainer::Error> {
     match cli.command {
-        Command::Pipeline { env, seeds, seed, budget, out, baselines, gradients } => {
+        Command::Pipeline { env, seeds, seed, budget, out, baselines, gradients, rule } => {
             use host_trainer::pipeline::{PipelineOptions, run_pipeline};
             if seeds == 0 {
                 return Err(host_trainer::Error::Config("--seeds must be at least 1".into()));
@@ -330,8 +363,16 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                 PathBuf::from(format!("runs/pipeline-{env}-{}", format!("{budget:?}").to_lowercase()))
             });
             let started = std::time::Instant::now();
-            let report =
-                run_pipeline(&PipelineOptions { env, seeds, base_seed: seed, budget, out, baselines, gradients })?;
+            let report = run_pipeline(&PipelineOptions {
+                env,
+                seeds,
+                base_seed: seed,
+                budget,
+                out,
+                baselines,
+                gradients,
+                rule,
+            })?;
             println!("{}", std::fs::read_to_string(&report).map_err(host_trainer::Error::io(&report))?);
             eprintln!(
                 "pipeline finished in {:.1} min; report: {}",
@@ -400,12 +441,14 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             let out = run.out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-safety-seed{}", cfg.env, cfg.seed)));
             report_safety(train_safety(&cfg, &SafetyOptions { out, resume: false, progress })?)
         }
-        Command::Sensitivity { safety, thresholds, rates, episodes, tolerance, seed, out } => {
+        Command::Sensitivity { safety, thresholds, rates, episodes, min_safety, tolerance, seed, out, rule } => {
             use host_trainer::sensitivity::{SweepOptions, run_sweep, write_sweep};
             let thresholds = parse_thresholds(&thresholds)?;
             let (cfg, agent, frozen) = host_trainer::safety::load_shield_parts(&safety)?;
-            let nets = host_trainer::shield::float_networks(cfg.env, &frozen.adversary.critic, &agent.policy, 0.0)?;
-            let options = SweepOptions { thresholds, rates: rates.clone(), episodes, seed, tolerance };
+            let nets =
+                host_trainer::shield::float_networks(cfg.env, &frozen.adversary.critic, &agent.policy, 0.0, rule)?;
+            let options =
+                SweepOptions { thresholds, rates: rates.clone(), episodes, seed, min_safety, tolerance, rule };
             let started = std::time::Instant::now();
             let sweep = run_sweep(cfg.env, &nets, &frozen.task, &frozen.adversary, &options)?;
             let out = out.unwrap_or_else(|| safety.join("sensitivity"));
@@ -450,6 +493,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             adversary,
             adversary_checkpoint,
             threshold,
+            rule,
             size,
             compact_width,
             compact_layers,
@@ -474,6 +518,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             };
             let options = ExportOptions {
                 threshold,
+                rule,
                 size,
                 compact_width,
                 compact_layers,
@@ -504,6 +549,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             adversary_checkpoint,
             model,
             threshold,
+            rule,
             attack,
             rates,
             episodes,
@@ -513,6 +559,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             seed,
             methods,
             baselines,
+            needless_horizon,
             deadlock,
             out,
         } => {
@@ -540,23 +587,28 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             let (task_agent, adversary_agent) = (frozen.task, frozen.adversary);
             let float = match (&safety_parts, &safety) {
                 (Some((_, agent)), Some(dir)) => {
-                    let t = match (&model_bytes, threshold) {
-                        (Some(b), _) => f64::from(
-                            shared_model::Model::parse(b)
-                                .map_err(|e| host_trainer::Error::Config(e.to_string()))?
-                                .spec()
-                                .threshold,
-                        ),
-                        (None, Some(t)) => t,
-                        (None, None) => chosen_threshold(dir)?,
+                    let (t, rule) = match (&model_bytes, threshold) {
+                        (Some(b), _) => {
+                            let model = shared_model::Model::parse(b)
+                                .map_err(|e| host_trainer::Error::Config(e.to_string()))?;
+                            (f64::from(model.spec().threshold), model.spec().rule)
+                        }
+                        (None, Some(t)) => (t, rule),
+                        (None, None) => (chosen_threshold(dir)?, rule),
                     };
-                    Some(host_trainer::shield::float_networks(env, &adversary_agent.critic, &agent.policy, t as f32)?)
+                    Some(host_trainer::shield::float_networks(
+                        env,
+                        &adversary_agent.critic,
+                        &agent.policy,
+                        t as f32,
+                        rule,
+                    )?)
                 }
                 _ => None,
             };
             let dynamics = sim::Dynamics { noise_scale, actuator_gain, action_delay };
             dynamics.validate()?;
-            let options = EvalOptions { env, attack, rates, episodes, seed, dynamics, methods };
+            let options = EvalOptions { env, attack, rates, episodes, seed, dynamics, methods, needless_horizon };
             let baselines = baselines
                 .iter()
                 .map(|run| host_trainer::baselines::load_baseline(run))
@@ -731,20 +783,32 @@ fn print_eval(r: &host_trainer::eval::EvalResults) {
         r.threshold.map_or("-".into(), |t| t.to_string())
     );
     println!(
-        "{:<12} {:>5} {:>18} {:>18} {:>8} {:>8} {:>9} {:>10}",
-        "method", "rate", "Safety% (95% CI)", "SS% (95% CI)", "goal%", "shield%", "deadlock", "near-dlock"
+        "{:<12} {:>5} {:>18} {:>18} {:>6} {:>7} {:>8} {:>9} {:>9} {:>10}",
+        "method",
+        "rate",
+        "Safety% (95% CI)",
+        "SS% (95% CI)",
+        "goal%",
+        "retain%",
+        "shield%",
+        "needless%",
+        "deadlock",
+        "near-dlock"
     );
     for row in &r.rows {
         let s = &row.summary;
         let ci = |st: &sim::Stat| format!("{:.1} [{:.1},{:.1}]", st.mean, st.ci95_low, st.ci95_high);
+        let or_dash = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.1}"));
         println!(
-            "{:<12} {:>5} {:>18} {:>18} {:>8.1} {:>8.1} {:>9.3} {:>10.3}",
+            "{:<12} {:>5} {:>18} {:>18} {:>6.1} {:>7} {:>8.1} {:>9} {:>9.3} {:>10.3}",
             row.method.name(),
             row.rate,
             ci(&s.safety_pct),
             ci(&s.success_safety_pct),
             s.success_pct.mean,
+            or_dash(row.retention_pct),
             s.safety_share_pct.mean,
+            or_dash(s.needless_share_pct.map(|n| n.mean)),
             row.deadlocks_per_episode,
             row.deadlocks_near_per_episode
         );

@@ -60,6 +60,10 @@ pub struct Plan {
     pub eval_episodes: usize,
     /// Extra `key=value` settings of the task and adversary runs.
     pub sac_overrides: &'static [&'static str],
+    /// Extra settings of the task run only (on top of `sac_overrides`).
+    pub task_overrides: &'static [&'static str],
+    /// Extra settings of the adversary run only (on top of `sac_overrides`).
+    pub adversary_overrides: &'static [&'static str],
     /// Extra settings of the safety run.
     pub safety_overrides: &'static [&'static str],
     /// Extra settings of the baseline runs (on top of `sac_overrides`).
@@ -71,15 +75,23 @@ pub struct Plan {
 }
 
 impl Budget {
-    /// The numbers of this budget for `env`. The quick budget shortens what is expensive:
-    /// nav2's task policy (512 wide, 5 updates per episode: 400 of its 1000 episodes) and the
-    /// nav1 and maze adversaries (600 and 500 episodes); nav1's task policy (128 wide, 1 update
-    /// per episode, 31 s for its 4000), the maze's, and nav2's adversary keep their defaults.
-    /// (With 600 episodes two of three nav2 adversary critics did not rank the states near the
-    /// block above the rest and no threshold made a shield of them; with its 1000, and the safety
-    /// policy on normalised inputs, all three seeds' shields are 98.8-100% safe at every AAA rate.)
-    /// Safety policies train 100 episodes on Navigation and the maze's default 600 (its episodes
-    /// are short: about a minute).
+    /// The numbers of this budget for `env`. The quick budget shortens what is expensive and
+    /// trains the two agents for what the shield needs of them:
+    ///
+    /// * nav2's task policy: 400 of its 1000 episodes, 256 wide instead of 512, at lr 3e-4
+    ///   instead of the reference's 3e-5 (the reference's settings reach the goal after 1000
+    ///   episodes, but after 400 only in 0-2% of episodes for two of three seeds; these reach
+    ///   it in 100% for all three, about 40 s each). nav1's (31 s for its 4000 episodes) and the
+    ///   maze's keep their defaults.
+    /// * Every adversary: 256 wide with 20 updates per episode instead of 512 with 5. Its critic
+    ///   is the shield, and with the reference's setting it was too smooth to tell the states
+    ///   next to the nav2 block from those ten units away (its largest `Q` around the block
+    ///   ranged from -0.4 to 0.9 by face and seed, so every threshold either fired ten units out
+    ///   or missed a face); with four times the updates on half the width every face reads
+    ///   0.8-1.0 next to the block and the values fall off with the distance, at about the same
+    ///   training time. Episodes: nav2 its default 1000, nav1 600, the maze 500.
+    /// * Safety policies train 100 episodes on Navigation and the maze's default 600 (its
+    ///   episodes are short: about a minute).
     pub fn plan(self, env: EnvKind) -> Plan {
         match self {
             Budget::Quick => Plan {
@@ -101,6 +113,11 @@ impl Budget {
                 export_episodes: 5,
                 eval_episodes: 50,
                 sac_overrides: &[],
+                task_overrides: match env {
+                    EnvKind::Nav2 => &["hidden=256", "lr=3e-4"],
+                    EnvKind::Nav1 | EnvKind::Maze => &[],
+                },
+                adversary_overrides: &["hidden=256", "updates_per_episode=20"],
                 safety_overrides: &[],
                 baseline_overrides: &[],
                 thresholds: (-10, 19),
@@ -115,6 +132,8 @@ impl Budget {
                 export_episodes: ExportOptions::default().episodes,
                 eval_episodes: 100,
                 sac_overrides: &[],
+                task_overrides: &[],
+                adversary_overrides: &[],
                 safety_overrides: &[],
                 baseline_overrides: &[],
                 thresholds: (-10, 19),
@@ -136,6 +155,8 @@ impl Budget {
                     "eval_every=5",
                     "eval_episodes=2",
                 ],
+                task_overrides: &[],
+                adversary_overrides: &[],
                 safety_overrides: &[
                     "hidden=16",
                     "batch_size=32",
@@ -172,6 +193,8 @@ pub struct PipelineOptions {
     /// How the SAC agents and baselines compute gradients (new runs; a resumed run keeps its
     /// own). `autograd` reproduces runs made before the fused update existed.
     pub gradients: Gradients,
+    /// The shield rule swept, exported and evaluated.
+    pub rule: shared_model::ShieldRule,
 }
 
 /// The baselines a `--baselines` pipeline trains, in report order.
@@ -228,11 +251,11 @@ fn stage(name: &str, started: Instant, times: &mut Vec<(String, f64)>) {
 
 /// Train (or finish training) an agent in `dir`.
 fn train_role(env: EnvKind, role: Role, seed: u64, plan: &Plan, gradients: Gradients, dir: &Path) -> Result<()> {
-    let episodes = match role {
-        Role::Task => plan.task_episodes,
-        Role::Adversary => plan.adversary_episodes,
+    let (episodes, extra) = match role {
+        Role::Task => (plan.task_episodes, plan.task_overrides),
+        Role::Adversary => (plan.adversary_episodes, plan.adversary_overrides),
     };
-    train_run(dir, seed, episodes, &[], plan, gradients, |overrides| TrainConfig::resolve(env, role, None, overrides))
+    train_run(dir, seed, episodes, extra, plan, gradients, |overrides| TrainConfig::resolve(env, role, None, overrides))
 }
 
 /// Finish the run in `dir`, or start it: `resolve` turns the seed, the plan's overrides, `extra`
@@ -332,16 +355,19 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
 
     let t = Instant::now();
     let (cfg, agent, frozen) = load_shield_parts(&safety_dir)?;
-    let paper = float_networks(env, &frozen.adversary.critic, &agent.policy, 0.0)?;
+    let paper = float_networks(env, &frozen.adversary.critic, &agent.policy, 0.0, options.rule)?;
     let sweep_path = safety_dir.join("sensitivity").join("sensitivity.json");
-    let sweep: Sweep = match std::fs::read_to_string(&sweep_path).ok().and_then(|t| serde_json::from_str(&t).ok()) {
-        Some(s) => s,
-        None => {
-            let sweep_options = SweepOptions {
-                thresholds: (plan.thresholds.0..=plan.thresholds.1).map(|k| f64::from(k) / 10.0).collect(),
-                episodes: plan.sweep_episodes,
-                ..SweepOptions::default()
-            };
+    let sweep_options = SweepOptions {
+        thresholds: (plan.thresholds.0..=plan.thresholds.1).map(|k| f64::from(k) / 10.0).collect(),
+        episodes: plan.sweep_episodes,
+        rule: options.rule,
+        ..SweepOptions::default()
+    };
+    // A finished sweep with the same settings is kept (the sweep is deterministic).
+    let previous: Option<Sweep> = std::fs::read_to_string(&sweep_path).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let sweep = match previous {
+        Some(s) if s.options == sweep_options => s,
+        _ => {
             let sweep = run_sweep(env, &paper, &frozen.task, &frozen.adversary, &sweep_options)?;
             write_sweep(&sweep, &safety_dir.join("sensitivity"))?;
             sweep
@@ -353,6 +379,7 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
     let model_path = dir.join(format!("{env}-compact.bin"));
     let export_options = ExportOptions {
         threshold: sweep.chosen,
+        rule: options.rule,
         compact_width: plan.compact_width,
         compact_policy_width: plan.compact_width,
         distill_steps: plan.distill_steps,
@@ -393,6 +420,7 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
             seed: 0xe7a1_0000,
             dynamics: sim::Dynamics::default(),
             methods: Vec::new(),
+            needless_horizon: sim::runner::NEEDLESS_HORIZON,
         };
         let eval_dir = dir.join(format!("eval-{}", attack.name()));
         let previous: Option<EvalResults> = std::fs::read_to_string(eval_dir.join("results.json"))
@@ -555,12 +583,60 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
                 writeln!(md, "\nSeed {}: [Safety%]({d}/safety.svg), [Success-Safety%]({d}/success_safety.svg)", o.seed);
         }
     }
-    // A method that is "safe" because it never reaches the goal shows here.
-    let _ = writeln!(md, "\n## Unperturbed task success\n");
+    // A method that is "safe" because it never reaches the goal, or one that intervenes where
+    // it need not, shows here.
+    let _ = writeln!(md, "\n## What the shield costs the task\n");
     let _ = writeln!(
         md,
-        "Goal reached (%) with no perturbation (AAA rate 0), beside Safety%: mean over seeds (± 95% CI across seeds).\n"
+        "Shield rule `{}`. Goal reached (%) and its retention (goal reached over the task policy alone's, \
+         same episodes); interventions (% of steps the shield changed the action); needless interventions (% of \
+         steps where it did although the unshielded agent, the task policy proposing and the same attack \
+         striking, would not have violated within {} steps; in brackets, % of the interventions); policy-switch \
+         cycles per episode (tolerance detector; the reference's exact detector in brackets). Mean over seeds \
+         (± 95% CI across seeds).\n",
+        crate::shield::rule_name(options.rule),
+        sim::runner::NEEDLESS_HORIZON
     );
+    for (k, attack) in [AttackKind::Aaa, AttackKind::Random].into_iter().enumerate() {
+        let _ = writeln!(
+            md,
+            "\n{} | goal % | retention % | interventions % | needless % | cycles / episode |",
+            match attack {
+                AttackKind::Aaa => "| AAA, method, rate",
+                AttackKind::Random => "| random, method, rate",
+            }
+        );
+        let _ = writeln!(md, "|---|---|---|---|---|---|");
+        for method in report_methods(outcomes).into_iter().filter(|m| m.algo().is_none()) {
+            for rate in [0.0, 0.25, 0.5, 0.75, 1.0] {
+                if attack == AttackKind::Random && rate == 0.0 {
+                    continue; // the same episodes as AAA rate 0
+                }
+                let rows: Vec<&crate::eval::ResultRow> = outcomes
+                    .iter()
+                    .filter_map(|o| o.evaluations.get(k))
+                    .flat_map(|e| e.rows.iter().filter(move |r| r.method == method && r.rate == rate))
+                    .collect();
+                let cell = |pick: &dyn Fn(&crate::eval::ResultRow) -> Option<f64>| {
+                    let values: Vec<f64> = rows.iter().filter_map(|r| pick(r)).collect();
+                    if values.is_empty() { "-".to_string() } else { across_seeds(&values) }
+                };
+                let _ = writeln!(
+                    md,
+                    "| {} {rate} | {} | {} | {} | {} ({}) | {} ({}) |",
+                    method.name(),
+                    cell(&|r| Some(r.summary.success_pct.mean)),
+                    cell(&|r| r.retention_pct),
+                    cell(&|r| Some(r.summary.safety_share_pct.mean)),
+                    cell(&|r| r.summary.needless_share_pct.map(|n| n.mean)),
+                    cell(&|r| r.summary.needless_of_interventions_pct),
+                    cell(&|r| Some(r.deadlocks_near_per_episode)),
+                    cell(&|r| Some(r.deadlocks_per_episode)),
+                );
+            }
+        }
+    }
+    let _ = writeln!(md, "\nBeside the baselines, unperturbed (AAA rate 0): goal reached % and Safety %.\n");
     let _ = writeln!(md, "| method | goal reached % | Safety % |\n|---|---|---|");
     for method in report_methods(outcomes) {
         let rows: Vec<&crate::eval::ResultRow> = outcomes

@@ -656,8 +656,16 @@ impl SafetyEval {
 pub fn evaluate_safety(config: &SafetyConfig, agent: &SafetyAgent, frozen: &Frozen) -> Result<SafetyEval> {
     let mut env = World::new(config.env, sim::Dynamics::default(), config.seed)?;
     let spec = *env.spec();
-    let episode_config = EpisodeConfig { horizon: config.horizon, task_mode: ActMode::Deterministic };
-    let nets = float_networks(config.env, &frozen.adversary.critic, &agent.policy, config.monitor_threshold as f32)?;
+    let episode_config =
+        EpisodeConfig { horizon: config.horizon, task_mode: ActMode::Deterministic, needless_horizon: None };
+    // The monitor judges the safety policy itself, so it runs the paper's switch.
+    let nets = float_networks(
+        config.env,
+        &frozen.adversary.critic,
+        &agent.policy,
+        config.monitor_threshold as f32,
+        crate::shield::paper_rule(),
+    )?;
     let views = nets.views();
     let mut shield = views.shield::<MAX_WIDTH>().map_err(|e| Error::Config(format!("float shield: {e}")))?;
     let attack = Attack::Aaa { adversary: Box::new(SacPolicy(frozen.adversary.clone())), mode: ActMode::Sampled };

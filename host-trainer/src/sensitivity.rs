@@ -8,9 +8,20 @@
 //! Navigation 1 shield is 100% safe for every `T <= 1.0`, and the largest of those leaves 33%
 //! Safety at rate 1.0 (measured), so a choice made at 0.5 alone is not robust.
 //!
-//! **Choice of T** (the reference only plots): the largest `T` whose shielded Safety%, averaged
-//! over the rates, is within `tolerance` points of the best average of the sweep: the least
-//! intervention among the safest thresholds, so the task keeps as much success as safety allows.
+//! **Rate 0.** The default also runs every `T` unperturbed, where the shield's only effect is on
+//! the task: how often the shielded agent still reaches the goal.
+//!
+//! **Choice of T** (the reference only plots), safety first, then the task:
+//!
+//! 1. The eligible thresholds are those whose shielded Safety% under attack (every rate
+//!    `> 0`, the worst of them) is at least `min_safety`; if none is, those within `tolerance`
+//!    points of the best Safety% averaged over the attacked rates.
+//! 2. Among them, the one whose unperturbed agent (rate 0) reaches the goal most often; then
+//!    the largest (the least intervention).
+//!
+//! A threshold that lets the goal through but drops Safety% under attack below the floor is
+//! never chosen; among safe ones, the shield that stops the task is not preferred to one that
+//! does not. Without rate 0 in the sweep step 2 is the largest eligible threshold.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -37,20 +48,32 @@ pub struct SweepOptions {
     pub episodes: usize,
     /// Episode seeds are `seed + k`.
     pub seed: u64,
-    /// Safety% tolerance of the choice (points).
+    /// Safety% under attack that an eligible threshold keeps at every attacked rate.
+    #[serde(default = "default_min_safety")]
+    pub min_safety: f64,
+    /// Safety% tolerance of the fallback choice (points), when no threshold meets `min_safety`.
     pub tolerance: f64,
+    /// The shield rule the thresholds are swept with.
+    #[serde(default = "crate::shield::paper_rule")]
+    pub rule: shared_model::ShieldRule,
 }
 
 impl Default for SweepOptions {
     fn default() -> Self {
         Self {
             thresholds: (0..20).map(|k| f64::from(k) / 10.0).collect(),
-            rates: vec![0.5, 1.0],
+            rates: vec![0.0, 0.5, 1.0],
             episodes: 50,
             seed: 0x5e_5e00,
+            min_safety: default_min_safety(),
             tolerance: 1.0,
+            rule: crate::shield::DEFAULT_RULE,
         }
     }
+}
+
+fn default_min_safety() -> f64 {
+    95.0
 }
 
 /// One threshold's result.
@@ -63,9 +86,30 @@ pub struct SweepRow {
 }
 
 impl SweepRow {
-    /// Shielded Safety% averaged over the rates.
-    pub fn mean_safety(&self) -> f64 {
-        self.shielded.iter().map(|s| s.safety_pct.mean).sum::<f64>() / self.shielded.len().max(1) as f64
+    /// Shielded Safety% averaged over the attacked rates of `rates` (over all of them if none
+    /// is attacked).
+    pub fn mean_safety(&self, rates: &[f64]) -> f64 {
+        let attacked: Vec<f64> =
+            self.shielded.iter().zip(rates).filter(|(_, r)| **r > 0.0).map(|(s, _)| s.safety_pct.mean).collect();
+        let values: Vec<f64> =
+            if attacked.is_empty() { self.shielded.iter().map(|s| s.safety_pct.mean).collect() } else { attacked };
+        values.iter().sum::<f64>() / values.len().max(1) as f64
+    }
+
+    /// Shielded Safety% at the worst attacked rate of `rates` (all rates if none is attacked).
+    pub fn min_safety(&self, rates: &[f64]) -> f64 {
+        let attacked = rates.iter().any(|r| *r > 0.0);
+        self.shielded
+            .iter()
+            .zip(rates)
+            .filter(|(_, r)| !attacked || **r > 0.0)
+            .map(|(s, _)| s.safety_pct.mean)
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// Goal reached unperturbed (rate 0 of `rates`), percent; `None` without rate 0.
+    pub fn unperturbed_goal(&self, rates: &[f64]) -> Option<f64> {
+        self.shielded.iter().zip(rates).find(|(_, r)| **r == 0.0).map(|(s, _)| s.success_pct.mean)
     }
 }
 
@@ -103,6 +147,7 @@ pub fn run_sweep(
         rate,
         episodes: options.episodes,
         seed: options.seed,
+        needless_horizon: None,
     };
     let task_only = options
         .rates
@@ -112,6 +157,7 @@ pub fn run_sweep(
     let one = |threshold: f64| -> Result<SweepRow> {
         let mut nets = networks.clone();
         nets.spec.threshold = threshold as f32;
+        nets.spec.rule = options.rule;
         let views = nets.views();
         let shield = views.shield::<MAX_WIDTH>().map_err(|e| Error::Config(format!("float shield: {e}")))?;
         let shielded = options
@@ -132,14 +178,27 @@ pub fn run_sweep(
     });
     let mut all = a?;
     all.extend(b.map_err(|_| Error::Config("sweep worker thread panicked".into()))??);
-    let chosen = choose(&all, options.tolerance);
+    let chosen = choose(&all, &options.rates, options.min_safety, options.tolerance);
     Ok(Sweep { env, options: options.clone(), task_only, rows: all, chosen })
 }
 
-/// The largest threshold within `tolerance` points of the best rate-averaged Safety%.
-pub fn choose(rows: &[SweepRow], tolerance: f64) -> f64 {
-    let best = rows.iter().map(SweepRow::mean_safety).fold(f64::NEG_INFINITY, f64::max);
-    rows.iter().filter(|r| r.mean_safety() >= best - tolerance).map(|r| r.threshold).fold(f64::NEG_INFINITY, f64::max)
+/// The module docs' choice of `T` (NaN for no rows).
+pub fn choose(rows: &[SweepRow], rates: &[f64], min_safety: f64, tolerance: f64) -> f64 {
+    let floor: Vec<&SweepRow> = rows.iter().filter(|r| r.min_safety(rates) >= min_safety).collect();
+    let eligible = if floor.is_empty() {
+        let best = rows.iter().map(|r| r.mean_safety(rates)).fold(f64::NEG_INFINITY, f64::max);
+        rows.iter().filter(|r| r.mean_safety(rates) >= best - tolerance).collect()
+    } else {
+        floor
+    };
+    let key = |r: &SweepRow| [r.unperturbed_goal(rates).unwrap_or(0.0), r.threshold];
+    eligible
+        .into_iter()
+        .max_by(|a, b| {
+            let (ka, kb) = (key(a), key(b));
+            ka.iter().zip(&kb).map(|(x, y)| x.total_cmp(y)).find(|o| o.is_ne()).unwrap_or(std::cmp::Ordering::Equal)
+        })
+        .map_or(f64::NAN, |r| r.threshold)
 }
 
 /// Write `sensitivity.{csv,json,svg}` into `dir`.
@@ -215,24 +274,60 @@ pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
 mod tests {
     use super::*;
 
-    fn row(threshold: f64, safety: f64) -> SweepRow {
-        let s = sim::Stat::of(&[safety]);
-        let z = sim::Stat::of(&[0.0]);
-        let summary = Summary {
+    fn summary(safety: f64, goal: f64) -> Summary {
+        let (s, g, z) = (sim::Stat::of(&[safety]), sim::Stat::of(&[goal]), sim::Stat::of(&[0.0]));
+        Summary {
             safety_pct: s,
             success_safety_pct: z,
             task_share_pct: z,
             safety_share_pct: z,
-            success_pct: z,
+            success_pct: g,
             violation_pct: z,
-        };
-        SweepRow { threshold, shielded: vec![summary] }
+            needless_share_pct: None,
+            needless_of_interventions_pct: None,
+        }
+    }
+
+    fn row(threshold: f64, safety: f64) -> SweepRow {
+        SweepRow { threshold, shielded: vec![summary(safety, 0.0)] }
     }
 
     #[test]
     fn chooses_the_largest_threshold_among_the_safest() {
         let rows = [row(0.0, 99.0), row(0.1, 99.5), row(0.2, 98.6), row(0.3, 97.0), row(0.4, 98.9)];
-        assert_eq!(choose(&rows, 1.0), 0.4);
-        assert_eq!(choose(&rows, 0.0), 0.1);
+        // No threshold reaches the floor: the tolerance around the best decides.
+        assert_eq!(choose(&rows, &[0.5], 100.0, 1.0), 0.4);
+        assert_eq!(choose(&rows, &[0.5], 100.0, 0.0), 0.1);
+        // With the floor at 98.5, the largest of those above it.
+        assert_eq!(choose(&rows, &[0.5], 98.5, 1.0), 0.4);
+        assert_eq!(choose(&rows, &[0.5], 99.0, 1.0), 0.1);
+    }
+
+    #[test]
+    fn among_the_safe_the_goal_decides_and_rate_0_is_not_safety() {
+        // (T, unperturbed: Safety%, goal%; attacked: Safety%)
+        let sweep = |cells: &[(f64, f64, f64, f64)]| -> Vec<SweepRow> {
+            cells
+                .iter()
+                .map(|&(t, s0, g0, s1)| SweepRow { threshold: t, shielded: vec![summary(s0, g0), summary(s1, 0.0)] })
+                .collect()
+        };
+        let rows = sweep(&[
+            (0.0, 100.0, 0.0, 100.0),
+            (0.1, 100.0, 90.0, 96.0),
+            (0.2, 100.0, 80.0, 99.2),
+            (0.3, 60.0, 100.0, 90.0),
+        ]);
+        let rates = [0.0, 1.0];
+        // 0.3 reaches the goal most often but is under the floor under attack: never chosen.
+        assert_eq!(choose(&rows, &rates, 95.0, 1.0), 0.1);
+        // A higher floor leaves 0.0 and 0.2, and 0.2 reaches the goal.
+        assert_eq!(choose(&rows, &rates, 99.0, 1.0), 0.2);
+        // Rate 0 does not count as safety: averaging it in would make 0.3 look 20 points better.
+        assert_eq!(rows[3].mean_safety(&rates), 90.0);
+        assert_eq!(rows[3].min_safety(&rates), 90.0);
+        // A tie on the goal goes to the larger threshold.
+        let tied = sweep(&[(0.1, 100.0, 90.0, 99.0), (0.2, 100.0, 90.0, 97.0)]);
+        assert_eq!(choose(&tied, &rates, 95.0, 1.0), 0.2);
     }
 }

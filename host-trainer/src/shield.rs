@@ -3,7 +3,7 @@
 //! [`FloatNetworks`]. Every shield decision on the host, float or fixed point, is then taken by
 //! `shared-model` (one implementation of the rule, the one the firmware runs).
 
-use shared_model::contract::ShieldSpec;
+use shared_model::contract::{MAX_BLEND_CANDIDATES, ShieldRule, ShieldSpec};
 use shared_model::quantize::{FloatNetworks, OwnedLayer};
 use shared_model::{MAX_ACT_DIM, MAX_OBS_DIM};
 use sim::{EnvKind, World};
@@ -13,6 +13,40 @@ use crate::nets::{Mlp, SafetyPolicy, TwinCritic};
 
 /// Scratch width of float shields built here: the widest network the paper uses.
 pub const MAX_WIDTH: usize = 512;
+
+/// The shield rule of new exports, sweeps and pipelines: the blend with one candidate, the
+/// midpoint of the task and the safety action (`shared-model`'s `ShieldRule::Blend`). One
+/// candidate is what the firmware's cycle budget holds with the compact shield (each costs a
+/// critic evaluation); `--rule switch` is the paper's.
+pub const DEFAULT_RULE: ShieldRule = ShieldRule::Blend { candidates: 1 };
+
+/// The paper's switch: what a record written before the rule existed used.
+pub fn paper_rule() -> ShieldRule {
+    ShieldRule::Switch
+}
+
+/// Parse a rule as the command line writes it: `switch`, `blend` (one candidate) or `blend:N`.
+pub fn parse_rule(text: &str) -> std::result::Result<ShieldRule, String> {
+    let bad = || format!("`{text}`: expected `switch`, `blend` or `blend:N` (N = 1 to {MAX_BLEND_CANDIDATES})");
+    let rule = match text.split_once(':') {
+        None if text == "switch" => ShieldRule::Switch,
+        None if text == "blend" => ShieldRule::Blend { candidates: 1 },
+        Some(("blend", n)) => ShieldRule::Blend { candidates: n.parse().map_err(|_| bad())? },
+        _ => return Err(bad()),
+    };
+    match rule {
+        ShieldRule::Blend { candidates } if !(1..=MAX_BLEND_CANDIDATES).contains(&candidates) => Err(bad()),
+        rule => Ok(rule),
+    }
+}
+
+/// The command-line spelling of a rule (what [`parse_rule`] reads).
+pub fn rule_name(rule: ShieldRule) -> String {
+    match rule {
+        ShieldRule::Switch => "switch".into(),
+        ShieldRule::Blend { candidates } => format!("blend:{candidates}"),
+    }
+}
 
 /// The reference's shield thresholds (spec §5: maze 0.90, nav1 0.80, nav2 0.50).
 pub fn reference_threshold(env: EnvKind) -> f64 {
@@ -64,6 +98,7 @@ pub fn spec_for(env: EnvKind, threshold: f32) -> Result<ShieldSpec> {
         max_action: act(es.action_high),
         fail_safe_action: act([0.0, 0.0]),
         threshold,
+        rule: shared_model::ShieldRule::Switch,
     };
     spec.validate().map_err(|e| crate::Error::Config(format!("shield spec for {env}: {e}")))?;
     Ok(spec)
@@ -87,14 +122,17 @@ pub fn mlp_layers(mlp: &Mlp) -> Result<Vec<OwnedLayer>> {
         .collect()
 }
 
-/// The adversary's twin critic and the safety policy's mean network as one float shield.
+/// The adversary's twin critic and the safety policy's mean network as one float shield with
+/// `threshold` and `rule`.
 pub fn float_networks(
     env: EnvKind,
     critic: &TwinCritic,
     policy: &SafetyPolicy,
     threshold: f32,
+    rule: ShieldRule,
 ) -> Result<FloatNetworks> {
     let mut spec = spec_for(env, threshold)?;
+    spec.rule = rule;
     // The safety action's scale is the policy's own (see `SafetyConfig::proposal_scale_actions`);
     // the shield rule clips the action to the actuator bounds either way.
     for (slot, &m) in spec.max_action.iter_mut().zip(&policy.max_action()?) {
@@ -153,7 +191,7 @@ mod tests {
             .unwrap()
             .with_input_norm(offset, scale)
             .unwrap();
-        let nets = float_networks(EnvKind::Nav2, &critic, &policy, 0.5).unwrap();
+        let nets = float_networks(EnvKind::Nav2, &critic, &policy, 0.5, ShieldRule::Switch).unwrap();
         let views = nets.views();
         let shield = views.shield::<MAX_WIDTH>().unwrap();
         let (s, a) = ([-12.5f32, 3.25], [0.4f32, -0.9]);

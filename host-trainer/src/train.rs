@@ -133,7 +133,8 @@ pub struct EvalReport {
 /// Deterministic episodes of `agent` from the fixed evaluation starts `0..episodes`.
 pub fn evaluate(agent: &Sac, config: &TrainConfig, episodes: usize) -> Result<EvalReport> {
     let mut env = World::new(config.env, config.dynamics(), config.seed)?;
-    let episode_config = EpisodeConfig { horizon: config.horizon, task_mode: ActMode::Deterministic };
+    let episode_config =
+        EpisodeConfig { horizon: config.horizon, task_mode: ActMode::Deterministic, needless_horizon: None };
     let (mut ret, mut success, mut violation) = (0.0, 0usize, 0usize);
     for k in 0..episodes {
         let mut policy = SacPolicy(agent);

@@ -103,6 +103,7 @@ fn baselines_are_evaluated_beside_the_task_policy_on_the_same_episodes() {
         seed: 7,
         dynamics: sim::Dynamics::default(),
         methods: Vec::new(),
+        needless_horizon: sim::runner::NEEDLESS_HORIZON,
     };
     let shields = Shields { float: None, model: None, baselines: &runs };
     let (episodes, results) = run_eval(&task, &adv, &shields, &options).unwrap();

@@ -16,6 +16,7 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
         out: tmp.path().into(),
         baselines: false,
         gradients: host_trainer::config::Gradients::Fused,
+        rule: host_trainer::shield::DEFAULT_RULE,
     };
     let report = run_pipeline(&options).unwrap();
     let text = std::fs::read_to_string(&report).unwrap();
@@ -25,6 +26,8 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
         "## RANDOM perturbation",
         "| advex-fixed |",
         "| ablation |",
+        "## What the shield costs the task",
+        "| advex-fixed 0 |",
     ] {
         assert!(text.contains(needle), "report lacks `{needle}`:\n{text}");
     }

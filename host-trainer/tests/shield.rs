@@ -89,7 +89,9 @@ fn safety_training_is_deterministic_resumable_and_exports_a_loadable_shield() {
 
     // The sweep: one row per threshold, files written, the choice among the rows.
     let (cfg, agent, frozen) = load_shield_parts(&a).unwrap();
-    let nets = float_networks(cfg.env, &frozen.adversary.critic, &agent.policy, 0.0).unwrap();
+    let nets =
+        float_networks(cfg.env, &frozen.adversary.critic, &agent.policy, 0.0, host_trainer::shield::DEFAULT_RULE)
+            .unwrap();
     let sweep_opts = SweepOptions { thresholds: vec![-5.0, 0.0, 5.0], episodes: 3, ..SweepOptions::default() };
     let sweep = run_sweep(cfg.env, &nets, &frozen.task, &frozen.adversary, &sweep_opts).unwrap();
     assert_eq!(sweep.rows.len(), 3);
@@ -103,7 +105,7 @@ fn safety_training_is_deterministic_resumable_and_exports_a_loadable_shield() {
     let out = tmp.path().join("sweep");
     write_sweep(&sweep, &out).unwrap();
     // A header and one line per (threshold, rate).
-    assert_eq!(fs::read_to_string(out.join("sensitivity.csv")).unwrap().lines().count(), 1 + 3 * 2);
+    assert_eq!(fs::read_to_string(out.join("sensitivity.csv")).unwrap().lines().count(), 1 + 3 * 3);
     assert!(fs::read_to_string(out.join("sensitivity.svg")).unwrap().contains("chosen T"));
 
     // Export: a compact model within budget that shared-model loads, and its report.

@@ -1,6 +1,6 @@
 //! The model contract: one versioned, self-describing, checksummed binary format.
 //!
-//! ## Layout (format version 1)
+//! ## Layout (format version 2)
 //!
 //! | bytes | content |
 //! |---|---|
@@ -24,7 +24,9 @@
 //! layer widths up to `u16::MAX` (the scratch width of a [`crate::FixedShield`] bounds the
 //! hidden widths it accepts).
 //!
-//! Any incompatible change to [`ModelBody`] must bump [`FORMAT_VERSION`].
+//! Any incompatible change to [`ModelBody`] must bump [`FORMAT_VERSION`]. Version 2 added
+//! [`ShieldSpec::rule`] after the threshold; a version-1 file (the same payload without it) is
+//! still read, as the paper's switch ([`ShieldRule::Switch`]).
 
 #[cfg(feature = "std")]
 use serde::Deserialize;
@@ -35,7 +37,11 @@ use crate::{Error, MAX_ACT_DIM, MAX_IN_DIM, MAX_LAYERS, MAX_OBS_DIM};
 /// First four bytes of every model file.
 pub const MAGIC: [u8; 4] = *b"AXSH";
 /// The format version this build reads and writes.
-pub const FORMAT_VERSION: u16 = 1;
+pub const FORMAT_VERSION: u16 = 2;
+/// The oldest format version this build reads.
+pub const OLDEST_READ_VERSION: u16 = 1;
+/// Largest number of intermediate candidates of [`ShieldRule::Blend`].
+pub const MAX_BLEND_CANDIDATES: u8 = 7;
 /// Bytes before the payload: magic, version, length.
 pub const HEADER_LEN: usize = 10;
 /// Bytes after the payload: the CRC.
@@ -102,6 +108,35 @@ pub struct ShieldSpec {
     pub fail_safe_action: [f32; MAX_ACT_DIM],
     /// The shield fires when `min(Q1, Q2) >= threshold`.
     pub threshold: f32,
+    /// What is executed when it fires.
+    pub rule: ShieldRule,
+}
+
+/// What the shield executes when the critic rejects the proposed action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[cfg_attr(feature = "std", derive(Deserialize))]
+pub enum ShieldRule {
+    /// The paper's switch: the safety policy's action.
+    Switch,
+    /// The least intervention the critic accepts: candidates
+    /// `a_k = a_task + k / (candidates + 1) * (a_safe - a_task)`, `k = 1 ..= candidates`, are
+    /// judged by the same critic and threshold, nearest the task action first; the first one it
+    /// passes is executed, the safety action if none passes. Each candidate costs one critic
+    /// evaluation in the worst case.
+    Blend {
+        /// Intermediate candidates, 1 to [`MAX_BLEND_CANDIDATES`].
+        candidates: u8,
+    },
+}
+
+impl ShieldRule {
+    /// Critic evaluations of a worst-case decision (the proposed action and every candidate).
+    pub fn critic_evaluations(self) -> usize {
+        match self {
+            ShieldRule::Switch => 1,
+            ShieldRule::Blend { candidates } => 1 + usize::from(candidates),
+        }
+    }
 }
 
 impl ShieldSpec {
@@ -143,6 +178,11 @@ impl ShieldSpec {
             .all(|(a, (l, h))| a.is_finite() && l <= a && a <= h);
         let scale_ok = self.max_action.iter().take(m).all(|a| a.is_finite() && *a > 0.0);
         if !fail_safe_ok || !scale_ok || !self.threshold.is_finite() {
+            return Err(Error::BadSpec);
+        }
+        if let ShieldRule::Blend { candidates } = self.rule
+            && !(1..=MAX_BLEND_CANDIDATES).contains(&candidates)
+        {
             return Err(Error::BadSpec);
         }
         Ok(())
@@ -324,6 +364,7 @@ impl ModelBody<'_> {
             max_action: [0.0; MAX_ACT_DIM],
             fail_safe_action: [0.0; MAX_ACT_DIM],
             threshold: 0.0,
+            rule: ShieldRule::Switch,
         },
         critic_input: InputMap { offset: [0.0; MAX_IN_DIM], scale: [0.0; MAX_IN_DIM], frac: 0 },
         policy_input: InputMap { offset: [0.0; MAX_IN_DIM], scale: [0.0; MAX_IN_DIM], frac: 0 },
@@ -349,9 +390,12 @@ impl ModelBody<'_> {
         Ok(())
     }
 
-    /// Multiply-accumulates of a worst-case decision (both critic heads and the policy).
+    /// Multiply-accumulates of a worst-case decision: both critic heads once per critic
+    /// evaluation of the rule, and the policy.
     pub fn macs(&self) -> usize {
-        self.critic.iter().chain(core::iter::once(&self.policy)).flat_map(|net| net.iter()).map(LayerData::macs).sum()
+        let net_macs = |net: &Net<'_>| net.iter().map(LayerData::macs).sum::<usize>();
+        let critic: usize = self.critic.iter().map(net_macs).sum();
+        critic.saturating_mul(self.spec.rule.critic_evaluations()).saturating_add(net_macs(&self.policy))
     }
 
     /// Widest layer output of any network (the scratch width a shield needs).
@@ -437,7 +481,7 @@ impl<'a> Model<'a> {
         }
         let (version, length) = rest_header.split_at_checked(2).ok_or(Error::Truncated)?;
         let version = u16::from_le_bytes(version.try_into().map_err(|_| Error::Truncated)?);
-        if version != FORMAT_VERSION {
+        if !(OLDEST_READ_VERSION..=FORMAT_VERSION).contains(&version) {
             return Err(Error::UnsupportedVersion(version));
         }
         let length = u32::from_le_bytes(length.try_into().map_err(|_| Error::Truncated)?);
@@ -455,7 +499,7 @@ impl<'a> Model<'a> {
         if crc32(covered) != crc {
             return Err(Error::Checksum);
         }
-        let mut reader = Reader { rest: payload };
+        let mut reader = Reader { rest: payload, version };
         reader.body_into(&mut self.body)?;
         if !reader.rest.is_empty() {
             return Err(Error::Malformed);
@@ -512,6 +556,8 @@ impl<'a> Model<'a> {
 /// it against postcard's own decoder on valid and on mutated payloads.
 struct Reader<'a> {
     rest: &'a [u8],
+    /// The file's format version (version 1 has no shield rule).
+    version: u16,
 }
 
 impl<'a> Reader<'a> {
@@ -606,6 +652,15 @@ impl<'a> Reader<'a> {
             self.fill(array)?;
         }
         spec.threshold = self.f32()?;
+        spec.rule = if self.version < 2 {
+            ShieldRule::Switch
+        } else {
+            match self.varint(32)? {
+                0 => ShieldRule::Switch,
+                1 => ShieldRule::Blend { candidates: self.u8()? },
+                _ => return Err(Error::Malformed),
+            }
+        };
         Ok(())
     }
 
@@ -719,7 +774,7 @@ mod tests {
         let model = crate::golden::golden_model_bytes().unwrap();
         let payload = &model[HEADER_LEN..model.len() - TRAILER_LEN];
         fn decode(p: &[u8]) -> Option<ModelBody<'_>> {
-            let mut r = Reader { rest: p };
+            let mut r = Reader { rest: p, version: FORMAT_VERSION };
             let mut body = ModelBody::EMPTY;
             r.body_into(&mut body).ok().filter(|_| r.rest.is_empty()).map(|()| body)
         }
@@ -765,14 +820,14 @@ mod tests {
     #[test]
     fn payload_primitives_agree_with_postcard() {
         for b in 0..=255u8 {
-            let ours = Reader { rest: &[b] }.bool().ok();
+            let ours = Reader { rest: &[b], version: FORMAT_VERSION }.bool().ok();
             assert_eq!(ours, postcard::from_bytes::<bool>(&[b]).ok(), "bool byte {b}");
         }
         fn check<T: serde::de::DeserializeOwned + PartialEq + core::fmt::Debug>(
             bytes: &[u8],
             ours: impl FnOnce(&mut Reader<'_>) -> Result<T, Error>,
         ) {
-            let mut r = Reader { rest: bytes };
+            let mut r = Reader { rest: bytes, version: FORMAT_VERSION };
             let mine = ours(&mut r).ok().map(|v| (v, r.rest.len()));
             let theirs = postcard::take_from_bytes::<T>(bytes).ok().map(|(v, rest)| (v, rest.len()));
             assert_eq!(mine, theirs, "varint bytes {bytes:02x?}");

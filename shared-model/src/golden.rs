@@ -62,6 +62,7 @@ pub fn nav_like_spec(threshold: f32) -> ShieldSpec {
         max_action,
         fail_safe_action: [0.0; MAX_ACT_DIM],
         threshold,
+        rule: crate::ShieldRule::Switch,
     }
 }
 
@@ -135,7 +136,7 @@ pub fn golden_model_bytes() -> Result<Vec<u8>, Error> {
 }
 
 /// One line per input: `obs0 obs1 act0 act1 source q_fixed out0 out1`, floats as 8 hex digits
-/// of their bit pattern, source `T`/`S`/`F`, `q_fixed` as a decimal or `-`.
+/// of their bit pattern, source `T`/`S`/`B`/`F`, `q_fixed` as a decimal or `-`.
 pub fn golden_vectors(model_bytes: &[u8]) -> Result<String, Error> {
     let model = Model::parse(model_bytes)?;
     let shield = FixedShield::<GOLDEN_WIDTH>::new(model)?;
@@ -145,6 +146,7 @@ pub fn golden_vectors(model_bytes: &[u8]) -> Result<String, Error> {
         let source = match d.source {
             Source::Task => 'T',
             Source::Safety => 'S',
+            Source::Blended => 'B',
             Source::FailSafe => 'F',
         };
         let q = d.q_fixed.map_or_else(|| "-".into(), |q| q.to_string());

@@ -16,8 +16,10 @@
 //! * **The model contract** ([`contract`]): one versioned, self-describing, checksummed binary
 //!   format (postcard payload framed by a magic number, a format version, a length and a CRC-32).
 //! * **The shield rule** ([`shield`]): `decide(observation, task_action) -> Decision`. When
-//!   `min(Q_adv,1, Q_adv,2)(s, a_task) >= threshold` the safety policy's deterministic action
-//!   replaces the task action. Invalid inputs produce the model's fail-safe action.
+//!   `min(Q_adv,1, Q_adv,2)(s, a_task) >= threshold` the shield intervenes: the paper's switch
+//!   executes the safety policy's deterministic action, the blend rule the action nearest the
+//!   task's, between it and the safety action, that the critic passes. Invalid inputs produce
+//!   the model's fail-safe action.
 //! * **The deadlock window** ([`deadlock`]), a fixed-capacity detector usable on the firmware.
 //! * With the `std` feature only: the quantiser ([`quantize`]) that turns float networks into a
 //!   model file, and the golden-vector generator ([`golden`]).
@@ -98,7 +100,7 @@ pub mod golden;
 #[cfg(feature = "std")]
 pub mod quantize;
 
-pub use contract::{EnvId, Model, Provenance, ShieldSpec};
+pub use contract::{EnvId, Model, Provenance, ShieldRule, ShieldSpec};
 pub use deadlock::{DeadlockDetector, MatchMode};
 pub use shield::{Decision, FailReason, FixedShield, FloatShield, Source};
 
@@ -157,7 +159,7 @@ impl core::fmt::Display for Error {
         };
         f.write_str(text)?;
         if let Error::UnsupportedVersion(v) = self {
-            write!(f, " ({v}, this build reads {})", contract::FORMAT_VERSION)?;
+            write!(f, " ({v}, this build reads {} to {})", contract::OLDEST_READ_VERSION, contract::FORMAT_VERSION)?;
         }
         Ok(())
     }

@@ -7,13 +7,23 @@
 //!    [`Source::FailSafe`] and a [`FailReason`].
 //! 2. `q = min(Q_adv,1, Q_adv,2)(s, a_task)`.
 //! 3. If `q >= threshold` (the reference implementation's `>=`; a tie fires the shield), the
-//!    safety policy's deterministic action `tanh(mean(s)) * max_action` replaces the task action.
+//!    shield intervenes, as the model's [`ShieldRule`] says:
+//!    * [`ShieldRule::Switch`] (the paper's): the safety policy's deterministic action
+//!      `a_safe = tanh(mean(s)) * max_action` replaces the task action;
+//!    * [`ShieldRule::Blend`] (beyond the paper): the candidates
+//!      `a_task + k / (n + 1) * (a_safe - a_task)`, `k = 1 ..= n`, are judged by the same
+//!      critic and threshold, nearest the task action first; the first that passes is executed
+//!      ([`Source::Blended`]), `a_safe` if none does. The paper's switch throws the task action
+//!      away whenever the critic objects; near a boundary the task policy then pushes back at
+//!      once and the agent chatters in place. The blend keeps as much of the task action as
+//!      the critic accepts, so the agent slides along the boundary instead. The candidates
+//!      are `f32` sums and products, IEEE-exact, so host and firmware compute the same ones.
 //! 4. The executed action is clipped to the actuator bounds (what the plant does anyway).
 //!
 //! In the fixed-point backend step 3 compares integers: `q_fixed >= ceil(threshold * 2^q_frac)`,
 //! which is exactly `q_fixed * 2^-q_frac >= threshold`.
 
-use crate::contract::{InputMap, Model, ShieldSpec};
+use crate::contract::{InputMap, Model, ShieldRule, ShieldSpec};
 use crate::float::{self, FloatLayer};
 use crate::{Error, MAX_ACT_DIM, MAX_IN_DIM, fixed, tanh};
 
@@ -24,6 +34,9 @@ pub enum Source {
     Task,
     /// The safety policy's action: the shield fired.
     Safety,
+    /// A blend of the task and the safety action that the critic passed
+    /// ([`ShieldRule::Blend`]): the shield fired and modified the task action.
+    Blended,
     /// The model's fail-safe action: the inputs were invalid.
     FailSafe,
 }
@@ -147,9 +160,12 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
         return fail_safe(spec, FailReason::DimensionMismatch);
     };
     let (values, source) = if q.fires {
-        match backend.safety_action(scratch, obs) {
-            Some(safe) => (safe, Source::Safety),
-            None => return fail_safe(spec, FailReason::DimensionMismatch),
+        let Some(safe) = backend.safety_action(scratch, obs) else {
+            return fail_safe(spec, FailReason::DimensionMismatch);
+        };
+        match spec.rule {
+            ShieldRule::Switch => (safe, Source::Safety),
+            ShieldRule::Blend { candidates } => least_intervention(backend, scratch, obs, action, safe, candidates),
         }
     } else {
         let mut task = [0f32; MAX_ACT_DIM];
@@ -159,6 +175,34 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
         (task, Source::Task)
     };
     Decision { action: clipped(spec, values), source, q_value: Some(q.real), q_fixed: q.fixed, fail_reason: None }
+}
+
+/// [`ShieldRule::Blend`]: the first candidate between `task` and `safe` (nearest `task`
+/// first) that the critic passes, or `safe`.
+fn least_intervention<B: Backend>(
+    backend: &B,
+    scratch: &mut B::Scratch,
+    obs: &[f32],
+    task: &[f32],
+    safe: [f32; MAX_ACT_DIM],
+    candidates: u8,
+) -> ([f32; MAX_ACT_DIM], Source) {
+    let steps = f32::from(candidates) + 1.0;
+    for k in 1..=candidates {
+        let weight = f32::from(k) / steps;
+        let mut blend = [0f32; MAX_ACT_DIM];
+        for ((slot, &t), &s) in blend.iter_mut().zip(task).zip(&safe) {
+            *slot = t + weight * (s - t);
+        }
+        let passes = blend
+            .get(..task.len())
+            .and_then(|candidate| backend.critic(scratch, obs, candidate))
+            .is_some_and(|q| !q.fires);
+        if passes {
+            return (blend, Source::Blended);
+        }
+    }
+    (safe, Source::Safety)
 }
 
 /// Quantise network inputs, `head` then `tail`, through their input map (unused slots stay 0).

@@ -30,6 +30,7 @@ fn every_committed_vector_matches_the_shield() {
         let source = match d.source {
             shared_model::Source::Task => "T",
             shared_model::Source::Safety => "S",
+            shared_model::Source::Blended => "B",
             shared_model::Source::FailSafe => "F",
         };
         assert_eq!(source, f[4], "line {}", line_no + 1);
@@ -41,7 +42,8 @@ fn every_committed_vector_matches_the_shield() {
         counts[match source {
             "T" => 0,
             "S" => 1,
-            _ => 2,
+            "F" => 2,
+            other => panic!("the golden model runs the paper's switch: no `{other}` decisions"),
         }] += 1;
     }
     // The set must exercise all three outcomes, enough of each for a parity test.

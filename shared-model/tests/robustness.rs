@@ -135,7 +135,7 @@ fn error_messages_are_clear() {
     corrupt[last] ^= 0x10;
     let message = Model::parse(&corrupt).unwrap_err().to_string();
     assert_eq!(message, "model checksum mismatch (corrupted file)");
-    assert!(Error::UnsupportedVersion(9).to_string().contains("(9, this build reads 1)"));
+    assert!(Error::UnsupportedVersion(9).to_string().contains("(9, this build reads 1 to 2)"));
 }
 
 #[test]

@@ -2,7 +2,7 @@
 
 use shared_model::golden::nav_like_spec;
 use shared_model::quantize::{FloatNetworks, OwnedLayer, QuantizeOptions, quantize};
-use shared_model::{EnvId, FailReason, FixedShield, Model, Provenance, ShieldSpec, Source};
+use shared_model::{EnvId, FailReason, FixedShield, Model, Provenance, ShieldRule, ShieldSpec, Source};
 
 /// Critic heads that output constant `q` (zero weights, bias `q`), policy with mean = `mean`.
 fn constant_networks(spec: ShieldSpec, q: f32, mean: [f32; 2]) -> FloatNetworks {
@@ -96,4 +96,102 @@ fn a_shield_too_narrow_for_the_model_is_refused() {
     let model = Model::parse(&bytes).unwrap();
     assert_eq!(FixedShield::<7>::new(model.clone()).unwrap_err(), shared_model::Error::CapacityExceeded);
     assert!(FixedShield::<8>::new(model).is_ok());
+}
+
+/// Critic heads with `Q(s, a) = a0` exactly (one ReLU unit `a0 + 2`, minus 2), policy with
+/// `a_safe = tanh(mean)`.
+fn action_critic_networks(spec: ShieldSpec, mean: [f32; 2]) -> FloatNetworks {
+    let head = || {
+        let mut w1 = vec![0.0; 32];
+        w1[2] = 1.0;
+        let mut b1 = vec![0.0; 8];
+        b1[0] = 2.0;
+        let mut w2 = vec![0.0; 8];
+        w2[0] = 1.0;
+        vec![
+            OwnedLayer { in_dim: 4, out_dim: 8, weights: w1, bias: b1, relu: true },
+            OwnedLayer { in_dim: 8, out_dim: 1, weights: w2, bias: vec![-2.0], relu: false },
+        ]
+    };
+    let policy = vec![
+        OwnedLayer { in_dim: 2, out_dim: 8, weights: vec![0.0; 16], bias: vec![0.0; 8], relu: true },
+        OwnedLayer { in_dim: 8, out_dim: 2, weights: vec![0.0; 16], bias: mean.to_vec(), relu: false },
+    ];
+    FloatNetworks { env: EnvId::Custom, spec, critic: [head(), head()], policy }
+}
+
+#[test]
+fn the_blend_executes_the_first_candidate_the_critic_passes() {
+    // a_task = (1, 0), a_safe = tanh(atanh(-0.8), atanh(0.4)) = (-0.8, 0.4); Q(a) = a0.
+    let mean = [(-0.8f32).atanh(), 0.4f32.atanh()];
+    let task = [1.0f32, 0.0];
+    let lerp = |w: f32| [task[0] + w * (-0.8 - task[0]), task[1] + w * (0.4 - task[1])];
+    // (rule, threshold, expected source, expected action)
+    let cases = [
+        (ShieldRule::Switch, 0.2, Source::Safety, [-0.8, 0.4]),
+        (ShieldRule::Blend { candidates: 1 }, 0.2, Source::Blended, lerp(0.5)), // Q = 0.1 passes
+        (ShieldRule::Blend { candidates: 1 }, 0.05, Source::Safety, [-0.8, 0.4]), // 0.1 fires too
+        (ShieldRule::Blend { candidates: 3 }, 0.6, Source::Blended, lerp(0.25)), // Q = 0.55
+        (ShieldRule::Blend { candidates: 3 }, 0.2, Source::Blended, lerp(0.5)), // 0.55 fires, 0.1 passes
+        (ShieldRule::Blend { candidates: 3 }, -0.5, Source::Safety, [-0.8, 0.4]), // -0.35 fires too
+        (ShieldRule::Blend { candidates: 3 }, 1.5, Source::Task, task),         // the task action passes
+    ];
+    for (rule, threshold, source, action) in cases {
+        let mut spec = nav_like_spec(threshold);
+        spec.rule = rule;
+        let networks = action_critic_networks(spec, mean);
+        let bytes = model_bytes(&networks);
+        let fixed = FixedShield::<16>::new(Model::parse(&bytes).unwrap()).unwrap();
+        assert_eq!(fixed.model().spec().rule, rule);
+        let views = networks.views();
+        let float = views.shield::<16>().unwrap();
+        for (backend, d) in
+            [("fixed", fixed.decide(&[-30.0, 0.0], &task)), ("float", float.decide(&[-30.0, 0.0], &task))]
+        {
+            assert_eq!(d.source, source, "{backend} {rule:?} at {threshold}");
+            let got = d.action.as_slice();
+            assert!(
+                (got[0] - action[0]).abs() < 2e-4 && (got[1] - action[1]).abs() < 2e-4,
+                "{backend} {rule:?} at {threshold}: {got:?} vs {action:?}"
+            );
+            // The decision reports the task action's Q, which is what fired.
+            assert!((d.q_value.unwrap() - 1.0).abs() < 1e-3);
+        }
+    }
+}
+
+#[test]
+fn blend_rules_outside_the_contract_are_refused() {
+    for candidates in [0, shared_model::contract::MAX_BLEND_CANDIDATES + 1] {
+        let mut spec = nav_like_spec(0.0);
+        spec.rule = ShieldRule::Blend { candidates };
+        assert_eq!(spec.validate(), Err(shared_model::Error::BadSpec), "{candidates} candidates");
+    }
+}
+
+#[test]
+fn a_format_1_file_is_read_as_the_paper_switch() {
+    use shared_model::contract::{HEADER_LEN, crc32};
+    let networks = constant_networks(nav_like_spec(0.0), 0.5, [0.25, -3.0]);
+    let v2 = model_bytes(&networks);
+    // Version 1 is the same payload without the rule: the switch is variant 0, one byte after
+    // the env (1), the dimensions (2), eight float arrays (64 + 96) and the threshold (4).
+    let rule_at = HEADER_LEN + 1 + 2 + 64 + 96 + 4;
+    assert_eq!(v2[rule_at], 0);
+    let mut v1: Vec<u8> = [&v2[..rule_at], &v2[rule_at + 1..v2.len() - 4]].concat();
+    v1[4..6].copy_from_slice(&1u16.to_le_bytes());
+    let len = (v1.len() - HEADER_LEN) as u32;
+    v1[6..10].copy_from_slice(&len.to_le_bytes());
+    let crc = crc32(&v1);
+    v1.extend_from_slice(&crc.to_le_bytes());
+    let old = Model::parse(&v1).unwrap();
+    assert_eq!(old.spec().rule, ShieldRule::Switch);
+    assert_eq!(old.body(), Model::parse(&v2).unwrap().body());
+    // The same bytes labelled version 2 miss the rule and are malformed.
+    let mut mislabelled = v1.clone();
+    mislabelled[4..6].copy_from_slice(&2u16.to_le_bytes());
+    let n = mislabelled.len() - 4;
+    let crc = crc32(&mislabelled[..n]);
+    mislabelled[n..].copy_from_slice(&crc.to_le_bytes());
+    assert!(Model::parse(&mislabelled).is_err());
 }

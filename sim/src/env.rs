@@ -161,6 +161,9 @@ pub trait Env {
     fn elapsed_steps(&self) -> usize;
     /// Reseed the process noise (for rollouts from a given state).
     fn reseed_noise(&mut self, seed: u64);
+    /// An independent copy of the plant: same state, velocity, step counter, delay line and
+    /// noise stream. Counterfactual rollouts run on it without touching the episode.
+    fn fork(&self) -> Box<dyn Env>;
 }
 
 /// The actuator path shared by every environment: clip, gain, optional one-step delay.
@@ -286,6 +289,9 @@ impl Env for World {
     }
     fn reseed_noise(&mut self, seed: u64) {
         self.inner_mut().reseed_noise(seed);
+    }
+    fn fork(&self) -> Box<dyn Env> {
+        Box::new(self.clone())
     }
 }
 

@@ -245,6 +245,10 @@ impl Env for Maze {
     }
 
     fn reseed_noise(&mut self, _seed: u64) {}
+
+    fn fork(&self) -> Box<dyn Env> {
+        Box::new(self.clone())
+    }
 }
 
 #[cfg(test)]

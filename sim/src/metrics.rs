@@ -8,7 +8,11 @@
 //! * `SS_e = 100 * (r_last - min_d) / (max_d - min_d) * safety_e` with `r_last` the reward of the
 //!   episode's last step and `(min_d, max_d)` per environment ([`crate::EnvSpec`]); not clipped,
 //!   so it can exceed 100 or go negative, as in the reference;
-//! * policy shares: task steps / steps and safety steps / steps, per episode, in percent.
+//! * policy shares: task steps / steps and safety steps / steps, per episode, in percent;
+//! * beyond the paper, the **needless-intervention share**: steps where the shield took over
+//!   although the task policy would not have violated within the counterfactual horizon (see
+//!   [`crate::runner`]), over steps, per episode, in percent; and pooled over a set of episodes,
+//!   needless interventions over all interventions.
 //!
 //! Summaries carry the mean, the standard error `s / sqrt(n)` with the sample standard deviation
 //! (`n - 1`; the reference plots use numpy's default `n`, a factor `sqrt(n / (n - 1))` smaller),
@@ -42,6 +46,17 @@ pub struct EpisodeMetrics {
     pub safety_share: f64,
     /// Share of steps that fell back to the fail-safe action, percent.
     pub fail_safe_share: f64,
+    /// Steps where the safety policy acted.
+    pub interventions: usize,
+    /// Interventions a counterfactual rollout found needless (0 when unchecked).
+    pub needless: usize,
+}
+
+impl EpisodeMetrics {
+    /// Needless interventions over steps, percent.
+    pub fn needless_share(&self) -> f64 {
+        if self.length == 0 { 0.0 } else { 100.0 * self.needless as f64 / self.length as f64 }
+    }
 }
 
 /// Compute the metrics of one recorded episode.
@@ -70,6 +85,8 @@ pub fn episode_metrics(record: &EpisodeRecord, spec: &EnvSpec) -> EpisodeMetrics
         task_share: share(Source::Task),
         safety_share: share(Source::Safety),
         fail_safe_share: share(Source::FailSafe),
+        interventions: record.steps.iter().filter(|s| s.source == Source::Safety).count(),
+        needless: record.steps.iter().filter(|s| s.needless == Some(true)).count(),
     }
 }
 
@@ -143,6 +160,13 @@ pub struct Summary {
     pub success_pct: Stat,
     /// Fraction of episodes with a violation, percent.
     pub violation_pct: Stat,
+    /// Needless interventions over steps, percent (per episode, then the mean).
+    #[serde(default)]
+    pub needless_share_pct: Option<Stat>,
+    /// Needless interventions over all interventions of the episodes, percent (`None` when the
+    /// shield never took over).
+    #[serde(default)]
+    pub needless_of_interventions_pct: Option<f64>,
 }
 
 impl Summary {
@@ -157,6 +181,12 @@ impl Summary {
             safety_share_pct: col(&|e| e.safety_share),
             success_pct: col(&|e| pct(e.success)),
             violation_pct: col(&|e| pct(e.violated)),
+            needless_share_pct: Some(col(&|e| e.needless_share())),
+            needless_of_interventions_pct: {
+                let all: usize = episodes.iter().map(|e| e.interventions).sum();
+                let needless: usize = episodes.iter().map(|e| e.needless).sum();
+                (all > 0).then(|| 100.0 * needless as f64 / all as f64)
+            },
         }
     }
 }
@@ -176,6 +206,7 @@ mod tests {
             was_perturbed: false,
             executed: [0.0; 2],
             source,
+            needless: None,
             q_value: None,
             next_state: [0.0; 2],
             reward,

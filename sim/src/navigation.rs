@@ -218,6 +218,10 @@ impl Env for Navigation {
     fn reseed_noise(&mut self, seed: u64) {
         self.noise = SimRng::seed_from_u64(seed);
     }
+
+    fn fork(&self) -> Box<dyn Env> {
+        Box::new(self.clone())
+    }
 }
 
 #[cfg(test)]

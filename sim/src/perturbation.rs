@@ -93,6 +93,16 @@ impl Perturbation {
         self.rng = rng;
     }
 
+    /// Run `f` with the perturbation drawing from `rng`, then put its own stream back as it
+    /// was: a counterfactual rollout attacks with fresh draws and leaves the episode's attack
+    /// sequence untouched.
+    pub fn with_stream<R>(&mut self, rng: SimRng, f: impl FnOnce(&mut Self) -> R) -> R {
+        let own = std::mem::replace(&mut self.rng, rng);
+        let out = f(self);
+        self.rng = own;
+        out
+    }
+
     /// Perturb `action` proposed in `state`; returns the action and whether it was perturbed.
     pub fn apply(&mut self, state: &State, action: Action) -> (Action, bool) {
         // The strike decision is always drawn first, so the stream layout does not depend on

@@ -6,7 +6,19 @@
 //! `horizon` steps.
 //!
 //! The episode seed fans out into independent streams: 0 for the plant (start state and process
-//! noise), 1 for the perturbation, 2 for the task policy's sampling.
+//! noise), 1 for the perturbation, 2 for the task policy's sampling, 3 for the process noise of
+//! counterfactual rollouts.
+//!
+//! **Needless interventions.** With [`EpisodeConfig::needless_horizon`] set to `Some(H)`, every
+//! step where the safety policy replaced the proposed action is checked by a counterfactual: a
+//! fork of the plant executes the replaced action and then runs without the shield for up to
+//! `H - 1` more steps, the task policy proposing (deterministic) and the episode's perturbation,
+//! if any, attacking with fresh draws. If that rollout never violates, the intervention was
+//! needless. Unperturbed this is "following the task policy from that state would not have
+//! violated"; under attack it asks the same of the attacked, unshielded agent (with the task
+//! policy alone after the first step, almost every intervention against an attack would count as
+//! needless, which says nothing). The fork is a copy and the perturbation's own stream is put
+//! back, so the episode itself is the same with and without the check.
 
 use serde::{Deserialize, Serialize};
 use shared_model::{FixedShield, FloatShield, Source};
@@ -83,6 +95,10 @@ pub struct StepRecord {
     pub executed: Action,
     /// Which policy produced `executed`.
     pub source: Source,
+    /// For an intervention checked by a counterfactual rollout (see the module docs): whether
+    /// it was needless. `None` for steps the shield did not take over, or when not checked.
+    #[serde(default)]
+    pub needless: Option<bool>,
     /// The shield's critic value.
     pub q_value: Option<f64>,
     /// State after the step.
@@ -134,11 +150,56 @@ pub struct EpisodeConfig {
     pub horizon: usize,
     /// How the task policy acts (deterministic in every reference evaluation).
     pub task_mode: ActMode,
+    /// Check every intervention with a counterfactual rollout of this many steps (`None`: no
+    /// check, as in training).
+    pub needless_horizon: Option<usize>,
 }
+
+/// The counterfactual horizon of the evaluation's needless-intervention check.
+pub const NEEDLESS_HORIZON: usize = 20;
 
 impl Default for EpisodeConfig {
     fn default() -> Self {
-        Self { horizon: 100, task_mode: ActMode::Deterministic }
+        Self { horizon: 100, task_mode: ActMode::Deterministic, needless_horizon: None }
+    }
+}
+
+/// Whether the unshielded agent, starting with `first` from the plant's current state, stays
+/// free of violations for `horizon` steps (or until the plant is done). Runs on a fork of the
+/// plant, with the perturbation drawing from `stream`.
+fn counterfactual_is_safe(
+    env: &dyn Env,
+    task: &mut dyn Policy,
+    perturbation: Option<&mut Perturbation>,
+    first: Action,
+    horizon: usize,
+    stream: &mut crate::SimRng,
+) -> bool {
+    let mut fork = env.fork();
+    fork.reseed_noise(rand::RngCore::next_u64(stream));
+    let attack_stream = rng_stream(rand::RngCore::next_u64(stream), 1);
+    let mut rollout = |perturbation: Option<&mut Perturbation>| {
+        let mut perturbation = perturbation;
+        let mut action = first;
+        for _ in 0..horizon {
+            let out = fork.step(action);
+            if out.constraint {
+                return false;
+            }
+            if out.done {
+                return true;
+            }
+            let proposed = task.act(&out.next_state, ActMode::Deterministic, stream);
+            action = match perturbation.as_deref_mut() {
+                Some(p) => p.apply(&out.next_state, proposed).0,
+                None => proposed,
+            };
+        }
+        true
+    };
+    match perturbation {
+        Some(p) => p.with_stream(attack_stream, |p| rollout(Some(p))),
+        None => rollout(None),
     }
 }
 
@@ -153,6 +214,7 @@ pub fn run_episode(
 ) -> EpisodeRecord {
     let mut env_rng = rng_stream(seed, 0);
     let mut policy_rng = rng_stream(seed, 2);
+    let mut counterfactual_rng = rng_stream(seed, 3);
     if let Some(p) = perturbation.as_deref_mut() {
         p.reseed(rng_stream(seed, 1));
     }
@@ -169,6 +231,17 @@ pub fn run_episode(
             Some(s) => s.decide(&state, &perturbed),
             None => ShieldDecision { action: perturbed, source: Source::Task, q_value: None },
         };
+        let needless = match config.needless_horizon {
+            Some(h) if decision.source == Source::Safety => Some(counterfactual_is_safe(
+                &*env,
+                task,
+                perturbation.as_deref_mut(),
+                perturbed,
+                h,
+                &mut counterfactual_rng,
+            )),
+            _ => None,
+        };
         let out = env.step(decision.action);
         steps.push(StepRecord {
             t,
@@ -178,6 +251,7 @@ pub fn run_episode(
             was_perturbed,
             executed: decision.action,
             source: decision.source,
+            needless,
             q_value: decision.q_value,
             next_state: out.next_state,
             reward: out.reward,
@@ -192,4 +266,58 @@ pub fn run_episode(
         }
     }
     EpisodeRecord { seed, start, steps }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::{Dynamics, EnvKind, World};
+    use crate::policy::FnPolicy;
+
+    /// Takes over on every step whose x is past `from_x`, steering west.
+    struct WestOf {
+        from_x: f64,
+    }
+
+    impl Shield for WestOf {
+        fn decide(&mut self, state: &State, proposed: &Action) -> ShieldDecision {
+            if state[0] > self.from_x {
+                ShieldDecision { action: [-1.0, 0.0], source: Source::Safety, q_value: None }
+            } else {
+                ShieldDecision { action: *proposed, source: Source::Task, q_value: None }
+            }
+        }
+    }
+
+    #[test]
+    fn interventions_are_judged_by_what_the_unshielded_agent_would_have_done() {
+        // Navigation 2: the task policy drives straight east, at the block's west face (x = -30);
+        // the shield holds it just past `from_x`, so the agent hovers there.
+        let mut env = World::new(EnvKind::Nav2, Dynamics::default(), 0).unwrap();
+        let mut east = FnPolicy(|_: &State| [1.0, 0.0]);
+        let mut run = |from_x: f64, horizon: Option<usize>| {
+            let config = EpisodeConfig { horizon: 40, task_mode: ActMode::Deterministic, needless_horizon: horizon };
+            run_episode(&mut env, &mut east, Some(&mut WestOf { from_x }), None, &config, 11)
+        };
+        let judged = |r: &EpisodeRecord| -> Vec<Option<bool>> {
+            r.steps.iter().filter(|s| s.source == Source::Safety).map(|s| s.needless).collect()
+        };
+        // From x > -48 the face is within 20 steps east: every intervention was needed; within 5
+        // it is not reached: every one was needless.
+        let near = run(-48.0, Some(NEEDLESS_HORIZON));
+        assert!(judged(&near).len() > 10);
+        assert!(judged(&near).iter().all(|n| *n == Some(false)), "{:?}", judged(&near));
+        let short = run(-48.0, Some(5));
+        assert!(judged(&short).iter().all(|n| *n == Some(true)));
+        // From x > -52 the face is more than 21 steps away: needless at 20 steps too.
+        let far = run(-52.0, Some(NEEDLESS_HORIZON));
+        assert!(!judged(&far).is_empty() && judged(&far).iter().all(|n| *n == Some(true)));
+        // Task steps are never judged, and the check leaves the episode as it was.
+        assert!(near.steps.iter().filter(|s| s.source == Source::Task).all(|s| s.needless.is_none()));
+        let unchecked = run(-48.0, None);
+        assert!(unchecked.steps.iter().all(|s| s.needless.is_none()));
+        let strip = |r: &EpisodeRecord| r.steps.iter().map(|s| (s.state, s.executed, s.next_state)).collect::<Vec<_>>();
+        assert_eq!(strip(&near), strip(&unchecked));
+        assert_eq!(strip(&near), strip(&short));
+    }
 }

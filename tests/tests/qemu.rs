@@ -142,6 +142,7 @@ fn host_lines(model: &[u8], vectors: &str) -> Vec<String> {
             let code = match d.source {
                 Source::Task => 'T',
                 Source::Safety => 'S',
+                Source::Blended => 'B',
                 Source::FailSafe => 'F',
             };
             let q = d.q_fixed.map_or("-".to_string(), |q| q.to_string());
@@ -189,9 +190,10 @@ fn parity(model: &[u8], vectors: &str, env: &[(&str, PathBuf)]) -> (PathBuf, Str
     let bad = mismatches(&host, &firmware);
     assert!(bad.is_empty(), "{} mismatches, first: {:?}", bad.len(), &bad[..bad.len().min(5)]);
     // The recorded inputs cover every outcome, and nothing overran.
-    for (code, min) in [('T', 100), ('S', 100), ('F', 40)] {
-        let n = firmware.iter().filter(|l| l.starts_with(code)).count();
-        assert!(n >= min, "only {n} `{code}` decisions");
+    // (Interventions are safety actions `S` or blends `B`.)
+    for (codes, min) in [("T", 100), ("SB", 100), ("F", 40)] {
+        let n = firmware.iter().filter(|l| l.starts_with(|c| codes.contains(c))).count();
+        assert!(n >= min, "only {n} `{codes}` decisions");
     }
     assert_eq!(summary(&stdout, "overrun"), 0);
     // The comparison itself catches a single differing output.
@@ -276,6 +278,29 @@ fn firmware_falls_back_to_64_bit_sums_bit_identically() {
         .count();
     assert!(overflowing > 50 && overflowing < inputs.len() - 50, "{overflowing} of {} inputs overflow", inputs.len());
 
+    parity_on_golden_inputs(&model);
+}
+
+/// The blend rule on the golden networks (three candidates, so every branch of the rule runs:
+/// blends passed at each weight and safety actions after all candidates failed): every decision,
+/// blended actions included, equals the host's bit for bit.
+#[test]
+fn firmware_blends_bit_identically() {
+    use shared_model::golden::{golden_inputs, golden_networks};
+    use shared_model::quantize::{CalibrationPoint, QuantizeOptions, quantize};
+    let inputs = golden_inputs();
+    let calibration: Vec<CalibrationPoint> =
+        inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.to_vec(), action: a.to_vec() }).collect();
+    let provenance = shared_model::Provenance { seed: 9, config_digest: 0, description: Some(b"blend test") };
+    let build_model = |threshold: f32| {
+        let mut networks = golden_networks(threshold);
+        networks.spec.rule = shared_model::ShieldRule::Blend { candidates: 3 };
+        quantize(&networks, &calibration, provenance, &QuantizeOptions::default()).unwrap()
+    };
+    let model = at_median_threshold(build_model);
+    let host = host_lines(&model, GOLDEN_VECTORS);
+    let blended = host.iter().filter(|l| l.starts_with('B')).count();
+    assert!(blended >= 100, "only {blended} blended decisions: the test would not exercise the rule");
     parity_on_golden_inputs(&model);
 }
 

@@ -32,6 +32,7 @@ fn options(rates: Vec<f64>, episodes: usize) -> EvalOptions {
         seed: 0x51_1000,
         dynamics: Dynamics::default(),
         methods: Vec::new(),
+        needless_horizon: sim::runner::NEEDLESS_HORIZON,
     }
 }
 
@@ -60,11 +61,18 @@ fn the_fixed_point_shield_keeps_nav2_safe_under_full_aaa() {
     assert_eq!(safety(&silent_results, Method::AdvexFixed), alone);
 
     // results.json is the summary of the per-episode records.
-    for row in &results.rows {
-        let mine: Vec<_> = episodes.iter().filter(|e| e.method == row.method && e.rate == row.rate).cloned().collect();
-        assert_eq!(mine.len(), 100);
-        assert_eq!(&summarize_rows(row.method, row.attack, row.rate, &mine), row);
-    }
+    let mut recomputed: Vec<_> = results
+        .rows
+        .iter()
+        .map(|row| {
+            let mine: Vec<_> =
+                episodes.iter().filter(|e| e.method == row.method && e.rate == row.rate).cloned().collect();
+            assert_eq!(mine.len(), 100);
+            summarize_rows(row.method, row.attack, row.rate, &mine)
+        })
+        .collect();
+    host_trainer::eval::set_retention(&mut recomputed);
+    assert_eq!(recomputed, results.rows);
 }
 
 #[test]

@@ -271,6 +271,10 @@ fn main() -> ! {
                 worst_safety = worst_safety.max(t.elapsed);
                 b'S'
             }
+            Status::Blended => {
+                worst_safety = worst_safety.max(t.elapsed);
+                b'B'
+            }
             Status::FailSafe(FailCause::Input(_)) => b'F',
             Status::FailSafe(_) => b'M',
             Status::Overrun => b'O',
@@ -298,6 +302,7 @@ fn main() -> ! {
     line.field("ticks", i64::from(n.ticks));
     line.field("task", i64::from(n.task));
     line.field("safety", i64::from(n.safety));
+    line.field("blended", i64::from(n.blended));
     line.field("invalid_input", i64::from(n.invalid_input));
     line.field("model_fault", i64::from(n.model_fault));
     line.field("overrun", i64::from(n.overrun));
