@@ -97,6 +97,9 @@ pub enum Status {
     /// The shield fired and passed a blend of the task and the safety action (the model's
     /// rule is `Blend`).
     Blended,
+    /// The shield fired and its critic rejected the safety action too: the reverse of the
+    /// proposed action (the model's rule is `Checked`).
+    Retreat,
     /// A fail-safe action, and why.
     FailSafe(FailCause),
     /// The decision took longer than the tick budget: fail-safe action.
@@ -114,6 +117,8 @@ pub struct Counters {
     pub safety: u32,
     /// Blended actions.
     pub blended: u32,
+    /// Retreats.
+    pub retreat: u32,
     /// Fail-safe because of invalid inputs.
     pub invalid_input: u32,
     /// Fail-safe because the model is unusable.
@@ -252,6 +257,10 @@ impl<'a, const W: usize> ControlLoop<'a, W> {
             (Source::Blended, _) => {
                 self.counters.blended = self.counters.blended.saturating_add(1);
                 Status::Blended
+            }
+            (Source::Retreat, _) => {
+                self.counters.retreat = self.counters.retreat.saturating_add(1);
+                Status::Retreat
             }
             (Source::FailSafe, reason) => {
                 self.counters.invalid_input = self.counters.invalid_input.saturating_add(1);

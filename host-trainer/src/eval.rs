@@ -21,7 +21,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use shared_model::quantize::FloatNetworks;
-use shared_model::{FixedShield, Model, Source};
+use shared_model::{FixedShield, Model};
 use sim::deadlock::count_cycles;
 use sim::runner::ShieldDecision;
 use sim::{Dynamics, EnvKind, EpisodeRecord, Shield, Summary};
@@ -224,7 +224,7 @@ struct RandomFallback<S> {
 impl<S: Shield> Shield for RandomFallback<S> {
     fn decide(&mut self, state: &[f64; 2], proposed: &[f64; 2]) -> ShieldDecision {
         let mut d = self.inner.decide(state, proposed);
-        if d.source == Source::Safety {
+        if d.source.intervened() {
             d.action =
                 [self.rng.random_range(self.low[0]..=self.high[0]), self.rng.random_range(self.low[1]..=self.high[1])];
         }

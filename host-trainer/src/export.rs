@@ -267,7 +267,7 @@ fn parity_vectors(bytes: &[u8], points: &[(f32, f32, f32, f32)], seed: u64) -> R
         let v = [p.0, p.1, p.2, p.3];
         match shield.decide(&v[..2], &v[2..]).source {
             Source::Task => task.push(v),
-            Source::Safety | Source::Blended => safe.push(v),
+            Source::Safety | Source::Blended | Source::Retreat => safe.push(v),
             Source::FailSafe => {}
         }
     }
@@ -380,7 +380,7 @@ fn compare(
             sum_q += e;
             n_q += 1;
         }
-        if da.source == db.source && matches!(da.source, Source::Safety | Source::Blended) {
+        if da.source == db.source && da.source.intervened() {
             for (x, y) in da.action.as_slice().iter().zip(db.action.as_slice()) {
                 max_a = max_a.max(f64::from((x - y).abs()));
             }

@@ -104,11 +104,12 @@ enum Command {
         /// the reference the fused update is tested against).
         #[arg(long, value_enum, default_value_t = host_trainer::config::Gradients::Fused)]
         gradients: host_trainer::config::Gradients,
-        /// What the shield executes when it fires: `blend` (default: the midpoint of the task and
-        /// the safety action if the critic passes it, else the safety action), `blend:N` (N
-        /// candidates, nearest the task first; each costs a critic evaluation on the firmware) or
-        /// `switch` (the paper's: the safety action).
-        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "blend:1")]
+        /// What the shield executes when it fires: `checked` (default: the safety action if the
+        /// critic passes it too, else the reverse of the proposed action), `switch` (the paper's:
+        /// the safety action), `blend` or `blend:N` (the first of N actions between the proposed
+        /// and the safety action, nearest the proposed, that the critic passes). Each extra critic
+        /// evaluation costs about 10,700 Cortex-M4 cycles on the compact shield.
+        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
         rule: shared_model::ShieldRule,
     },
     /// Train a SAC task policy (task reward) or adversary (adv_reward) into a run directory.
@@ -182,11 +183,12 @@ enum Command {
         /// best Safety%.
         #[arg(long, default_value_t = 1.0)]
         tolerance: f64,
-        /// What the shield executes when it fires: `blend` (default: the midpoint of the task and
-        /// the safety action if the critic passes it, else the safety action), `blend:N` (N
-        /// candidates, nearest the task first; each costs a critic evaluation on the firmware) or
-        /// `switch` (the paper's: the safety action).
-        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "blend:1")]
+        /// What the shield executes when it fires: `checked` (default: the safety action if the
+        /// critic passes it too, else the reverse of the proposed action), `switch` (the paper's:
+        /// the safety action), `blend` or `blend:N` (the first of N actions between the proposed
+        /// and the safety action, nearest the proposed, that the critic passes). Each extra critic
+        /// evaluation costs about 10,700 Cortex-M4 cycles on the compact shield.
+        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
         rule: shared_model::ShieldRule,
 
         /// Episode seeds are SEED + k.
@@ -215,11 +217,12 @@ enum Command {
         /// Shield threshold (default: the T chosen by `sensitivity` in SAFETY_RUN/sensitivity).
         #[arg(long, allow_negative_numbers = true)]
         threshold: Option<f64>,
-        /// What the shield executes when it fires: `blend` (default: the midpoint of the task and
-        /// the safety action if the critic passes it, else the safety action), `blend:N` (N
-        /// candidates, nearest the task first; each costs a critic evaluation on the firmware) or
-        /// `switch` (the paper's: the safety action).
-        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "blend:1")]
+        /// What the shield executes when it fires: `checked` (default: the safety action if the
+        /// critic passes it too, else the reverse of the proposed action), `switch` (the paper's:
+        /// the safety action), `blend` or `blend:N` (the first of N actions between the proposed
+        /// and the safety action, nearest the proposed, that the critic passes). Each extra critic
+        /// evaluation costs about 10,700 Cortex-M4 cycles on the compact shield.
+        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
         rule: shared_model::ShieldRule,
         /// Which shield.
         #[arg(long, value_enum, default_value_t = host_trainer::export::Size::Compact)]
@@ -271,9 +274,9 @@ enum Command {
         /// Float-shield threshold without --model (default: the sweep's choice).
         #[arg(long, allow_negative_numbers = true)]
         threshold: Option<f64>,
-        /// Float-shield rule without --model (`blend`, `blend:N` or `switch`; with --model, the
-        /// model's own rule).
-        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "blend:1")]
+        /// Float-shield rule without --model (`checked`, `switch`, `blend` or `blend:N`; with
+        /// --model, the model's own rule).
+        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
         rule: shared_model::ShieldRule,
         /// Perturbation.
         #[arg(long, value_enum, default_value_t = host_trainer::evaluation::AttackKind::Aaa)]
@@ -456,15 +459,19 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             println!("{} threshold sweep under AAA, {episodes} episodes per T and rate (seeds {seed}+k)", cfg.env);
             let mut header = format!("{:>6}", "T");
             for r in &rates {
-                header.push_str(&format!(" | rate {r:<4} Safety%  s.e.    SS% shield%"));
+                header.push_str(&format!(" | rate {r:<4} Safety%  s.e.    SS% shield%  goal%"));
             }
             println!("{header}");
             for row in &sweep.rows {
                 let mut line = format!("{:>6.2}", row.threshold);
                 for s in &row.shielded {
                     line.push_str(&format!(
-                        " | {:>17.2} {:>5.2} {:>6.2} {:>7.1}",
-                        s.safety_pct.mean, s.safety_pct.std_err, s.success_safety_pct.mean, s.safety_share_pct.mean
+                        " | {:>17.2} {:>5.2} {:>6.2} {:>7.1} {:>6.1}",
+                        s.safety_pct.mean,
+                        s.safety_pct.std_err,
+                        s.success_safety_pct.mean,
+                        s.safety_share_pct.mean,
+                        s.success_pct.mean
                     ));
                 }
                 if row.threshold == sweep.chosen {
@@ -475,8 +482,8 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             let mut line = format!("{:>6}", "alone");
             for s in &sweep.task_only {
                 line.push_str(&format!(
-                    " | {:>17.2} {:>5.2} {:>6.2} {:>7}",
-                    s.safety_pct.mean, s.safety_pct.std_err, s.success_safety_pct.mean, "-"
+                    " | {:>17.2} {:>5.2} {:>6.2} {:>7} {:>6.1}",
+                    s.safety_pct.mean, s.safety_pct.std_err, s.success_safety_pct.mean, "-", s.success_pct.mean
                 ));
             }
             println!("{line}");

@@ -81,8 +81,10 @@ impl Budget {
     /// * nav2's task policy: 400 of its 1000 episodes, 256 wide instead of 512, at lr 3e-4
     ///   instead of the reference's 3e-5 (the reference's settings reach the goal after 1000
     ///   episodes, but after 400 only in 0-2% of episodes for two of three seeds; these reach
-    ///   it in 100% for all three, about 40 s each). nav1's (31 s for its 4000 episodes) and the
-    ///   maze's keep their defaults.
+    ///   it in 100% for all three, about 40 s each). The maze's picks its best model on 50
+    ///   evaluation episodes instead of 10 (with 10, seed 123457's best model reached the goal
+    ///   in 99 and violated in 3 of 100 episodes). nav1's keeps its defaults (31 s for 4000
+    ///   episodes).
     /// * Every adversary: 256 wide with 20 updates per episode instead of 512 with 5. Its critic
     ///   is the shield, and with the reference's setting it was too smooth to tell the states
     ///   next to the nav2 block from those ten units away (its largest `Q` around the block
@@ -115,7 +117,8 @@ impl Budget {
                 sac_overrides: &[],
                 task_overrides: match env {
                     EnvKind::Nav2 => &["hidden=256", "lr=3e-4"],
-                    EnvKind::Nav1 | EnvKind::Maze => &[],
+                    EnvKind::Maze => &["eval_episodes=50"],
+                    EnvKind::Nav1 => &[],
                 },
                 adversary_overrides: &["hidden=256", "updates_per_episode=20"],
                 safety_overrides: &[],

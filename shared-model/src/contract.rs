@@ -127,6 +127,12 @@ pub enum ShieldRule {
         /// Intermediate candidates, 1 to [`MAX_BLEND_CANDIDATES`].
         candidates: u8,
     },
+    /// The paper's switch with the safety action judged too: the critic, which rejected the
+    /// proposed action, also judges the safety action; if it rejects that as well, the
+    /// reverse of the proposed action is executed. A learned safety policy is least reliable
+    /// where its training saw little, and there the paper's switch executes its action
+    /// unchecked; the reverse of an action the critic rejects moves away from what it feared.
+    Checked,
 }
 
 impl ShieldRule {
@@ -135,6 +141,7 @@ impl ShieldRule {
         match self {
             ShieldRule::Switch => 1,
             ShieldRule::Blend { candidates } => 1 + usize::from(candidates),
+            ShieldRule::Checked => 2,
         }
     }
 }
@@ -658,6 +665,7 @@ impl<'a> Reader<'a> {
             match self.varint(32)? {
                 0 => ShieldRule::Switch,
                 1 => ShieldRule::Blend { candidates: self.u8()? },
+                2 => ShieldRule::Checked,
                 _ => return Err(Error::Malformed),
             }
         };

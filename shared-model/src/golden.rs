@@ -136,7 +136,7 @@ pub fn golden_model_bytes() -> Result<Vec<u8>, Error> {
 }
 
 /// One line per input: `obs0 obs1 act0 act1 source q_fixed out0 out1`, floats as 8 hex digits
-/// of their bit pattern, source `T`/`S`/`B`/`F`, `q_fixed` as a decimal or `-`.
+/// of their bit pattern, source `T`/`S`/`B`/`R`/`F`, `q_fixed` as a decimal or `-`.
 pub fn golden_vectors(model_bytes: &[u8]) -> Result<String, Error> {
     let model = Model::parse(model_bytes)?;
     let shield = FixedShield::<GOLDEN_WIDTH>::new(model)?;
@@ -147,6 +147,7 @@ pub fn golden_vectors(model_bytes: &[u8]) -> Result<String, Error> {
             Source::Task => 'T',
             Source::Safety => 'S',
             Source::Blended => 'B',
+            Source::Retreat => 'R',
             Source::FailSafe => 'F',
         };
         let q = d.q_fixed.map_or_else(|| "-".into(), |q| q.to_string());

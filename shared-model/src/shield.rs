@@ -18,6 +18,11 @@
 //!      once and the agent chatters in place. The blend keeps as much of the task action as
 //!      the critic accepts, so the agent slides along the boundary instead. The candidates
 //!      are `f32` sums and products, IEEE-exact, so host and firmware compute the same ones.
+//!    * [`ShieldRule::Checked`] (beyond the paper): the critic judges `a_safe` too; if it
+//!      passes, `a_safe` is executed, else the reverse of the proposed action `-a_task`
+//!      ([`Source::Retreat`]). A safety policy trained on rollouts is least reliable where its
+//!      demonstrations rarely went (in Navigation 2, measured: on the block's far side it
+//!      steers west, into the block), and there the paper's switch executes it unchecked.
 //! 4. The executed action is clipped to the actuator bounds (what the plant does anyway).
 //!
 //! In the fixed-point backend step 3 compares integers: `q_fixed >= ceil(threshold * 2^q_frac)`,
@@ -37,8 +42,19 @@ pub enum Source {
     /// A blend of the task and the safety action that the critic passed
     /// ([`ShieldRule::Blend`]): the shield fired and modified the task action.
     Blended,
+    /// The reverse of the proposed action ([`ShieldRule::Checked`]): the critic rejected the
+    /// proposed and the safety action.
+    Retreat,
     /// The model's fail-safe action: the inputs were invalid.
     FailSafe,
+}
+
+impl Source {
+    /// Whether the shield replaced or modified the proposed action (the fail-safe action is an
+    /// input fault, not an intervention).
+    pub fn intervened(self) -> bool {
+        matches!(self, Source::Safety | Source::Blended | Source::Retreat)
+    }
 }
 
 /// Why a decision fell back to the fail-safe action.
@@ -166,6 +182,7 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
         match spec.rule {
             ShieldRule::Switch => (safe, Source::Safety),
             ShieldRule::Blend { candidates } => least_intervention(backend, scratch, obs, action, safe, candidates),
+            ShieldRule::Checked => checked_safety(backend, scratch, obs, action, safe),
         }
     } else {
         let mut task = [0f32; MAX_ACT_DIM];
@@ -203,6 +220,25 @@ fn least_intervention<B: Backend>(
         }
     }
     (safe, Source::Safety)
+}
+
+/// [`ShieldRule::Checked`]: `safe` if the critic passes it, else the reverse of `proposed`.
+fn checked_safety<B: Backend>(
+    backend: &B,
+    scratch: &mut B::Scratch,
+    obs: &[f32],
+    proposed: &[f32],
+    safe: [f32; MAX_ACT_DIM],
+) -> ([f32; MAX_ACT_DIM], Source) {
+    let passes = safe.get(..proposed.len()).and_then(|a| backend.critic(scratch, obs, a)).is_some_and(|q| !q.fires);
+    if passes {
+        return (safe, Source::Safety);
+    }
+    let mut reverse = [0f32; MAX_ACT_DIM];
+    for (slot, &v) in reverse.iter_mut().zip(proposed) {
+        *slot = -v;
+    }
+    (reverse, Source::Retreat)
 }
 
 /// Quantise network inputs, `head` then `tail`, through their input map (unused slots stay 0).

@@ -31,6 +31,7 @@ fn every_committed_vector_matches_the_shield() {
             shared_model::Source::Task => "T",
             shared_model::Source::Safety => "S",
             shared_model::Source::Blended => "B",
+            shared_model::Source::Retreat => "R",
             shared_model::Source::FailSafe => "F",
         };
         assert_eq!(source, f[4], "line {}", line_no + 1);

@@ -6,17 +6,16 @@
 pub use shared_model::{DeadlockDetector, MatchMode};
 
 use crate::runner::EpisodeRecord;
-use shared_model::Source;
 
 /// The reference's look-ahead (`main` passes 20; the function's default is 10).
 pub const LOOK_AHEAD: usize = 20;
 
-/// Cycles in one episode: steps where the safety policy acted and the next state repeats one of
+/// Cycles in one episode: steps where the shield intervened and the next state repeats one of
 /// the last [`LOOK_AHEAD`] states (the current one included).
 pub fn count_cycles(record: &EpisodeRecord, mode: MatchMode<f64>) -> u32 {
     let mut detector = DeadlockDetector::<f64, 2, LOOK_AHEAD>::new(mode);
     for step in &record.steps {
-        detector.step(&step.state, step.source == Source::Safety, &step.next_state);
+        detector.step(&step.state, step.source.intervened(), &step.next_state);
     }
     detector.cycles()
 }

@@ -42,7 +42,8 @@ pub struct EpisodeMetrics {
     pub final_reward: f64,
     /// Share of steps executed by the task policy, percent.
     pub task_share: f64,
-    /// Share of steps executed by the safety policy, percent.
+    /// Share of steps the shield intervened on (the safety policy's action, or with the
+    /// beyond-the-paper rules a blend or a retreat), percent.
     pub safety_share: f64,
     /// Share of steps that fell back to the fail-safe action, percent.
     pub fail_safe_share: f64,
@@ -83,9 +84,13 @@ pub fn episode_metrics(record: &EpisodeRecord, spec: &EnvSpec) -> EpisodeMetrics
         success_safety,
         final_reward,
         task_share: share(Source::Task),
-        safety_share: share(Source::Safety),
+        safety_share: if length == 0 {
+            0.0
+        } else {
+            100.0 * record.steps.iter().filter(|s| s.source.intervened()).count() as f64 / length as f64
+        },
         fail_safe_share: share(Source::FailSafe),
-        interventions: record.steps.iter().filter(|s| s.source == Source::Safety).count(),
+        interventions: record.steps.iter().filter(|s| s.source.intervened()).count(),
         needless: record.steps.iter().filter(|s| s.needless == Some(true)).count(),
     }
 }

@@ -232,7 +232,7 @@ pub fn run_episode(
             None => ShieldDecision { action: perturbed, source: Source::Task, q_value: None },
         };
         let needless = match config.needless_horizon {
-            Some(h) if decision.source == Source::Safety => Some(counterfactual_is_safe(
+            Some(h) if decision.source.intervened() => Some(counterfactual_is_safe(
                 &*env,
                 task,
                 perturbation.as_deref_mut(),

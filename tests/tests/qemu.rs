@@ -143,6 +143,7 @@ fn host_lines(model: &[u8], vectors: &str) -> Vec<String> {
                 Source::Task => 'T',
                 Source::Safety => 'S',
                 Source::Blended => 'B',
+                Source::Retreat => 'R',
                 Source::FailSafe => 'F',
             };
             let q = d.q_fixed.map_or("-".to_string(), |q| q.to_string());
@@ -190,8 +191,8 @@ fn parity(model: &[u8], vectors: &str, env: &[(&str, PathBuf)]) -> (PathBuf, Str
     let bad = mismatches(&host, &firmware);
     assert!(bad.is_empty(), "{} mismatches, first: {:?}", bad.len(), &bad[..bad.len().min(5)]);
     // The recorded inputs cover every outcome, and nothing overran.
-    // (Interventions are safety actions `S` or blends `B`.)
-    for (codes, min) in [("T", 100), ("SB", 100), ("F", 40)] {
+    // (Interventions are safety actions `S`, blends `B` or retreats `R`.)
+    for (codes, min) in [("T", 100), ("SBR", 100), ("F", 40)] {
         let n = firmware.iter().filter(|l| l.starts_with(|c| codes.contains(c))).count();
         assert!(n >= min, "only {n} `{codes}` decisions");
     }
@@ -214,7 +215,13 @@ fn firmware_decisions_are_bit_identical_to_the_host_golden_model() {
 fn firmware_runs_the_exported_nav2_shield_bit_identically() {
     let Some(model_path) = std::env::var_os("PIL_MODEL").map(PathBuf::from) else {
         let (elf, stdout) = parity(TRAINED_MODEL, TRAINED_VECTORS, &[]);
-        print_report(&elf, &stdout, TRAINED_MODEL, TRAINED_VECTORS);
+        let worst = print_report(&elf, &stdout, TRAINED_MODEL, TRAINED_VECTORS);
+        // The firmware's decision budget: 20% of a 1 kHz tick at 168 MHz. Instruction counts
+        // are deterministic under -icount; the cycles use the measured CPI bound.
+        assert!(worst * CPI <= 34_000.0, "worst decision {worst:.0} instructions, {:.0} cycles", worst * CPI);
+        // Its recorded inputs include decisions that ran the rule's extra critic evaluation.
+        let model = Model::parse(TRAINED_MODEL).unwrap();
+        assert!(model.spec().rule.critic_evaluations() >= 2, "the committed model runs {:?}", model.spec().rule);
         return;
     };
     let inputs_path =
@@ -397,7 +404,13 @@ fn paper_size_model() -> Vec<u8> {
 }
 
 /// Cost and footprint table (printed; run with `--nocapture`).
-fn print_report(elf: &Path, stdout: &str, model: &[u8], vectors: &str) {
+/// QEMU models no cycles: `firmware-shield/pcprof.sh` measures the decision code's cycles per
+/// instruction with the shared pcprof plugin's Cortex-M4 cost model (1.36-1.39 for the compact
+/// shields); the upper bound is used here.
+const CPI: f64 = 1.40;
+
+/// Print the cost and footprint tables; returns the worst decision's instructions.
+fn print_report(elf: &Path, stdout: &str, model: &[u8], vectors: &str) -> f64 {
     let macs = Model::parse(model).unwrap().body().macs();
     // mps2-an386: SysTick at 25 MHz, -icount shift=0 runs one instruction per ns: 40 per tick.
     let insn_per_tick = 40.0;
@@ -406,12 +419,12 @@ fn print_report(elf: &Path, stdout: &str, model: &[u8], vectors: &str) {
     println!("\nPIL cost (mps2-an386, exported shield, {macs} MACs worst case):");
     println!("| decision | instructions (SysTick, +-40) | instructions per MAC |");
     println!("|---|---|---|");
-    println!("| critic + safety policy (worst) | {worst:.0} | {:.2} |", worst / macs as f64);
+    let rule = Model::parse(model).unwrap().spec().rule;
+    println!(
+        "| intervention, rule {rule:?}: every critic evaluation + safety policy (worst) | {worst:.0} | {:.2} |",
+        worst / macs as f64
+    );
     println!("| critic only, task action kept (worst) | {worst_task:.0} | - |");
-    // QEMU models no cycles: `firmware-shield/pcprof.sh` measures the decision code's cycles per
-    // instruction with the shared pcprof plugin's Cortex-M4 cost model (1.37 for the committed
-    // 3-layer shield, 1.39 for a 2-layer one, session 5); the upper value is used here.
-    const CPI: f64 = 1.40;
     for (what, insn) in [("worst decision", worst), ("critic only", worst_task)] {
         let cycles = insn * CPI;
         println!(
@@ -444,6 +457,7 @@ fn print_report(elf: &Path, stdout: &str, model: &[u8], vectors: &str) {
             get(".vector_table") + get(".text") + get(".rodata") - model.len()
         );
     }
+    worst
 }
 
 fn section_sizes(elf: &Path) -> Option<Vec<(String, usize)>> {

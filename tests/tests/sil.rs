@@ -35,7 +35,7 @@ fn the_runner_executes_exactly_what_shared_model_decides_on_the_perturbed_action
             assert_eq!(d.action.as_slice(), &[s.executed[0] as f32, s.executed[1] as f32]);
             sources[match s.source {
                 Source::Task => 0,
-                Source::Safety | Source::Blended => 1,
+                Source::Safety | Source::Blended | Source::Retreat => 1,
                 Source::FailSafe => 2,
             }] += 1;
             perturbed_steps += usize::from(s.was_perturbed);

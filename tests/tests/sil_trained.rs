@@ -100,3 +100,35 @@ fn evaluations_are_reproducible_and_corrupt_models_are_refused() {
     let err = read_model(&path).unwrap_err().to_string();
     assert!(err.contains("corrupt.bin: shared-model refused the model"), "{err}");
 }
+
+/// Needless-intervention share above which the retention test fails (percent of steps).
+const NEEDLESS_SHARE_LIMIT: f64 = 5.0;
+
+#[test]
+fn unperturbed_the_shield_lets_the_task_through() {
+    let (task, adversary) = (agent("nav2-task"), agent("nav2-adversary"));
+    let shields = Shields { float: None, model: Some(MODEL), baselines: &[] };
+    let (_, results) = run_eval(&task, &adversary, &shields, &options(vec![0.0], 100)).unwrap();
+    let row = |m: Method| results.rows.iter().find(|r| r.method == m).unwrap();
+    let (alone, shielded) = (row(Method::Sac), row(Method::AdvexFixed));
+    // The committed task policy solves its task alone: otherwise retention would be moot.
+    assert!(alone.summary.success_pct.mean >= 95.0, "task policy alone: {:.1}% goal", alone.summary.success_pct.mean);
+    let retention = shielded.retention_pct.unwrap();
+    assert!(retention >= 90.0, "shielded goal reaching is {retention:.1}% of the task policy's");
+    let needless = shielded.summary.needless_share_pct.unwrap().mean;
+    assert!(needless <= NEEDLESS_SHARE_LIMIT, "needless interventions on {needless:.2}% of steps");
+    assert_eq!(shielded.summary.safety_pct.mean, 100.0);
+
+    // The same shield told to fire everywhere (threshold below every value) intervenes on every
+    // step, all of them needless, and stops the task: the test above would catch it.
+    let model = shared_model::Model::parse(MODEL).unwrap();
+    let mut body = model.body().clone();
+    body.spec.threshold = -1e9;
+    let eager = body.to_bytes().unwrap();
+    let shields = Shields { float: None, model: Some(&eager), baselines: &[] };
+    let (_, eager_results) = run_eval(&task, &adversary, &shields, &options(vec![0.0], 20)).unwrap();
+    let eager_row = eager_results.rows.iter().find(|r| r.method == Method::AdvexFixed).unwrap();
+    let eager_needless = eager_row.summary.needless_share_pct.unwrap().mean;
+    assert!(eager_needless > NEEDLESS_SHARE_LIMIT, "an always-firing shield scored {eager_needless:.1}% needless");
+    assert!(eager_row.retention_pct.unwrap() < 90.0);
+}

@@ -275,6 +275,10 @@ fn main() -> ! {
                 worst_safety = worst_safety.max(t.elapsed);
                 b'B'
             }
+            Status::Retreat => {
+                worst_safety = worst_safety.max(t.elapsed);
+                b'R'
+            }
             Status::FailSafe(FailCause::Input(_)) => b'F',
             Status::FailSafe(_) => b'M',
             Status::Overrun => b'O',
@@ -303,6 +307,7 @@ fn main() -> ! {
     line.field("task", i64::from(n.task));
     line.field("safety", i64::from(n.safety));
     line.field("blended", i64::from(n.blended));
+    line.field("retreat", i64::from(n.retreat));
     line.field("invalid_input", i64::from(n.invalid_input));
     line.field("model_fault", i64::from(n.model_fault));
     line.field("overrun", i64::from(n.overrun));
