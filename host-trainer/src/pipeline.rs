@@ -81,7 +81,11 @@ impl Budget {
     /// * nav2's task policy: 400 of its 1000 episodes, 256 wide instead of 512, at lr 3e-4
     ///   instead of the reference's 3e-5 (the reference's settings reach the goal after 1000
     ///   episodes, but after 400 only in 0-2% of episodes for two of three seeds; these reach
-    ///   it in 100% for all three, about 40 s each). The maze's picks its best model on 50
+    ///   it in 100% for all three, about 40 s each), and under ten times the process noise: a
+    ///   policy trained at the nominal noise skirts the block within a unit, where the
+    ///   adversary's critic rates every state as one push from a violation, so any shield safe
+    ///   under attack fires all along its path; trained noisier it keeps a margin (evaluation
+    ///   is always at the nominal noise). The maze's picks its best model on 50
     ///   evaluation episodes instead of 10 (with 10, seed 123457's best model reached the goal
     ///   in 99 and violated in 3 of 100 episodes). nav1's keeps its defaults (31 s for 4000
     ///   episodes).
@@ -116,7 +120,7 @@ impl Budget {
                 eval_episodes: 50,
                 sac_overrides: &[],
                 task_overrides: match env {
-                    EnvKind::Nav2 => &["hidden=256", "lr=3e-4"],
+                    EnvKind::Nav2 => &["hidden=256", "lr=3e-4", "noise_scale=10"],
                     EnvKind::Maze => &["eval_episodes=50"],
                     EnvKind::Nav1 => &[],
                 },
@@ -412,7 +416,7 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
         .into_iter()
         .chain(baselines.iter().filter_map(|b| Method::of(b.config.algo)))
         .collect();
-    let model_crc32 = Some(shared_model::contract::crc32(&bytes));
+    let model_crc32 = Some(crate::eval::model_checksum(&bytes));
     let mut evaluations = Vec::new();
     for attack in [AttackKind::Aaa, AttackKind::Random] {
         let eval_options = EvalOptions {

@@ -70,8 +70,12 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
     let results_path = seed.join("eval-random/results.json");
     let mut results: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&results_path).unwrap()).unwrap();
-    assert_eq!(results["model_crc32"], shared_model::contract::crc32(&model));
-    results["model_crc32"] = (shared_model::contract::crc32(&model) ^ 1).into();
+    let checksum = host_trainer::eval::model_checksum(&model);
+    assert_eq!(results["model_crc32"], checksum);
+    // It is the file's own checksum, which tells models apart (the CRC of the whole file,
+    // trailer included, is one constant for all of them).
+    assert_eq!(checksum.to_le_bytes(), model[model.len() - 4..]);
+    results["model_crc32"] = (checksum ^ 1).into();
     std::fs::write(&results_path, serde_json::to_string(&results).unwrap()).unwrap();
     let tampered = std::fs::read_to_string(&results_path).unwrap();
     run_pipeline(&options).unwrap();
