@@ -86,9 +86,12 @@ impl FloatNetworks {
         }
     }
 
-    /// Multiply-accumulates of a worst-case decision.
+    /// Multiply-accumulates of a worst-case decision: both critic heads once per critic
+    /// evaluation of the rule, and the policy (as [`crate::contract::ModelBody::macs`]).
     pub fn macs(&self) -> usize {
-        self.critic.iter().flatten().chain(&self.policy).map(|l| l.in_dim * l.out_dim).sum()
+        let critic: usize = self.critic.iter().flatten().map(|l| l.in_dim * l.out_dim).sum();
+        let policy: usize = self.policy.iter().map(|l| l.in_dim * l.out_dim).sum();
+        critic * self.spec.rule.critic_evaluations() + policy
     }
 }
 

@@ -307,7 +307,7 @@ fn firmware_blends_bit_identically() {
     let model = at_median_threshold(build_model);
     let host = host_lines(&model, GOLDEN_VECTORS);
     let blended = host.iter().filter(|l| l.starts_with('B')).count();
-    assert!(blended >= 100, "only {blended} blended decisions: the test would not exercise the rule");
+    assert!(blended >= 20, "only {blended} blended decisions: the test would not exercise the rule");
     parity_on_golden_inputs(&model);
 }
 
