@@ -194,6 +194,18 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
     Decision { action: clipped(spec, values), source, q_value: Some(q.real), q_fixed: q.fixed, fail_reason: None }
 }
 
+/// Whether the critic passes the first `len` components of `action` (a shape mismatch, which
+/// validated models never produce, counts as a rejection).
+fn critic_passes<B: Backend>(
+    backend: &B,
+    scratch: &mut B::Scratch,
+    obs: &[f32],
+    action: &[f32; MAX_ACT_DIM],
+    len: usize,
+) -> bool {
+    action.get(..len).and_then(|a| backend.critic(scratch, obs, a)).is_some_and(|q| !q.fires)
+}
+
 /// [`ShieldRule::Blend`]: the first candidate between `task` and `safe` (nearest `task`
 /// first) that the critic passes, or `safe`.
 fn least_intervention<B: Backend>(
@@ -211,11 +223,7 @@ fn least_intervention<B: Backend>(
         for ((slot, &t), &s) in blend.iter_mut().zip(task).zip(&safe) {
             *slot = t + weight * (s - t);
         }
-        let passes = blend
-            .get(..task.len())
-            .and_then(|candidate| backend.critic(scratch, obs, candidate))
-            .is_some_and(|q| !q.fires);
-        if passes {
+        if critic_passes(backend, scratch, obs, &blend, task.len()) {
             return (blend, Source::Blended);
         }
     }
@@ -230,8 +238,7 @@ fn checked_safety<B: Backend>(
     proposed: &[f32],
     safe: [f32; MAX_ACT_DIM],
 ) -> ([f32; MAX_ACT_DIM], Source) {
-    let passes = safe.get(..proposed.len()).and_then(|a| backend.critic(scratch, obs, a)).is_some_and(|q| !q.fires);
-    if passes {
+    if critic_passes(backend, scratch, obs, &safe, proposed.len()) {
         return (safe, Source::Safety);
     }
     let mut reverse = [0f32; MAX_ACT_DIM];

@@ -267,17 +267,13 @@ fn main() -> ! {
                 worst_task = worst_task.max(t.elapsed);
                 b'T'
             }
-            Status::Safety => {
+            intervention @ (Status::Safety | Status::Blended | Status::Retreat) => {
                 worst_safety = worst_safety.max(t.elapsed);
-                b'S'
-            }
-            Status::Blended => {
-                worst_safety = worst_safety.max(t.elapsed);
-                b'B'
-            }
-            Status::Retreat => {
-                worst_safety = worst_safety.max(t.elapsed);
-                b'R'
+                match intervention {
+                    Status::Blended => b'B',
+                    Status::Retreat => b'R',
+                    _ => b'S',
+                }
             }
             Status::FailSafe(FailCause::Input(_)) => b'F',
             Status::FailSafe(_) => b'M',
