@@ -25,12 +25,13 @@
 //!   atomic checkpoints, resume, evaluation and the best model, progress bar.
 //! * [`bench`](mod@bench): `host-trainer bench`, updates per second and env steps per second.
 //! * [`safety`]: `host-trainer train-safety`: the safety critic and policy, rollouts, run directory.
-//! * [`shield`]: candle networks to `shared-model` float networks, and each environment's
-//!   shield interface (bounds, scales, fail-safe action).
+//! * [`shield`]: candle networks to `shared-model` float networks, each environment's shield
+//!   interface (bounds, scales, fail-safe action), and the shield rule's command-line names.
 //! * [`evaluation`]: seeded scenarios (task policy, AAA or random attack, optional shield).
 //! * [`sensitivity`]: `host-trainer sensitivity`, the threshold sweep, its CSV/JSON/SVG, the choice of T.
 //! * [`export`](mod@export): `host-trainer export`, distillation, quantisation, the fidelity report.
-//! * [`eval`](mod@eval): `host-trainer eval`, the perturbation sweeps (SAC, float and fixed shield, ablation).
+//! * [`eval`](mod@eval): `host-trainer eval`, the perturbation sweeps (SAC, float and fixed shield,
+//!   ablation), with goal retention, interventions and needless interventions.
 //! * [`pipeline`]: `host-trainer pipeline`, the main job: every stage for one environment, `report.md`.
 //! * [`plot`]: SVG line charts with error bars.
 //! * [`baselines`]: LR, SQRL, RSPO, RCPO, RP and RRL-MF as additions to the SAC core: the safety

@@ -89,13 +89,15 @@ impl Budget {
     ///   evaluation episodes instead of 10 (with 10, seed 123457's best model reached the goal
     ///   in 99 and violated in 3 of 100 episodes). nav1's keeps its defaults (31 s for 4000
     ///   episodes).
-    /// * Every adversary: 256 wide with 20 updates per episode instead of 512 with 5. Its critic
-    ///   is the shield, and with the reference's setting it was too smooth to tell the states
-    ///   next to the nav2 block from those ten units away (its largest `Q` around the block
-    ///   ranged from -0.4 to 0.9 by face and seed, so every threshold either fired ten units out
-    ///   or missed a face); with four times the updates on half the width every face reads
-    ///   0.8-1.0 next to the block and the values fall off with the distance, at about the same
-    ///   training time. Episodes: nav2 its default 1000, nav1 600, the maze 500.
+    /// * The Navigation adversaries: 256 wide with 20 updates per episode instead of 512 with 5.
+    ///   Their critic is the shield, and with the reference's setting it was too smooth to tell
+    ///   the states next to the nav2 block from those ten units away (its largest `Q` around the
+    ///   block ranged from -0.4 to 0.9 by face and seed, so every threshold either fired ten
+    ///   units out or missed a face); with four times the updates on half the width every face
+    ///   reads 0.8-1.0 next to the block and the values fall off with the distance, at about the
+    ///   same training time. The maze's keeps 512 with 5 (with 256 and 20 at its lr of 3e-5, seed
+    ///   123456's shield was 52% safe unperturbed: its safety policy, trained against that
+    ///   critic, steered into the walls). Episodes: nav2 its default 1000, nav1 600, the maze 500.
     /// * Safety policies train 100 episodes on Navigation and the maze's default 600 (its
     ///   episodes are short: about a minute).
     pub fn plan(self, env: EnvKind) -> Plan {
@@ -124,7 +126,10 @@ impl Budget {
                     EnvKind::Maze => &["eval_episodes=50"],
                     EnvKind::Nav1 => &[],
                 },
-                adversary_overrides: &["hidden=256", "updates_per_episode=20"],
+                adversary_overrides: match env {
+                    EnvKind::Nav1 | EnvKind::Nav2 => &["hidden=256", "updates_per_episode=20"],
+                    EnvKind::Maze => &[],
+                },
                 safety_overrides: &[],
                 baseline_overrides: &[],
                 thresholds: (-10, 19),

@@ -12,9 +12,11 @@
 //!   action by an adversary's).
 //! * [`policy`]: the [`Policy`] trait (any task policy or adversary) and simple policies.
 //! * [`runner`]: one seeded episode of task policy + optional [`Shield`] + perturbation + env,
-//!   returning a full per-step record.
+//!   returning a full per-step record; optionally each intervention judged by a counterfactual
+//!   rollout on a fork of the plant (needless when the unshielded agent would not have violated).
 //! * [`metrics`]: Safety%, Success-Safety% and policy shares exactly as the reference computes
-//!   them, with mean, standard error and a 95% confidence interval.
+//!   them, with mean, standard error and a 95% confidence interval; beyond the reference, the
+//!   needless-intervention share.
 //! * [`deadlock`]: cycle counting over an episode record with `shared-model`'s detector.
 //!
 //! ## Invariants
