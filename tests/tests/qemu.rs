@@ -368,8 +368,8 @@ fn firmware_first_layer_shift_edges_are_bit_identical() {
     parity_on_golden_inputs(&at_median_threshold(build_model));
 }
 
-/// The 3-layer compact shield (`export --compact-layers 3`, the default before session 6; over
-/// the 17,000-cycle budget): parity and its cost table.
+/// The older 3-layer compact shield (`export --compact-layers 3`; a format-1 file, so the
+/// paper's switch): parity and its cost table.
 #[test]
 fn firmware_runs_the_three_layer_nav2_shield_bit_identically() {
     let dir = root().join("firmware-shield/models");
