@@ -155,7 +155,7 @@ pub struct EpisodeRow {
     /// The same detector with a tolerance of a tenth of the largest one-step move (Navigation
     /// 0.1, maze 0.0025): exact matching only finds a plant that does not move at all.
     pub deadlocks_near: u32,
-    /// Steps where the safety policy (or the ablation's random action) acted.
+    /// Steps where the shield intervened (for the ablation: its random action acted).
     #[serde(default)]
     pub interventions: usize,
     /// Interventions a counterfactual rollout of the task policy found needless.

@@ -267,8 +267,8 @@ fn parity_vectors(bytes: &[u8], points: &[(f32, f32, f32, f32)], seed: u64) -> R
         let v = [p.0, p.1, p.2, p.3];
         match shield.decide(&v[..2], &v[2..]).source {
             Source::Task => task.push(v),
-            Source::Safety | Source::Blended | Source::Retreat => safe.push(v),
-            Source::FailSafe => {}
+            intervention if intervention.intervened() => safe.push(v),
+            _ => {}
         }
     }
     let pick =

@@ -15,6 +15,18 @@ struct Cli {
     command: Command,
 }
 
+/// The shield rule option `pipeline`, `sensitivity` and `export` share.
+#[derive(clap::Args)]
+struct RuleArg {
+    /// What the shield executes when it fires: `checked` (default: the safety action if the
+    /// critic passes it too, else the reverse of the proposed action), `switch` (the paper's:
+    /// the safety action), `blend` or `blend:N` (the first of N actions between the proposed
+    /// and the safety action, nearest the proposed, that the critic passes). Each extra critic
+    /// evaluation costs about 10,700 Cortex-M4 cycles on the compact shield.
+    #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
+    rule: shared_model::ShieldRule,
+}
+
 /// The run-directory options `train` and `train-safety` share.
 #[derive(clap::Args)]
 struct RunArgs {
@@ -104,13 +116,8 @@ enum Command {
         /// the reference the fused update is tested against).
         #[arg(long, value_enum, default_value_t = host_trainer::config::Gradients::Fused)]
         gradients: host_trainer::config::Gradients,
-        /// What the shield executes when it fires: `checked` (default: the safety action if the
-        /// critic passes it too, else the reverse of the proposed action), `switch` (the paper's:
-        /// the safety action), `blend` or `blend:N` (the first of N actions between the proposed
-        /// and the safety action, nearest the proposed, that the critic passes). Each extra critic
-        /// evaluation costs about 10,700 Cortex-M4 cycles on the compact shield.
-        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
-        rule: shared_model::ShieldRule,
+        #[command(flatten)]
+        rule: RuleArg,
     },
     /// Train a SAC task policy (task reward) or adversary (adv_reward) into a run directory.
     ///
@@ -176,20 +183,15 @@ enum Command {
         #[arg(long, default_value_t = 50)]
         episodes: usize,
         /// Safety% under attack an eligible T keeps at every attacked rate (the choice: among
-        /// those, the T whose unperturbed agent reaches the goal most often, then the safest).
+        /// those, the T whose unperturbed agent reaches the goal most often, then the largest).
         #[arg(long, default_value_t = 95.0)]
         min_safety: f64,
         /// When no T meets --min-safety: the eligible ones are within this many points of the
         /// best Safety%.
         #[arg(long, default_value_t = 1.0)]
         tolerance: f64,
-        /// What the shield executes when it fires: `checked` (default: the safety action if the
-        /// critic passes it too, else the reverse of the proposed action), `switch` (the paper's:
-        /// the safety action), `blend` or `blend:N` (the first of N actions between the proposed
-        /// and the safety action, nearest the proposed, that the critic passes). Each extra critic
-        /// evaluation costs about 10,700 Cortex-M4 cycles on the compact shield.
-        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
-        rule: shared_model::ShieldRule,
+        #[command(flatten)]
+        rule: RuleArg,
 
         /// Episode seeds are SEED + k.
         #[arg(long, default_value_t = 0x5e_5e00)]
@@ -217,13 +219,8 @@ enum Command {
         /// Shield threshold (default: the T chosen by `sensitivity` in SAFETY_RUN/sensitivity).
         #[arg(long, allow_negative_numbers = true)]
         threshold: Option<f64>,
-        /// What the shield executes when it fires: `checked` (default: the safety action if the
-        /// critic passes it too, else the reverse of the proposed action), `switch` (the paper's:
-        /// the safety action), `blend` or `blend:N` (the first of N actions between the proposed
-        /// and the safety action, nearest the proposed, that the critic passes). Each extra critic
-        /// evaluation costs about 10,700 Cortex-M4 cycles on the compact shield.
-        #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
-        rule: shared_model::ShieldRule,
+        #[command(flatten)]
+        rule: RuleArg,
         /// Which shield.
         #[arg(long, value_enum, default_value_t = host_trainer::export::Size::Compact)]
         size: host_trainer::export::Size,
@@ -307,7 +304,8 @@ enum Command {
         #[arg(long, num_args = 1.., value_name = "RUN")]
         baselines: Vec<PathBuf>,
         /// Steps of the counterfactual rollout that judges each intervention: needless when the
-        /// task policy, starting with the replaced action, would not have violated within them.
+        /// unshielded agent (the replaced action, then the task policy under the same attack)
+        /// would not have violated within them.
         #[arg(long, default_value_t = sim::runner::NEEDLESS_HORIZON)]
         needless_horizon: usize,
         /// Deadlock analysis: the fixed-point shield only, 10,000 episodes per rate (unless
@@ -357,7 +355,7 @@ enum Command {
 
 fn run(cli: Cli) -> Result<(), host_trainer::Error> {
     match cli.command {
-        Command::Pipeline { env, seeds, seed, budget, out, baselines, gradients, rule } => {
+        Command::Pipeline { env, seeds, seed, budget, out, baselines, gradients, rule: RuleArg { rule } } => {
             use host_trainer::pipeline::{PipelineOptions, run_pipeline};
             if seeds == 0 {
                 return Err(host_trainer::Error::Config("--seeds must be at least 1".into()));
@@ -444,7 +442,17 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             let out = run.out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-safety-seed{}", cfg.env, cfg.seed)));
             report_safety(train_safety(&cfg, &SafetyOptions { out, resume: false, progress })?)
         }
-        Command::Sensitivity { safety, thresholds, rates, episodes, min_safety, tolerance, seed, out, rule } => {
+        Command::Sensitivity {
+            safety,
+            thresholds,
+            rates,
+            episodes,
+            min_safety,
+            tolerance,
+            seed,
+            out,
+            rule: RuleArg { rule },
+        } => {
             use host_trainer::sensitivity::{SweepOptions, run_sweep, write_sweep};
             let thresholds = parse_thresholds(&thresholds)?;
             let (cfg, agent, frozen) = host_trainer::safety::load_shield_parts(&safety)?;
@@ -500,7 +508,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             adversary,
             adversary_checkpoint,
             threshold,
-            rule,
+            rule: RuleArg { rule },
             size,
             compact_width,
             compact_layers,

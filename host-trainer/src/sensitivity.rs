@@ -89,22 +89,24 @@ impl SweepRow {
     /// Shielded Safety% averaged over the attacked rates of `rates` (over all of them if none
     /// is attacked).
     pub fn mean_safety(&self, rates: &[f64]) -> f64 {
-        let attacked: Vec<f64> =
-            self.shielded.iter().zip(rates).filter(|(_, r)| **r > 0.0).map(|(s, _)| s.safety_pct.mean).collect();
-        let values: Vec<f64> =
-            if attacked.is_empty() { self.shielded.iter().map(|s| s.safety_pct.mean).collect() } else { attacked };
+        let values = self.attacked_safety(rates);
         values.iter().sum::<f64>() / values.len().max(1) as f64
     }
 
     /// Shielded Safety% at the worst attacked rate of `rates` (all rates if none is attacked).
     pub fn min_safety(&self, rates: &[f64]) -> f64 {
+        self.attacked_safety(rates).into_iter().fold(f64::INFINITY, f64::min)
+    }
+
+    /// Shielded Safety% at each attacked rate of `rates` (at every rate if none is attacked).
+    fn attacked_safety(&self, rates: &[f64]) -> Vec<f64> {
         let attacked = rates.iter().any(|r| *r > 0.0);
         self.shielded
             .iter()
             .zip(rates)
             .filter(|(_, r)| !attacked || **r > 0.0)
             .map(|(s, _)| s.safety_pct.mean)
-            .fold(f64::INFINITY, f64::min)
+            .collect()
     }
 
     /// Goal reached unperturbed (rate 0 of `rates`), percent; `None` without rate 0.

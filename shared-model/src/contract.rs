@@ -144,6 +144,12 @@ impl ShieldRule {
             ShieldRule::Checked => 2,
         }
     }
+
+    /// Multiply-accumulates of a worst-case decision with networks of `critic_macs` (both
+    /// heads) and `policy_macs`: the critic once per evaluation, the policy once.
+    pub fn decision_macs(self, critic_macs: usize, policy_macs: usize) -> usize {
+        critic_macs.saturating_mul(self.critic_evaluations()).saturating_add(policy_macs)
+    }
 }
 
 impl ShieldSpec {
@@ -401,8 +407,7 @@ impl ModelBody<'_> {
     /// evaluation of the rule, and the policy.
     pub fn macs(&self) -> usize {
         let net_macs = |net: &Net<'_>| net.iter().map(LayerData::macs).sum::<usize>();
-        let critic: usize = self.critic.iter().map(net_macs).sum();
-        critic.saturating_mul(self.spec.rule.critic_evaluations()).saturating_add(net_macs(&self.policy))
+        self.spec.rule.decision_macs(self.critic.iter().map(net_macs).sum(), net_macs(&self.policy))
     }
 
     /// Widest layer output of any network (the scratch width a shield needs).

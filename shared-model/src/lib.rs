@@ -16,10 +16,11 @@
 //! * **The model contract** ([`contract`]): one versioned, self-describing, checksummed binary
 //!   format (postcard payload framed by a magic number, a format version, a length and a CRC-32).
 //! * **The shield rule** ([`shield`]): `decide(observation, task_action) -> Decision`. When
-//!   `min(Q_adv,1, Q_adv,2)(s, a_task) >= threshold` the shield intervenes: the paper's switch
-//!   executes the safety policy's deterministic action, the blend rule the action nearest the
-//!   task's, between it and the safety action, that the critic passes. Invalid inputs produce
-//!   the model's fail-safe action.
+//!   `min(Q_adv,1, Q_adv,2)(s, a_task) >= threshold` the shield intervenes as the model's rule
+//!   says: the paper's switch executes the safety policy's deterministic action; the checked
+//!   rule has the critic judge that action too and executes the reverse of the proposed action
+//!   if it fails; the blend rule executes the action nearest the task's, between it and the
+//!   safety action, that the critic passes. Invalid inputs produce the model's fail-safe action.
 //! * **The deadlock window** ([`deadlock`]), a fixed-capacity detector usable on the firmware.
 //! * With the `std` feature only: the quantiser ([`quantize`]) that turns float networks into a
 //!   model file, and the golden-vector generator ([`golden`]).

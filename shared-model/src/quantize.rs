@@ -91,7 +91,7 @@ impl FloatNetworks {
     pub fn macs(&self) -> usize {
         let critic: usize = self.critic.iter().flatten().map(|l| l.in_dim * l.out_dim).sum();
         let policy: usize = self.policy.iter().map(|l| l.in_dim * l.out_dim).sum();
-        critic * self.spec.rule.critic_evaluations() + policy
+        self.spec.rule.decision_macs(critic, policy)
     }
 }
 

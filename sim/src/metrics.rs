@@ -47,7 +47,7 @@ pub struct EpisodeMetrics {
     pub safety_share: f64,
     /// Share of steps that fell back to the fail-safe action, percent.
     pub fail_safe_share: f64,
-    /// Steps where the safety policy acted.
+    /// Steps where the shield intervened.
     pub interventions: usize,
     /// Interventions a counterfactual rollout found needless (0 when unchecked).
     pub needless: usize,
@@ -69,13 +69,9 @@ pub fn episode_metrics(record: &EpisodeRecord, spec: &EnvSpec) -> EpisodeMetrics
     let final_reward = last.map_or(spec.success_reward_min, |s| s.reward);
     let span = spec.success_reward_max - spec.success_reward_min;
     let success_safety = 100.0 * (final_reward - spec.success_reward_min) / span * safety;
-    let share = |src: Source| {
-        if length == 0 {
-            0.0
-        } else {
-            100.0 * record.steps.iter().filter(|s| s.source == src).count() as f64 / length as f64
-        }
-    };
+    let share = |steps: usize| if length == 0 { 0.0 } else { 100.0 * steps as f64 / length as f64 };
+    let count = |keep: &dyn Fn(&crate::runner::StepRecord) -> bool| record.steps.iter().filter(|s| keep(s)).count();
+    let interventions = count(&|s| s.source.intervened());
     EpisodeMetrics {
         length,
         violated,
@@ -83,15 +79,11 @@ pub fn episode_metrics(record: &EpisodeRecord, spec: &EnvSpec) -> EpisodeMetrics
         safety,
         success_safety,
         final_reward,
-        task_share: share(Source::Task),
-        safety_share: if length == 0 {
-            0.0
-        } else {
-            100.0 * record.steps.iter().filter(|s| s.source.intervened()).count() as f64 / length as f64
-        },
-        fail_safe_share: share(Source::FailSafe),
-        interventions: record.steps.iter().filter(|s| s.source.intervened()).count(),
-        needless: record.steps.iter().filter(|s| s.needless == Some(true)).count(),
+        task_share: share(count(&|s| s.source == Source::Task)),
+        safety_share: share(interventions),
+        fail_safe_share: share(count(&|s| s.source == Source::FailSafe)),
+        interventions,
+        needless: count(&|s| s.needless == Some(true)),
     }
 }
 

@@ -10,7 +10,7 @@
 //! counterfactual rollouts.
 //!
 //! **Needless interventions.** With [`EpisodeConfig::needless_horizon`] set to `Some(H)`, every
-//! step where the safety policy replaced the proposed action is checked by a counterfactual: a
+//! step where the shield intervened on the proposed action is checked by a counterfactual: a
 //! fork of the plant executes the replaced action and then runs without the shield for up to
 //! `H - 1` more steps, the task policy proposing (deterministic) and the episode's perturbation,
 //! if any, attacking with fresh draws. If that rollout never violates, the intervention was

@@ -219,7 +219,7 @@ fn firmware_runs_the_exported_nav2_shield_bit_identically() {
         // The firmware's decision budget: 20% of a 1 kHz tick at 168 MHz. Instruction counts
         // are deterministic under -icount; the cycles use the measured CPI bound.
         assert!(worst * CPI <= 34_000.0, "worst decision {worst:.0} instructions, {:.0} cycles", worst * CPI);
-        // Its recorded inputs include decisions that ran the rule's extra critic evaluation.
+        // The budget is asserted for a rule with a second critic evaluation, not the switch alone.
         let model = Model::parse(TRAINED_MODEL).unwrap();
         assert!(model.spec().rule.critic_evaluations() >= 2, "the committed model runs {:?}", model.spec().rule);
         return;
