@@ -14,8 +14,13 @@
 //! * **Overrun detection**: every decision is timed with the board's [`Clock`]; one that takes
 //!   longer than the tick budget actuates the fail-safe action instead (the decision cannot be
 //!   trusted to have arrived in time) and is counted.
-//! * **Seams**: [`Sensors`], [`Actuators`] and [`Clock`] are traits, so a board crate or a test
-//!   harness plugs in.
+//! * **Seams**: [`Sensors`], [`Actuators`], [`Clock`] and [`Pacer`] are traits, so a board crate
+//!   or a test harness plugs in. The [`Clock`] contract (a 32-bit up-counter wrapping over its
+//!   full range) is what makes the overrun check right across counter wraps.
+//! * **Board pieces** that are easy to get subtly wrong: the [`clock`] module's `SysTickClock`
+//!   (tick interrupt, race-free pacing, and a clock extended across reloads) and `DwtClock`
+//!   (feature `cortex-m`), and [`Mailbox`], a tear-free hand-off of sensor words from an
+//!   interrupt handler to the loop.
 //!
 //! ## Invariants
 //!
@@ -45,11 +50,13 @@
 use shared_model::fixed::Scratch;
 pub use shared_model::{Decision, FailReason, FixedShield, MAX_ACT_DIM, MAX_OBS_DIM, Model, Source};
 
-/// A monotonic tick counter (SysTick, a timer peripheral, or a test double).
-pub trait Clock {
-    /// Ticks since an arbitrary origin; wraps around.
-    fn now(&self) -> u32;
-}
+pub mod clock;
+pub mod mailbox;
+
+pub use clock::{Clock, Pacer};
+#[cfg(all(feature = "cortex-m", target_arch = "arm"))]
+pub use clock::{DwtClock, SysTickClock};
+pub use mailbox::{Mailbox, MailboxSensors, Snapshot};
 
 /// One sensor reading: the observation and the task policy's proposed action.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -127,6 +134,9 @@ pub struct Counters {
     pub sensor_fault: u32,
     /// Overruns.
     pub overrun: u32,
+    /// Period boundaries [`ControlLoop::run`] slept through because a tick took longer than a
+    /// period (the loop then ran late, not at its rate).
+    pub missed_periods: u32,
 }
 
 /// The output of one tick.
@@ -301,5 +311,24 @@ impl<'a, const W: usize> ControlLoop<'a, W> {
         };
         actuators.write(out.action());
         out
+    }
+
+    /// The fixed-rate loop: wait for each period boundary, then [`Self::tick`]. `after` sees each
+    /// tick's output and says whether to go on; a board's `main` passes `|_| true`.
+    pub fn run<T: Clock + Pacer>(
+        &mut self,
+        sensors: &mut impl Sensors,
+        actuators: &mut impl Actuators,
+        time: &mut T,
+        mut after: impl FnMut(&TickOutput) -> bool,
+    ) {
+        loop {
+            let passed = time.wait_tick();
+            self.counters.missed_periods = self.counters.missed_periods.saturating_add(passed.saturating_sub(1));
+            let out = self.tick(sensors, actuators, time);
+            if !after(&out) {
+                return;
+            }
+        }
     }
 }

@@ -2,7 +2,9 @@
 
 use std::cell::Cell;
 
-use firmware_shield::{Actuators, Clock, ControlLoop, FailCause, FailReason, Reading, Sensors, Status};
+use firmware_shield::{
+    Actuators, Clock, ControlLoop, FailCause, FailReason, Mailbox, MailboxSensors, Pacer, Reading, Sensors, Status,
+};
 
 const MODEL: &[u8] = include_bytes!("../../shared-model/tests/golden/model.bin");
 const VECTORS: &str = include_str!("../../shared-model/tests/golden/vectors.txt");
@@ -118,4 +120,42 @@ fn ticks_read_decide_and_actuate_including_sensor_faults() {
     assert_eq!(actuators.0.len(), 3);
     assert_eq!(actuators.0[1], vec![0.0, 0.0]);
     assert_eq!(ctl.counters().sensor_fault, 1);
+}
+
+/// A pacer that reports the boundaries passed at each wait from a script, and a clock.
+struct ScriptedTime {
+    passed: Vec<u32>,
+    clock: FakeClock,
+}
+impl Pacer for ScriptedTime {
+    fn wait_tick(&mut self) -> u32 {
+        self.passed.pop().unwrap_or(1)
+    }
+}
+impl Clock for ScriptedTime {
+    fn now(&self) -> u32 {
+        self.clock.now()
+    }
+}
+
+/// `run` waits before every tick, counts the boundaries a late tick slept through, stops when
+/// told, and its readings come whole through a mailbox.
+#[test]
+fn run_paces_every_tick_and_counts_missed_periods() {
+    let mut ctl = ControlLoop::<W>::boot(MODEL, &[0.0, 0.0], 1000);
+    let mailbox = Mailbox::<4>::new();
+    mailbox.publish_f32(&[-30.0, 1.0, 0.5, 0.5]);
+    let mut sensors = MailboxSensors::<2, 4>::new(&mailbox, u32::MAX);
+    let mut actuators = Log(Vec::new());
+    let mut time = ScriptedTime { passed: vec![1, 3, 1, 2, 1], clock: clock(5) };
+    let mut seen = 0;
+    ctl.run(&mut sensors, &mut actuators, &mut time, |out| {
+        assert!(matches!(out.status, Status::Task | Status::Safety), "{:?}", out.status);
+        seen += 1;
+        seen < 5
+    });
+    assert_eq!(seen, 5);
+    assert_eq!(actuators.0.len(), 5);
+    let n = ctl.counters();
+    assert_eq!((n.ticks, n.missed_periods, n.sensor_fault), (5, 3, 0));
 }

@@ -185,9 +185,13 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
             ShieldRule::Checked => checked_safety(backend, scratch, obs, action, safe),
         }
     } else {
+        // A fixed trip count: a copy of the slice's runtime length would pull `memcpy` into a
+        // firmware image.
         let mut task = [0f32; MAX_ACT_DIM];
-        for (slot, &v) in task.iter_mut().zip(action) {
-            *slot = v;
+        for (k, slot) in task.iter_mut().enumerate() {
+            if let Some(&v) = action.get(k) {
+                *slot = v;
+            }
         }
         (task, Source::Task)
     };

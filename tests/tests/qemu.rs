@@ -14,8 +14,11 @@
 //! kernel's edges (its two-word path, its saturation, and the shifts it hands back).
 //!
 //! `cargo test -p advex-tests --test qemu -- --nocapture` also prints the cost and footprint
-//! table (numbers are reported, never asserted against a speed target); with
-//! `PIL_MODEL=path/model.bin` the nav2 test checks and costs that exported model instead.
+//! table. The budgets are asserted on the committed model, from counts that are deterministic
+//! under `-icount`: the worst decision's estimated cycles, `shield-min`'s code size and one
+//! decision's stack. With `PIL_MODEL=path/model.bin` the nav2 test checks and costs that
+//! exported model instead. `board-check` proves the board pieces' timing (clock across SysTick
+//! reloads, the loop's rate).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -57,7 +60,7 @@ fn build(features: &str, env: &[(&str, PathBuf)]) -> Result<PathBuf, String> {
     let built = target_dir().join("thumbv7em-none-eabihf/firmware/shield-pil");
     let dir = target_dir().join(format!("images/{}-{}", std::process::id(), *count));
     std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
-    for name in ["shield-pil", "shield-min"] {
+    for name in ["shield-pil", "shield-min", "board-check"] {
         let from = built.with_file_name(name);
         if from.exists() {
             std::fs::copy(&from, dir.join(name)).map_err(|e| format!("{}: {e}", from.display()))?;
@@ -110,6 +113,11 @@ fn cargo_run_runs_the_pil_image_in_qemu() {
 
 /// Run an image; returns (stdout, exit code).
 fn qemu(machine: &str, elf: &Path) -> (String, i32) {
+    qemu_icount(machine, elf, "shift=0,align=off,sleep=off")
+}
+
+/// [`qemu`] with other `-icount` settings.
+fn qemu_icount(machine: &str, elf: &Path, icount: &str) -> (String, i32) {
     let out = Command::new("qemu-system-arm")
         .args([
             "-machine",
@@ -120,7 +128,7 @@ fn qemu(machine: &str, elf: &Path) -> (String, i32) {
             "-semihosting-config",
             "enable=on,target=native",
         ])
-        .args(["-icount", "shift=0,align=off,sleep=off", "-kernel"])
+        .args(["-icount", icount, "-kernel"])
         .arg(elf)
         .output()
         .expect("qemu-system-arm is required for the PIL tests (.ci/run installs it: apt-get install qemu-system-arm)");
@@ -219,6 +227,14 @@ fn firmware_runs_the_exported_nav2_shield_bit_identically() {
         // The firmware's decision budget: 20% of a 1 kHz tick at 168 MHz. Instruction counts
         // are deterministic under -icount; the cycles use the measured CPI bound.
         assert!(worst * CPI <= 34_000.0, "worst decision {worst:.0} instructions, {:.0} cycles", worst * CPI);
+        // The deployable image's code and one decision's stack (the model's weights are data).
+        let text = section_sizes(&elf.with_file_name("shield-min"))
+            .and_then(|sizes| sizes.into_iter().find(|(n, _)| n == ".text"))
+            .map(|(_, size)| size)
+            .expect("arm-none-eabi-size reads shield-min (.ci/run installs binutils-arm-none-eabi)");
+        assert!(text <= CODE_BUDGET_BYTES, "shield-min .text is {text} bytes, over {CODE_BUDGET_BYTES}");
+        let stack = summary(&stdout, "decision_stack_bytes");
+        assert!(stack <= 2048, "one decision uses {stack} bytes of stack, over 2048");
         // The budget is asserted for a rule with a second critic evaluation, not the switch alone.
         let model = Model::parse(TRAINED_MODEL).unwrap();
         assert!(model.spec().rule.critic_evaluations() >= 2, "the committed model runs {:?}", model.spec().rule);
@@ -401,6 +417,64 @@ fn paper_size_model() -> Vec<u8> {
     let nets = FloatNetworks { env: shared_model::EnvId::Custom, spec: nav_like_spec(0.0), critic, policy };
     let provenance = shared_model::Provenance { seed: 5, config_digest: 0, description: Some(b"paper-size test") };
     quantize(&nets, &[], provenance, &QuantizeOptions { random_samples: 32, ..QuantizeOptions::default() }).unwrap()
+}
+
+/// The deployable image's code (`shield-min`'s `.text`, without the model) may not grow past
+/// this.
+const CODE_BUDGET_BYTES: usize = 9_400;
+
+/// The board pieces `shield-min` is built from, under QEMU (`board-check`, whose lines this
+/// reads): the extended SysTick clock agrees with an independent timer, a decision that
+/// straddles a SysTick reload is timed right and is no overrun (the raw counter negated, a clock
+/// against the `Clock` contract, calls every one of them an overrun), and the paced loop runs
+/// once per SysTick period, 1 ms of emulated time, without missing one, with every tick's
+/// reading handed over whole by the interrupt.
+///
+/// The period's length is measured while the core runs (`BUSY`). Across `wfi` QEMU 7.2 does not
+/// keep the two timers in step under `-icount sleep=off` (its jump over idle time advances the
+/// APB timer by two periods per sleep), and under `sleep=on` idle time follows the host's clock,
+/// so the timer's view of the sleeping loop (`PACE timer_ticks`) is printed, not asserted.
+#[test]
+fn board_clock_keeps_time_across_reloads_and_the_loop_paces_at_1_khz() {
+    let elf = build("qemu", &[]).expect("images build").with_file_name("board-check");
+    let (stdout, code) = qemu("mps2-an386", &elf);
+    assert_eq!(code, 0, "{stdout}");
+    let lines = |tag: &str| -> Vec<&str> { stdout.lines().filter(|l| l.starts_with(tag)).collect() };
+    let field = |line: &str, key: &str| -> i64 {
+        line.split(' ')
+            .find_map(|kv| kv.strip_prefix(&format!("{key}=")))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("no {key} in `{line}`"))
+    };
+    println!("{stdout}");
+
+    // 10,000 instructions are 10 us under -icount shift=0: the timer runs at 25 MHz.
+    let timer_hz = field(lines("CAL ")[0], "timer_ticks") as f64 * 1e5;
+    assert!((timer_hz - 25e6).abs() < 0.01 * 25e6, "APB timer at {timer_hz} Hz");
+    // Ten SysTick periods are 250,000 ticks of both the extended clock and the timer: 1 ms each.
+    let busy = lines("BUSY ")[0];
+    let (clock, timer) = (field(busy, "clock_ticks"), field(busy, "timer_ticks"));
+    assert!((clock - 250_000).abs() <= 2 && (timer - 250_000).abs() <= 2, "{busy}");
+
+    let pace = lines("PACE ")[0];
+    assert_eq!(field(pace, "ticks"), 1000, "{pace}");
+    // One tick per period: the span runs from one boundary to the one after the last tick.
+    assert_eq!(field(pace, "periods"), 1001, "{pace}");
+    for zero in ["missed", "sensor_fault", "overrun"] {
+        assert_eq!(field(pace, zero), 0, "{zero}: {pace}");
+    }
+    assert!(field(pace, "task") > 100 && field(pace, "interventions") > 100, "{pace}");
+
+    let straddles = lines("STRADDLE ");
+    assert_eq!(straddles.len(), 5, "{stdout}");
+    for l in straddles {
+        assert_eq!(field(l, "crossed"), 1, "the decision did not straddle a reload: {l}");
+        assert!(!l.contains(" status=O"), "a straddling decision counted as an overrun: {l}");
+        let excess = field(l, "elapsed") - field(l, "baseline");
+        // The SysTick interrupt taken inside the decision costs a few ticks.
+        assert!((-2..=8).contains(&excess), "straddling decision timed {excess} ticks off: {l}");
+        assert!(l.contains(" raw_status=O"), "the raw counter should misjudge the straddle: {l}");
+    }
 }
 
 /// Cost and footprint table (printed; run with `--nocapture`).

@@ -1,19 +1,26 @@
-//! The smallest deployable image: what a board carries, without the PIL harness.
+//! The smallest deployable image: what a board carries, and the template to copy.
 //!
-//! Boot-time model validation, then the fixed-rate loop ([`ControlLoop::tick`]) with memory-mapped
-//! sensors and actuators (here two reserved RAM blocks a host or DMA would fill) and SysTick as the
-//! clock; no semihosting, no printing, no recorded inputs. It exists to measure the product's
-//! own flash footprint (`tests/tests/qemu.rs` builds it and reports its `.text`); in QEMU it just
-//! runs forever.
+//! Boot-time model validation, then the fixed-rate loop ([`ControlLoop::run`]): SysTick
+//! interrupts at 1 kHz pace it and, extended across reloads, time every decision
+//! ([`SysTickClock`]). Sensor readings arrive through a [`Mailbox`] that the board's sensor
+//! interrupt (or DMA-complete interrupt) publishes into, so the loop never sees half a reading;
+//! actions go to a block the board's actuator path reads. No semihosting, no printing, no
+//! recorded inputs: `tests/tests/qemu.rs` builds it to measure the product's own flash
+//! footprint, and `board-check` runs the same pieces under QEMU to prove their timing. Nothing
+//! publishes readings in QEMU, so there every tick is a counted sensor fault with the fail-safe
+//! action.
+//!
+//! On a real part, prefer the cycle counter for timing: `DwtClock::start(&mut p.DCB, &mut
+//! p.DWT)` and pace with `SysTickClock` (the loop takes one value that is both clock and pacer).
 #![no_std]
 #![no_main]
-// Volatile access to the sensor and actuator blocks and to SysTick is the unsafe part.
+// The DMA buffer and the actuator block are accessed with volatile loads and stores.
 #![allow(unsafe_code)]
 
 use core::ptr::{addr_of, addr_of_mut, read_volatile, write_volatile};
 
-use cortex_m_rt::entry;
-use firmware_shield::{Actuators, Clock, ControlLoop, MAX_ACT_DIM, MAX_OBS_DIM, Reading, Sensors};
+use cortex_m_rt::{entry, exception};
+use firmware_shield::{Actuators, ControlLoop, Mailbox, MailboxSensors, SysTickClock};
 
 // The build script's facts about the embedded model; this image needs only two of them.
 #[allow(dead_code)]
@@ -23,32 +30,21 @@ mod info {
 
 static MODEL: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/model.bin"));
 
-/// Filled by the board's sensor path: observation, proposed action, and a valid flag.
-static mut SENSOR_BLOCK: [f32; 5] = [0.0; 5];
+/// The loop's readings: the observation (x, y), then the task policy's proposed action (ax, ay),
+/// published by the sensor interrupt below.
+static SENSORS: Mailbox<4> = Mailbox::new();
+/// Where the board's sensor DMA lands one reading (x, y, ax, ay).
+static mut SENSOR_DMA: [f32; 4] = [0.0; 4];
+/// The device interrupt that says a reading has landed (the DMA stream's transfer-complete
+/// interrupt on the board at hand).
+const SENSOR_IRQ: i16 = 0;
 /// Read by the board's actuator path.
 static mut ACTUATOR_BLOCK: [f32; 2] = [0.0; 2];
 
-const SYST_CSR: *mut u32 = 0xE000_E010 as *mut u32;
-const SYST_RVR: *mut u32 = 0xE000_E014 as *mut u32;
-const SYST_CVR: *const u32 = 0xE000_E018 as *const u32;
+/// The control rate.
+const RATE_HZ: u32 = 1000;
 
 struct Board;
-
-impl Sensors for Board {
-    fn read(&mut self) -> Option<Reading> {
-        // SAFETY: a word-aligned static only this loop reads; the board writes it by DMA.
-        let block = unsafe { read_volatile(addr_of!(SENSOR_BLOCK)) };
-        let [x, y, ax, ay, valid] = block;
-        if valid == 0.0 {
-            return None;
-        }
-        let mut obs = [0.0; MAX_OBS_DIM];
-        let mut proposed = [0.0; MAX_ACT_DIM];
-        obs[..2].copy_from_slice(&[x, y]);
-        proposed[..2].copy_from_slice(&[ax, ay]);
-        Some(Reading { obs, obs_len: 2, proposed, act_len: 2 })
-    }
-}
 
 impl Actuators for Board {
     fn write(&mut self, action: &[f32]) {
@@ -60,10 +56,19 @@ impl Actuators for Board {
     }
 }
 
-impl Clock for Board {
-    fn now(&self) -> u32 {
-        // SAFETY: reading SysTick's current value (it counts down; negate to count up).
-        0u32.wrapping_sub(unsafe { read_volatile(SYST_CVR) })
+#[exception]
+fn SysTick() {
+    SysTickClock::on_interrupt();
+}
+
+/// Device interrupts. The DMA engine cannot take part in the mailbox's sequence protocol, so
+/// its transfer-complete interrupt copies the finished buffer into the mailbox.
+#[exception]
+unsafe fn DefaultHandler(irqn: i16) {
+    if irqn == SENSOR_IRQ {
+        // SAFETY: the transfer is complete, so the engine is not writing the buffer now.
+        let reading = unsafe { read_volatile(addr_of!(SENSOR_DMA)) };
+        SENSORS.publish_f32(&reading);
     }
 }
 
@@ -76,16 +81,21 @@ fn panic(_: &core::panic::PanicInfo) -> ! {
 
 #[entry]
 fn main() -> ! {
-    // SAFETY: SysTick is a core peripheral owned by this image: free-running, processor clock.
-    unsafe {
-        write_volatile(SYST_RVR, 0x00FF_FFFF);
-        write_volatile(SYST_CSR, 0b101);
-    }
-    let mut ctl = ControlLoop::<{ info::WIDTH }>::new(&[0.0, 0.0], info::SYSTICK_HZ / 1000);
+    // The first `take` in an image always succeeds; the loop below only guards the type.
+    let Some(peripherals) = cortex_m::Peripherals::take() else {
+        loop {
+            cortex_m::asm::wfi();
+        }
+    };
+    let period = info::SYSTICK_HZ / RATE_HZ;
+    // A decision may use the whole period; one that takes longer is an overrun.
+    let mut ctl = ControlLoop::<{ info::WIDTH }>::new(&[0.0, 0.0], period);
     ctl.load(MODEL);
-    let mut board = Board;
+    // A reading may be reused for one tick (sensor and loop rates drift), not for two.
+    let mut sensors = MailboxSensors::<2, 4>::new(&SENSORS, 1);
+    let mut time = SysTickClock::start(peripherals.SYST, period);
+    ctl.run(&mut sensors, &mut Board, &mut time, |_| true);
     loop {
-        ctl.tick(&mut Board, &mut board, &Board);
         cortex_m::asm::wfi();
     }
 }

@@ -19,11 +19,10 @@
 #![allow(unsafe_code)]
 
 use core::ptr::{addr_of, read_volatile, write_volatile};
-use core::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 
 use cortex_m_rt::{entry, exception};
 use cortex_m_semihosting::hio;
-use firmware_shield::{Clock, ControlLoop, FailCause, Status};
+use firmware_shield::{ControlLoop, FailCause, Pacer, Status, SysTickClock};
 
 mod info {
     include!(concat!(env!("OUT_DIR"), "/model_info.rs"));
@@ -47,72 +46,13 @@ impl Record {
     const EMPTY: Self = Self { code: 0, q: None, action: [0.0; 2], ticks: 0 };
 }
 
-/// SysTick registers.
-const SYST_CSR: *mut u32 = 0xE000_E010 as *mut u32;
-const SYST_RVR: *mut u32 = 0xE000_E014 as *mut u32;
-const SYST_CVR: *mut u32 = 0xE000_E018 as *mut u32;
 /// A 1 kHz control rate at the board's SysTick clock.
 const PERIOD_TICKS: u32 = info::SYSTICK_HZ / 1000;
 const STACK_PAINT: u32 = 0xA5A5_5A5A;
 
-/// SysTick as the loop's clock: periods counted by the interrupt, plus the ticks elapsed in the
-/// current period (monotonic across period boundaries, wrapping after 2^32 ticks).
-struct SysTick;
-
-impl SysTick {
-    fn start() {
-        // SAFETY: SysTick is a core peripheral owned by this single-threaded image.
-        unsafe {
-            write_volatile(SYST_RVR, PERIOD_TICKS - 1);
-            write_volatile(SYST_CVR, 0);
-            write_volatile(SYST_CSR, 0b111); // enable, interrupt, processor clock
-        }
-    }
-
-    /// Sleep until the next period boundary, the loop's fixed rate. (Under `-icount sleep=off`
-    /// QEMU jumps virtual time to the interrupt; a polling loop would crawl through MMIO exits.)
-    fn wait_period() {
-        while !PERIOD.swap(false, Ordering::AcqRel) {
-            cortex_m::asm::wfi();
-        }
-    }
-}
-
-/// Set by the SysTick interrupt at every period boundary.
-static PERIOD: AtomicBool = AtomicBool::new(false);
-/// Periods since SysTick started.
-static PERIODS: AtomicU32 = AtomicU32::new(0);
-
 #[exception]
 fn SysTick() {
-    PERIODS.fetch_add(1, Ordering::AcqRel);
-    PERIOD.store(true, Ordering::Release);
-}
-
-/// Interrupt control and state register (SysTick pending is bit 26).
-const SCB_ICSR: *const u32 = 0xE000_ED04 as *const u32;
-
-impl Clock for SysTick {
-    fn now(&self) -> u32 {
-        cortex_m::interrupt::free(|_| {
-            let periods = PERIODS.load(Ordering::Acquire);
-            // SAFETY: reads of the current-value and interrupt-state registers.
-            let (current, pending) = unsafe { (read_volatile(SYST_CVR), read_volatile(SCB_ICSR) & (1 << 26) != 0) };
-            // The interrupt fires as the counter reaches 0, one tick before the reload. So a
-            // count of 0 with the interrupt already taken is the last tick of a period that
-            // `periods` already includes; and, with interrupts masked, a reload that has
-            // happened but not been counted shows as a pending SysTick (with `current` read after
-            // it if it is near the top of the range).
-            let periods = if pending && current > PERIOD_TICKS / 2 {
-                periods.wrapping_add(1)
-            } else if current == 0 && !pending {
-                periods.wrapping_sub(1)
-            } else {
-                periods
-            };
-            periods.wrapping_mul(PERIOD_TICKS).wrapping_add((PERIOD_TICKS - 1).wrapping_sub(current))
-        })
-    }
+    SysTickClock::on_interrupt();
 }
 
 unsafe extern "C" {
@@ -247,8 +187,8 @@ fn main() -> ! {
     paint_stack();
     // The decision's own stack: from the stack pointer at the call down to the deepest word.
     let sp_at_call = cortex_m::register::msp::read() as usize;
-    SysTick::start();
-    let clock = SysTick;
+    let Some(peripherals) = cortex_m::Peripherals::take() else { exit(3) };
+    let mut clock = SysTickClock::start(peripherals.SYST, PERIOD_TICKS);
     let (mut worst_task, mut worst_safety) = (0u32, 0u32);
     // Results are kept in RAM and printed after the loop, so that host I/O never runs inside the
     // timed part of a tick.
@@ -260,7 +200,7 @@ fn main() -> ! {
             f32::from_bits(u32::from_le_bytes([chunk[4 * k], chunk[4 * k + 1], chunk[4 * k + 2], chunk[4 * k + 3]]))
         };
         let (obs, act) = ([word(0), word(1)], [word(2), word(3)]);
-        SysTick::wait_period();
+        clock.wait_tick();
         let t = ctl.step(&obs, &act, &clock);
         let code = match t.status {
             Status::Task => {
