@@ -72,6 +72,12 @@ fn build(features: &str, env: &[(&str, PathBuf)]) -> Result<PathBuf, String> {
 /// `cargo SUBCOMMAND` (build, run) of the firmware image with `features`; its stdout, or
 /// `Err(stderr)` if it fails. Callers hold the `BUILD` lock.
 fn cargo_firmware(subcommand: &str, features: &str, env: &[(&str, PathBuf)]) -> Result<String, String> {
+    cargo_thumb(subcommand, "firmware-shield", features, env)
+}
+
+/// `cargo SUBCOMMAND -p PACKAGE` for the Cortex-M4F target, firmware profile, in the PIL target
+/// directory. Callers hold the `BUILD` lock.
+fn cargo_thumb(subcommand: &str, package: &str, features: &str, env: &[(&str, PathBuf)]) -> Result<String, String> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let mut cmd = Command::new(cargo);
     cmd.current_dir(root())
@@ -81,7 +87,7 @@ fn cargo_firmware(subcommand: &str, features: &str, env: &[(&str, PathBuf)]) -> 
             "--profile",
             "firmware",
             "-p",
-            "firmware-shield",
+            package,
             "--target",
             "thumbv7em-none-eabihf",
             "--features",
@@ -417,6 +423,60 @@ fn paper_size_model() -> Vec<u8> {
     let nets = FloatNetworks { env: shared_model::EnvId::Custom, spec: nav_like_spec(0.0), critic, policy };
     let provenance = shared_model::Provenance { seed: 5, config_digest: 0, description: Some(b"paper-size test") };
     quantize(&nets, &[], provenance, &QuantizeOptions { random_samples: 32, ..QuantizeOptions::default() }).unwrap()
+}
+
+/// C firmware through the C interface: `firmware-shield/capi/c-example` compiled with
+/// `arm-none-eabi-gcc` and linked against `libadvex_shield.a` (thumbv7em-none-eabihf), with the
+/// committed nav2 model and its recorded inputs; every decision it prints on `mps2-an386` is
+/// the host's, bit for bit.
+#[test]
+fn c_firmware_decides_bit_identically_through_the_c_interface() {
+    let lib = {
+        let _lock = BUILD.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        cargo_thumb("build", "advex-shield-capi", "", &[]).expect("the C interface builds for thumbv7em-none-eabihf");
+        target_dir().join("thumbv7em-none-eabihf/firmware/libadvex_shield.a")
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let inputs: Vec<u8> = TRAINED_VECTORS
+        .lines()
+        .flat_map(|l| l.split(' ').take(4).flat_map(|w| bits(w).to_le_bytes()).collect::<Vec<u8>>())
+        .collect();
+    std::fs::write(tmp.path().join("inputs.bin"), inputs).unwrap();
+    let model = root().join("firmware-shield/models/nav2-compact.bin");
+    let data = format!(
+        ".section .rodata\n.balign 4\n.global model_start, model_end\nmodel_start: .incbin \"{}\"\nmodel_end:\n\
+         .balign 4\n.global inputs_start, inputs_end\ninputs_start: .incbin \"{}\"\ninputs_end:\n",
+        model.display(),
+        tmp.path().join("inputs.bin").display()
+    );
+    std::fs::write(tmp.path().join("data.S"), data).unwrap();
+    let example = root().join("firmware-shield/capi/c-example");
+    let elf = tmp.path().join("c-example.elf");
+    let out = Command::new("arm-none-eabi-gcc")
+        .args(["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16", "-O2", "-std=c11"])
+        .args(["-ffreestanding", "-nostdlib", "-Wall", "-Wextra", "-Werror", "-Wl,--gc-sections", "-Wl,-z,noexecstack"])
+        .arg("-I")
+        .arg(root().join("firmware-shield/capi/include"))
+        .arg("-T")
+        .arg(example.join("link.ld"))
+        .arg("-o")
+        .arg(&elf)
+        .args([example.join("startup.c"), example.join("main.c"), tmp.path().join("data.S"), lib])
+        .arg("-lgcc")
+        .output()
+        .expect("arm-none-eabi-gcc is required for the C interface test (.ci/run installs gcc-arm-none-eabi)");
+    assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let (stdout, code) = qemu("mps2-an386", &elf);
+    assert_eq!(code, 0, "C example exit code; output:\n{stdout}");
+    assert!(stdout.lines().any(|l| l.starts_with("BOOT c-example") && l.contains("init=0")), "{stdout}");
+    let (host, firmware) = (host_lines(TRAINED_MODEL, TRAINED_VECTORS), firmware_lines(&stdout));
+    let bad = mismatches(&host, &firmware);
+    assert!(bad.is_empty(), "{} mismatches, first: {:?}", bad.len(), &bad[..bad.len().min(5)]);
+    for (codes, min) in [("T", 100), ("SBR", 100), ("F", 40)] {
+        let n = firmware.iter().filter(|l| l.starts_with(|c| codes.contains(c))).count();
+        assert!(n >= min, "only {n} `{codes}` decisions");
+    }
+    assert_eq!(summary(&stdout, "ticks"), host.len() as i64);
 }
 
 /// The deployable image's code (`shield-min`'s `.text`, without the model) may not grow past
