@@ -51,6 +51,7 @@ use shared_model::fixed::Scratch;
 pub use shared_model::{Decision, FailReason, FixedShield, MAX_ACT_DIM, MAX_OBS_DIM, Model, Source};
 
 pub mod clock;
+pub mod link;
 pub mod mailbox;
 
 pub use clock::{Clock, Pacer};
@@ -111,6 +112,22 @@ pub enum Status {
     FailSafe(FailCause),
     /// The decision took longer than the tick budget: fail-safe action.
     Overrun,
+}
+
+impl Status {
+    /// One letter per outcome, as the PIL images print and send it: `T` task, `S` safety,
+    /// `B` blended, `R` retreat, `F` invalid input, `M` model or sensor fault, `O` overrun.
+    pub fn code(self) -> u8 {
+        match self {
+            Status::Task => b'T',
+            Status::Safety => b'S',
+            Status::Blended => b'B',
+            Status::Retreat => b'R',
+            Status::FailSafe(FailCause::Input(_)) => b'F',
+            Status::FailSafe(_) => b'M',
+            Status::Overrun => b'O',
+        }
+    }
 }
 
 /// Event counters since boot (saturating).

@@ -99,6 +99,7 @@ pub mod evaluation;
 pub mod export;
 pub mod fused;
 pub mod nets;
+pub mod pil;
 pub mod pipeline;
 pub mod plot;
 pub mod replay;
@@ -156,6 +157,15 @@ pub enum Error {
     /// The simulator refused a parameter.
     #[error(transparent)]
     Sim(#[from] sim::Error),
+    /// The processor-in-the-loop link failed: the firmware crashed, hung, answered wrongly or
+    /// runs another model.
+    #[error("processor in the loop ({}): {reason}", firmware.display())]
+    Pil {
+        /// The firmware image.
+        firmware: std::path::PathBuf,
+        /// What went wrong, and at which step.
+        reason: String,
+    },
 }
 
 impl Error {

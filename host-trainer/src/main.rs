@@ -316,6 +316,53 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Closed-loop processor in the loop: the same seeded episodes with the firmware in QEMU as
+    /// the shield (the `shield-link` image, over its UART) and with the host's fixed-point
+    /// shield, compared step by step; prints Safety%, Success-Safety% and the link's decisions
+    /// per second, and fails if one decision differs.
+    ///
+    /// Build the image for the model first: `SHIELD_MODEL=$PWD/M.bin cargo build --profile
+    /// firmware -p firmware-shield --features qemu --target thumbv7em-none-eabihf` (then
+    /// `--firmware target/thumbv7em-none-eabihf/firmware/shield-link`). Needs qemu-system-arm.
+    ///
+    /// Example: `host-trainer pil --safety runs/nav2/seed-123456/safety --model
+    /// runs/nav2/seed-123456/nav2-compact.bin --firmware
+    /// target/thumbv7em-none-eabihf/firmware/shield-link --attack aaa --rates 0.5,1`
+    Pil {
+        /// Safety run (names the task policy and adversary).
+        #[arg(long)]
+        safety: Option<PathBuf>,
+        /// Task policy run (default: the safety run's).
+        #[arg(long)]
+        task: Option<PathBuf>,
+        /// Adversary run, the AAA attacker (default: the safety run's).
+        #[arg(long)]
+        adversary: Option<PathBuf>,
+        /// Which adversary agent: best, latest or ep-N (default: the safety run's, else latest).
+        #[arg(long, value_name = "WHICH")]
+        adversary_checkpoint: Option<String>,
+        /// The exported model the image embeds.
+        #[arg(long)]
+        model: PathBuf,
+        /// The `shield-link` firmware image (ELF).
+        #[arg(long)]
+        firmware: PathBuf,
+        /// Perturbation.
+        #[arg(long, value_enum, default_value_t = host_trainer::evaluation::AttackKind::Aaa)]
+        attack: host_trainer::evaluation::AttackKind,
+        /// Rates.
+        #[arg(long, value_delimiter = ',', default_value = "1")]
+        rates: Vec<f64>,
+        /// Episodes per rate.
+        #[arg(long, default_value_t = 20)]
+        episodes: usize,
+        /// Episode k runs with seed SEED + k.
+        #[arg(long, default_value_t = 0xe7a1_0000)]
+        seed: u64,
+        /// Seconds to wait for one answer before the firmware counts as hung.
+        #[arg(long, default_value_t = 10.0)]
+        timeout: f64,
+    },
     /// Save a run's policy alone (safetensors) beside a copy of its config.toml: what acting
     /// needs, e.g. the committed SIL test agents.
     ExportActor {
@@ -557,6 +604,72 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             );
             Ok(())
         }
+        Command::Pil {
+            safety,
+            task,
+            adversary,
+            adversary_checkpoint,
+            model,
+            firmware,
+            attack,
+            rates,
+            episodes,
+            seed,
+            timeout,
+        } => {
+            let model_bytes = host_trainer::eval::read_model(&model)?;
+            let (_, frozen) = agents("pil", safety.as_deref(), task, adversary, adversary_checkpoint)?;
+            if !(timeout > 0.0 && timeout.is_finite()) {
+                return Err(host_trainer::Error::Config(format!("--timeout {timeout}: a positive number of seconds")));
+            }
+            println!(
+                "{} under {attack:?}, {episodes} episodes per rate (seeds {seed}+k), firmware {}",
+                frozen.env,
+                firmware.display()
+            );
+            println!(
+                "  rate | decisions | differing steps | Safety% host / PIL | SS% host / PIL | decisions/s | worst ticks"
+            );
+            let mut differing = 0;
+            for rate in rates {
+                let scenario = host_trainer::evaluation::Scenario {
+                    env: frozen.env,
+                    dynamics: sim::Dynamics::default(),
+                    attack,
+                    rate,
+                    episodes,
+                    seed,
+                    needless_horizon: None,
+                };
+                let c = host_trainer::pil::compare(
+                    &scenario,
+                    &frozen.task,
+                    &frozen.adversary,
+                    &model_bytes,
+                    &firmware,
+                    std::time::Duration::from_secs_f64(timeout),
+                )?;
+                differing += c.differing_steps;
+                println!(
+                    "  {rate:>4} | {:>9} | {:>15} | {:>6.2} / {:>6.2} | {:>6.2} / {:>6.2} | {:>11.0} | {:>11}",
+                    c.decisions,
+                    c.differing_steps,
+                    c.safety_pct.0,
+                    c.safety_pct.1,
+                    c.success_safety_pct.0,
+                    c.success_safety_pct.1,
+                    c.decisions_per_s,
+                    c.worst_ticks
+                );
+            }
+            if differing > 0 {
+                return Err(host_trainer::Error::Config(format!(
+                    "{differing} steps differ between the firmware and the host's fixed-point shield"
+                )));
+            }
+            println!("every decision identical to the host's fixed-point shield");
+            Ok(())
+        }
         Command::Eval {
             safety,
             task,
@@ -587,17 +700,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                 ));
             }
             let model_bytes = model.as_deref().map(read_model).transpose()?;
-            let safety_parts = safety.as_deref().map(host_trainer::safety::load_safety).transpose()?;
-            let task_run = task
-                .or_else(|| safety_parts.as_ref().map(|(c, _)| PathBuf::from(&c.task_run)))
-                .ok_or_else(|| host_trainer::Error::Config("eval needs --task RUN or --safety RUN".into()))?;
-            let adversary_run = adversary
-                .or_else(|| safety_parts.as_ref().map(|(c, _)| PathBuf::from(&c.adversary_run)))
-                .ok_or_else(|| host_trainer::Error::Config("eval needs --adversary RUN or --safety RUN".into()))?;
-            let which = adversary_checkpoint
-                .or_else(|| safety_parts.as_ref().map(|(c, _)| c.adversary_checkpoint.clone()))
-                .unwrap_or_else(|| "latest".into());
-            let frozen = host_trainer::safety::Frozen::open(&task_run, &adversary_run, &which, None)?;
+            let (safety_parts, frozen) = agents("eval", safety.as_deref(), task, adversary, adversary_checkpoint)?;
             let env = frozen.env;
             let (task_agent, adversary_agent) = (frozen.task, frozen.adversary);
             let float = match (&safety_parts, &safety) {
@@ -735,6 +838,32 @@ fn parse_thresholds(text: &str) -> Result<Vec<f64>, host_trainer::Error> {
 }
 
 /// The threshold `sensitivity` chose for a safety run.
+/// The safety run (when given) and the task policy and adversary to run: `--task` and
+/// `--adversary`, else the safety run's.
+fn agents(
+    command: &str,
+    safety: Option<&std::path::Path>,
+    task: Option<PathBuf>,
+    adversary: Option<PathBuf>,
+    adversary_checkpoint: Option<String>,
+) -> Result<
+    (Option<(host_trainer::safety::SafetyConfig, host_trainer::safety::SafetyAgent)>, host_trainer::safety::Frozen),
+    host_trainer::Error,
+> {
+    let safety_parts = safety.map(host_trainer::safety::load_safety).transpose()?;
+    let task_run = task
+        .or_else(|| safety_parts.as_ref().map(|(c, _)| PathBuf::from(&c.task_run)))
+        .ok_or_else(|| host_trainer::Error::Config(format!("{command} needs --task RUN or --safety RUN")))?;
+    let adversary_run = adversary
+        .or_else(|| safety_parts.as_ref().map(|(c, _)| PathBuf::from(&c.adversary_run)))
+        .ok_or_else(|| host_trainer::Error::Config(format!("{command} needs --adversary RUN or --safety RUN")))?;
+    let which = adversary_checkpoint
+        .or_else(|| safety_parts.as_ref().map(|(c, _)| c.adversary_checkpoint.clone()))
+        .unwrap_or_else(|| "latest".into());
+    let frozen = host_trainer::safety::Frozen::open(&task_run, &adversary_run, &which, None)?;
+    Ok((safety_parts, frozen))
+}
+
 fn chosen_threshold(safety: &std::path::Path) -> Result<f64, host_trainer::Error> {
     let path = safety.join("sensitivity").join("sensitivity.json");
     let text = std::fs::read_to_string(&path).map_err(|_| {

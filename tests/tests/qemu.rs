@@ -20,8 +20,11 @@
 //! exported model instead. `board-check` proves the board pieces' timing (clock across SysTick
 //! reloads, the loop's rate).
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::time::Duration;
 
 use shared_model::golden::GOLDEN_WIDTH;
 use shared_model::{FixedShield, Model, Source};
@@ -60,7 +63,7 @@ fn build(features: &str, env: &[(&str, PathBuf)]) -> Result<PathBuf, String> {
     let built = target_dir().join("thumbv7em-none-eabihf/firmware/shield-pil");
     let dir = target_dir().join(format!("images/{}-{}", std::process::id(), *count));
     std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
-    for name in ["shield-pil", "shield-min", "board-check"] {
+    for name in ["shield-pil", "shield-min", "board-check", "shield-link"] {
         let from = built.with_file_name(name);
         if from.exists() {
             std::fs::copy(&from, dir.join(name)).map_err(|e| format!("{}: {e}", from.display()))?;
@@ -423,6 +426,91 @@ fn paper_size_model() -> Vec<u8> {
     let nets = FloatNetworks { env: shared_model::EnvId::Custom, spec: nav_like_spec(0.0), critic, policy };
     let provenance = shared_model::Provenance { seed: 5, config_digest: 0, description: Some(b"paper-size test") };
     quantize(&nets, &[], provenance, &QuantizeOptions { random_samples: 32, ..QuantizeOptions::default() }).unwrap()
+}
+
+/// Closed-loop processor in the loop: whole nav2 episodes with the firmware in QEMU as the shield
+/// (`shield-link`, over its UART), under AAA and the random attack at rate 1, with the committed
+/// agents and model. Every step of every episode equals the host's fixed-point shield on the same
+/// seeded episodes, so Safety% and Success-Safety% are the SIL numbers.
+#[test]
+fn closed_loop_pil_episodes_equal_the_host_shield() {
+    use host_trainer::evaluation::{AttackKind, Scenario};
+    let firmware = build("qemu", &[]).expect("images build").with_file_name("shield-link");
+    let (task, adversary) = (common::agent("nav2-task"), common::agent("nav2-adversary"));
+    for attack in [AttackKind::Aaa, AttackKind::Random] {
+        let scenario = Scenario {
+            env: sim::EnvKind::Nav2,
+            dynamics: sim::Dynamics::default(),
+            attack,
+            rate: 1.0,
+            episodes: 20,
+            seed: 0x9_1100,
+            needless_horizon: None,
+        };
+        let c =
+            host_trainer::pil::compare(&scenario, &task, &adversary, TRAINED_MODEL, &firmware, Duration::from_secs(30))
+                .expect("the PIL session runs");
+        println!(
+            "PIL {attack:?} rate 1: {} episodes, {} decisions, {:.0} decisions/s through the link, Safety% {:.1} (host {:.1}), \
+             Success-Safety% {:.2} (host {:.2}), worst decision {} ticks",
+            c.episodes,
+            c.decisions,
+            c.decisions_per_s,
+            c.safety_pct.1,
+            c.safety_pct.0,
+            c.success_safety_pct.1,
+            c.success_safety_pct.0,
+            c.worst_ticks
+        );
+        assert_eq!((c.differing_steps, c.differing_episodes), (0, 0), "{c:?}");
+        assert_eq!(c.safety_pct.0, c.safety_pct.1);
+        assert_eq!(c.success_safety_pct.0, c.success_safety_pct.1);
+        assert!(c.decisions >= 20 * 10, "{c:?}");
+    }
+}
+
+/// The link's failures are detected on both sides: a corrupt request is answered with the
+/// fail-safe action and a link fault (and the session goes on), an image with another model is
+/// refused at the greeting, and a killed QEMU is an error naming the step, not a hang.
+#[test]
+fn the_pil_link_detects_corrupt_frames_other_models_and_a_dead_firmware() {
+    use firmware_shield::link::{self, LINK_FAULT, MAX_FRAME, ToFirmware};
+    use host_trainer::pil::PilLink;
+    let firmware = build("qemu", &[]).expect("images build").with_file_name("shield-link");
+    let timeout = Duration::from_secs(30);
+
+    let mut session = PilLink::start(&firmware, TRAINED_MODEL, timeout).expect("the session opens");
+    let good = session.decide(&[-30.0, 1.0], &[0.5, 0.5]).expect("a decision");
+    let mut frame = [0u8; MAX_FRAME];
+    let request = ToFirmware::Decide {
+        seq: 1,
+        obs: heapless::Vec::from_slice(&[-30.0, 1.0]).unwrap(),
+        proposed: heapless::Vec::from_slice(&[0.5, 0.5]).unwrap(),
+    };
+    let n = link::encode(&request, &mut frame).unwrap();
+    frame[3] ^= 0x10;
+    session.send_raw(&frame[..n], "a corrupt request").unwrap();
+    let fault = session.answer("the corrupt request").expect("an answer to the corrupt frame");
+    assert_eq!(fault.status, LINK_FAULT);
+    assert_eq!(fault.action.as_slice(), &[0.0, 0.0], "the model's fail-safe action");
+    let again = session.decide(&[-30.0, 1.0], &[0.5, 0.5]).expect("the session goes on");
+    assert_eq!((again.status, again.q_fixed, &again.action), (good.status, good.q_fixed, &good.action));
+    let (decisions, link_faults, _) = session.finish().expect("a summary");
+    assert_eq!((decisions, link_faults), (3, 1));
+
+    let parsed = shared_model::Model::parse(TRAINED_MODEL).unwrap();
+    let mut body = parsed.body().clone();
+    body.spec.threshold += 0.125;
+    let other = body.to_bytes().unwrap();
+    let err = PilLink::start(&firmware, &other, timeout).err().expect("another model is refused").to_string();
+    assert!(err.contains("embeds another model"), "{err}");
+
+    let mut session = PilLink::start(&firmware, TRAINED_MODEL, timeout).expect("the session opens");
+    session.decide(&[-30.0, 1.0], &[0.5, 0.5]).unwrap();
+    let pid = session.pid();
+    assert!(Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap().success());
+    let err = session.decide(&[-30.0, 1.0], &[0.5, 0.5]).expect_err("a dead firmware is an error").to_string();
+    assert!(err.contains("step 1"), "{err}");
 }
 
 /// C firmware through the C interface: `firmware-shield/capi/c-example` compiled with

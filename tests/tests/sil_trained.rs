@@ -3,25 +3,14 @@
 //! shield the firmware runs (`firmware-shield/models/nav2-compact.bin`), through
 //! `host-trainer eval`'s harness.
 
-use std::path::Path;
-use std::sync::Arc;
+mod common;
 
-use host_trainer::config::TrainConfig;
+use common::agent;
 use host_trainer::eval::{EvalOptions, Method, Shields, read_model, run_eval, summarize_rows};
 use host_trainer::evaluation::AttackKind;
-use host_trainer::sac::Sac;
-use rand::SeedableRng;
 use sim::{Dynamics, EnvKind};
 
 const MODEL: &[u8] = include_bytes!("../../firmware-shield/models/nav2-compact.bin");
-
-fn agent(name: &str) -> Arc<Sac> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures").join(name);
-    let cfg: TrainConfig = host_trainer::train::load_config(&dir).unwrap();
-    let sac = Sac::new(&cfg, &mut rand_chacha::ChaCha8Rng::seed_from_u64(0)).unwrap();
-    sac.load_actor(&dir.join("actor.safetensors")).unwrap();
-    Arc::new(sac)
-}
 
 fn options(rates: Vec<f64>, episodes: usize) -> EvalOptions {
     EvalOptions {

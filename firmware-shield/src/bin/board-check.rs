@@ -27,7 +27,7 @@ use cortex_m::peripheral::SYST;
 use cortex_m_rt::{entry, exception};
 use cortex_m_semihosting::hprintln;
 use firmware_shield::{
-    Actuators, Clock, ControlLoop, DwtClock, Mailbox, MailboxSensors, Pacer, Status, SysTickClock, TickOutput,
+    Actuators, Clock, ControlLoop, DwtClock, Mailbox, MailboxSensors, Pacer, SysTickClock, TickOutput,
 };
 
 // The build script's facts about the embedded model; this image needs three of them.
@@ -102,17 +102,6 @@ struct Sink;
 
 impl Actuators for Sink {
     fn write(&mut self, _: &[f32]) {}
-}
-
-fn code(status: Status) -> char {
-    match status {
-        Status::Task => 'T',
-        Status::Safety => 'S',
-        Status::Blended => 'B',
-        Status::Retreat => 'R',
-        Status::FailSafe(_) => 'F',
-        Status::Overrun => 'O',
-    }
 }
 
 /// Decide `reading` starting `d` ticks before a SysTick reload, timed by `clock` (default: the
@@ -228,10 +217,10 @@ fn main() -> ! {
             d,
             baseline,
             u8::from(crossed),
-            code(out.status),
+            char::from(out.status.code()),
             out.elapsed,
             u8::from(raw_crossed),
-            code(raw.status),
+            char::from(raw.status.code()),
             raw.elapsed
         );
     }

@@ -4,7 +4,7 @@
 //! the board clock) over the recorded inputs embedded by `build.rs`. Every decision is printed
 //! over semihosting as one line,
 //!
-//! `D <T|S|F|O> <q_fixed or -> <action bits as hex>... <decision ticks>`
+//! `D <status code> <q_fixed or -> <action bits as hex>... <decision ticks>`
 //!
 //! followed by a `SUMMARY` line (counters, worst decision ticks per outcome, stack high-water
 //! mark), and the image exits with status 0, or 2 if the model failed validation.
@@ -22,7 +22,7 @@ use core::ptr::{addr_of, read_volatile, write_volatile};
 
 use cortex_m_rt::{entry, exception};
 use cortex_m_semihosting::hio;
-use firmware_shield::{ControlLoop, FailCause, Pacer, Status, SysTickClock};
+use firmware_shield::{ControlLoop, Pacer, Status, SysTickClock};
 
 mod info {
     include!(concat!(env!("OUT_DIR"), "/model_info.rs"));
@@ -202,23 +202,12 @@ fn main() -> ! {
         let (obs, act) = ([word(0), word(1)], [word(2), word(3)]);
         clock.wait_tick();
         let t = ctl.step(&obs, &act, &clock);
-        let code = match t.status {
-            Status::Task => {
-                worst_task = worst_task.max(t.elapsed);
-                b'T'
-            }
-            intervention @ (Status::Safety | Status::Blended | Status::Retreat) => {
-                worst_safety = worst_safety.max(t.elapsed);
-                match intervention {
-                    Status::Blended => b'B',
-                    Status::Retreat => b'R',
-                    _ => b'S',
-                }
-            }
-            Status::FailSafe(FailCause::Input(_)) => b'F',
-            Status::FailSafe(_) => b'M',
-            Status::Overrun => b'O',
-        };
+        match t.status {
+            Status::Task => worst_task = worst_task.max(t.elapsed),
+            Status::Safety | Status::Blended | Status::Retreat => worst_safety = worst_safety.max(t.elapsed),
+            Status::FailSafe(_) | Status::Overrun => {}
+        }
+        let code = t.status.code();
         *record = Record { code, q: t.q_fixed, action: [t.action[0], t.action[1]], ticks: t.elapsed };
     }
     for r in results.iter() {
