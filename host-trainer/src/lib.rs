@@ -115,9 +115,12 @@ pub mod train;
 /// the larger ones are mmapped and unmapped each time, and the heap is trimmed eagerly, so every
 /// update faults in (and the kernel zeroes) hundreds of megabytes: the candle probe counted ~860k
 /// minor faults per 200 updates. Measured here, this does as well as mimalloc with eager commit.
-/// Called once by [`train::train`] and by the binary; harmless to call again.
+/// Called once by [`train::train`] and by the binary; harmless to call again. glibc only:
+/// elsewhere (musl, macOS, Windows) it does nothing.
 pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
     static ONCE: std::sync::Once = std::sync::Once::new();
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
     ONCE.call_once(|| {
         // SAFETY: mallopt only changes allocator thresholds; it is thread-safe in glibc.
         #[allow(unsafe_code)]
