@@ -139,23 +139,14 @@ impl<const OBS: usize, const N: usize> crate::Sensors for MailboxSensors<'_, OBS
             self.stale = 0;
             self.last = Some(snap.generation);
         }
-        let mut reading = crate::Reading {
-            obs: [0.0; crate::MAX_OBS_DIM],
-            obs_len: 0,
-            proposed: [0.0; crate::MAX_ACT_DIM],
-            act_len: 0,
+        // Built element by element: zeroing the arrays first would call `memclr`.
+        let word = |k: usize| snap.words.get(k).map_or(0.0, |&w| f32::from_bits(w));
+        let reading = crate::Reading {
+            obs: core::array::from_fn(|k| if k < OBS { word(k) } else { 0.0 }),
+            obs_len: OBS.min(N).min(crate::MAX_OBS_DIM),
+            proposed: core::array::from_fn(|k| word(OBS.saturating_add(k))),
+            act_len: N.saturating_sub(OBS).min(crate::MAX_ACT_DIM),
         };
-        for (k, &w) in snap.words.iter().enumerate() {
-            let slot = match k.checked_sub(OBS) {
-                None => reading.obs.get_mut(k),
-                Some(j) => reading.proposed.get_mut(j),
-            };
-            if let Some(slot) = slot {
-                *slot = f32::from_bits(w);
-            }
-        }
-        reading.obs_len = OBS.min(N).min(crate::MAX_OBS_DIM);
-        reading.act_len = N.saturating_sub(OBS).min(crate::MAX_ACT_DIM);
         Some(reading)
     }
 }
