@@ -11,7 +11,8 @@ use crate::navigation::{Layout, Navigation};
 use crate::{Action, Error, State};
 
 /// Which paper environment.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum EnvKind {
     /// Navigation 1: a corridor between two long walls, closed at the back.
