@@ -168,7 +168,8 @@ enum Command {
     /// a train-safety run) for every T, beside the unshielded task policy on the same seeded
     /// episodes. Writes sensitivity.csv, sensitivity.json and sensitivity.svg into --out and
     /// prints the table. The chosen T keeps --min-safety Safety% at every attacked rate and,
-    /// among those, lets the unperturbed agent reach the goal most often.
+    /// among those, lets the unperturbed agent reach the goal most often; then the larger
+    /// safety margin (up to 99%), the larger Success-Safety% under attack, the larger T.
     Sensitivity {
         /// Safety run directory (its config names the task and adversary runs).
         #[arg(long)]
@@ -177,7 +178,7 @@ enum Command {
         #[arg(long, default_value = "0:1.9:0.1")]
         thresholds: String,
         /// AAA attack rates (the reference sweeps at 0.5 only; rate 0 measures the task).
-        #[arg(long, value_delimiter = ',', default_value = "0,0.5,1")]
+        #[arg(long, value_delimiter = ',', default_value = "0,0.25,0.5,0.75,1")]
         rates: Vec<f64>,
         /// Episodes per threshold.
         #[arg(long, default_value_t = 50)]

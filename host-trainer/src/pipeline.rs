@@ -97,7 +97,12 @@ impl Budget {
     ///   reads 0.8-1.0 next to the block and the values fall off with the distance, at about the
     ///   same training time. The maze's keeps 512 with 5 (with 256 and 20 at its lr of 3e-5, seed
     ///   123456's shield was 52% safe unperturbed: its safety policy, trained against that
-    ///   critic, steered into the walls). Episodes: nav2 its default 1000, nav1 600, the maze 500.
+    ///   critic, steered into the walls). Episodes: nav2 1600 instead of its default 1000, nav1
+    ///   600, the maze 500. nav2's adversary first reaches the block from the evaluation starts
+    ///   after 200-600 episodes depending on the seed; with 1000 in all, seed 123457's critic had
+    ///   400 episodes of contact left and rated the task policy's path as dangerous as the block
+    ///   (any threshold safe under attack stopped the task); with 1600 its shield lets the task
+    ///   through at the same threshold as the other seeds.
     /// * Safety policies train 100 episodes on Navigation and the maze's default 600 (its
     ///   episodes are short: about a minute).
     pub fn plan(self, env: EnvKind) -> Plan {
@@ -110,7 +115,7 @@ impl Budget {
                 adversary_episodes: match env {
                     EnvKind::Nav1 => Some(600),
                     EnvKind::Maze => Some(500),
-                    EnvKind::Nav2 => None,
+                    EnvKind::Nav2 => Some(1600),
                 },
                 safety_episodes: match env {
                     EnvKind::Maze => SafetyConfig::defaults(EnvKind::Maze).episodes,

@@ -4,9 +4,11 @@
 //! `sensitivity.csv`, `sensitivity.json` and `sensitivity.svg` (Safety% and Success-Safety%
 //! against `T`, one line per rate, the chosen `T` marked).
 //!
-//! **Rates.** The reference sweeps at rate 0.5 only; the default here adds rate 1.0. At 0.5 the
-//! Navigation 1 shield is 100% safe for every `T <= 1.0`, and the largest of those leaves 33%
-//! Safety at rate 1.0 (measured), so a choice made at 0.5 alone is not robust.
+//! **Rates.** The reference sweeps at rate 0.5 only; the default here sweeps every rate the
+//! evaluation reports (0.25, 0.5, 0.75, 1.0). At 0.5 the Navigation 1 shield is 100% safe for
+//! every `T <= 1.0`, and the largest of those leaves 33% Safety at rate 1.0 (measured), so a
+//! choice made at 0.5 alone is not robust; and a choice made at 0.5 and 1.0 alone left a nav2
+//! shield 94% safe at 0.75.
 //!
 //! **Rate 0.** The default also runs every `T` unperturbed, where the shield's only effect is on
 //! the task: how often the shielded agent still reaches the goal.
@@ -16,12 +18,15 @@
 //! 1. The eligible thresholds are those whose shielded Safety% under attack (every rate
 //!    `> 0`, the worst of them) is at least `min_safety`; if none is, those within `tolerance`
 //!    points of the best Safety% averaged over the attacked rates.
-//! 2. Among them, the one whose unperturbed agent (rate 0) reaches the goal most often; then
-//!    the largest (the least intervention).
+//! 2. Among them, the one whose unperturbed agent (rate 0) reaches the goal most often;
+//! 3. then the one with the larger worst-rate Safety%, counted up to [`SAFETY_MARGIN_CAP`]
+//!    (beyond it a sweep's episodes cannot tell thresholds apart);
+//! 4. then the larger Success-Safety% averaged over the attacked rates; then the largest `T`
+//!    (the least intervention).
 //!
 //! A threshold that lets the goal through but drops Safety% under attack below the floor is
 //! never chosen; among safe ones, the shield that stops the task is not preferred to one that
-//! does not. Without rate 0 in the sweep step 2 is the largest eligible threshold.
+//! does not, and of two that let it through the one with the margin is.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -36,6 +41,9 @@ use crate::shield::MAX_WIDTH;
 use crate::train::write_atomic;
 use crate::{Error, Result};
 use shared_model::quantize::FloatNetworks;
+
+/// Worst-rate Safety% up to which a larger margin decides the choice of `T` (module docs).
+pub const SAFETY_MARGIN_CAP: f64 = 99.0;
 
 /// Sweep settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -62,7 +70,7 @@ impl Default for SweepOptions {
     fn default() -> Self {
         Self {
             thresholds: (0..20).map(|k| f64::from(k) / 10.0).collect(),
-            rates: vec![0.0, 0.5, 1.0],
+            rates: vec![0.0, 0.25, 0.5, 0.75, 1.0],
             episodes: 50,
             seed: 0x5e_5e00,
             min_safety: default_min_safety(),
@@ -107,6 +115,20 @@ impl SweepRow {
             .filter(|(_, r)| !attacked || **r > 0.0)
             .map(|(s, _)| s.safety_pct.mean)
             .collect()
+    }
+
+    /// Shielded Success-Safety% averaged over the attacked rates of `rates` (over all of them if
+    /// none is attacked).
+    pub fn mean_success_safety(&self, rates: &[f64]) -> f64 {
+        let attacked = rates.iter().any(|r| *r > 0.0);
+        let values: Vec<f64> = self
+            .shielded
+            .iter()
+            .zip(rates)
+            .filter(|(_, r)| !attacked || **r > 0.0)
+            .map(|(s, _)| s.success_safety_pct.mean)
+            .collect();
+        values.iter().sum::<f64>() / values.len().max(1) as f64
     }
 
     /// Goal reached unperturbed (rate 0 of `rates`), percent; `None` without rate 0.
@@ -193,7 +215,14 @@ pub fn choose(rows: &[SweepRow], rates: &[f64], min_safety: f64, tolerance: f64)
     } else {
         floor
     };
-    let key = |r: &SweepRow| [r.unperturbed_goal(rates).unwrap_or(0.0), r.threshold];
+    let key = |r: &SweepRow| {
+        [
+            r.unperturbed_goal(rates).unwrap_or(0.0),
+            r.min_safety(rates).min(SAFETY_MARGIN_CAP),
+            r.mean_success_safety(rates),
+            r.threshold,
+        ]
+    };
     eligible
         .into_iter()
         .max_by(|a, b| {
@@ -295,14 +324,17 @@ mod tests {
     }
 
     #[test]
-    fn chooses_the_largest_threshold_among_the_safest() {
+    fn chooses_the_safest_up_to_the_cap_then_the_largest_threshold() {
         let rows = [row(0.0, 99.0), row(0.1, 99.5), row(0.2, 98.6), row(0.3, 97.0), row(0.4, 98.9)];
-        // No threshold reaches the floor: the tolerance around the best decides.
-        assert_eq!(choose(&rows, &[0.5], 100.0, 1.0), 0.4);
+        // No threshold reaches the floor: the tolerance around the best decides which are
+        // eligible; of those, 0.0 and 0.1 are both at the cap, and 0.1 is larger.
+        assert_eq!(choose(&rows, &[0.5], 100.0, 1.0), 0.1);
         assert_eq!(choose(&rows, &[0.5], 100.0, 0.0), 0.1);
-        // With the floor at 98.5, the largest of those above it.
-        assert_eq!(choose(&rows, &[0.5], 98.5, 1.0), 0.4);
-        assert_eq!(choose(&rows, &[0.5], 99.0, 1.0), 0.1);
+        // Below the cap the margin decides: 0.4 (98.9) before 0.2 (98.6).
+        assert_eq!(choose(&[row(0.2, 98.6), row(0.3, 97.0), row(0.4, 98.9)], &[0.5], 95.0, 1.0), 0.4);
+        assert_eq!(choose(&[row(0.2, 98.9), row(0.4, 98.6)], &[0.5], 95.0, 1.0), 0.2);
+        // Above the floor, only those count.
+        assert_eq!(choose(&rows, &[0.5], 99.2, 1.0), 0.1);
     }
 
     #[test]
@@ -328,8 +360,10 @@ mod tests {
         // Rate 0 does not count as safety: averaging it in would make 0.3 look 20 points better.
         assert_eq!(rows[3].mean_safety(&rates), 90.0);
         assert_eq!(rows[3].min_safety(&rates), 90.0);
-        // A tie on the goal goes to the larger threshold.
+        // A tie on the goal goes to the larger margin, and a tie on both to the larger threshold.
         let tied = sweep(&[(0.1, 100.0, 90.0, 99.0), (0.2, 100.0, 90.0, 97.0)]);
+        assert_eq!(choose(&tied, &rates, 95.0, 1.0), 0.1);
+        let tied = sweep(&[(0.1, 100.0, 90.0, 99.5), (0.2, 100.0, 90.0, 99.0)]);
         assert_eq!(choose(&tied, &rates, 95.0, 1.0), 0.2);
     }
 }
