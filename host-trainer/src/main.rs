@@ -174,8 +174,9 @@ enum Command {
         /// Safety run directory (its config names the task and adversary runs).
         #[arg(long)]
         safety: PathBuf,
-        /// Thresholds: a list `0.2,0.5,0.8` or a range `START:END:STEP` (default 0:1.9:0.1).
-        #[arg(long, default_value = "0:1.9:0.1")]
+        /// Thresholds: a list `0.2,0.5,0.8` or a range `START:END:STEP` (default 0:1.9:0.1;
+        /// negative values as they are, e.g. `--thresholds -1:1.9:0.1`).
+        #[arg(long, default_value = "0:1.9:0.1", allow_hyphen_values = true)]
         thresholds: String,
         /// AAA attack rates (the reference sweeps at 0.5 only; rate 0 measures the task).
         #[arg(long, value_delimiter = ',', default_value = "0,0.25,0.5,0.75,1")]
