@@ -53,6 +53,8 @@ pub use shared_model::{Decision, FailReason, FixedShield, MAX_ACT_DIM, MAX_OBS_D
 pub mod clock;
 pub mod link;
 pub mod mailbox;
+#[cfg(all(feature = "qemu", target_arch = "arm"))]
+pub mod qemu;
 
 pub use clock::{Clock, Pacer};
 #[cfg(all(feature = "cortex-m", target_arch = "arm"))]

@@ -16,6 +16,23 @@ struct Cli {
 }
 
 /// The shield rule option `pipeline`, `sensitivity` and `export` share.
+/// The agents an evaluation runs: the task policy and the adversary (the AAA attacker).
+#[derive(clap::Args)]
+struct AgentArgs {
+    /// Safety run (names the task policy and adversary; gives the float shield).
+    #[arg(long)]
+    safety: Option<PathBuf>,
+    /// Task policy run (default: the safety run's).
+    #[arg(long)]
+    task: Option<PathBuf>,
+    /// Adversary run, the AAA attacker (default: the safety run's).
+    #[arg(long)]
+    adversary: Option<PathBuf>,
+    /// Which adversary agent: best, latest or ep-N (default: the safety run's, else latest).
+    #[arg(long, value_name = "WHICH")]
+    adversary_checkpoint: Option<String>,
+}
+
 #[derive(clap::Args)]
 struct RuleArg {
     /// What the shield executes when it fires: `checked` (default: the safety action if the
@@ -255,18 +272,8 @@ enum Command {
     /// Writes episodes.jsonl, results.json, results.csv, safety.svg and success_safety.svg
     /// into --out and prints the table.
     Eval {
-        /// Safety run (names the task policy and adversary; gives the float shield).
-        #[arg(long)]
-        safety: Option<PathBuf>,
-        /// Task policy run (default: the safety run's).
-        #[arg(long)]
-        task: Option<PathBuf>,
-        /// Adversary run, the AAA attacker (default: the safety run's).
-        #[arg(long)]
-        adversary: Option<PathBuf>,
-        /// Which adversary agent: best, latest or ep-N (default: the safety run's, else latest).
-        #[arg(long, value_name = "WHICH")]
-        adversary_checkpoint: Option<String>,
+        #[command(flatten)]
+        agents: AgentArgs,
         /// Exported model (the fixed-point shield); its threshold is used for the float shield too.
         #[arg(long)]
         model: Option<PathBuf>,
@@ -331,18 +338,8 @@ enum Command {
     /// runs/nav2/seed-123456/nav2-compact.bin --firmware
     /// target/thumbv7em-none-eabihf/firmware/shield-link --attack aaa --rates 0.5,1`
     Pil {
-        /// Safety run (names the task policy and adversary).
-        #[arg(long)]
-        safety: Option<PathBuf>,
-        /// Task policy run (default: the safety run's).
-        #[arg(long)]
-        task: Option<PathBuf>,
-        /// Adversary run, the AAA attacker (default: the safety run's).
-        #[arg(long)]
-        adversary: Option<PathBuf>,
-        /// Which adversary agent: best, latest or ep-N (default: the safety run's, else latest).
-        #[arg(long, value_name = "WHICH")]
-        adversary_checkpoint: Option<String>,
+        #[command(flatten)]
+        agents: AgentArgs,
         /// The exported model the image embeds.
         #[arg(long)]
         model: PathBuf,
@@ -606,21 +603,9 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             );
             Ok(())
         }
-        Command::Pil {
-            safety,
-            task,
-            adversary,
-            adversary_checkpoint,
-            model,
-            firmware,
-            attack,
-            rates,
-            episodes,
-            seed,
-            timeout,
-        } => {
+        Command::Pil { agents: agent_args, model, firmware, attack, rates, episodes, seed, timeout } => {
             let model_bytes = host_trainer::eval::read_model(&model)?;
-            let (_, frozen) = agents("pil", safety.as_deref(), task, adversary, adversary_checkpoint)?;
+            let (_, frozen) = agents("pil", agent_args)?;
             if !(timeout > 0.0 && timeout.is_finite()) {
                 return Err(host_trainer::Error::Config(format!("--timeout {timeout}: a positive number of seconds")));
             }
@@ -673,10 +658,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             Ok(())
         }
         Command::Eval {
-            safety,
-            task,
-            adversary,
-            adversary_checkpoint,
+            agents: agent_args,
             model,
             threshold,
             rule,
@@ -702,7 +684,8 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                 ));
             }
             let model_bytes = model.as_deref().map(read_model).transpose()?;
-            let (safety_parts, frozen) = agents("eval", safety.as_deref(), task, adversary, adversary_checkpoint)?;
+            let safety = agent_args.safety.clone();
+            let (safety_parts, frozen) = agents("eval", agent_args)?;
             let env = frozen.env;
             let (task_agent, adversary_agent) = (frozen.task, frozen.adversary);
             let float = match (&safety_parts, &safety) {
@@ -844,15 +827,12 @@ fn parse_thresholds(text: &str) -> Result<Vec<f64>, host_trainer::Error> {
 /// `--adversary`, else the safety run's.
 fn agents(
     command: &str,
-    safety: Option<&std::path::Path>,
-    task: Option<PathBuf>,
-    adversary: Option<PathBuf>,
-    adversary_checkpoint: Option<String>,
+    AgentArgs { safety, task, adversary, adversary_checkpoint }: AgentArgs,
 ) -> Result<
     (Option<(host_trainer::safety::SafetyConfig, host_trainer::safety::SafetyAgent)>, host_trainer::safety::Frozen),
     host_trainer::Error,
 > {
-    let safety_parts = safety.map(host_trainer::safety::load_safety).transpose()?;
+    let safety_parts = safety.as_deref().map(host_trainer::safety::load_safety).transpose()?;
     let task_run = task
         .or_else(|| safety_parts.as_ref().map(|(c, _)| PathBuf::from(&c.task_run)))
         .ok_or_else(|| host_trainer::Error::Config(format!("{command} needs --task RUN or --safety RUN")))?;

@@ -133,17 +133,9 @@ impl Clock for DynClock<'_> {
     }
 }
 
-/// End the QEMU run with the image's status.
-fn exit(status: cortex_m_semihosting::debug::ExitStatus) -> ! {
-    cortex_m_semihosting::debug::exit(status);
-    loop {
-        cortex_m::asm::wfi();
-    }
-}
-
 #[panic_handler]
 fn panic(_: &core::panic::PanicInfo) -> ! {
-    exit(cortex_m_semihosting::debug::EXIT_FAILURE)
+    firmware_shield::qemu::exit(1)
 }
 
 #[entry]
@@ -224,5 +216,5 @@ fn main() -> ! {
             raw.elapsed
         );
     }
-    exit(cortex_m_semihosting::debug::EXIT_SUCCESS)
+    firmware_shield::qemu::exit(0)
 }

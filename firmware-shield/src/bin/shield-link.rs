@@ -101,26 +101,14 @@ fn SysTick() {
     SysTickClock::on_interrupt();
 }
 
-/// Exit QEMU with `code` (SYS_EXIT_EXTENDED).
-fn exit(code: u32) -> ! {
-    let block = [0x20026u32, code];
-    // SAFETY: the semihosting call reads the two-word parameter block and never returns.
-    unsafe {
-        cortex_m_semihosting::syscall(0x20, &block);
-    }
-    loop {
-        cortex_m::asm::wfi();
-    }
-}
-
 #[panic_handler]
 fn panic(_: &core::panic::PanicInfo) -> ! {
-    exit(101)
+    firmware_shield::qemu::exit(101)
 }
 
 #[entry]
 fn main() -> ! {
-    let Some(peripherals) = cortex_m::Peripherals::take() else { exit(3) };
+    let Some(peripherals) = cortex_m::Peripherals::take() else { firmware_shield::qemu::exit(3) };
     let mut ctl = ControlLoop::<{ info::WIDTH }>::new(&[0.0, 0.0], PERIOD_TICKS);
     ctl.load(MODEL);
     let model_crc = shared_model::contract::crc32(&MODEL[..MODEL.len() - shared_model::contract::TRAILER_LEN]);
@@ -139,7 +127,7 @@ fn main() -> ! {
             }
             Ok(ToFirmware::Bye) => {
                 uart.send(&ToHost::Summary { decisions, link_faults, worst_ticks: worst });
-                exit(0)
+                firmware_shield::qemu::exit(0)
             }
             Ok(ToFirmware::Decide { seq, obs, proposed }) => {
                 if seq != expected {

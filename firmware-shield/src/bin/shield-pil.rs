@@ -151,21 +151,9 @@ impl Line {
     }
 }
 
-/// Exit QEMU with `code` (SYS_EXIT_EXTENDED: `debug::exit` only knows success and failure).
-fn exit(code: u32) -> ! {
-    let block = [0x20026u32, code];
-    // SAFETY: the semihosting call reads the two-word parameter block and never returns.
-    unsafe {
-        cortex_m_semihosting::syscall(0x20, &block);
-    }
-    loop {
-        cortex_m::asm::nop();
-    }
-}
-
 #[panic_handler]
 fn panic(_: &core::panic::PanicInfo) -> ! {
-    exit(101)
+    firmware_shield::qemu::exit(101)
 }
 
 #[entry]
@@ -187,7 +175,7 @@ fn main() -> ! {
     paint_stack();
     // The decision's own stack: from the stack pointer at the call down to the deepest word.
     let sp_at_call = cortex_m::register::msp::read() as usize;
-    let Some(peripherals) = cortex_m::Peripherals::take() else { exit(3) };
+    let Some(peripherals) = cortex_m::Peripherals::take() else { firmware_shield::qemu::exit(3) };
     let mut clock = SysTickClock::start(peripherals.SYST, PERIOD_TICKS);
     let (mut worst_task, mut worst_safety) = (0u32, 0u32);
     // Results are kept in RAM and printed after the loop, so that host I/O never runs inside the
@@ -243,5 +231,5 @@ fn main() -> ! {
     line.field("decision_stack_bytes", sp_at_call.saturating_sub(lowest_used()) as i64);
     line.field("period_ticks", i64::from(PERIOD_TICKS));
     line.emit(&mut out);
-    exit(if ctl.model_error().is_some() { 2 } else { 0 })
+    firmware_shield::qemu::exit(if ctl.model_error().is_some() { 2 } else { 0 })
 }
