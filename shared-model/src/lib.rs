@@ -116,8 +116,10 @@ pub const MAX_LAYERS: usize = 6;
 
 /// Everything that can go wrong when loading, validating or writing a model.
 ///
-/// Small and `Copy` so that firmware can store and report it without allocation.
+/// Small and `Copy` so that firmware can store and report it without allocation. New reasons may
+/// be added in later versions, so a `match` on it needs a catch-all arm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
 pub enum Error {
     /// The byte stream is shorter than its header or its declared length.
     Truncated,
