@@ -47,6 +47,15 @@ impl PilLink {
     pub fn start(firmware: &Path, model: &[u8], timeout: Duration) -> Result<Self> {
         let parsed = Model::parse(model).map_err(|e| Error::Config(format!("shared-model refused the model: {e}")))?;
         let model_q_frac = parsed.q_frac();
+        if !firmware.is_file() {
+            return Err(Error::Pil {
+                firmware: firmware.to_path_buf(),
+                reason:
+                    "no such image; build it with `cargo build --profile firmware -p firmware-shield --features qemu \
+                         --target thumbv7em-none-eabihf` (SHIELD_MODEL=the model file)"
+                        .into(),
+            });
+        }
         let mut child = Command::new("qemu-system-arm")
             .args(["-machine", "mps2-an386", "-cpu", "cortex-m4", "-display", "none", "-monitor", "none"])
             .args(["-serial", "stdio", "-semihosting-config", "enable=on,target=native"])
