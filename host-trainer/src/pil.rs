@@ -313,8 +313,9 @@ pub fn compare(
         Model::parse(model).map_err(|e| Error::Config(format!("shared-model refused the model: {e}")))?,
     )
     .map_err(|e| Error::Config(format!("shared-model refused the model: {e}")))?;
-    let host_records = run_scenario(scenario, task, adversary, Some(&mut host))?;
+    // The session first: a missing, broken or mismatched image fails before any episode runs.
     let mut pil = PilShield::new(PilLink::start(firmware, model, timeout)?);
+    let host_records = run_scenario(scenario, task, adversary, Some(&mut host))?;
     let started = Instant::now();
     let pil_records = run_scenario(scenario, task, adversary, Some(&mut pil))?;
     let wall = started.elapsed().as_secs_f64();
