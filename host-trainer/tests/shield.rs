@@ -105,7 +105,10 @@ fn safety_training_is_deterministic_resumable_and_exports_a_loadable_shield() {
     let out = tmp.path().join("sweep");
     write_sweep(&sweep, &out).unwrap();
     // A header and one line per (threshold, rate).
-    assert_eq!(fs::read_to_string(out.join("sensitivity.csv")).unwrap().lines().count(), 1 + 3 * 3);
+    assert_eq!(
+        fs::read_to_string(out.join("sensitivity.csv")).unwrap().lines().count(),
+        1 + 3 * sweep_opts.rates.len()
+    );
     assert!(fs::read_to_string(out.join("sensitivity.svg")).unwrap().contains("chosen T"));
 
     // Export: a compact model within budget that shared-model loads, and its report.
