@@ -103,6 +103,33 @@ impl RunArgs {
 }
 
 #[derive(Subcommand)]
+enum ConfigAction {
+    /// Print the resolved defaults (the environment's, for the role or baseline) as TOML.
+    Show {
+        /// Environment.
+        #[arg(long, value_enum)]
+        env: EnvKind,
+        /// Which run: `train --role task|adversary`, or `train-safety`.
+        #[arg(long, value_enum, default_value_t = ConfigRole::Task)]
+        role: ConfigRole,
+        /// A baseline's settings (`train --algo`) instead of the role's.
+        #[arg(long, value_enum, conflicts_with = "role")]
+        algo: Option<Algo>,
+    },
+}
+
+/// The runs whose configuration `config show` prints.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ConfigRole {
+    /// `train --role task`.
+    Task,
+    /// `train --role adversary`.
+    Adversary,
+    /// `train-safety` (the run directories it names are left empty).
+    Safety,
+}
+
+#[derive(Subcommand)]
 enum Command {
     /// The main job: train, choose T, export the compact fixed-point shield, evaluate, report.
     ///
@@ -361,6 +388,14 @@ enum Command {
         /// Seconds to wait for one answer before the firmware counts as hung.
         #[arg(long, default_value_t = 10.0)]
         timeout: f64,
+    },
+    /// Configurations: `config show` prints the resolved defaults of a run as TOML, every key
+    /// that `--set KEY=VALUE` and `--config FILE` take.
+    ///
+    /// Example: `host-trainer config show --env nav2 --role adversary`
+    Config {
+        #[command(subcommand)]
+        action: ConfigAction,
     },
     /// Save a run's policy alone (safetensors) beside a copy of its config.toml: what acting
     /// needs, e.g. the committed SIL test agents.
@@ -738,6 +773,16 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                 100.0 * r.violation_rate,
                 r.mean_return
             );
+            Ok(())
+        }
+        Command::Config { action: ConfigAction::Show { env, role, algo } } => {
+            let toml = match (algo, role) {
+                (Some(algo), _) => TrainConfig::resolve_baseline(env, algo, None, &[])?.to_toml()?,
+                (None, ConfigRole::Task) => TrainConfig::resolve(env, Role::Task, None, &[])?.to_toml()?,
+                (None, ConfigRole::Adversary) => TrainConfig::resolve(env, Role::Adversary, None, &[])?.to_toml()?,
+                (None, ConfigRole::Safety) => host_trainer::safety::SafetyConfig::defaults(env).to_toml()?,
+            };
+            print!("{toml}");
             Ok(())
         }
         Command::ExportActor { run, checkpoint, out } => {

@@ -101,3 +101,22 @@ fn eval_refuses_a_corrupt_model_by_name() {
         "corrupt.bin: shared-model refused the model: model checksum mismatch",
     );
 }
+
+/// `config show` prints the resolved defaults as TOML that `--config` reads back unchanged.
+#[test]
+fn config_show_prints_defaults_that_read_back() {
+    use host_trainer::config::{Role, TrainConfig};
+    let show = |args: &[&str]| -> String {
+        let out = Command::new(env!("CARGO_BIN_EXE_host-trainer")).args(args).output().expect("runs");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let text = show(&["config", "show", "--env", "nav2", "--role", "adversary"]);
+    let defaults = TrainConfig::resolve(sim::EnvKind::Nav2, Role::Adversary, None, &[]).unwrap();
+    // What `--config FILE` does with the file's text.
+    let read = TrainConfig::resolve(sim::EnvKind::Nav2, Role::Adversary, Some(&text), &[]).unwrap();
+    assert_eq!(read.to_toml().unwrap(), defaults.to_toml().unwrap());
+    assert!(text.contains("role = \"adversary\"") && text.contains("env = \"nav2\""), "{text}");
+    assert!(show(&["config", "show", "--env", "maze", "--role", "safety"]).contains("rollout_horizon"));
+    assert!(show(&["config", "show", "--env", "nav1", "--algo", "rrl-mf"]).contains("algo = \"rrl-mf\""));
+}
