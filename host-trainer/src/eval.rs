@@ -193,8 +193,8 @@ pub struct EvalResults {
     pub options: EvalOptions,
     /// Shield threshold used.
     pub threshold: Option<f64>,
-    /// [`model_checksum`] of the exported model file evaluated (`None`: no model, or results
-    /// written before this was recorded). A pipeline reuses results only for the same model.
+    /// `shared_model::contract::file_checksum` of the exported model file evaluated (`None`: no
+    /// model, or results written before this was recorded). A pipeline reuses results only for the same model.
     #[serde(default)]
     pub model_crc32: Option<u32>,
     /// Per method and rate.
@@ -230,14 +230,6 @@ impl<S: Shield> Shield for RandomFallback<S> {
         }
         d
     }
-}
-
-/// What identifies a model file: the CRC-32 over everything but its trailer, i.e. the checksum
-/// the file carries. (The CRC-32 of a whole file, trailer included, is the same constant for
-/// every valid model, whatever it holds.)
-pub fn model_checksum(bytes: &[u8]) -> u32 {
-    let covered = bytes.len().saturating_sub(shared_model::contract::TRAILER_LEN);
-    shared_model::contract::crc32(&bytes[..covered])
 }
 
 /// Read a model file and check it with `shared-model`; the error names the file and the reason.
@@ -372,7 +364,7 @@ pub fn run_eval(
         .collect();
     set_retention(&mut rows);
     let episodes = per_job.into_iter().flatten().collect();
-    let model_crc32 = shields.model.map(model_checksum);
+    let model_crc32 = shields.model.map(shared_model::contract::file_checksum);
     let wall_s = started.elapsed().as_secs_f64();
     Ok((episodes, EvalResults { options: options.clone(), threshold, model_crc32, rows, wall_s }))
 }

@@ -21,7 +21,6 @@ use shared_model::{FixedShield, Model, Source};
 use sim::runner::{EpisodeRecord, Shield, ShieldDecision};
 use sim::{Action, State};
 
-use crate::eval::model_checksum;
 use crate::evaluation::{AttackKind, Scenario, run_scenario};
 use crate::sac::Sac;
 use crate::shield::MAX_WIDTH;
@@ -93,7 +92,7 @@ impl PilLink {
         link.send(&ToFirmware::Hello, "the greeting")?;
         match link.receive("the greeting")? {
             ToHost::Ready { model_crc, model_valid } => {
-                let ours = model_checksum(model);
+                let ours = shared_model::contract::file_checksum(model);
                 if model_crc != ours {
                     return Err(link.fail(format!(
                         "the image embeds another model (checksum {model_crc:#010x}, the host's is {ours:#010x}); \

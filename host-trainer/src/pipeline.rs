@@ -426,7 +426,7 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
         .into_iter()
         .chain(baselines.iter().filter_map(|b| Method::of(b.config.algo)))
         .collect();
-    let model_crc32 = Some(crate::eval::model_checksum(&bytes));
+    let model_crc32 = Some(shared_model::contract::file_checksum(&bytes));
     let mut evaluations = Vec::new();
     for attack in [AttackKind::Aaa, AttackKind::Random] {
         let eval_options = EvalOptions {

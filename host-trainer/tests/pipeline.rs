@@ -70,7 +70,7 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
     let results_path = seed.join("eval-random/results.json");
     let mut results: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&results_path).unwrap()).unwrap();
-    let checksum = host_trainer::eval::model_checksum(&model);
+    let checksum = shared_model::contract::file_checksum(&model);
     assert_eq!(results["model_crc32"], checksum);
     // It is the file's own checksum, which tells models apart (the CRC of the whole file,
     // trailer included, is one constant for all of them).

@@ -56,6 +56,14 @@ pub const MAX_INPUT_FRAC: u8 = 30;
 // firmware-shield/pcprof.sh), and the table was a tenth of the firmware's non-weight flash.
 const CRC: crc::Crc<u32, crc::NoTable> = crc::Crc::<u32, crc::NoTable>::new(&crc::CRC_32_ISO_HDLC);
 
+/// A model file's own checksum: the CRC-32 of everything before its trailer (for a valid file,
+/// the value its trailer stores). It tells two model files apart; the CRC of a whole file that
+/// ends with its own CRC is the same constant for every file.
+pub fn file_checksum(bytes: &[u8]) -> u32 {
+    let covered = bytes.len().saturating_sub(TRAILER_LEN);
+    crc32(bytes.get(..covered).unwrap_or(&[]))
+}
+
 /// CRC-32 (ISO-HDLC) of `bytes`.
 pub fn crc32(bytes: &[u8]) -> u32 {
     CRC.checksum(bytes)

@@ -111,7 +111,7 @@ fn main() -> ! {
     let Some(peripherals) = cortex_m::Peripherals::take() else { firmware_shield::qemu::exit(3) };
     let mut ctl = ControlLoop::<{ info::WIDTH }>::new(&[0.0, 0.0], PERIOD_TICKS);
     ctl.load(MODEL);
-    let model_crc = shared_model::contract::crc32(&MODEL[..MODEL.len() - shared_model::contract::TRAILER_LEN]);
+    let model_crc = shared_model::contract::file_checksum(MODEL);
     let clock = SysTickClock::start(peripherals.SYST, PERIOD_TICKS);
     let mut uart = Uart::start();
     let mut reader = FrameReader::new();
