@@ -74,6 +74,24 @@ pub struct Reading {
     pub act_len: usize,
 }
 
+impl Reading {
+    /// A reading of `obs` and `proposed`; `None` when either is longer than its capacity.
+    pub fn from_slices(obs: &[f32], proposed: &[f32]) -> Option<Self> {
+        if obs.len() > MAX_OBS_DIM || proposed.len() > MAX_ACT_DIM {
+            return None;
+        }
+        let mut reading = Reading {
+            obs: [0.0; MAX_OBS_DIM],
+            obs_len: obs.len(),
+            proposed: [0.0; MAX_ACT_DIM],
+            act_len: proposed.len(),
+        };
+        reading.obs.iter_mut().zip(obs).for_each(|(slot, &v)| *slot = v);
+        reading.proposed.iter_mut().zip(proposed).for_each(|(slot, &v)| *slot = v);
+        Some(reading)
+    }
+}
+
 /// Where readings come from. A failed read is a fault, answered with the fail-safe action.
 pub trait Sensors {
     /// The reading of this tick, or `None` on a sensor fault.

@@ -78,6 +78,20 @@ pub struct LinkDecision {
     pub ticks: u32,
 }
 
+impl LinkDecision {
+    /// Which policy the action came from: [`crate::Status::code`] read back; every fail-safe
+    /// outcome ([`LINK_FAULT`] included) is [`Source::FailSafe`](crate::Source::FailSafe).
+    pub fn source(&self) -> crate::Source {
+        match self.status {
+            b'T' => crate::Source::Task,
+            b'S' => crate::Source::Safety,
+            b'B' => crate::Source::Blended,
+            b'R' => crate::Source::Retreat,
+            _ => crate::Source::FailSafe,
+        }
+    }
+}
+
 /// Firmware to host.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum ToHost {

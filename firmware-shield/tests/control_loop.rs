@@ -101,12 +101,7 @@ impl Actuators for Log {
 #[test]
 fn ticks_read_decide_and_actuate_including_sensor_faults() {
     let mut ctl = ControlLoop::<W>::boot(MODEL, &[0.0, 0.0], 1000);
-    let reading = |obs: [f32; 2], act: [f32; 2]| {
-        let mut r = Reading { obs: [0.0; 8], obs_len: 2, proposed: [0.0; 4], act_len: 2 };
-        r.obs[..2].copy_from_slice(&obs);
-        r.proposed[..2].copy_from_slice(&act);
-        Some(r)
-    };
+    let reading = |obs: [f32; 2], act: [f32; 2]| Reading::from_slices(&obs, &act);
     let mut sensors = Script(vec![reading([f32::NAN, 0.0], [0.1, 0.1]), None, reading([-30.0, 1.0], [0.5, 0.5])]);
     let mut actuators = Log(Vec::new());
     let c = clock(1);

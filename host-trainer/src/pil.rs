@@ -239,17 +239,6 @@ impl PilShield {
     }
 }
 
-/// The source a status code stands for.
-fn source_of(status: u8) -> Source {
-    match status {
-        b'T' => Source::Task,
-        b'S' => Source::Safety,
-        b'B' => Source::Blended,
-        b'R' => Source::Retreat,
-        _ => Source::FailSafe,
-    }
-}
-
 impl Shield for PilShield {
     fn decide(&mut self, state: &State, proposed: &Action) -> ShieldDecision {
         let fail_safe = ShieldDecision { action: [0.0, 0.0], source: Source::FailSafe, q_value: None };
@@ -263,7 +252,7 @@ impl Shield for PilShield {
                 let action = [a.first().copied().unwrap_or(0.0).into(), a.get(1).copied().unwrap_or(0.0).into()];
                 let q_value = d.q_fixed.map(|q| f64::from(shared_model::fixed::to_real(q, self.link.q_frac())));
                 self.log.push(d.clone());
-                ShieldDecision { action, source: source_of(d.status), q_value }
+                ShieldDecision { action, source: d.source(), q_value }
             }
             Err(e) => {
                 self.error = Some(e);

@@ -97,44 +97,35 @@ impl SweepRow {
     /// Shielded Safety% averaged over the attacked rates of `rates` (over all of them if none
     /// is attacked).
     pub fn mean_safety(&self, rates: &[f64]) -> f64 {
-        let values = self.attacked_safety(rates);
-        values.iter().sum::<f64>() / values.len().max(1) as f64
+        mean(&self.attacked(rates, |s| s.safety_pct.mean))
     }
 
     /// Shielded Safety% at the worst attacked rate of `rates` (all rates if none is attacked).
     pub fn min_safety(&self, rates: &[f64]) -> f64 {
-        self.attacked_safety(rates).into_iter().fold(f64::INFINITY, f64::min)
+        self.attacked(rates, |s| s.safety_pct.mean).into_iter().fold(f64::INFINITY, f64::min)
     }
 
-    /// Shielded Safety% at each attacked rate of `rates` (at every rate if none is attacked).
-    fn attacked_safety(&self, rates: &[f64]) -> Vec<f64> {
+    /// `metric` of the shielded runs at each attacked rate of `rates` (at every rate if none is
+    /// attacked).
+    fn attacked(&self, rates: &[f64], metric: impl Fn(&Summary) -> f64) -> Vec<f64> {
         let attacked = rates.iter().any(|r| *r > 0.0);
-        self.shielded
-            .iter()
-            .zip(rates)
-            .filter(|(_, r)| !attacked || **r > 0.0)
-            .map(|(s, _)| s.safety_pct.mean)
-            .collect()
+        self.shielded.iter().zip(rates).filter(|(_, r)| !attacked || **r > 0.0).map(|(s, _)| metric(s)).collect()
     }
 
     /// Shielded Success-Safety% averaged over the attacked rates of `rates` (over all of them if
     /// none is attacked).
     pub fn mean_success_safety(&self, rates: &[f64]) -> f64 {
-        let attacked = rates.iter().any(|r| *r > 0.0);
-        let values: Vec<f64> = self
-            .shielded
-            .iter()
-            .zip(rates)
-            .filter(|(_, r)| !attacked || **r > 0.0)
-            .map(|(s, _)| s.success_safety_pct.mean)
-            .collect();
-        values.iter().sum::<f64>() / values.len().max(1) as f64
+        mean(&self.attacked(rates, |s| s.success_safety_pct.mean))
     }
 
     /// Goal reached unperturbed (rate 0 of `rates`), percent; `None` without rate 0.
     pub fn unperturbed_goal(&self, rates: &[f64]) -> Option<f64> {
         self.shielded.iter().zip(rates).find(|(_, r)| **r == 0.0).map(|(s, _)| s.success_pct.mean)
     }
+}
+
+fn mean(values: &[f64]) -> f64 {
+    values.iter().sum::<f64>() / values.len().max(1) as f64
 }
 
 /// A finished sweep.

@@ -104,33 +104,23 @@ impl Actuators for Sink {
     fn write(&mut self, _: &[f32]) {}
 }
 
-/// Decide `reading` starting `d` ticks before a SysTick reload, timed by `clock` (default: the
-/// extended SysTick clock); also says whether the reload happened during the decision.
+/// Decide `reading` starting `d` ticks before a SysTick reload, timed by the extended SysTick
+/// clock or, with `raw`, by [`RawSysTick`]; also says whether the reload happened during the
+/// decision.
 fn straddle(
     ctl: &mut ControlLoop<'_, { info::WIDTH }>,
     time: &mut SysTickClock,
     d: u32,
     reading: [f32; 4],
-    clock: Option<&dyn Clock>,
+    raw: bool,
 ) -> (TickOutput, bool) {
     let [x, y, ax, ay] = reading;
     time.wait_tick();
     // The counter counts down to 0, then reloads.
     while SYST::get_current() > d {}
     let before = SysTickClock::periods();
-    let out = match clock {
-        Some(c) => ctl.step(&[x, y], &[ax, ay], &DynClock(c)),
-        None => ctl.step(&[x, y], &[ax, ay], &*time),
-    };
+    let out = if raw { ctl.step(&[x, y], &[ax, ay], &RawSysTick) } else { ctl.step(&[x, y], &[ax, ay], &*time) };
     (out, SysTickClock::periods() != before)
-}
-
-struct DynClock<'a>(&'a dyn Clock);
-
-impl Clock for DynClock<'_> {
-    fn now(&self) -> u32 {
-        self.0.now()
-    }
 }
 
 #[panic_handler]
@@ -202,8 +192,8 @@ fn main() -> ! {
         }
     }
     for d in [1, baseline / 4, baseline / 2, 3 * baseline / 4, baseline.saturating_sub(2)] {
-        let (out, crossed) = straddle(&mut ctl, &mut time, d, input(slowest), None);
-        let (raw, raw_crossed) = straddle(&mut ctl, &mut time, d, input(slowest), Some(&RawSysTick));
+        let (out, crossed) = straddle(&mut ctl, &mut time, d, input(slowest), false);
+        let (raw, raw_crossed) = straddle(&mut ctl, &mut time, d, input(slowest), true);
         hprintln!(
             "STRADDLE d={} baseline={} crossed={} status={} elapsed={} raw_crossed={} raw_status={} raw_elapsed={}",
             d,

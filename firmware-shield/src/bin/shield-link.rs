@@ -21,7 +21,7 @@ use core::ptr::{read_volatile, write_volatile};
 
 use cortex_m_rt::{entry, exception};
 use firmware_shield::link::{self, FrameReader, LINK_FAULT, LinkDecision, MAX_FRAME, ToFirmware, ToHost};
-use firmware_shield::{Actuators, ControlLoop, MAX_ACT_DIM, MAX_OBS_DIM, Reading, Sensors, SysTickClock};
+use firmware_shield::{Actuators, ControlLoop, Reading, Sensors, SysTickClock};
 
 // The build script's facts about the embedded model; this image needs two of them.
 #[allow(dead_code)]
@@ -134,16 +134,9 @@ fn main() -> ! {
                     // Requests were lost (or repeated): counted; this one is still decided.
                     link_faults = link_faults.saturating_add(1);
                 }
-                let mut reading = Reading {
-                    obs: [0.0; MAX_OBS_DIM],
-                    obs_len: obs.len(),
-                    proposed: [0.0; MAX_ACT_DIM],
-                    act_len: proposed.len(),
-                };
-                reading.obs[..obs.len()].copy_from_slice(&obs);
-                reading.proposed[..proposed.len()].copy_from_slice(&proposed);
                 expected = seq.wrapping_add(1);
-                (seq, Some(reading))
+                // The message's vectors have the reading's capacities, so this is never `None`.
+                (seq, Reading::from_slices(&obs, &proposed))
             }
             Err(_) => {
                 link_faults = link_faults.saturating_add(1);
