@@ -76,6 +76,9 @@ pub struct Reading {
 
 impl Reading {
     /// A reading of `obs` and `proposed`; `None` when either is longer than its capacity.
+    // Inline, so it is compiled only into the images that call it (compiled into the library
+    // crate, it changed `shield-min`'s code by 20 bytes without being called there).
+    #[inline]
     pub fn from_slices(obs: &[f32], proposed: &[f32]) -> Option<Self> {
         if obs.len() > MAX_OBS_DIM || proposed.len() > MAX_ACT_DIM {
             return None;
