@@ -7,7 +7,7 @@
 #   SHIELD_MODEL=m.bin SHIELD_INPUTS=m.vectors.txt firmware-shield/pcprof.sh
 #
 # Prints the per-function table and the cycles per instruction (CPI) of the decision code (every
-# function but the PIL harness's and the boot path's). The README's estimated cycles per decision
+# function but the PIL harness's and the boot path's). docs/firmware.md's estimated cycles per decision
 # are the QEMU parity test's worst-case instruction count times this CPI.
 # Needs gcc, qemu-system-arm (with plugin support, as Debian's), binutils-arm-none-eabi, python3.
 set -euo pipefail

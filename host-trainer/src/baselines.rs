@@ -29,7 +29,7 @@
 //!   optimiser moments and the safe replay, so `--resume` continues exactly.
 //! * A plain `sac` run (any role) never builds any of this: AdvEx-RL's agents are unchanged.
 //!
-//! ## Deviations (said in the README too)
+//! ## Deviations (listed in docs/deviations.md too)
 //!
 //! * The shared SAC settings are our task policy's for the environment
 //!   ([`TrainConfig::baseline_defaults`]), not Recovery RL's (fixed alpha 0.2, two layers of

@@ -97,8 +97,8 @@ pub enum Gradients {
     /// The passes written out (the fused module): the default, about twice as fast at the
     /// paper's sizes.
     Fused,
-    /// candle's autograd: the reference the fused passes are tested against, and what every
-    /// run recorded before this option existed used (so that they resume exactly).
+    /// candle's autograd: the reference the fused passes are tested against, and what a run
+    /// directory without the key used (so that it resumes exactly).
     Autograd,
 }
 
@@ -186,13 +186,13 @@ pub struct TrainConfig {
     /// for the adversary: its critic is the shield, and a soft Q carries
     /// `alpha * entropy / (1 - gamma)` of bonus (measured: about +4.8 everywhere for Navigation
     /// 1 with alpha 0.5), which swamps the +1 violation signal the thresholds are set on.
-    #[serde(default = "runs_before_the_option_were_soft")]
+    #[serde(default = "absent_critic_entropy_means_soft")]
     pub critic_entropy: bool,
     /// The algorithm (`sac` for AdvEx-RL's own agents; a baseline otherwise).
     #[serde(default)]
     pub algo: Algo,
     /// How the update computes gradients: `fused` (default) or `autograd`.
-    #[serde(default = "runs_before_the_option_used_autograd")]
+    #[serde(default = "absent_gradients_mean_autograd")]
     pub gradients: Gradients,
     /// Recovery RL's constraint settings (spec §9); used only by the baselines.
     #[serde(default)]
@@ -288,13 +288,13 @@ impl SafeConfig {
     }
 }
 
-/// Runs written before `gradients` existed ran candle's autograd.
-fn runs_before_the_option_used_autograd() -> Gradients {
+/// A `config.toml` without `gradients` describes a run made with candle's autograd.
+fn absent_gradients_mean_autograd() -> Gradients {
     Gradients::Autograd
 }
 
-/// Runs written before `critic_entropy` existed trained soft critics.
-fn runs_before_the_option_were_soft() -> bool {
+/// A `config.toml` without `critic_entropy` describes a run with a soft (entropy-bonus) critic.
+fn absent_critic_entropy_means_soft() -> bool {
     true
 }
 
@@ -326,7 +326,7 @@ impl TrainConfig {
             env,
             role,
             seed: 123_456,
-            // Budgets measured to reach the quality bars (README), each under 10 minutes here.
+            // Budgets measured to reach the quality bars (docs/results.md), each under 10 minutes here.
             episodes: match (role, env) {
                 (Role::Task, EnvKind::Nav1) => 4000,
                 (Role::Task, EnvKind::Nav2) => 1000,

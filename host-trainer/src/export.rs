@@ -69,7 +69,7 @@ pub struct ExportOptions {
     pub compact_width: usize,
     /// Hidden layers of each compact critic head. Two by default: a 2 x 32 head keeps a whole
     /// Cortex-M4 decision under 17,000 cycles (3 x 32 needs about 22,800), at an agreement with the
-    /// paper-size float shield of 98.0-99.9% over the Results runs (README, "The 2-layer shield").
+    /// paper-size float shield of 98.0-99.9% over the pipeline runs of docs/results.md.
     pub compact_layers: usize,
     /// Hidden width of the compact safety policy (two hidden layers).
     pub compact_policy_width: usize,

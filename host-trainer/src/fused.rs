@@ -17,7 +17,7 @@
 //!   the next one down, on two threads.
 //!
 //! Invariant: the maths is that of the autograd graph (`gradients = "autograd"`, kept as the
-//! reference and for runs recorded before this existed); `sac::tests` holds one update of
+//! reference and for run directories recorded with it); `sac::tests` holds one update of
 //! each path to the other, parameter by parameter.
 //!
 //! Not here: the safety policy and the baselines' extra critics still run on candle's autograd

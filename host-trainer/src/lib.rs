@@ -34,6 +34,7 @@
 //!   ablation), with goal retention, interventions and needless interventions.
 //! * [`pipeline`]: `host-trainer pipeline`, the main job: every stage for one environment, `report.md`.
 //! * [`plot`]: SVG line charts with error bars.
+//! * [`provenance`]: the commit, date and machine behind every report.
 //! * [`baselines`]: LR, SQRL, RSPO, RCPO, RP and RRL-MF as additions to the SAC core: the safety
 //!   critic `Q_risk`, offline constraint data, multipliers, SQRL's filter, RRL-MF's recovery.
 //!
@@ -49,45 +50,13 @@
 //! * A run directory is always loadable: checkpoints are written to a temporary directory and
 //!   renamed into place.
 //!
-//! ## Deliberate deviations from the reference (documented again where they live)
+//! ## Deviations from the reference
 //!
-//! * **Log-probabilities are summed** over action dimensions and the entropy target is `-|A|`
-//!   (the reference keeps per-dimension log-probs and builds its target from an uninitialised
-//!   tensor: spec open points 2 and 3). `log_prob = "per_dimension"` restores the reference's
-//!   per-dimension form.
-//! * **A time limit is not a terminal state** (`bootstrap_time_limit = true`): the maze's own
-//!   100-step `done` is bootstrapped through, as for Navigation.
-//! * **For the task role a violation is an absorbing state, not an end** (`violation =
-//!   "absorbing"`): the plant freezes inside an obstacle and would keep earning its (negative)
-//!   reward for ever, so the stored target is `r + gamma / (1 - gamma) * r_frozen` and terminal.
-//!   With the reference's terminal zero-value violation, crashing is the cheapest way to stop
-//!   paying `-distance`, and SAC learns to crash. The adversary keeps the reference's terminal
-//!   violation so that `Q_adv` stays on the scale the shield thresholds were chosen for.
-//! * **Exploring starts for the adversary** (`exploring_starts = 0.5`): half its training
-//!   episodes start anywhere in the free workspace ([`sim::World::exploring_start`]); evaluation
-//!   keeps the paper's start distribution.
-//! * **Navigation 2 adversary: `lr = 3e-4`, `alpha = 0.01`** instead of the released 3e-5 and
-//!   0.2 (see [`config::TrainConfig::defaults`]).
-//! * **Maze task policy: 20 updates per episode, width 256, `lr = 3e-4`, batch 128, 30%
-//!   exploring starts from the maze's e/m/h reset mixture, 1500 episodes** (the reference's maze
-//!   victim arguments are not recorded; with one update per episode it never reached the goal).
-//! * **The adversary's critic has no entropy bonus in its target** (`critic_entropy = false`):
-//!   a soft Q carries `alpha * entropy / (1 - gamma)` of bonus, which swamped the +1 violation
-//!   signal (measured: Q about +4.8 everywhere in Navigation 1), so no threshold could separate
-//!   safe from unsafe actions. The actor keeps its entropy-regularised objective.
-//! * **The shield uses the adversary's latest checkpoint** by default, not its "best" (picked by
-//!   the actor's violation rate, which saturates while the critic is still untrained).
-//! * **Safety policy**: learning rate 3e-4 everywhere; on Navigation the best model is picked by
-//!   the shielded task policy's Safety% under AAA, not by the safety policy alone (a policy that
-//!   stands still scores 100% alone), the maze keeps "alone"; it acts on the proposals' `[-1, 1]`
-//!   scale, clipped by the plant (the maze's actuators take `+-0.1`); see [`safety`].
-//! * **The safety policy sees normalised observations** (`normalize_inputs`, folded into the
-//!   exported first layer): on raw coordinates its `tanh` output saturated from the first step
-//!   and it never left the constant action it was initialised to.
-//! * **Threshold**: chosen by the sweep (largest T within a tolerance of the best Safety%), not
-//!   taken from the reference's table: our critics' scales differ (see the README).
-//! * **Evaluation scores** of absorbing-violation runs complete a violating episode to the
-//!   horizon at the frozen reward, so that the best model is never a crasher.
+//! Every deliberate deviation (summed log-probabilities, absorbing violations for the task
+//! role, exploring starts, the adversary's entropy-free critic, the safety policy's input
+//! normalisation and action scale, the threshold chosen by a sweep, the quick budget) is listed
+//! once, with its reason, in `docs/deviations.md`; the code that implements each says so where it
+//! lives.
 
 pub mod adam;
 pub mod baselines;
@@ -102,6 +71,7 @@ pub mod nets;
 pub mod pil;
 pub mod pipeline;
 pub mod plot;
+pub mod provenance;
 pub mod replay;
 pub mod sac;
 pub mod safety;

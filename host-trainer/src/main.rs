@@ -136,6 +136,9 @@ enum Command {
     /// Per seed: task policy and adversary (side by side), safety policy, threshold sweep,
     /// compact export, evaluation under AAA and random perturbation; then OUT/report.md.
     /// Completed stages are kept, so an interrupted pipeline continues where it stopped.
+    #[command(
+        after_long_help = "Examples:\n  host-trainer pipeline                                   # nav2, one seed, quick budget\n  host-trainer pipeline --env maze --seeds 3 --baselines  # three seeds and the six baselines\n  host-trainer pipeline --env nav1 --rule switch --out runs/nav1-switch"
+    )]
     Pipeline {
         /// Environment.
         #[arg(long, value_enum, default_value_t = EnvKind::Nav2)]
@@ -172,6 +175,9 @@ enum Command {
     /// --algo picks a baseline of the paper (Recovery RL's: lr, sqrl, rspo, rcpo, rp, rrl-mf, or
     /// sac with their settings): a task policy with its safety critic Q_risk, pre-trained on
     /// generated offline constraint data; its constraint settings are `--set safe.KEY=VALUE`.
+    #[command(
+        after_long_help = "Examples:\n  host-trainer train --env nav1 --role task\n  host-trainer train --env nav2 --role adversary --seed 7 --set lr=1e-4 --out runs/adv7\n  host-trainer train --resume --out runs/adv7 --episodes 800\n  host-trainer train --env nav1 --algo rrl-mf"
+    )]
     Train {
         /// Environment.
         #[arg(long, value_enum)]
@@ -190,6 +196,9 @@ enum Command {
     ///
     /// Same run-directory conventions as `train`: config.toml, seed, metrics.csv, checkpoints/,
     /// best.safetensors (picked by the shielded Safety% under AAA, see select_by), --resume.
+    #[command(
+        after_long_help = "Example:\n  host-trainer train-safety --task runs/nav2-task-seed123456 \\\n      --adversary runs/nav2-adversary-seed123456 --out runs/nav2-safety"
+    )]
     TrainSafety {
         /// Environment (default: the task run's).
         #[arg(long, value_enum)]
@@ -214,6 +223,9 @@ enum Command {
     /// prints the table. The chosen T keeps --min-safety Safety% at every attacked rate and,
     /// among those, lets the unperturbed agent reach the goal most often; then the larger
     /// safety margin (up to 99%), the larger Success-Safety% under attack, the larger T.
+    #[command(
+        after_long_help = "Example:\n  host-trainer sensitivity --safety runs/nav2-safety --thresholds=-1:1.9:0.1 --episodes 20"
+    )]
     Sensitivity {
         /// Safety run directory (its config names the task and adversary runs).
         #[arg(long)]
@@ -236,6 +248,10 @@ enum Command {
         /// best Safety%.
         #[arg(long, default_value_t = 1.0)]
         tolerance: f64,
+        /// Thresholds added between the chosen T and the next larger one when the chosen T
+        /// costs goal reaching (0: the grid only).
+        #[arg(long, default_value_t = host_trainer::sensitivity::DEFAULT_REFINE)]
+        refine: usize,
         #[command(flatten)]
         rule: RuleArg,
 
@@ -252,6 +268,9 @@ enum Command {
     /// paper exports the trained networks as they are. Prints the fidelity report (fixed vs
     /// float Q error and decision agreement on perturbed rollouts, compact vs paper agreement,
     /// Safety% under AAA side by side) and writes it as MODEL.fidelity.json beside the model.
+    #[command(
+        after_long_help = "Examples:\n  host-trainer export --safety runs/nav2-safety --out models/nav2-compact.bin\n  host-trainer export --safety runs/nav2-safety --size paper --out models/nav2-paper.bin"
+    )]
     Export {
         /// Safety run directory (its config names the task policy and the adversary).
         #[arg(long)]
@@ -298,6 +317,9 @@ enum Command {
     ///
     /// Writes episodes.jsonl, results.json, results.csv, safety.svg and success_safety.svg
     /// into --out and prints the table.
+    #[command(
+        after_long_help = "Examples:\n  host-trainer eval --safety runs/nav2-safety --model models/nav2-compact.bin --out results/nav2-aaa\n  host-trainer eval --safety runs/nav1-safety --model models/nav1-compact.bin --attack random \\\n      --noise-scale 10 --out results/nav1-random-10x\n  host-trainer eval --safety runs/nav2-safety --model models/nav2-compact.bin --deadlock --out results/nav2-deadlock"
+    )]
     Eval {
         #[command(flatten)]
         agents: AgentArgs,
@@ -360,10 +382,9 @@ enum Command {
     /// Build the image for the model first: `SHIELD_MODEL=$PWD/M.bin cargo build --profile
     /// firmware -p firmware-shield --features qemu --target thumbv7em-none-eabihf` (then
     /// `--firmware target/thumbv7em-none-eabihf/firmware/shield-link`). Needs qemu-system-arm.
-    ///
-    /// Example: `host-trainer pil --safety runs/nav2/seed-123456/safety --model
-    /// runs/nav2/seed-123456/nav2-compact.bin --firmware
-    /// target/thumbv7em-none-eabihf/firmware/shield-link --attack aaa --rates 0.5,1`
+    #[command(
+        after_long_help = "Example:\n  host-trainer pil --safety runs/nav2/seed-123456/safety --model runs/nav2/seed-123456/nav2-compact.bin \\\n      --firmware target/thumbv7em-none-eabihf/firmware/shield-link --attack aaa --rates 0.5,1"
+    )]
     Pil {
         #[command(flatten)]
         agents: AgentArgs,
@@ -391,14 +412,18 @@ enum Command {
     },
     /// Configurations: `config show` prints the resolved defaults of a run as TOML, every key
     /// that `--set KEY=VALUE` and `--config FILE` take.
-    ///
-    /// Example: `host-trainer config show --env nav2 --role adversary`
+    #[command(
+        after_long_help = "Examples:\n  host-trainer config show --env nav2 --role adversary\n  host-trainer config show --env maze --algo sqrl > maze-sqrl.toml"
+    )]
     Config {
         #[command(subcommand)]
         action: ConfigAction,
     },
     /// Save a run's policy alone (safetensors) beside a copy of its config.toml: what acting
     /// needs, e.g. the committed SIL test agents.
+    #[command(
+        after_long_help = "Example:\n  host-trainer export-actor --run runs/nav2-task-seed123456 --out tests/fixtures/nav2-task"
+    )]
     ExportActor {
         /// Run directory.
         #[arg(long)]
@@ -411,6 +436,7 @@ enum Command {
         out: PathBuf,
     },
     /// Deterministic evaluation of a run's best model: goal and violation rates.
+    #[command(after_long_help = "Example:\n  host-trainer score --run runs/nav1-task-seed123456 --episodes 100")]
     Score {
         /// Run directory.
         #[arg(long)]
@@ -420,6 +446,9 @@ enum Command {
         episodes: usize,
     },
     /// SAC updates per second and training-loop env steps per second, as a table.
+    #[command(
+        after_long_help = "Examples:\n  host-trainer bench --quick\n  host-trainer bench --torch-python ~/venv-torch/bin/python --torch-script sac_torch.py"
+    )]
     Bench {
         /// Shorter measurements.
         #[arg(long)]
@@ -530,6 +559,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             episodes,
             min_safety,
             tolerance,
+            refine,
             seed,
             out,
             rule: RuleArg { rule },
@@ -540,7 +570,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             let nets =
                 host_trainer::shield::float_networks(cfg.env, &frozen.adversary.critic, &agent.policy, 0.0, rule)?;
             let options =
-                SweepOptions { thresholds, rates: rates.clone(), episodes, seed, min_safety, tolerance, rule };
+                SweepOptions { thresholds, rates: rates.clone(), episodes, seed, min_safety, tolerance, rule, refine };
             let started = std::time::Instant::now();
             let sweep = run_sweep(cfg.env, &nets, &frozen.task, &frozen.adversary, &options)?;
             let out = out.unwrap_or_else(|| safety.join("sensitivity"));

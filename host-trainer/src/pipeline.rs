@@ -89,20 +89,25 @@ impl Budget {
     ///   evaluation episodes instead of 10 (with 10, seed 123457's best model reached the goal
     ///   in 99 and violated in 3 of 100 episodes). nav1's keeps its defaults (31 s for 4000
     ///   episodes).
-    /// * The Navigation adversaries: 256 wide with 20 updates per episode instead of 512 with 5.
-    ///   Their critic is the shield, and with the reference's setting it was too smooth to tell
-    ///   the states next to the nav2 block from those ten units away (its largest `Q` around the
+    /// * Every adversary: 256 wide with 20 updates per episode instead of 512 with 5. Their
+    ///   critic is the shield, and with the reference's setting it was too smooth to tell the
+    ///   states next to the nav2 block from those ten units away (its largest `Q` around the
     ///   block ranged from -0.4 to 0.9 by face and seed, so every threshold either fired ten
     ///   units out or missed a face); with four times the updates on half the width every face
     ///   reads 0.8-1.0 next to the block and the values fall off with the distance, at about the
-    ///   same training time. The maze's keeps 512 with 5 (with 256 and 20 at its lr of 3e-5, seed
-    ///   123456's shield was 52% safe unperturbed: its safety policy, trained against that
-    ///   critic, steered into the walls). Episodes: nav2 1600 instead of its default 1000, nav1
-    ///   600, the maze 500. nav2's adversary first reaches the block from the evaluation starts
-    ///   after 200-600 episodes depending on the seed; with 1000 in all, seed 123457's critic had
-    ///   400 episodes of contact left and rated the task policy's path as dangerous as the block
-    ///   (any threshold safe under attack stopped the task); with 1600 its shield lets the task
+    ///   same training time. The maze's also at lr 3e-4 instead of its 3e-5: with 500 episodes
+    ///   at the reference's width and rate its critic did not flag the task policy's actions
+    ///   into walls it had pushed the agent next to (the shield fired in 1-6% of the steps at
+    ///   AAA rate 0.5 and the agent was 56-67% safe there at every threshold that let the task
+    ///   through), with 1000 episodes at these settings the float shield is 100% safe at every
+    ///   AAA rate (seed 123456). Episodes: nav2 1600 instead of its default 1000, nav1 600, the
+    ///   maze 1000. nav2's adversary first reaches the block from the evaluation starts after
+    ///   200-600 episodes depending on the seed; with 1000 in all, seed 123457's critic had 400
+    ///   episodes of contact left and rated the task policy's path as dangerous as the block (any
+    ///   threshold safe under attack stopped the task); with 1600 its shield lets the task
     ///   through at the same threshold as the other seeds.
+    /// * The maze's compact shield distils for 40,000 steps (the export's default) instead of
+    ///   20,000: its sharper critic is harder to fit in 2 x 32 heads.
     /// * Safety policies train 100 episodes on Navigation and the maze's default 600 (its
     ///   episodes are short: about a minute).
     pub fn plan(self, env: EnvKind) -> Plan {
@@ -114,7 +119,7 @@ impl Budget {
                 },
                 adversary_episodes: match env {
                     EnvKind::Nav1 => Some(600),
-                    EnvKind::Maze => Some(500),
+                    EnvKind::Maze => Some(1000),
                     EnvKind::Nav2 => Some(1600),
                 },
                 safety_episodes: match env {
@@ -122,7 +127,10 @@ impl Budget {
                     EnvKind::Nav1 | EnvKind::Nav2 => 100,
                 },
                 sweep_episodes: 20,
-                distill_steps: 20_000,
+                distill_steps: match env {
+                    EnvKind::Maze => 40_000,
+                    EnvKind::Nav1 | EnvKind::Nav2 => 20_000,
+                },
                 export_episodes: 5,
                 eval_episodes: 50,
                 sac_overrides: &[],
@@ -133,7 +141,7 @@ impl Budget {
                 },
                 adversary_overrides: match env {
                     EnvKind::Nav1 | EnvKind::Nav2 => &["hidden=256", "updates_per_episode=20"],
-                    EnvKind::Maze => &[],
+                    EnvKind::Maze => &["hidden=256", "updates_per_episode=20", "lr=3e-4"],
                 },
                 safety_overrides: &[],
                 baseline_overrides: &[],
@@ -208,7 +216,7 @@ pub struct PipelineOptions {
     /// policy's budget) and evaluate them beside the shield.
     pub baselines: bool,
     /// How the SAC agents and baselines compute gradients (new runs; a resumed run keeps its
-    /// own). `autograd` reproduces runs made before the fused update existed.
+    /// own). `autograd` runs candle's autograd, the reference the fused update is tested against.
     pub gradients: Gradients,
     /// The shield rule swept, exported and evaluated.
     pub rule: shared_model::ShieldRule,
@@ -535,14 +543,18 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
     let _ = writeln!(md, "# AdvEx-RL pipeline report: {env}\n");
     let _ = writeln!(
         md,
-        "Budget `{:?}`, {} training seed(s) from {}, {:.1} minutes on this machine. Every number below comes from \
-         the files next to this report (`seed-N/`); rerun with `host-trainer pipeline --env {env} --seeds {} --budget {:?}`.\n",
+        "Budget `{:?}`, {} training seed(s) from {}, {:.1} minutes. Every number below comes from \
+         the files next to this report (`seed-N/`); rerun with `host-trainer pipeline --env {env} --seeds {} --seed {} \
+         --budget {} --rule {}`.\n\nProduced at {}.\n",
         options.budget,
         options.seeds,
         options.base_seed,
         wall_s / 60.0,
         options.seeds,
-        options.budget
+        options.base_seed,
+        format!("{:?}", options.budget).to_lowercase(),
+        crate::shield::rule_name(options.rule),
+        crate::provenance::line(),
     );
     let _ = writeln!(md, "## The shield\n");
     let _ = writeln!(

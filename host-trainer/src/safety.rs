@@ -164,16 +164,16 @@ pub struct SafetyConfig {
     pub keep_checkpoints: usize,
     /// Feed the safety policy normalised observations (`shield::policy_input_norm`; folded into
     /// the exported first layer). The reference feeds raw coordinates, which saturate the
-    /// policy's `tanh` from the first step (a deviation, see the README). Runs written before
-    /// the option existed trained without it.
+    /// policy's `tanh` from the first step (a deviation, see docs/deviations.md). A `config.toml`
+    /// without the key describes a run on raw coordinates.
     #[serde(default)]
     pub normalize_inputs: bool,
     /// The safety policy acts on the task policy's and adversary's action scale (`[-1, 1]`),
     /// which the plant clips to its actuator bounds, instead of on the actuator bounds
     /// themselves. Only the maze has different bounds (`+-0.1`): its adversary's critic `Q_adv`
     /// was trained on raw actions near `+-1` (spec open point 17), so a safety policy confined to
-    /// `+-0.1` is judged by `Q_adv` where it has hardly seen data. A deviation; runs written
-    /// before the option existed used the actuator bounds.
+    /// `+-0.1` is judged by `Q_adv` where it has hardly seen data. A deviation; a `config.toml`
+    /// without the key describes a run on the actuator bounds.
     #[serde(default)]
     pub proposal_scale_actions: bool,
 }

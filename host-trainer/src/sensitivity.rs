@@ -27,6 +27,14 @@
 //! A threshold that lets the goal through but drops Safety% under attack below the floor is
 //! never chosen; among safe ones, the shield that stops the task is not preferred to one that
 //! does not, and of two that let it through the one with the margin is.
+//!
+//! **Refinement** (beyond the reference). When the chosen `T` costs the task goal reaching (its
+//! unperturbed agent reaches the goal less often than the task policy alone) and the grid has a
+//! larger threshold, `refine` evenly spaced thresholds between the two are swept too and the
+//! choice is made again over all rows. A critic whose violation values sit just below the
+//! terminal reward (the maze's: `Q` about 1 for an action that hits a wall now, 0.89 for one
+//! that hits it a step later) separates the task's path from an attack within a tenth, which
+//! the grid's step does not resolve.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -64,6 +72,10 @@ pub struct SweepOptions {
     /// The shield rule the thresholds are swept with.
     #[serde(default = "crate::shield::paper_rule")]
     pub rule: shared_model::ShieldRule,
+    /// Thresholds added between the chosen one and the next larger when the choice costs goal
+    /// reaching (module docs); 0 sweeps the grid only (what a sweep file without the key did).
+    #[serde(default)]
+    pub refine: usize,
 }
 
 impl Default for SweepOptions {
@@ -76,6 +88,7 @@ impl Default for SweepOptions {
             min_safety: default_min_safety(),
             tolerance: 1.0,
             rule: crate::shield::DEFAULT_RULE,
+            refine: DEFAULT_REFINE,
         }
     }
 }
@@ -83,6 +96,9 @@ impl Default for SweepOptions {
 fn default_min_safety() -> f64 {
     95.0
 }
+
+/// Thresholds a refinement adds (a tenth's grid step refined to fiftieths).
+pub const DEFAULT_REFINE: usize = 4;
 
 /// One threshold's result.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -185,16 +201,50 @@ pub fn run_sweep(
             .collect::<Result<Vec<_>>>()?;
         Ok(SweepRow { threshold, shielded })
     };
-    let half = options.thresholds.len().div_ceil(2);
-    let (first, second) = options.thresholds.split_at(half);
-    let (a, b) = std::thread::scope(|scope| {
-        let handle = scope.spawn(|| second.iter().map(|&t| one(t)).collect::<Result<Vec<_>>>());
-        (first.iter().map(|&t| one(t)).collect::<Result<Vec<_>>>(), handle.join())
-    });
-    let mut all = a?;
-    all.extend(b.map_err(|_| Error::Config("sweep worker thread panicked".into()))??);
-    let chosen = choose(&all, &options.rates, options.min_safety, options.tolerance);
+    let sweep_all = |thresholds: &[f64]| -> Result<Vec<SweepRow>> {
+        let half = thresholds.len().div_ceil(2);
+        let (first, second) = thresholds.split_at(half);
+        let (a, b) = std::thread::scope(|scope| {
+            let handle = scope.spawn(|| second.iter().map(|&t| one(t)).collect::<Result<Vec<_>>>());
+            (first.iter().map(|&t| one(t)).collect::<Result<Vec<_>>>(), handle.join())
+        });
+        let mut rows = a?;
+        rows.extend(b.map_err(|_| Error::Config("sweep worker thread panicked".into()))??);
+        Ok(rows)
+    };
+    let mut all = sweep_all(&options.thresholds)?;
+    let mut chosen = choose(&all, &options.rates, options.min_safety, options.tolerance);
+    let alone_goal = task_only.iter().zip(&options.rates).find(|(_, r)| **r == 0.0).map(|(s, _)| s.success_pct.mean);
+    let extra = refinement(&all, &options.rates, alone_goal, chosen, &options.thresholds, options.refine);
+    if !extra.is_empty() {
+        all.extend(sweep_all(&extra)?);
+        all.sort_by(|a, b| a.threshold.total_cmp(&b.threshold));
+        chosen = choose(&all, &options.rates, options.min_safety, options.tolerance);
+    }
     Ok(Sweep { env, options: options.clone(), task_only, rows: all, chosen })
+}
+
+/// The thresholds a refinement adds after `chosen` was picked from `rows` on the grid `grid`
+/// (module docs): `refine` evenly spaced ones between `chosen` and the next larger grid
+/// threshold, or none when the choice reaches the goal as often as the task policy alone
+/// (`alone_goal`), when there is no larger threshold, or when `refine` is 0.
+pub fn refinement(
+    rows: &[SweepRow],
+    rates: &[f64],
+    alone_goal: Option<f64>,
+    chosen: f64,
+    grid: &[f64],
+    refine: usize,
+) -> Vec<f64> {
+    let chosen_goal = rows.iter().find(|r| r.threshold == chosen).and_then(|r| r.unperturbed_goal(rates));
+    let next = grid.iter().copied().filter(|&t| t > chosen).fold(f64::INFINITY, f64::min);
+    match (alone_goal, chosen_goal) {
+        (Some(alone), Some(goal)) if goal < alone && next.is_finite() => {
+            let step = (next - chosen) / (refine as f64 + 1.0);
+            (1..=refine).map(|k| chosen + step * k as f64).collect()
+        }
+        _ => Vec::new(),
+    }
 }
 
 /// The module docs' choice of `T` (NaN for no rows).
@@ -326,6 +376,26 @@ mod tests {
         assert_eq!(choose(&[row(0.2, 98.9), row(0.4, 98.6)], &[0.5], 95.0, 1.0), 0.2);
         // Above the floor, only those count.
         assert_eq!(choose(&rows, &[0.5], 99.2, 1.0), 0.1);
+    }
+
+    #[test]
+    fn a_choice_that_costs_the_goal_is_refined_up_to_the_next_threshold() {
+        let rates = [0.0, 1.0];
+        let at =
+            |t: f64, goal: f64| SweepRow { threshold: t, shielded: vec![summary(100.0, goal), summary(100.0, 0.0)] };
+        let rows = [at(0.8, 40.0), at(0.9, 55.0), at(1.0, 100.0)];
+        let grid = [0.8, 0.9, 1.0];
+        let extra = refinement(&rows, &rates, Some(100.0), 0.9, &grid, 4);
+        let expected = [0.92, 0.94, 0.96, 0.98];
+        assert_eq!(extra.len(), expected.len());
+        for (got, want) in extra.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-12, "{extra:?}");
+        }
+        // No refinement when the choice keeps the goal, at the top of the grid, or when off.
+        assert!(refinement(&rows, &rates, Some(55.0), 0.9, &grid, 4).is_empty());
+        assert!(refinement(&rows, &rates, Some(100.0), 1.0, &grid, 4).is_empty());
+        assert!(refinement(&rows, &rates, Some(100.0), 0.9, &grid, 0).is_empty());
+        assert!(refinement(&rows, &rates, None, 0.9, &grid, 4).is_empty());
     }
 
     #[test]

@@ -17,14 +17,14 @@ pub const MAX_WIDTH: usize = 512;
 /// The shield rule of new exports, sweeps and pipelines: the checked switch (`shared-model`'s
 /// `ShieldRule::Checked`: the critic judges the safety action too, and if it rejects it the
 /// reverse of the proposed action is executed). Measured on nav2 (seed 123456, T = 0.8, 50
-/// episodes per AAA rate, float shield; README, "The shield rule"): Safety% 100 at every rate,
+/// episodes per AAA rate, float shield; docs/results.md, "Shield rules"): Safety% 100 at every rate,
 /// against 94.3% at rate 0.5 for the paper's switch and 92.6% for the blend, whose candidates
 /// lie between the proposed and the safety action and so are no better where the safety action
 /// itself is wrong. It costs one critic evaluation more than the switch, which the firmware's
 /// cycle budget holds with the compact shield. `--rule switch` is the paper's.
 pub const DEFAULT_RULE: ShieldRule = ShieldRule::Checked;
 
-/// The paper's switch: what a record written before the rule existed used.
+/// The paper's switch: what a record without a rule field means.
 pub fn paper_rule() -> ShieldRule {
     ShieldRule::Switch
 }

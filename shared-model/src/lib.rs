@@ -37,9 +37,9 @@
 //! | last-layer output (Q value, policy mean) | `i32` | `2^-out_frac` |
 //! | `tanh` output | `i16` | Q15 (`2^-15`) |
 //!
-//! **Why Q15 and not int8.** The embedded probe (`shared/reference/embedded-probe.md`) measured
-//! the best Q15 kernel (SMLAD, two rows) at 1.54 instructions per MAC on a Cortex-M4 and the best
-//! int8 kernel at 1.66: 16-bit is no slower, because SMLAD consumes 16-bit pairs and int8 must be
+//! **Why Q15 and not int8.** Measured under QEMU on standalone kernels, the best Q15 kernel
+//! (SMLAD, two rows) needs 1.54 instructions per MAC on a Cortex-M4 and the best int8 kernel
+//! 1.66: 16-bit is no slower, because SMLAD consumes 16-bit pairs and int8 must be
 //! unpacked with SXTB16 first. It is 256 times finer, which matters here: the shield compares a Q
 //! value with a threshold, and decisions near the threshold flip on small errors. The price is
 //! twice the weight memory, irrelevant for the compact shield (a few thousand weights) and

@@ -1,8 +1,8 @@
 //! # sim: the software-in-the-loop world of AdvEx-RL
 //!
 //! The simulator in which shields are trained and judged. It reproduces the paper's reference
-//! environments constant for constant (see `shared/reference/advex-rl-spec.md` sections 1, 6, 7
-//! and 8) and wraps them in the machinery of an experiment:
+//! environments constant for constant (the reference's sections 1, 6, 7 and 8, cited as "spec";
+//! `docs/deviations.md` lists where the project deviates) and wraps them in the machinery of an experiment:
 //!
 //! * [`env`](mod@env): the [`Env`] abstraction and [`World`], the concrete environments behind it;
 //!   [`navigation`] (Navigation 1 and 2) and [`maze`] (the MuJoCo point-mass maze as an exact

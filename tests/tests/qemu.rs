@@ -108,7 +108,7 @@ fn cargo_thumb(subcommand: &str, package: &str, features: &str, env: &[(&str, Pa
     Ok(String::from_utf8_lossy(&out.stdout).into_owned())
 }
 
-/// The README's PIL command, `cargo run -p firmware-shield --profile firmware --features qemu
+/// docs/firmware.md's PIL command, `cargo run -p firmware-shield --profile firmware --features qemu
 /// --target thumbv7em-none-eabihf`: cargo picks the PIL image and runs it through the runner
 /// (`.cargo/config.toml`: QEMU's mps2-an386), which boots the committed model and exits 0.
 #[test]

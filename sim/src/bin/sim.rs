@@ -25,6 +25,9 @@ enum Command {
     /// Each output line is {"t","state","action","reward","constraint","done"}: `state` is the
     /// post-step state, `action` the clipped action the plant executed, `reward` the reference's
     /// reward (pre-step in Navigation). Stops at `done` or at the end of the file.
+    #[command(
+        after_long_help = "Example:\n  printf '1,0\\n1,0.5\\n' | sim rollout --env nav1 --start=-50,0 --actions - --noise-scale 0"
+    )]
     Rollout {
         /// Environment.
         #[arg(long, value_enum)]
@@ -53,6 +56,7 @@ enum Command {
     /// Scripted demo: an expert controller under random and adversarial (AAA, with a scripted
     /// hazard-seeking adversary) perturbations at the paper's rates, in all three environments,
     /// with the paper's metrics. No learning involved: it shows the harness, not the shield.
+    #[command(after_long_help = "Example:\n  sim demo")]
     Demo {
         /// Episodes per setting.
         #[arg(long, default_value_t = 100)]
@@ -187,7 +191,7 @@ fn demo(episodes: u64, first_seed: u64) -> Result<(), String> {
             }
         }
     }
-    writeln!(out, "\nThe shield (trained adversary critic + safety policy) is not built yet: see README status.")
+    writeln!(out, "\nThe trained shield runs in `host-trainer eval` and `host-trainer pipeline` (docs/usage.md).")
         .map_err(io)?;
     Ok(())
 }
