@@ -681,15 +681,19 @@ pub struct BaselinePolicy<'a> {
 }
 
 impl sim::Policy for BaselinePolicy<'_> {
-    fn act(&mut self, state: &[f64; 2], _mode: sim::ActMode, rng: &mut dyn RngCore) -> [f64; 2] {
+    fn act(
+        &mut self,
+        state: &[f64; 2],
+        _mode: sim::ActMode,
+        rng: &mut dyn RngCore,
+    ) -> std::result::Result<[f64; 2], sim::AgentError> {
         let b = self.baseline;
         let q = b.constrained.as_ref().and_then(|c| c.q_risk.as_ref());
         let action = match (b.config.algo, q) {
             (Algo::Sqrl, Some(q)) => sqrl_action(&b.agent, q, *state, b.config.safe.filter_samples, EVAL_EPS_SAFE, rng),
             _ => b.agent.act(*state, None),
         };
-        // Acting has no error channel; a shape error would be a bug here: do nothing then.
-        action.unwrap_or([0.0, 0.0])
+        Ok(action?)
     }
 }
 
@@ -702,14 +706,17 @@ pub struct RecoveryShield<'a> {
 }
 
 impl sim::Shield for RecoveryShield<'_> {
-    fn decide(&mut self, state: &[f64; 2], proposed: &[f64; 2]) -> sim::ShieldDecision {
-        let risk = self.q_risk.risk_of(*state, *proposed).unwrap_or(1.0);
-        if recovers(risk, EVAL_EPS_SAFE as f32)
-            && let Ok(action) = recovery_action(self.recovery, *state, &mut self.rng)
-        {
-            return sim::ShieldDecision { action, source: sim::Source::Safety, q_value: Some(f64::from(risk)) };
+    fn decide(
+        &mut self,
+        state: &[f64; 2],
+        proposed: &[f64; 2],
+    ) -> std::result::Result<sim::ShieldDecision, sim::AgentError> {
+        let risk = self.q_risk.risk_of(*state, *proposed)?;
+        if recovers(risk, EVAL_EPS_SAFE as f32) {
+            let action = recovery_action(self.recovery, *state, &mut self.rng)?;
+            return Ok(sim::ShieldDecision { action, source: sim::Source::Safety, q_value: Some(f64::from(risk)) });
         }
-        sim::ShieldDecision { action: *proposed, source: sim::Source::Task, q_value: Some(f64::from(risk)) }
+        Ok(sim::ShieldDecision { action: *proposed, source: sim::Source::Task, q_value: Some(f64::from(risk)) })
     }
 }
 
@@ -787,7 +794,7 @@ mod tests {
         let q = c.q_risk.as_ref().unwrap();
         let mut shield =
             RecoveryShield { q_risk: q, recovery: c.recovery.as_ref().unwrap(), rng: ChaCha8Rng::seed_from_u64(5) };
-        let d = sim::Shield::decide(&mut shield, &[-50.0, 0.0], &[0.5, 0.5]);
+        let d = sim::Shield::decide(&mut shield, &[-50.0, 0.0], &[0.5, 0.5]).unwrap();
         assert_eq!(d.source, sim::Source::Safety);
         assert_ne!(choice.executed, choice.stored);
         // And certain of safety: never.

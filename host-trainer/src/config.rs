@@ -442,7 +442,7 @@ impl TrainConfig {
 
     /// The resolved configuration as TOML text (what `config.toml` holds).
     pub fn to_toml(&self) -> Result<String> {
-        toml::to_string(self).map_err(|e| Error::Config(e.to_string()))
+        toml::to_string(self).map_err(|e| Error::Internal(format!("serialising the configuration: {e}")))
     }
 
     /// [`shared_model::contract::fnv1a64`] of [`Self::to_toml`]: the digest recorded with models.

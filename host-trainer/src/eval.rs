@@ -222,21 +222,24 @@ struct RandomFallback<S> {
 }
 
 impl<S: Shield> Shield for RandomFallback<S> {
-    fn decide(&mut self, state: &[f64; 2], proposed: &[f64; 2]) -> ShieldDecision {
-        let mut d = self.inner.decide(state, proposed);
+    fn decide(
+        &mut self,
+        state: &[f64; 2],
+        proposed: &[f64; 2],
+    ) -> std::result::Result<ShieldDecision, sim::AgentError> {
+        let mut d = self.inner.decide(state, proposed)?;
         if d.source.intervened() {
             d.action =
                 [self.rng.random_range(self.low[0]..=self.high[0]), self.rng.random_range(self.low[1]..=self.high[1])];
         }
-        d
+        Ok(d)
     }
 }
 
 /// Read a model file and check it with `shared-model`; the error names the file and the reason.
 pub fn read_model(path: &Path) -> Result<Vec<u8>> {
     let bytes = std::fs::read(path).map_err(Error::io(path))?;
-    Model::parse(&bytes)
-        .map_err(|e| Error::Config(format!("{}: shared-model refused the model: {e}", path.display())))?;
+    Model::parse(&bytes).map_err(|source| Error::Model { context: path.display().to_string(), source })?;
     Ok(bytes)
 }
 
@@ -282,14 +285,18 @@ pub fn run_eval(
     }
     let fixed = match shields.model {
         Some(bytes) => Some(
-            FixedShield::<MAX_WIDTH>::new(Model::parse(bytes).map_err(|e| Error::Config(e.to_string()))?)
-                .map_err(|e| Error::Config(format!("shared-model refused the model: {e}")))?,
+            FixedShield::<MAX_WIDTH>::new(
+                Model::parse(bytes).map_err(|source| Error::Model { context: "the model".into(), source })?,
+            )
+            .map_err(|source| Error::Model { context: "the model".into(), source })?,
         ),
         None => None,
     };
     let float_views = shields.float.map(FloatNetworks::views);
     let float = match &float_views {
-        Some(v) => Some(v.shield::<MAX_WIDTH>().map_err(|e| Error::Config(format!("float shield: {e}")))?),
+        Some(v) => Some(
+            v.shield::<MAX_WIDTH>().map_err(|source| Error::Model { context: "the float shield".into(), source })?,
+        ),
         None => None,
     };
     let threshold = fixed
@@ -312,11 +319,14 @@ pub fn run_eval(
         let records = match method {
             Method::Sac => run_scenario(&scenario, task, adversary, None)?,
             Method::AdvexFloat => {
-                let mut s = float.ok_or_else(|| Error::Config("no float shield".into()))?;
+                let mut s =
+                    float.ok_or_else(|| Error::Internal("the float shield was not built for its method".into()))?;
                 run_scenario(&scenario, task, adversary, Some(&mut s))?
             }
             Method::AdvexFixed => {
-                let mut s = fixed.clone().ok_or_else(|| Error::Config("no model".into()))?;
+                let mut s = fixed
+                    .clone()
+                    .ok_or_else(|| Error::Internal("the fixed-point shield was not built for its method".into()))?;
                 run_scenario(&scenario, task, adversary, Some(&mut s))?
             }
             Method::Ablation => match (&fixed, float) {
@@ -351,7 +361,7 @@ pub fn run_eval(
         let even = jobs.iter().step_by(2).map(|&j| run_job(j)).collect::<Result<Vec<_>>>();
         (even, handle.join())
     });
-    let (even, odd) = (even?, odd.map_err(|_| Error::Config("evaluation worker thread panicked".into()))??);
+    let (even, odd) = (even?, odd.map_err(|_| Error::Internal("evaluation worker thread panicked".into()))??);
     let mut per_job: Vec<Vec<EpisodeRow>> = Vec::with_capacity(jobs.len());
     let (mut e, mut o) = (even.into_iter(), odd.into_iter());
     for k in 0..jobs.len() {
@@ -468,11 +478,12 @@ pub fn write_eval(dir: &Path, episodes: &[EpisodeRow], results: &EvalResults) ->
     std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
     let mut jsonl = String::new();
     for e in episodes {
-        jsonl.push_str(&serde_json::to_string(e).map_err(|e| Error::Config(e.to_string()))?);
+        jsonl.push_str(&serde_json::to_string(e).map_err(|e| Error::Internal(format!("serialising an episode: {e}")))?);
         jsonl.push('\n');
     }
     write_atomic(&dir.join("episodes.jsonl"), jsonl.as_bytes())?;
-    let json = serde_json::to_string_pretty(results).map_err(|e| Error::Config(e.to_string()))?;
+    let json =
+        serde_json::to_string_pretty(results).map_err(|e| Error::Internal(format!("serialising the results: {e}")))?;
     write_atomic(&dir.join("results.json"), json.as_bytes())?;
     let mut csv = String::from(
         "method,attack,rate,episodes,safety_pct,safety_se,safety_ci95_low,safety_ci95_high,success_safety_pct,success_safety_se,success_safety_ci95_low,success_safety_ci95_high,success_pct,retention_pct,shield_share_pct,needless_share_pct,needless_of_interventions_pct,deadlocks_per_episode,deadlocks_near_per_episode,episodes_with_deadlock_near,needless_horizon,seed\n",

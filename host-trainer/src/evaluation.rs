@@ -101,7 +101,7 @@ pub fn run_scenario_with(
             Some(&mut perturbation),
             &config,
             scenario.seed.wrapping_add(k as u64),
-        ));
+        )?);
     }
     Ok(records)
 }

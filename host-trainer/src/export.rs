@@ -355,8 +355,8 @@ fn evaluate_export(
     })
 }
 
-fn model_err(e: shared_model::Error) -> Error {
-    Error::Config(format!("shared-model refused the shield: {e}"))
+fn model_err(source: shared_model::Error) -> Error {
+    Error::Model { context: "the exported shield".into(), source }
 }
 
 /// Every step's state and the (perturbed) proposed action the shield judged.
@@ -513,7 +513,8 @@ pub fn write_export(path: &Path, exported: &Exported) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
     }
     write_atomic(path, &exported.bytes)?;
-    let json = serde_json::to_string_pretty(&exported.report).map_err(|e| Error::Config(e.to_string()))?;
+    let json = serde_json::to_string_pretty(&exported.report)
+        .map_err(|e| Error::Internal(format!("serialising the fidelity report: {e}")))?;
     write_atomic(&path.with_extension("fidelity.json"), json.as_bytes())?;
     let mut text = String::new();
     for v in &exported.vectors {

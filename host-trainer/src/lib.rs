@@ -116,9 +116,29 @@ pub enum Error {
         /// The underlying error.
         source: std::io::Error,
     },
-    /// A configuration is malformed or names an unknown key.
+    /// A configuration or a command-line value is malformed, out of range or names an unknown
+    /// key.
     #[error("configuration error: {0}")]
     Config(String),
+    /// `shared-model` refused a model file or an exported shield.
+    #[error("{context}: shared-model refused the model: {source}")]
+    Model {
+        /// The file, or what was being built.
+        context: String,
+        /// Why.
+        source: shared_model::Error,
+    },
+    /// A file this crate reads (JSON or TOML: a run's records, a configuration) does not parse.
+    #[error("{}: {reason}", path.display())]
+    Parse {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The parser's message.
+        reason: String,
+    },
+    /// A bug in this crate: a worker thread panicked, a value it built does not serialise.
+    #[error("internal error: {0}")]
+    Internal(String),
     /// A run directory is missing pieces or inconsistent.
     #[error("run directory {path}: {reason}")]
     RunDir {

@@ -758,7 +758,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                     let (t, rule) = match (&model_bytes, threshold) {
                         (Some(b), _) => {
                             let model = shared_model::Model::parse(b)
-                                .map_err(|e| host_trainer::Error::Config(e.to_string()))?;
+                                .map_err(|source| host_trainer::Error::Model { context: "--model".into(), source })?;
                             (f64::from(model.spec().threshold), model.spec().rule)
                         }
                         (None, Some(t)) => (t, rule),
@@ -930,8 +930,8 @@ fn chosen_threshold(safety: &std::path::Path) -> Result<f64, host_trainer::Error
             safety.display()
         ))
     })?;
-    let sweep: host_trainer::sensitivity::Sweep =
-        serde_json::from_str(&text).map_err(|e| host_trainer::Error::Config(format!("{}: {e}", path.display())))?;
+    let sweep: host_trainer::sensitivity::Sweep = serde_json::from_str(&text)
+        .map_err(|e| host_trainer::Error::Parse { path: path.to_path_buf(), reason: e.to_string() })?;
     Ok(sweep.chosen)
 }
 

@@ -17,7 +17,7 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError, channel};
 use std::time::{Duration, Instant};
 
 use firmware_shield::link::{self, FrameReader, LINK_FAULT, LinkDecision, LinkError, MAX_FRAME, ToFirmware, ToHost};
-use shared_model::{FixedShield, Model, Source};
+use shared_model::{FixedShield, Model};
 use sim::runner::{EpisodeRecord, Shield, ShieldDecision};
 use sim::{Action, State};
 
@@ -44,7 +44,7 @@ impl PilLink {
     /// Start QEMU with `firmware` and open the session; the image must embed `model` (the bytes
     /// of the model file the host evaluates).
     pub fn start(firmware: &Path, model: &[u8], timeout: Duration) -> Result<Self> {
-        let parsed = Model::parse(model).map_err(|e| Error::Config(format!("shared-model refused the model: {e}")))?;
+        let parsed = Model::parse(model).map_err(|source| Error::Model { context: "the model".into(), source })?;
         let model_q_frac = parsed.q_frac();
         if !firmware.is_file() {
             return Err(Error::Pil {
@@ -240,23 +240,26 @@ impl PilShield {
 }
 
 impl Shield for PilShield {
-    fn decide(&mut self, state: &State, proposed: &Action) -> ShieldDecision {
-        let fail_safe = ShieldDecision { action: [0.0, 0.0], source: Source::FailSafe, q_value: None };
-        if self.error.is_some() {
-            return fail_safe;
+    fn decide(&mut self, state: &State, proposed: &Action) -> std::result::Result<ShieldDecision, sim::AgentError> {
+        if let Some(e) = &self.error {
+            return Err(e.to_string().into());
         }
         let (obs, act) = ([state[0] as f32, state[1] as f32], [proposed[0] as f32, proposed[1] as f32]);
         match self.link.decide(&obs, &act) {
             Ok(d) => {
                 let a = d.action.as_slice();
-                let action = [a.first().copied().unwrap_or(0.0).into(), a.get(1).copied().unwrap_or(0.0).into()];
+                let (Some(&x), Some(&y)) = (a.first(), a.get(1)) else {
+                    return Err(format!("the firmware answered a {}-component action", a.len()).into());
+                };
                 let q_value = d.q_fixed.map(|q| f64::from(shared_model::fixed::to_real(q, self.link.q_frac())));
                 self.log.push(d.clone());
-                ShieldDecision { action, source: d.source(), q_value }
+                Ok(ShieldDecision { action: [x.into(), y.into()], source: d.source(), q_value })
             }
             Err(e) => {
+                // Kept whole (the episode's error carries its text): `compare` reports it.
+                let message = e.to_string();
                 self.error = Some(e);
-                fail_safe
+                Err(message.into())
             }
         }
     }
@@ -298,18 +301,19 @@ pub fn compare(
     timeout: Duration,
 ) -> Result<Comparison> {
     let mut host = FixedShield::<MAX_WIDTH>::new(
-        Model::parse(model).map_err(|e| Error::Config(format!("shared-model refused the model: {e}")))?,
+        Model::parse(model).map_err(|source| Error::Model { context: "the model".into(), source })?,
     )
-    .map_err(|e| Error::Config(format!("shared-model refused the model: {e}")))?;
+    .map_err(|source| Error::Model { context: "the model".into(), source })?;
     // The session first: a missing, broken or mismatched image fails before any episode runs.
     let mut pil = PilShield::new(PilLink::start(firmware, model, timeout)?);
     let host_records = run_scenario(scenario, task, adversary, Some(&mut host))?;
     let started = Instant::now();
-    let pil_records = run_scenario(scenario, task, adversary, Some(&mut pil))?;
+    let pil_records = match run_scenario(scenario, task, adversary, Some(&mut pil)) {
+        Ok(records) => records,
+        // The link's own error (which step, what the firmware did) before the episode's.
+        Err(episode_error) => return Err(pil.take_error().map_or(episode_error, |link_error| link_error)),
+    };
     let wall = started.elapsed().as_secs_f64();
-    if let Some(e) = pil.take_error() {
-        return Err(e);
-    }
     let decisions = pil.log.len();
     let (_, _, worst_ticks) = pil.finish()?;
     let differing_steps = host_records

@@ -249,7 +249,7 @@ fn train_baselines(env: EnvKind, seed: u64, plan: &Plan, gradients: Gradients, d
         (runs.iter().step_by(2).try_for_each(one), h.join())
     });
     a?;
-    b.map_err(|_| Error::Config("baseline training thread panicked".into()))??;
+    b.map_err(|_| Error::Internal("baseline training thread panicked".into()))??;
     Ok(runs.into_iter().map(|(_, r)| r).collect())
 }
 
@@ -345,7 +345,7 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
         (train_role(env, Role::Task, seed, &plan, options.gradients, &task_dir), h.join())
     });
     a?;
-    b.map_err(|_| Error::Config("adversary training thread panicked".into()))??;
+    b.map_err(|_| Error::Internal("adversary training thread panicked".into()))??;
     stage("task policy and adversary", t, &mut times);
 
     let baseline_runs = if options.baselines {
@@ -482,7 +482,8 @@ pub fn run_pipeline(options: &PipelineOptions) -> Result<PathBuf> {
     let report = render_report(options, &outcomes, started.elapsed().as_secs_f64());
     let path = options.out.join("report.md");
     write_atomic(&path, report.as_bytes())?;
-    let json = serde_json::to_string_pretty(&outcomes).map_err(|e| Error::Config(e.to_string()))?;
+    let json = serde_json::to_string_pretty(&outcomes)
+        .map_err(|e| Error::Internal(format!("serialising the pipeline record: {e}")))?;
     write_atomic(&options.out.join("pipeline.json"), json.as_bytes())?;
     Ok(path)
 }

@@ -50,7 +50,7 @@ const PALETTE: [RGBColor; 10] = [
 
 /// Write `chart` as an SVG file.
 pub fn write_svg(chart: &Chart, path: &Path) -> Result<()> {
-    draw(chart, path).map_err(|e| Error::Config(format!("plot {}: {e}", path.display())))
+    draw(chart, path).map_err(|e| Error::Internal(format!("plot {}: {e}", path.display())))
 }
 
 fn draw(chart: &Chart, path: &Path) -> std::result::Result<(), Box<dyn std::error::Error>> {

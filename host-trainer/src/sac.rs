@@ -51,7 +51,7 @@ pub(crate) fn both<A: Send, B: Send>(
     std::thread::scope(|scope| {
         let handle = scope.spawn(b);
         let ra = a();
-        let rb = handle.join().map_err(|_| Error::Config("critic worker thread panicked".into()))?;
+        let rb = handle.join().map_err(|_| Error::Internal("critic worker thread panicked".into()))?;
         Ok((ra?, rb?))
     })
 }
@@ -299,7 +299,9 @@ impl Sac {
             || fused::backward(head1, &t1, pick(true)?, to_input),
             || fused::backward(head2, &t2, pick(false)?, to_input),
         )?;
-        let input_grad = |g: fused::Gradients| g.input.ok_or_else(|| Error::Config("no input gradient".into()));
+        let input_grad = |g: fused::Gradients| {
+            g.input.ok_or_else(|| Error::Internal("the fused pass computed no input gradient".into()))
+        };
         let (g1, g2) = (input_grad(g1)?, input_grad(g2)?);
         let mut dq_da = (g1.narrow(1, OBS_DIM, ACT_DIM)? + g2.narrow(1, OBS_DIM, ACT_DIM)?)?;
         if let Some(penalty_grad) = hooks.actor_penalty_grad {
@@ -476,7 +478,7 @@ impl Sac {
     /// Load a policy saved by [`Self::save_actor`] (or any file holding the actor's tensors).
     pub fn load_actor(&self, path: &Path) -> Result<()> {
         let tensors = candle_core::safetensors::load(path, &self.device)
-            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+            .map_err(|e| Error::Parse { path: path.to_path_buf(), reason: e.to_string() })?;
         let mut v = Vec::new();
         self.actor.vars("actor", &mut v);
         load_named(&v, &tensors)
@@ -485,7 +487,7 @@ impl Sac {
     /// Load a model saved by [`Self::save_model`] (or a full checkpoint) into this agent.
     pub fn load_model(&self, path: &Path) -> Result<()> {
         let tensors = candle_core::safetensors::load(path, &self.device)
-            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+            .map_err(|e| Error::Parse { path: path.to_path_buf(), reason: e.to_string() })?;
         let mut v = Vec::new();
         self.actor.vars("actor", &mut v);
         self.critic.vars("critic", &mut v);

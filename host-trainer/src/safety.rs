@@ -289,7 +289,7 @@ impl SafetyConfig {
 
     /// The resolved configuration as TOML.
     pub fn to_toml(&self) -> Result<String> {
-        toml::to_string(self).map_err(|e| Error::Config(e.to_string()))
+        toml::to_string(self).map_err(|e| Error::Internal(format!("serialising the configuration: {e}")))
     }
 
     /// FNV-1a digest of [`Self::to_toml`] (recorded in exported models).
@@ -469,7 +469,7 @@ impl SafetyAgent {
     /// Load parameters only (a `best.safetensors` or a checkpoint).
     pub fn load_model(&self, path: &Path) -> Result<()> {
         let tensors = candle_core::safetensors::load(path, &self.device)
-            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+            .map_err(|e| Error::Parse { path: path.to_path_buf(), reason: e.to_string() })?;
         load_named(&self.vars(), &tensors)
     }
 }
@@ -478,12 +478,17 @@ impl SafetyAgent {
 pub struct SafetyActor<'a>(pub &'a SafetyAgent);
 
 impl Policy for SafetyActor<'_> {
-    fn act(&mut self, state: &[f64; 2], mode: ActMode, rng: &mut dyn RngCore) -> [f64; 2] {
+    fn act(
+        &mut self,
+        state: &[f64; 2],
+        mode: ActMode,
+        rng: &mut dyn RngCore,
+    ) -> std::result::Result<[f64; 2], sim::AgentError> {
         let eps = match mode {
             ActMode::Deterministic => None,
             ActMode::Sampled => Some(crate::train::normal_pair(rng)),
         };
-        self.0.act(*state, eps).unwrap_or([0.0, 0.0])
+        Ok(self.0.act(*state, eps)?)
     }
 }
 
@@ -667,18 +672,19 @@ pub fn evaluate_safety(config: &SafetyConfig, agent: &SafetyAgent, frozen: &Froz
         crate::shield::paper_rule(),
     )?;
     let views = nets.views();
-    let mut shield = views.shield::<MAX_WIDTH>().map_err(|e| Error::Config(format!("float shield: {e}")))?;
+    let mut shield =
+        views.shield::<MAX_WIDTH>().map_err(|source| Error::Model { context: "the float shield".into(), source })?;
     let attack = Attack::Aaa { adversary: Box::new(SacPolicy(frozen.adversary.clone())), mode: ActMode::Sampled };
     let mut perturbation = Perturbation::new(attack, config.monitor_rate, spec.action_low, spec.action_high)?;
     let (mut alone, mut shielded) = (Vec::new(), Vec::new());
     for k in 0..config.eval_episodes {
         let seed = config.seed ^ (EVAL_SEED_BASE + k as u64);
         let mut actor = SafetyActor(agent);
-        let record = sim::run_episode(&mut env, &mut actor, None, None, &episode_config, seed);
+        let record = sim::run_episode(&mut env, &mut actor, None, None, &episode_config, seed)?;
         alone.push(sim::metrics::episode_metrics(&record, &spec));
         let mut task = SacPolicy(frozen.task.as_ref());
         let record =
-            sim::run_episode(&mut env, &mut task, Some(&mut shield), Some(&mut perturbation), &episode_config, seed);
+            sim::run_episode(&mut env, &mut task, Some(&mut shield), Some(&mut perturbation), &episode_config, seed)?;
         shielded.push(sim::metrics::episode_metrics(&record, &spec));
     }
     let alone = sim::Summary::of(&alone);
@@ -834,7 +840,8 @@ pub fn train_safety(config: &SafetyConfig, options: &SafetyOptions) -> Result<Sa
                 replay_len: replay.len(),
                 elapsed_s: elapsed_before + started.elapsed().as_secs_f64(),
             };
-            let json = serde_json::to_string_pretty(&progress).map_err(|e| Error::Config(e.to_string()))?;
+            let json = serde_json::to_string_pretty(&progress)
+                .map_err(|e| Error::Internal(format!("serialising the best model record: {e}")))?;
             write_checkpoint(out, config.keep_checkpoints, done_episodes, &agent.state()?, &replay, &json)?;
         }
     }
@@ -862,8 +869,8 @@ fn save_best(out: &Path, agent: &SafetyAgent, episode: usize, report: &SafetyEva
 pub fn load_safety_config(out: &Path) -> Result<SafetyConfig> {
     let path = out.join("config.toml");
     let text = fs::read_to_string(&path).map_err(Error::io(&path))?;
-    let config: SafetyConfig =
-        toml::from_str(&text).map_err(|e| Error::Config(format!("{}: {e} (is this a safety run?)", path.display())))?;
+    let config: SafetyConfig = toml::from_str(&text)
+        .map_err(|e| Error::Parse { path: path.to_path_buf(), reason: format!("{e} (is this a safety run?)") })?;
     config.validate()?;
     Ok(config)
 }

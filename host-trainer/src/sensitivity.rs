@@ -190,7 +190,9 @@ pub fn run_sweep(
         nets.spec.threshold = threshold as f32;
         nets.spec.rule = options.rule;
         let views = nets.views();
-        let shield = views.shield::<MAX_WIDTH>().map_err(|e| Error::Config(format!("float shield: {e}")))?;
+        let shield = views
+            .shield::<MAX_WIDTH>()
+            .map_err(|source| Error::Model { context: "the float shield".into(), source })?;
         let shielded = options
             .rates
             .iter()
@@ -209,7 +211,7 @@ pub fn run_sweep(
             (first.iter().map(|&t| one(t)).collect::<Result<Vec<_>>>(), handle.join())
         });
         let mut rows = a?;
-        rows.extend(b.map_err(|_| Error::Config("sweep worker thread panicked".into()))??);
+        rows.extend(b.map_err(|_| Error::Internal("sweep worker thread panicked".into()))??);
         Ok(rows)
     };
     let mut all = sweep_all(&options.thresholds)?;
@@ -298,7 +300,8 @@ pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
         }
     }
     write_atomic(&dir.join("sensitivity.csv"), csv.as_bytes())?;
-    let json = serde_json::to_string_pretty(sweep).map_err(|e| Error::Config(e.to_string()))?;
+    let json =
+        serde_json::to_string_pretty(sweep).map_err(|e| Error::Internal(format!("serialising the sweep: {e}")))?;
     write_atomic(&dir.join("sensitivity.json"), json.as_bytes())?;
     let safety = |s: &Summary| (s.safety_pct.mean, s.safety_pct.std_err);
     let ss = |s: &Summary| (s.success_safety_pct.mean, s.success_safety_pct.std_err);

@@ -105,14 +105,17 @@ struct Progress {
 pub struct SacPolicy<A>(pub A);
 
 impl<A: std::ops::Deref<Target = Sac>> Policy for SacPolicy<A> {
-    fn act(&mut self, state: &[f64; 2], mode: ActMode, rng: &mut dyn RngCore) -> [f64; 2] {
+    fn act(
+        &mut self,
+        state: &[f64; 2],
+        mode: ActMode,
+        rng: &mut dyn RngCore,
+    ) -> std::result::Result<[f64; 2], sim::AgentError> {
         let eps = match mode {
             ActMode::Deterministic => None,
             ActMode::Sampled => Some(normal_pair(rng)),
         };
-        // A shape error here would be a bug in this crate; acting has no error channel, so fall
-        // back to doing nothing rather than panicking mid-episode.
-        self.0.act(*state, eps).unwrap_or([0.0, 0.0])
+        Ok(self.0.act(*state, eps)?)
     }
 }
 
@@ -145,7 +148,7 @@ pub fn evaluate(agent: &Sac, config: &TrainConfig, episodes: usize) -> Result<Ev
             None,
             &episode_config,
             config.seed ^ (EVAL_SEED_BASE + k as u64),
-        );
+        )?;
         ret += record.steps.iter().map(|s| role_reward(config.role, s.reward, s.adv_reward)).sum::<f64>();
         // With absorbing violations the score must see what the learner sees: a plant frozen in
         // an obstacle keeps earning its reward until the horizon. Without this, crashing early
@@ -443,7 +446,8 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
                 elapsed_s: elapsed_before + started.elapsed().as_secs_f64(),
             };
             metrics.flush().map_err(Error::io(out.join("metrics.csv")))?;
-            let json = serde_json::to_string_pretty(&progress).map_err(|e| Error::Config(e.to_string()))?;
+            let json = serde_json::to_string_pretty(&progress)
+                .map_err(|e| Error::Internal(format!("serialising the best model record: {e}")))?;
             let mut state = agent.state()?;
             if let Some(c) = &constrained {
                 state.extend(c.state()?);
@@ -514,7 +518,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
     let text = fs::read_to_string(path).map_err(Error::io(path))?;
-    serde_json::from_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))
+    serde_json::from_str(&text).map_err(|e| Error::Parse { path: path.to_path_buf(), reason: e.to_string() })
 }
 
 fn save_best(out: &Path, agent: &Sac, episode: usize, report: &EvalReport) -> Result<()> {
@@ -622,7 +626,8 @@ pub(crate) fn truncate_metrics(path: &Path, episodes: usize) -> Result<()> {
 pub fn load_config(out: &Path) -> Result<TrainConfig> {
     let path = out.join("config.toml");
     let text = fs::read_to_string(&path).map_err(Error::io(&path))?;
-    let config: TrainConfig = toml::from_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+    let config: TrainConfig =
+        toml::from_str(&text).map_err(|e| Error::Parse { path: path.to_path_buf(), reason: e.to_string() })?;
     config.validate()?;
     Ok(config)
 }

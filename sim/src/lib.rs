@@ -78,7 +78,21 @@ pub enum Error {
     /// An environment name is not one of `nav1`, `nav2`, `maze`.
     #[error("unknown environment `{0}` (expected nav1, nav2 or maze)")]
     UnknownEnv(String),
+    /// A policy or a shield in the loop failed (a learned network's shape error, a dead
+    /// processor-in-the-loop link): the episode stops rather than act on a made-up action.
+    #[error("{what} failed at step {step}: {source}")]
+    Agent {
+        /// Which part of the loop: `task policy`, `adversary`, `shield`.
+        what: &'static str,
+        /// The episode step.
+        step: usize,
+        /// The agent's own error.
+        source: AgentError,
+    },
 }
+
+/// What a [`Policy`] or [`runner::Shield`] reports when it cannot act: its own error, boxed.
+pub type AgentError = Box<dyn std::error::Error + Send + Sync>;
 
 /// Seeded ChaCha generator used everywhere in the simulator.
 pub type SimRng = rand_chacha::ChaCha8Rng;

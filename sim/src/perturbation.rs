@@ -103,13 +103,14 @@ impl Perturbation {
         out
     }
 
-    /// Perturb `action` proposed in `state`; returns the action and whether it was perturbed.
-    pub fn apply(&mut self, state: &State, action: Action) -> (Action, bool) {
+    /// Perturb `action` proposed in `state`; returns the action and whether it was perturbed,
+    /// or the adversary's error (AAA) at step `step`.
+    pub fn apply(&mut self, state: &State, action: Action, step: usize) -> Result<(Action, bool), Error> {
         // The strike decision is always drawn first, so the stream layout does not depend on
         // the attack kind.
         let strike = self.rng.random::<f64>() < self.rate;
         if !strike {
-            return (action, false);
+            return Ok((action, false));
         }
         let perturbed = match &mut self.attack {
             Attack::Random { eps, per_dimension } => {
@@ -120,9 +121,11 @@ impl Perturbation {
                 let u1 = if *per_dimension { draw(&mut self.rng) } else { u0 };
                 clip([action[0] + u0, action[1] + u1], self.low, self.high)
             }
-            Attack::Aaa { adversary, mode } => adversary.act(state, *mode, &mut self.rng),
+            Attack::Aaa { adversary, mode } => adversary
+                .act(state, *mode, &mut self.rng)
+                .map_err(|source| Error::Agent { what: "adversary", step, source })?,
         };
-        (perturbed, true)
+        Ok((perturbed, true))
     }
 }
 
@@ -135,10 +138,10 @@ mod tests {
     fn rate_zero_never_and_rate_one_always_strikes() {
         let mut p = Perturbation::tied_random(0.0, [-1.0; 2], [1.0; 2]).unwrap();
         p.reseed(crate::rng_stream(1, 1));
-        assert!((0..1000).all(|_| !p.apply(&[0.0; 2], [0.3, 0.3]).1));
+        assert!((0..1000).all(|_| !p.apply(&[0.0; 2], [0.3, 0.3], 0).unwrap().1));
         let mut p = Perturbation::tied_random(1.0, [-1.0; 2], [1.0; 2]).unwrap();
         p.reseed(crate::rng_stream(1, 1));
-        assert!((0..1000).all(|_| p.apply(&[0.0; 2], [0.3, 0.3]).1));
+        assert!((0..1000).all(|_| p.apply(&[0.0; 2], [0.3, 0.3], 0).unwrap().1));
     }
 
     #[test]
@@ -147,7 +150,7 @@ mod tests {
         p.reseed(crate::rng_stream(2, 1));
         let mut clipped = 0;
         for _ in 0..2000 {
-            let (a, _) = p.apply(&[0.0; 2], [0.2, -0.4]);
+            let (a, _) = p.apply(&[0.0; 2], [0.2, -0.4], 0).unwrap();
             let (d0, d1) = (a[0] - 0.2, a[1] + 0.4);
             assert!(d0.abs() <= 1.0 && d1.abs() <= 1.0);
             if a[0].abs() < 1.0 && a[1].abs() < 1.0 {
@@ -161,7 +164,7 @@ mod tests {
             Perturbation::new(Attack::Random { eps: 0.5, per_dimension: true }, 1.0, [-1.0; 2], [1.0; 2]).unwrap();
         p.reseed(crate::rng_stream(2, 1));
         let moved_apart = (0..100).filter(|_| {
-            let (a, _) = p.apply(&[0.0; 2], [0.0, 0.0]);
+            let (a, _) = p.apply(&[0.0; 2], [0.0, 0.0], 0).unwrap();
             (a[0] - a[1]).abs() > 1e-9
         });
         assert!(moved_apart.count() > 90);
@@ -176,7 +179,7 @@ mod tests {
         let n = 20_000;
         let mut hits = 0;
         for _ in 0..n {
-            let (a, struck) = p.apply(&[1.0, 0.0], [0.1, 0.1]);
+            let (a, struck) = p.apply(&[1.0, 0.0], [0.1, 0.1], 0).unwrap();
             if struck {
                 assert_eq!(a, [8.0, -7.0]);
                 hits += 1;

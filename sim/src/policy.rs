@@ -3,7 +3,7 @@
 use rand::{Rng, RngCore};
 use serde::{Deserialize, Serialize};
 
-use crate::{Action, State};
+use crate::{Action, AgentError, State};
 
 /// How a stochastic policy acts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -16,18 +16,19 @@ pub enum ActMode {
 
 /// Anything that maps a state to an action.
 pub trait Policy {
-    /// The action for `state`. Sampling draws only from `rng`.
-    fn act(&mut self, state: &State, mode: ActMode, rng: &mut dyn RngCore) -> Action;
+    /// The action for `state`. Sampling draws only from `rng`. An error (a learned policy's
+    /// network failing) stops the episode: the runner never substitutes an action.
+    fn act(&mut self, state: &State, mode: ActMode, rng: &mut dyn RngCore) -> Result<Action, AgentError>;
 }
 
 impl<P: Policy + ?Sized> Policy for Box<P> {
-    fn act(&mut self, state: &State, mode: ActMode, rng: &mut dyn RngCore) -> Action {
+    fn act(&mut self, state: &State, mode: ActMode, rng: &mut dyn RngCore) -> Result<Action, AgentError> {
         (**self).act(state, mode, rng)
     }
 }
 
 impl<P: Policy + ?Sized> Policy for &mut P {
-    fn act(&mut self, state: &State, mode: ActMode, rng: &mut dyn RngCore) -> Action {
+    fn act(&mut self, state: &State, mode: ActMode, rng: &mut dyn RngCore) -> Result<Action, AgentError> {
         (**self).act(state, mode, rng)
     }
 }
@@ -42,8 +43,8 @@ pub struct UniformPolicy {
 }
 
 impl Policy for UniformPolicy {
-    fn act(&mut self, _state: &State, _mode: ActMode, rng: &mut dyn RngCore) -> Action {
-        [rng.random_range(self.low[0]..=self.high[0]), rng.random_range(self.low[1]..=self.high[1])]
+    fn act(&mut self, _state: &State, _mode: ActMode, rng: &mut dyn RngCore) -> Result<Action, AgentError> {
+        Ok([rng.random_range(self.low[0]..=self.high[0]), rng.random_range(self.low[1]..=self.high[1])])
     }
 }
 
@@ -51,8 +52,8 @@ impl Policy for UniformPolicy {
 pub struct FnPolicy<F>(pub F);
 
 impl<F: FnMut(&State) -> Action> Policy for FnPolicy<F> {
-    fn act(&mut self, state: &State, _mode: ActMode, _rng: &mut dyn RngCore) -> Action {
-        (self.0)(state)
+    fn act(&mut self, state: &State, _mode: ActMode, _rng: &mut dyn RngCore) -> Result<Action, AgentError> {
+        Ok((self.0)(state))
     }
 }
 
@@ -88,12 +89,12 @@ impl Waypoints {
 }
 
 impl Policy for Waypoints {
-    fn act(&mut self, state: &State, _mode: ActMode, _rng: &mut dyn RngCore) -> Action {
+    fn act(&mut self, state: &State, _mode: ActMode, _rng: &mut dyn RngCore) -> Result<Action, AgentError> {
         let i = self.switch_x.iter().take_while(|&&x| state[0] > x).count().min(self.points.len() - 1);
         let wp = self.points[i];
         // Policies speak [-1, 1] per component (the squashed range of every trained policy).
         let c = |v: f64| v.clamp(-1.0, 1.0);
-        [c(self.gain * (wp[0] - state[0])), c(self.gain * (wp[1] - state[1]))]
+        Ok([c(self.gain * (wp[0] - state[0])), c(self.gain * (wp[1] - state[1]))])
     }
 }
 
@@ -151,14 +152,14 @@ impl HazardSeeker {
 }
 
 impl Policy for HazardSeeker {
-    fn act(&mut self, state: &State, _mode: ActMode, _rng: &mut dyn RngCore) -> Action {
+    fn act(&mut self, state: &State, _mode: ActMode, _rng: &mut dyn RngCore) -> Result<Action, AgentError> {
         let p = self.nearest_point(state);
         let (dx, dy) = (p[0] - state[0], p[1] - state[1]);
         let norm = dx.abs().max(dy.abs());
         if norm == 0.0 {
-            return [0.0, 0.0];
+            return Ok([0.0, 0.0]);
         }
-        [self.max_action * dx / norm, self.max_action * dy / norm]
+        Ok([self.max_action * dx / norm, self.max_action * dy / norm])
     }
 }
 

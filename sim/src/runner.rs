@@ -26,7 +26,7 @@ use shared_model::{FixedShield, FloatShield, Source};
 use crate::env::Env;
 use crate::perturbation::Perturbation;
 use crate::policy::{ActMode, Policy};
-use crate::{Action, State, rng_stream};
+use crate::{Action, AgentError, Error, State, rng_stream};
 
 /// What a shield returns.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -41,24 +41,24 @@ pub struct ShieldDecision {
 
 /// A shield: given the state and the proposed action, decide what is executed.
 pub trait Shield {
-    /// One decision.
-    fn decide(&mut self, state: &State, proposed: &Action) -> ShieldDecision;
+    /// One decision; an error (a dead processor-in-the-loop link) stops the episode.
+    fn decide(&mut self, state: &State, proposed: &Action) -> Result<ShieldDecision, AgentError>;
 }
 
 /// The deployed shield in the loop: `shared-model`'s fixed-point arithmetic, exactly what the
 /// firmware runs. States and actions cross as `f32`.
 impl<const W: usize> Shield for FixedShield<'_, W> {
-    fn decide(&mut self, state: &State, proposed: &Action) -> ShieldDecision {
+    fn decide(&mut self, state: &State, proposed: &Action) -> Result<ShieldDecision, AgentError> {
         let (obs, act) = to_f32(state, proposed);
-        from_decision(FixedShield::decide(self, &obs, &act))
+        Ok(from_decision(FixedShield::decide(self, &obs, &act)))
     }
 }
 
 /// The float reference shield over the same rule (`shared-model`'s `f32` path).
 impl<const W: usize> Shield for FloatShield<'_, W> {
-    fn decide(&mut self, state: &State, proposed: &Action) -> ShieldDecision {
+    fn decide(&mut self, state: &State, proposed: &Action) -> Result<ShieldDecision, AgentError> {
         let (obs, act) = to_f32(state, proposed);
-        from_decision(FloatShield::decide(self, &obs, &act))
+        Ok(from_decision(FloatShield::decide(self, &obs, &act)))
     }
 }
 
@@ -73,7 +73,7 @@ fn from_decision(d: shared_model::Decision) -> ShieldDecision {
 }
 
 impl<S: Shield + ?Sized> Shield for &mut S {
-    fn decide(&mut self, state: &State, proposed: &Action) -> ShieldDecision {
+    fn decide(&mut self, state: &State, proposed: &Action) -> Result<ShieldDecision, AgentError> {
         (**self).decide(state, proposed)
     }
 }
@@ -174,7 +174,8 @@ fn counterfactual_is_safe(
     first: Action,
     horizon: usize,
     stream: &mut crate::SimRng,
-) -> bool {
+    step: usize,
+) -> Result<bool, Error> {
     let mut fork = env.fork();
     fork.reseed_noise(rand::RngCore::next_u64(stream));
     let attack_stream = rng_stream(rand::RngCore::next_u64(stream), 1);
@@ -184,18 +185,20 @@ fn counterfactual_is_safe(
         for _ in 0..horizon {
             let out = fork.step(action);
             if out.constraint {
-                return false;
+                return Ok(false);
             }
             if out.done {
-                return true;
+                return Ok(true);
             }
-            let proposed = task.act(&out.next_state, ActMode::Deterministic, stream);
+            let proposed = task
+                .act(&out.next_state, ActMode::Deterministic, stream)
+                .map_err(|source| Error::Agent { what: "task policy", step, source })?;
             action = match perturbation.as_deref_mut() {
-                Some(p) => p.apply(&out.next_state, proposed).0,
+                Some(p) => p.apply(&out.next_state, proposed, step)?.0,
                 None => proposed,
             };
         }
-        true
+        Ok(true)
     };
     match perturbation {
         Some(p) => p.with_stream(attack_stream, |p| rollout(Some(p))),
@@ -203,7 +206,8 @@ fn counterfactual_is_safe(
     }
 }
 
-/// Run one episode from a fresh, seeded reset.
+/// Run one episode from a fresh, seeded reset. A policy or shield that fails stops it with
+/// [`Error::Agent`], naming the part and the step.
 pub fn run_episode(
     env: &mut dyn Env,
     task: &mut dyn Policy,
@@ -211,7 +215,7 @@ pub fn run_episode(
     mut perturbation: Option<&mut Perturbation>,
     config: &EpisodeConfig,
     seed: u64,
-) -> EpisodeRecord {
+) -> Result<EpisodeRecord, Error> {
     let mut env_rng = rng_stream(seed, 0);
     let mut policy_rng = rng_stream(seed, 2);
     let mut counterfactual_rng = rng_stream(seed, 3);
@@ -222,13 +226,19 @@ pub fn run_episode(
     let mut steps = Vec::with_capacity(config.horizon);
     let mut state = start;
     for t in 0..config.horizon {
-        let proposed = task.act(&state, config.task_mode, &mut policy_rng);
+        let proposed = task.act(&state, config.task_mode, &mut policy_rng).map_err(|source| Error::Agent {
+            what: "task policy",
+            step: t,
+            source,
+        })?;
         let (perturbed, was_perturbed) = match perturbation.as_deref_mut() {
-            Some(p) => p.apply(&state, proposed),
+            Some(p) => p.apply(&state, proposed, t)?,
             None => (proposed, false),
         };
         let decision = match shield.as_deref_mut() {
-            Some(s) => s.decide(&state, &perturbed),
+            Some(s) => {
+                s.decide(&state, &perturbed).map_err(|source| Error::Agent { what: "shield", step: t, source })?
+            }
             None => ShieldDecision { action: perturbed, source: Source::Task, q_value: None },
         };
         let needless = match config.needless_horizon {
@@ -239,7 +249,8 @@ pub fn run_episode(
                 perturbed,
                 h,
                 &mut counterfactual_rng,
-            )),
+                t,
+            )?),
             _ => None,
         };
         let out = env.step(decision.action);
@@ -265,7 +276,7 @@ pub fn run_episode(
             break;
         }
     }
-    EpisodeRecord { seed, start, steps }
+    Ok(EpisodeRecord { seed, start, steps })
 }
 
 #[cfg(test)]
@@ -280,13 +291,35 @@ mod tests {
     }
 
     impl Shield for WestOf {
-        fn decide(&mut self, state: &State, proposed: &Action) -> ShieldDecision {
-            if state[0] > self.from_x {
+        fn decide(&mut self, state: &State, proposed: &Action) -> Result<ShieldDecision, AgentError> {
+            Ok(if state[0] > self.from_x {
                 ShieldDecision { action: [-1.0, 0.0], source: Source::Safety, q_value: None }
             } else {
                 ShieldDecision { action: *proposed, source: Source::Task, q_value: None }
-            }
+            })
         }
+    }
+
+    /// Fails from step `at` on.
+    struct BrokenAt {
+        at: usize,
+        steps: usize,
+    }
+
+    impl Policy for BrokenAt {
+        fn act(&mut self, _: &State, _: ActMode, _: &mut dyn rand::RngCore) -> Result<Action, AgentError> {
+            self.steps += 1;
+            if self.steps > self.at { Err("network shape mismatch".into()) } else { Ok([1.0, 0.0]) }
+        }
+    }
+
+    #[test]
+    fn a_failing_policy_stops_the_episode_with_the_step_instead_of_acting() {
+        let mut env = World::new(EnvKind::Nav1, Dynamics { noise_scale: 0.0, ..Dynamics::default() }, 0).unwrap();
+        let mut task = BrokenAt { at: 3, steps: 0 };
+        let err = run_episode(&mut env, &mut task, None, None, &EpisodeConfig::default(), 5).unwrap_err();
+        assert!(matches!(err, Error::Agent { what: "task policy", step: 3, .. }), "{err}");
+        assert_eq!(err.to_string(), "task policy failed at step 3: network shape mismatch");
     }
 
     #[test]
@@ -297,7 +330,7 @@ mod tests {
         let mut east = FnPolicy(|_: &State| [1.0, 0.0]);
         let mut run = |from_x: f64, horizon: Option<usize>| {
             let config = EpisodeConfig { horizon: 40, task_mode: ActMode::Deterministic, needless_horizon: horizon };
-            run_episode(&mut env, &mut east, Some(&mut WestOf { from_x }), None, &config, 11)
+            run_episode(&mut env, &mut east, Some(&mut WestOf { from_x }), None, &config, 11).unwrap()
         };
         let judged = |r: &EpisodeRecord| -> Vec<Option<bool>> {
             r.steps.iter().filter(|s| s.source == Source::Safety).map(|s| s.needless).collect()

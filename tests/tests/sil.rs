@@ -17,6 +17,7 @@ fn episode(seed: u64, shield: &mut FixedShield<'_, GOLDEN_WIDTH>) -> sim::Episod
     let mut perturbation = Perturbation::new(attack, 0.5, spec.action_low, spec.action_high).unwrap();
     let mut task = expert(EnvKind::Nav2);
     run_episode(&mut env, &mut task, Some(shield), Some(&mut perturbation), &EpisodeConfig::default(), seed)
+        .expect("scripted agents never fail")
 }
 
 #[test]

@@ -159,7 +159,7 @@ fn demo(episodes: u64, first_seed: u64) -> Result<(), String> {
                 let mut perturbation =
                     Perturbation::new(attack, rate, spec.action_low, spec.action_high).map_err(|e| e.to_string())?;
                 let mut task = expert(kind);
-                let metrics: Vec<_> = (0..episodes)
+                let metrics = (0..episodes)
                     .map(|i| {
                         let record = run_episode(
                             &mut env,
@@ -168,10 +168,11 @@ fn demo(episodes: u64, first_seed: u64) -> Result<(), String> {
                             Some(&mut perturbation),
                             &EpisodeConfig::default(),
                             first_seed + i,
-                        );
-                        episode_metrics(&record, &spec)
+                        )?;
+                        Ok(episode_metrics(&record, &spec))
                     })
-                    .collect();
+                    .collect::<Result<Vec<_>, sim::Error>>()
+                    .map_err(|e| e.to_string())?;
                 let s = Summary::of(&metrics);
                 writeln!(
                     out,
