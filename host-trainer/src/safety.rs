@@ -753,8 +753,12 @@ pub fn train_safety(config: &SafetyConfig, options: &SafetyOptions) -> Result<Sa
         best_score = progress.best_score;
         elapsed_before = progress.elapsed_s;
         if out.join("best.json").exists() {
-            let json: serde_json::Value = read_json(&out.join("best.json"))?;
-            best = serde_json::from_value(json["eval"].clone()).ok();
+            let path = out.join("best.json");
+            let json: serde_json::Value = read_json(&path)?;
+            best = Some(
+                serde_json::from_value(json["eval"].clone())
+                    .map_err(|e| Error::Parse { path, reason: format!("its `eval` record: {e}") })?,
+            );
         }
         truncate_metrics(&out.join("metrics.csv"), first_episode)?;
     } else {
