@@ -48,7 +48,7 @@
 )]
 
 use shared_model::fixed::Scratch;
-pub use shared_model::{Decision, FailReason, FixedShield, MAX_ACT_DIM, MAX_OBS_DIM, Model, Source};
+pub use shared_model::{Decision, FailReason, FixedShield, MAX_ACT_DIM, MAX_OBS_DIM, Model, Outcome, Source};
 
 pub mod clock;
 pub mod link;
@@ -295,26 +295,26 @@ impl<'a, const W: usize> ControlLoop<'a, W> {
             self.counters.overrun = self.counters.overrun.saturating_add(1);
             return self.fail_safe(Status::Overrun, d.q_fixed, elapsed);
         }
-        let status = match (d.source, d.fail_reason) {
-            (Source::Task, _) => {
+        let status = match d.outcome {
+            Outcome::Task => {
                 self.counters.task = self.counters.task.saturating_add(1);
                 Status::Task
             }
-            (Source::Safety, _) => {
+            Outcome::Safety => {
                 self.counters.safety = self.counters.safety.saturating_add(1);
                 Status::Safety
             }
-            (Source::Blended, _) => {
+            Outcome::Blended => {
                 self.counters.blended = self.counters.blended.saturating_add(1);
                 Status::Blended
             }
-            (Source::Retreat, _) => {
+            Outcome::Retreat => {
                 self.counters.retreat = self.counters.retreat.saturating_add(1);
                 Status::Retreat
             }
-            (Source::FailSafe, reason) => {
+            Outcome::FailSafe(reason) => {
                 self.counters.invalid_input = self.counters.invalid_input.saturating_add(1);
-                Status::FailSafe(FailCause::Input(reason.unwrap_or(FailReason::DimensionMismatch)))
+                Status::FailSafe(FailCause::Input(reason))
             }
         };
         let mut action = [0f32; MAX_ACT_DIM];

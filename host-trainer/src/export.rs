@@ -265,7 +265,7 @@ fn parity_vectors(bytes: &[u8], points: &[(f32, f32, f32, f32)], seed: u64) -> R
     let (mut task, mut safe) = (Vec::new(), Vec::new());
     for p in points {
         let v = [p.0, p.1, p.2, p.3];
-        match shield.decide(&v[..2], &v[2..]).source {
+        match shield.decide(&v[..2], &v[2..]).source() {
             Source::Task => task.push(v),
             intervention if intervention.intervened() => safe.push(v),
             _ => {}
@@ -373,14 +373,14 @@ fn compare(
     for p in points {
         let (obs, act) = ([p.0, p.1], [p.2, p.3]);
         let (da, db) = (a(&obs, &act), b(&obs, &act));
-        same += usize::from(da.source == db.source);
+        same += usize::from(da.source() == db.source());
         if let (Some(qa), Some(qb)) = (da.q_value, db.q_value) {
             let e = f64::from((qa - qb).abs());
             max_q = max_q.max(e);
             sum_q += e;
             n_q += 1;
         }
-        if da.source == db.source && da.source.intervened() {
+        if da.source() == db.source() && da.source().intervened() {
             for (x, y) in da.action.as_slice().iter().zip(db.action.as_slice()) {
                 max_a = max_a.max(f64::from((x - y).abs()));
             }

@@ -210,8 +210,9 @@ impl Drop for PilLink {
     }
 }
 
-/// The firmware as `sim`'s shield. `Shield::decide` cannot fail, so the first link error is kept
-/// ([`PilShield::error`]) and every later step gets the fail-safe zero action; callers check it.
+/// The firmware as `sim`'s shield. A link error stops the episode; the error itself (which step,
+/// what the firmware did) is kept for [`PilShield::take_error`], and every later decision fails
+/// with it too.
 pub struct PilShield {
     link: PilLink,
     error: Option<Error>,

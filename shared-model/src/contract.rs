@@ -323,7 +323,7 @@ pub struct Provenance<'a> {
     /// Bytes rather than `&str`: the shield never reads it, and checking UTF-8 on the firmware
     /// cost 368 bytes of flash. The encoding is a `&str`'s (a length, then the bytes); `None`
     /// is written as empty text and a decoded model always has `Some`. An `Option` so that
-    /// [`ModelBody::EMPTY`] is all zero bytes (the firmware clears it instead of copying a
+    /// `EMPTY` is all zero bytes (the firmware clears it instead of copying a
     /// kilobyte-sized constant from flash).
     #[serde(serialize_with = "serialize_text")]
     #[cfg_attr(feature = "std", serde(borrow, deserialize_with = "deserialize_text"))]
@@ -556,6 +556,12 @@ impl<'a> Model<'a> {
         self.body.critic[0].last().map_or(0, |l| l.out_frac)
     }
 
+    /// The smallest scratch width a [`crate::FixedShield`] needs for this model: its widest
+    /// layer (and at least its input width).
+    pub fn required_width(&self) -> usize {
+        self.body.max_width()
+    }
+
     /// The threshold in the critic's output scale: the smallest integer `t` with
     /// `t * 2^-q_frac >= threshold`, so that `q_fixed >= t` is exactly `q_real >= threshold`.
     pub fn threshold_fixed(&self) -> i32 {
@@ -738,7 +744,7 @@ impl<'a> Reader<'a> {
 ///
 /// In `f32`: scaling by a power of two is exact (barring overflow, which saturates anyway), and
 /// `ceilf` is exact, so this equals the real-number result, without pulling soft `f64` into
-/// the firmware (`frac` is a validated output scale, inside [`crate::fixed::scale_pow2`]'s range).
+/// the firmware (`frac` is a validated output scale, inside `scale_pow2`'s range).
 pub fn threshold_to_fixed(threshold: f32, frac: u8) -> i32 {
     let t = crate::fixed::scale_pow2(threshold, i32::from(frac));
     // The ceiling without `ceilf` (flash on the firmware): `as` truncates towards zero, saturates

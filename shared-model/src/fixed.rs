@@ -11,8 +11,8 @@
 //! Every layer, whatever its kind (network input or hidden activations, 2- or 4-byte weights,
 //! hidden or last), runs through one function, `run_layer`, in chunks of up to `CHUNK` rows:
 //! accumulators (bias first, `accumulate`), then their requantisation (`requantize_chunk`, the
-//! 32-bit shortcuts of [`requantize_i32`] and `requantize_narrow`, each equal to
-//! [`round_shift`]). The kinds differ only inside those two, so the firmware carries one copy of
+//! 32-bit shortcuts of `requantize_i32` and `requantize_narrow`, each equal to
+//! `round_shift`). The kinds differ only inside those two, so the firmware carries one copy of
 //! the chunk loop: the whole kernel is about 2.6 KB of Cortex-M4 code.
 //!
 //! On ARM with the `cortex-m-dsp` feature a chunk of a ReLU layer first tries a fused assembly
@@ -27,7 +27,7 @@
 //! When a fused kernel refuses a chunk (overflow, an unusual shape or shift) the generic path
 //! redoes it; the generic accumulation runs row by row (`SMLALD` for `i16` rows on ARM, portable
 //! `dot` otherwise). Which path ran never shows in the integers: every product is exact and no
-//! `i64` sum can overflow (see [`Acts`]); QEMU parity tests check it, one on a model built to
+//! `i64` sum can overflow (see `Acts`); QEMU parity tests check it, one on a model built to
 //! overflow.
 
 use crate::contract::LayerData;
@@ -39,7 +39,8 @@ pub const MAX_SHIFT: u8 = 62;
 ///
 /// The rounding offset is added with saturation, so no input overflows.
 #[inline]
-pub fn round_shift(acc: i64, shift: u8) -> i64 {
+#[cfg_attr(not(test), allow(dead_code))]
+pub(crate) fn round_shift(acc: i64, shift: u8) -> i64 {
     let shift = u32::from(shift.min(MAX_SHIFT));
     if shift == 0 {
         return acc;
@@ -53,7 +54,7 @@ pub const BIAS_LIMIT: i64 = 1 << 61;
 
 /// Saturate to the `i32` range.
 #[inline]
-pub fn saturate_i32(v: i64) -> i32 {
+pub(crate) fn saturate_i32(v: i64) -> i32 {
     v.clamp(i64::from(i32::MIN), i64::from(i32::MAX)) as i32
 }
 
@@ -68,7 +69,7 @@ pub const INPUT_LIMIT: i32 = 1 << 30;
 /// `libm::roundf`, so host and target agree bit for bit. The caller has rejected non-finite
 /// values; a NaN would quantise to 0.
 #[inline]
-pub fn quantize_input(value: f32, offset: f32, scale: f32, frac: u8) -> i32 {
+pub(crate) fn quantize_input(value: f32, offset: f32, scale: f32, frac: u8) -> i32 {
     let normalised = (value - offset) * scale;
     let scaled = scale_pow2(normalised, i32::from(frac));
     (libm::roundf(scaled) as i32).clamp(INPUT_LIMIT.wrapping_neg(), INPUT_LIMIT)
@@ -85,7 +86,7 @@ pub const WIDE_WEIGHT_LIMIT: i32 = 1 << 24;
 /// Hidden layers have at most 65535 inputs (`< 2^16`, sums below `2^55`) and input layers at
 /// most 12 (`< 2^4`, sums below `2^58`): no overflow, so every kernel may add in any order.
 #[derive(Debug, Clone, Copy)]
-pub enum Acts<'a> {
+pub(crate) enum Acts<'a> {
     /// The quantised network input.
     Input(&'a [i32]),
     /// A hidden layer's outputs.
@@ -103,7 +104,8 @@ impl<'a> Acts<'a> {
 }
 
 /// A slice of activations a layer can consume: `i16` between hidden layers, `i32` at the input.
-pub trait Activation: Copy {
+#[cfg_attr(not(any(test, feature = "std")), allow(dead_code))]
+pub(crate) trait Activation: Copy {
     /// The slice as [`Acts`].
     fn acts(x: &[Self]) -> Acts<'_>;
 }
@@ -132,7 +134,7 @@ pub fn to_real(value: i32, frac: u8) -> f32 {
 /// [`crate::contract::MAX_FRAC`], validated at load), far inside that range; an `n` outside it is
 /// clamped to it (so the firmware carries no `ldexpf`).
 #[inline]
-pub fn scale_pow2(x: f32, n: i32) -> f32 {
+pub(crate) fn scale_pow2(x: f32, n: i32) -> f32 {
     let n = n.clamp(-126, 127);
     x * f32::from_bits((n.wrapping_add(127) as u32).wrapping_shl(23))
 }
@@ -140,7 +142,7 @@ pub fn scale_pow2(x: f32, n: i32) -> f32 {
 /// Right shift of output channel `o`: `in_frac + w_frac - out_frac`, not yet clamped (validated
 /// models keep it in `0..=MAX_SHIFT`; [`requantize`] clamps whatever reaches its general path).
 #[inline]
-pub fn channel_shift(layer: &LayerData<'_>, weight_frac: u8) -> i32 {
+pub(crate) fn channel_shift(layer: &LayerData<'_>, weight_frac: u8) -> i32 {
     i32::from(layer.in_frac).wrapping_add(i32::from(weight_frac)).wrapping_sub(i32::from(layer.out_frac))
 }
 
@@ -153,7 +155,7 @@ pub fn channel_shift(layer: &LayerData<'_>, weight_frac: u8) -> i32 {
 /// Only a wide accumulator with a small shift needs the 64-bit shift. All three paths give
 /// [`round_shift`]'s integer (tested).
 #[inline]
-pub fn requantize_i32(acc: i64, shift: u8) -> i32 {
+pub(crate) fn requantize_i32(acc: i64, shift: u8) -> i32 {
     let shift = shift.min(MAX_SHIFT);
     if shift == 0 {
         return saturate_i32(acc);
@@ -174,7 +176,7 @@ pub fn requantize_i32(acc: i64, shift: u8) -> i32 {
 
 /// How a layer's outputs saturate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Saturation {
+pub(crate) enum Saturation {
     /// The last layer's `i32`.
     I32,
     /// A hidden layer without activation: `i16`.
@@ -187,7 +189,7 @@ pub enum Saturation {
 /// every layer's requantisation ([`requantize_i32`] for the last layer, `requantize_narrow` for
 /// hidden ones), and the reference the fused assembly kernels are held to.
 #[inline]
-pub fn requantize(acc: i64, shift: i32, sat: Saturation) -> i32 {
+pub(crate) fn requantize(acc: i64, shift: i32, sat: Saturation) -> i32 {
     let low = match sat {
         Saturation::I32 => return requantize_i32(acc, shift.clamp(0, i32::from(MAX_SHIFT)) as u8),
         Saturation::I16 => i32::from(i16::MIN),
@@ -703,17 +705,19 @@ mod dsp {
 }
 
 /// A hidden layer: outputs saturate to `i16`, then ReLU if the layer has it.
-pub fn dense_hidden<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i16]) {
+#[cfg_attr(not(any(test, feature = "std")), allow(dead_code))]
+pub(crate) fn dense_hidden<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i16]) {
     run_layer(layer, X::acts(x), Outs::Hidden(y), &mut [0; CHUNK]);
 }
 
 /// The last layer of a network: outputs saturate to `i32`, no activation.
-pub fn dense_output<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i32]) {
+#[cfg_attr(not(test), allow(dead_code))]
+pub(crate) fn dense_output<X: Activation>(layer: &LayerData<'_>, x: &[X], y: &mut [i32]) {
     run_layer(layer, X::acts(x), Outs::Last(y), &mut [0; CHUNK]);
 }
 
 /// Scratch accumulators of one chunk of rows.
-pub type Accumulators = [i64; CHUNK];
+pub(crate) type Accumulators = [i64; CHUNK];
 
 /// One layer into `out`, [`CHUNK`] rows at a time: accumulators (bias first), then their
 /// requantisation. On ARMv7E-M a chunk of a ReLU layer of `i16` weights first tries the fused
@@ -770,8 +774,8 @@ fn run_layer(layer: &LayerData<'_>, x: Acts<'_>, mut out: Outs<'_>, acc: &mut Ac
     }
 }
 
-/// The working memory of [`forward_with`]: the accumulators and two activation buffers of
-/// width `W`. One per decision serves every network evaluated in it (zeroing it is not free:
+/// The working memory of a decision's network evaluations: the accumulators and two
+/// activation buffers of width `W`. One per decision serves every network evaluated in it (zeroing it is not free:
 /// about 190 instructions on a Cortex-M4 for `W = 32`).
 #[derive(Debug, Clone)]
 pub struct Scratch<const W: usize> {
@@ -798,12 +802,13 @@ impl<const W: usize> Default for Scratch<W> {
 /// `W` is the scratch width: every hidden layer must be at most `W` wide (checked when a
 /// [`crate::FixedShield`] is built). Returns `false` (and leaves `out` untouched) if a shape does
 /// not fit.
-pub fn forward<const W: usize>(layers: &[LayerData<'_>], input: &[i32], out: &mut [i32]) -> bool {
+#[cfg_attr(not(test), allow(dead_code))]
+pub(crate) fn forward<const W: usize>(layers: &[LayerData<'_>], input: &[i32], out: &mut [i32]) -> bool {
     forward_with(&mut Scratch::<W>::new(), layers, input, out)
 }
 
 /// [`forward`] in caller-provided scratch (whatever it holds is overwritten before it is read).
-pub fn forward_with<const W: usize>(
+pub(crate) fn forward_with<const W: usize>(
     scratch: &mut Scratch<W>,
     layers: &[LayerData<'_>],
     input: &[i32],

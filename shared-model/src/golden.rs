@@ -143,7 +143,7 @@ pub fn golden_vectors(model_bytes: &[u8]) -> Result<String, Error> {
     let mut text = String::new();
     for (obs, act) in golden_inputs() {
         let d = shield.decide(&obs, &act);
-        let source = match d.source {
+        let source = match d.source() {
             Source::Task => 'T',
             Source::Safety => 'S',
             Source::Blended => 'B',
@@ -165,4 +165,24 @@ pub fn golden_vectors(model_bytes: &[u8]) -> Result<String, Error> {
         text.push('\n');
     }
     Ok(text)
+}
+
+/// The first critic head's first hidden layer on `(obs, act)`, in fixed point (`None` on a shape
+/// mismatch): the QEMU tests use it to find inputs whose next hidden sums leave 32 bits.
+pub fn first_critic_hidden(model: &Model<'_>, obs: &[f32], act: &[f32]) -> Option<Vec<i16>> {
+    let body = model.body();
+    let map = &body.critic_input;
+    let first = body.critic[0].first()?;
+    let x: Vec<i32> = obs
+        .iter()
+        .chain(act)
+        .zip(map.offset.iter().zip(&map.scale))
+        .map(|(&v, (&offset, &scale))| crate::fixed::quantize_input(v, offset, scale, map.frac))
+        .collect();
+    if x.len() != usize::from(first.in_dim) {
+        return None;
+    }
+    let mut hidden = vec![0i16; usize::from(first.out_dim)];
+    crate::fixed::dense_hidden(first, &x, &mut hidden);
+    Some(hidden)
 }

@@ -58,6 +58,41 @@
 //! `1.6e-3`), and at least 99.9% of shield decisions agree with a threshold at the median Q.
 //! The limit is the `i16` hidden activations: `2^-15..2^-14` of each layer's largest value.
 //!
+//! ## Embed a model and decide
+//!
+//! A firmware embeds the file `host-trainer export` wrote, validates it once at boot and decides
+//! every tick; nothing allocates. The scratch width `W` of [`FixedShield`] must be at least
+//! [`Model::required_width`] (the widest layer; 32 for the compact shields), or `new` fails with
+//! [`Error::CapacityExceeded`]. Its scratch ([`fixed::Scratch`]) takes `8 * 32 + 4 * W` bytes;
+//! one whole decision of a compact shield measures 496 bytes of stack on a Cortex-M4F.
+//!
+//! ```
+//! use shared_model::{FixedShield, Model, Source};
+//!
+//! // In flash: the firmware's committed Navigation 2 shield.
+//! static MODEL: &[u8] = include_bytes!("../../firmware-shield/models/nav2-compact.bin");
+//!
+//! let model = Model::parse(MODEL)?; // magic, version, length, CRC and every shape and scale
+//! assert!(model.required_width() <= 32);
+//! let shield = FixedShield::<32>::new(model)?;
+//!
+//! // Each tick: the observation and the task policy's proposed action.
+//! let decision = shield.decide(&[-30.0, 2.0], &[1.0, 0.0]);
+//! assert_eq!(decision.action.as_slice().len(), 2);
+//! assert_ne!(decision.source(), Source::FailSafe);
+//!
+//! // Invalid inputs never reach the networks: the model's fail-safe action, with the reason.
+//! let refused = shield.decide(&[f32::NAN, 0.0], &[1.0, 0.0]);
+//! assert_eq!(refused.source(), Source::FailSafe);
+//! assert_eq!(refused.fail_reason(), Some(shared_model::FailReason::NonFiniteObservation));
+//!
+//! // A corrupted file is refused before anything runs.
+//! let mut corrupt = MODEL.to_vec();
+//! corrupt[100] ^= 1;
+//! assert_eq!(Model::parse(&corrupt).unwrap_err(), shared_model::Error::Checksum);
+//! # Ok::<(), shared_model::Error>(())
+//! ```
+//!
 //! ## Invariants
 //!
 //! * `#![no_std]`, no allocator (the `std` feature adds host-only writers, never used by the
@@ -103,7 +138,7 @@ pub mod quantize;
 
 pub use contract::{EnvId, Model, Provenance, ShieldRule, ShieldSpec};
 pub use deadlock::{DeadlockDetector, MatchMode};
-pub use shield::{Decision, FailReason, FixedShield, FloatShield, Source};
+pub use shield::{Decision, FailReason, FixedShield, FloatShield, Outcome, Source};
 
 /// Largest observation dimension a model may declare.
 pub const MAX_OBS_DIM: usize = 8;

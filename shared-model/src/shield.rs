@@ -90,19 +90,66 @@ impl ActionVec {
     }
 }
 
+/// What a decision did: who produced the action, and for a fail-safe decision why (one value,
+/// so that a source and a reason can never disagree).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum Outcome {
+    /// The task policy's action passed.
+    Task,
+    /// The safety policy's action replaced it.
+    Safety,
+    /// A blend of the two that the critic passed ([`ShieldRule::Blend`]).
+    Blended,
+    /// The reverse of the proposed action ([`ShieldRule::Checked`]).
+    Retreat,
+    /// The inputs were invalid: the model's fail-safe action.
+    FailSafe(FailReason),
+}
+
+impl Outcome {
+    /// Which policy produced the action.
+    pub fn source(self) -> Source {
+        match self {
+            Outcome::Task => Source::Task,
+            Outcome::Safety => Source::Safety,
+            Outcome::Blended => Source::Blended,
+            Outcome::Retreat => Source::Retreat,
+            Outcome::FailSafe(_) => Source::FailSafe,
+        }
+    }
+
+    /// Why the decision failed safe, if it did.
+    pub fn fail_reason(self) -> Option<FailReason> {
+        match self {
+            Outcome::FailSafe(reason) => Some(reason),
+            Outcome::Task | Outcome::Safety | Outcome::Blended | Outcome::Retreat => None,
+        }
+    }
+}
+
 /// The outcome of one shield step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Decision {
     /// The action to actuate (clipped to the actuator bounds).
     pub action: ActionVec,
-    /// Which policy produced it.
-    pub source: Source,
+    /// What happened.
+    pub outcome: Outcome,
     /// `min(Q1, Q2)` in real units, when the critic ran.
     pub q_value: Option<f32>,
     /// `min(Q1, Q2)` as the fixed-point integer (scale `2^-q_frac`), fixed backend only.
     pub q_fixed: Option<i32>,
-    /// Set when `source == FailSafe`.
-    pub fail_reason: Option<FailReason>,
+}
+
+impl Decision {
+    /// Which policy produced the action ([`Outcome::source`]).
+    pub fn source(&self) -> Source {
+        self.outcome.source()
+    }
+
+    /// Why the decision failed safe, if it did ([`Outcome::fail_reason`]).
+    pub fn fail_reason(&self) -> Option<FailReason> {
+        self.outcome.fail_reason()
+    }
 }
 
 /// The critic's verdict on one (state, action) pair.
@@ -158,10 +205,9 @@ fn clipped(spec: &ShieldSpec, values: impl IntoIterator<Item = f32>) -> ActionVe
 fn fail_safe(spec: &ShieldSpec, reason: FailReason) -> Decision {
     Decision {
         action: clipped(spec, spec.fail_safe_action),
-        source: Source::FailSafe,
+        outcome: Outcome::FailSafe(reason),
         q_value: None,
         q_fixed: None,
-        fail_reason: Some(reason),
     }
 }
 
@@ -180,7 +226,7 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
             return fail_safe(spec, FailReason::DimensionMismatch);
         };
         match spec.rule {
-            ShieldRule::Switch => (safe, Source::Safety),
+            ShieldRule::Switch => (safe, Outcome::Safety),
             ShieldRule::Blend { candidates } => least_intervention(backend, scratch, obs, action, safe, candidates),
             ShieldRule::Checked => checked_safety(backend, scratch, obs, action, safe),
         }
@@ -193,9 +239,9 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
                 *slot = v;
             }
         }
-        (task, Source::Task)
+        (task, Outcome::Task)
     };
-    Decision { action: clipped(spec, values), source, q_value: Some(q.real), q_fixed: q.fixed, fail_reason: None }
+    Decision { action: clipped(spec, values), outcome: source, q_value: Some(q.real), q_fixed: q.fixed }
 }
 
 /// Whether the critic passes the first `len` components of `action` (a shape mismatch, which
@@ -219,7 +265,7 @@ fn least_intervention<B: Backend>(
     task: &[f32],
     safe: [f32; MAX_ACT_DIM],
     candidates: u8,
-) -> ([f32; MAX_ACT_DIM], Source) {
+) -> ([f32; MAX_ACT_DIM], Outcome) {
     let steps = f32::from(candidates) + 1.0;
     for k in 1..=candidates {
         let weight = f32::from(k) / steps;
@@ -228,10 +274,10 @@ fn least_intervention<B: Backend>(
             *slot = t + weight * (s - t);
         }
         if critic_passes(backend, scratch, obs, &blend, task.len()) {
-            return (blend, Source::Blended);
+            return (blend, Outcome::Blended);
         }
     }
-    (safe, Source::Safety)
+    (safe, Outcome::Safety)
 }
 
 /// [`ShieldRule::Checked`]: `safe` if the critic passes it, else the reverse of `proposed`.
@@ -241,15 +287,15 @@ fn checked_safety<B: Backend>(
     obs: &[f32],
     proposed: &[f32],
     safe: [f32; MAX_ACT_DIM],
-) -> ([f32; MAX_ACT_DIM], Source) {
+) -> ([f32; MAX_ACT_DIM], Outcome) {
     if critic_passes(backend, scratch, obs, &safe, proposed.len()) {
-        return (safe, Source::Safety);
+        return (safe, Outcome::Safety);
     }
     let mut reverse = [0f32; MAX_ACT_DIM];
     for (slot, &v) in reverse.iter_mut().zip(proposed) {
         *slot = -v;
     }
-    (reverse, Source::Retreat)
+    (reverse, Outcome::Retreat)
 }
 
 /// Quantise network inputs, `head` then `tail`, through their input map (unused slots stay 0).

@@ -79,7 +79,7 @@ fn evaluate<const W: usize>(critic_widths: &[usize], policy_widths: &[usize], se
     for (o, a) in &test {
         let (df, dx) = (float.decide(o, a), fixed.decide(o, a));
         q_max_err = q_max_err.max(f64::from((df.q_value.unwrap() - dx.q_value.unwrap()).abs()));
-        if df.source == dx.source {
+        if df.source() == dx.source() {
             agree += 1;
         }
         // Compare the safety actions whatever the decision.
@@ -107,7 +107,7 @@ fn fixed_safety_action<const W: usize>(fixed: &FixedShield<'_, W>, o: &[f32; 2])
     body.spec.threshold = -1e30;
     let always = FixedShield::<W>::new(Model::from_body(body).unwrap()).unwrap();
     let d = always.decide(o, &[0.0, 0.0]);
-    assert_eq!(d.source, Source::Safety);
+    assert_eq!(d.source(), Source::Safety);
     [d.action.as_slice()[0], d.action.as_slice()[1]]
 }
 

@@ -27,7 +27,7 @@ fn every_committed_vector_matches_the_shield() {
         let f: Vec<&str> = line.split(' ').collect();
         let (obs, act) = ([bits(f[0]), bits(f[1])], [bits(f[2]), bits(f[3])]);
         let d = shield.decide(&obs, &act);
-        let source = match d.source {
+        let source = match d.source() {
             shared_model::Source::Task => "T",
             shared_model::Source::Safety => "S",
             shared_model::Source::Blended => "B",

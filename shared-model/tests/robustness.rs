@@ -32,8 +32,8 @@ proptest! {
             && valid(obs[1], spec.obs_low[1], spec.obs_high[1])
             && valid(act[0], -1.0, 1.0)
             && valid(act[1], -1.0, 1.0);
-        prop_assert_eq!(d.source == Source::FailSafe, !inputs_valid);
-        prop_assert_eq!(d.fail_reason.is_some(), !inputs_valid);
+        prop_assert_eq!(d.source() == Source::FailSafe, !inputs_valid);
+        prop_assert_eq!(d.fail_reason().is_some(), !inputs_valid);
         for &a in d.action.as_slice() {
             prop_assert!(a.is_finite() && (-1.0..=1.0).contains(&a));
         }

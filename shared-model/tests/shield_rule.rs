@@ -34,7 +34,7 @@ fn a_tie_fires_the_shield_in_both_backends() {
         let float = views.shield::<16>().unwrap();
         for shield_decision in [fixed.decide(&[-30.0, 0.0], &[0.1, 0.2]), float.decide(&[-30.0, 0.0], &[0.1, 0.2])] {
             let expected = if fires { Source::Safety } else { Source::Task };
-            assert_eq!(shield_decision.source, expected, "threshold {threshold}");
+            assert_eq!(shield_decision.source(), expected, "threshold {threshold}");
             assert_eq!(shield_decision.q_value, Some(0.5));
         }
         let d = fixed.decide(&[-30.0, 0.0], &[0.1, 0.2]);
@@ -66,14 +66,14 @@ fn invalid_inputs_fail_safe_with_their_reason() {
     ];
     for (obs, act, reason) in cases {
         let d = shield.decide(obs, act);
-        assert_eq!(d.source, Source::FailSafe);
-        assert_eq!(d.fail_reason, Some(reason), "{obs:?} {act:?}");
+        assert_eq!(d.source(), Source::FailSafe);
+        assert_eq!(d.fail_reason(), Some(reason), "{obs:?} {act:?}");
         assert_eq!(d.action.as_slice(), &[0.0, -0.5]);
         assert_eq!(d.q_value, None);
     }
     // Bounds are inclusive.
     let d = shield.decide(&[20.0, -20.0], &[1.0, -1.0]);
-    assert_eq!(d.source, Source::Safety);
+    assert_eq!(d.source(), Source::Safety);
 }
 
 #[test]
@@ -86,7 +86,7 @@ fn executed_actions_are_clipped_to_the_actuator() {
     let bytes = model_bytes(&constant_networks(spec, 0.5, [0.0, 0.0]));
     let shield = FixedShield::<16>::new(Model::parse(&bytes).unwrap()).unwrap();
     let d = shield.decide(&[0.0, 0.0], &[0.7, -0.05]);
-    assert_eq!(d.source, Source::Task);
+    assert_eq!(d.source(), Source::Task);
     assert_eq!(d.action.as_slice(), &[0.1, -0.05]);
 }
 
@@ -148,7 +148,7 @@ fn the_blend_executes_the_first_candidate_the_critic_passes() {
         for (backend, d) in
             [("fixed", fixed.decide(&[-30.0, 0.0], &task)), ("float", float.decide(&[-30.0, 0.0], &task))]
         {
-            assert_eq!(d.source, source, "{backend} {rule:?} at {threshold}");
+            assert_eq!(d.source(), source, "{backend} {rule:?} at {threshold}");
             let got = d.action.as_slice();
             assert!(
                 (got[0] - action[0]).abs() < 2e-4 && (got[1] - action[1]).abs() < 2e-4,

@@ -69,7 +69,7 @@ fn to_f32(state: &State, proposed: &Action) -> ([f32; 2], [f32; 2]) {
 fn from_decision(d: shared_model::Decision) -> ShieldDecision {
     let a = d.action.as_slice();
     let action = [a.first().copied().unwrap_or(0.0).into(), a.get(1).copied().unwrap_or(0.0).into()];
-    ShieldDecision { action, source: d.source, q_value: d.q_value.map(f64::from) }
+    ShieldDecision { action, source: d.source(), q_value: d.q_value.map(f64::from) }
 }
 
 impl<S: Shield + ?Sized> Shield for &mut S {

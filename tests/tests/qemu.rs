@@ -156,7 +156,7 @@ fn host_lines(model: &[u8], vectors: &str) -> Vec<String> {
         .map(|l| {
             let f: Vec<&str> = l.split(' ').collect();
             let d = shield.decide(&[bits(f[0]), bits(f[1])], &[bits(f[2]), bits(f[3])]);
-            let code = match d.source {
+            let code = match d.source() {
                 Source::Task => 'T',
                 Source::Safety => 'S',
                 Source::Blended => 'B',
@@ -282,19 +282,11 @@ fn firmware_falls_back_to_64_bit_sums_bit_identically() {
     // How many inputs take the fallback: a hidden sum of the first critic head outside i32.
     let parsed = Model::parse(&model).unwrap();
     let body = parsed.body();
-    let (first, second) = (&body.critic[0][0], &body.critic[0][1]);
-    let map = &body.critic_input;
+    let second = &body.critic[0][1];
     let overflowing = inputs
         .iter()
         .filter(|(o, a)| {
-            let x: Vec<i32> = o
-                .iter()
-                .chain(a)
-                .zip(map.offset.iter().zip(&map.scale))
-                .map(|(&v, (&off, &sc))| shared_model::fixed::quantize_input(v, off, sc, map.frac))
-                .collect();
-            let mut h = vec![0i16; usize::from(first.out_dim)];
-            shared_model::fixed::dense_hidden(first, &x, &mut h);
+            let h = shared_model::golden::first_critic_hidden(&parsed, o, a).expect("golden shapes");
             let n = usize::from(second.in_dim);
             (0..usize::from(second.out_dim)).any(|r| {
                 let row = &second.weights[2 * n * r..2 * n * (r + 1)];

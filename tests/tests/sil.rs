@@ -32,7 +32,7 @@ fn the_runner_executes_exactly_what_shared_model_decides_on_the_perturbed_action
             let obs = [s.state[0] as f32, s.state[1] as f32];
             let act = [s.perturbed[0] as f32, s.perturbed[1] as f32];
             let d = shield.decide(&obs, &act);
-            assert_eq!(d.source, s.source, "seed {seed} t {}", s.t);
+            assert_eq!(d.source(), s.source, "seed {seed} t {}", s.t);
             assert_eq!(d.action.as_slice(), &[s.executed[0] as f32, s.executed[1] as f32]);
             sources[match s.source {
                 Source::Task => 0,

@@ -43,7 +43,7 @@ fn every_golden_vector_is_decided_as_shared_model_decides_it() {
         let (code, out) = decide(&mut shield, &obs, &act);
         assert_eq!(code, AXSH_OK);
         let d = reference.decide(&obs, &act);
-        let status = match d.source {
+        let status = match d.source() {
             Source::Task => AXSH_STATUS_TASK,
             Source::Safety => AXSH_STATUS_SAFETY,
             Source::Blended => AXSH_STATUS_BLENDED,
