@@ -797,17 +797,10 @@ impl<const W: usize> Default for Scratch<W> {
     }
 }
 
-/// Run a whole network on a quantised input (`i32`, see [`INPUT_LIMIT`]).
-///
-/// `W` is the scratch width: every hidden layer must be at most `W` wide (checked when a
-/// [`crate::FixedShield`] is built). Returns `false` (and leaves `out` untouched) if a shape does
-/// not fit.
-#[cfg_attr(not(test), allow(dead_code))]
-pub(crate) fn forward<const W: usize>(layers: &[LayerData<'_>], input: &[i32], out: &mut [i32]) -> bool {
-    forward_with(&mut Scratch::<W>::new(), layers, input, out)
-}
-
-/// [`forward`] in caller-provided scratch (whatever it holds is overwritten before it is read).
+/// Run a whole network on a quantised input (`i32`, see [`INPUT_LIMIT`]) in caller-provided
+/// scratch (whatever it holds is overwritten before it is read). `W` is the scratch width: every
+/// hidden layer must be at most `W` wide (checked when a [`crate::FixedShield`] is built).
+/// Returns `false` (and leaves `out` untouched) if a shape does not fit.
 pub(crate) fn forward_with<const W: usize>(
     scratch: &mut Scratch<W>,
     layers: &[LayerData<'_>],
