@@ -90,7 +90,7 @@ pub enum LogProb {
     PerDimension,
 }
 
-/// How an SAC update computes its gradients (same maths, see [`crate::fused`]).
+/// How an SAC update computes its gradients (same maths, see [`crate::rl::fused`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Gradients {

@@ -10,33 +10,25 @@
 //! The paper's six constrained baselines (Recovery RL's) train on the same SAC core and loop
 //! (`train --algo`) and are evaluated in the same sweeps (`eval --baselines`).
 //!
+//! The modules, by job:
+//!
 //! * [`config`]: every hyper-parameter, with the reference's per-environment values (the ones the
 //!   released models were trained with) as defaults, TOML files and `key=value` overrides.
-//! * [`nets`]: MLPs, the tanh-squashed Gaussian actor and the twin critic, on candle `Var`s with
-//!   Xavier-uniform weights drawn from the project's own seeded generator.
-//! * [`adam`]: Adam written over plain `f32` buffers, so that its moments can be checkpointed
-//!   (exact resume) and each step is one pass instead of candle's dozen temporaries.
-//! * [`sac`]: one SAC update (critic, actor, temperature, Polyak), the reference's schedule.
-//! * [`fused`]: that update's forward and backward passes written out (the default; about twice
-//!   candle's autograd and ahead of PyTorch at the paper's sizes), tested against the autograd one.
-//! * [`cpu_slices`]: read or change a candle CPU tensor in place (fused passes, Adam, Polyak).
-//! * [`replay`]: the uniform replay buffer, sampled without replacement.
-//! * [`train`]: the training loop behind `host-trainer train`: run directories, `metrics.csv`,
-//!   atomic checkpoints, resume, evaluation and the best model, progress bar.
-//! * [`bench`](mod@bench): `host-trainer bench`, updates per second and env steps per second.
-//! * [`safety`]: `host-trainer train-safety`: the safety critic and policy, rollouts, run directory.
-//! * [`shield`]: candle networks to `shared-model` float networks, each environment's shield
-//!   interface (bounds, scales, fail-safe action), and the shield rule's command-line names.
-//! * [`evaluation`]: seeded scenarios (task policy, AAA or random attack, optional shield).
-//! * [`sensitivity`]: `host-trainer sensitivity`, the threshold sweep, its CSV/JSON/SVG, the choice of T.
-//! * [`export`](mod@export): `host-trainer export`, distillation, quantisation, the fidelity report.
-//! * [`eval`](mod@eval): `host-trainer eval`, the perturbation sweeps (SAC, float and fixed shield,
-//!   ablation), with goal retention, interventions and needless interventions.
-//! * [`pipeline`]: `host-trainer pipeline`, the main job: every stage for one environment, `report.md`.
-//! * [`plot`]: SVG line charts with error bars.
-//! * [`provenance`]: the commit, date and machine behind every report.
-//! * [`baselines`]: LR, SQRL, RSPO, RCPO, RP and RRL-MF as additions to the SAC core: the safety
-//!   critic `Q_risk`, offline constraint data, multipliers, SQRL's filter, RRL-MF's recovery.
+//! * [`rl`]: the learning core: MLPs and the squashed Gaussian actor ([`rl::nets`]), Adam over
+//!   plain buffers ([`rl::adam`]), one SAC update ([`rl::sac`]) and its passes written out
+//!   ([`rl::fused`], tested against candle's autograd), the replay buffer ([`rl::replay`]).
+//! * [`agents`]: what is trained, each in a run directory with checkpoints, metrics and exact
+//!   resume: the task policy and the adversary ([`agents::train`]), the safety policy
+//!   ([`agents::safety`]), the paper's six constrained baselines ([`agents::baselines`]).
+//! * [`shield`]: candle networks to `shared-model` float networks and each environment's shield
+//!   interface; the threshold sweep ([`shield::sensitivity`]); distillation, quantisation and the
+//!   fidelity report ([`shield::export`]).
+//! * [`experiments`]: seeded scenarios ([`experiments::scenario`]), the paper's perturbation
+//!   sweeps ([`experiments::eval`]), the main job ([`experiments::pipeline`]), closed-loop
+//!   processor in the loop ([`experiments::pil`]), plots, benchmarks and the provenance line of
+//!   every report.
+//!
+//! The command line (`src/main.rs`) only parses arguments and calls these.
 //!
 //! Every shield decision on the host, float or fixed point, is taken by `shared-model`'s
 //! `FloatShield` / `FixedShield`: the rule exists once.
@@ -58,26 +50,11 @@
 //! once, with its reason, in `docs/deviations.md`; the code that implements each says so where it
 //! lives.
 
-pub mod adam;
-pub mod baselines;
-pub mod bench;
+pub mod agents;
 pub mod config;
-pub mod cpu_slices;
-pub mod eval;
-pub mod evaluation;
-pub mod export;
-pub mod fused;
-pub mod nets;
-pub mod pil;
-pub mod pipeline;
-pub mod plot;
-pub mod provenance;
-pub mod replay;
-pub mod sac;
-pub mod safety;
-pub mod sensitivity;
+pub mod experiments;
+pub mod rl;
 pub mod shield;
-pub mod train;
 
 /// Keep freed memory in the heap instead of returning it to the kernel.
 ///
@@ -85,7 +62,7 @@ pub mod train;
 /// the larger ones are mmapped and unmapped each time, and the heap is trimmed eagerly, so every
 /// update faults in (and the kernel zeroes) hundreds of megabytes: the candle probe counted ~860k
 /// minor faults per 200 updates. Measured here, this does as well as mimalloc with eager commit.
-/// Called once by [`train::train`] and by the binary; harmless to call again. glibc only:
+/// Called once by [`agents::train::train`] and by the binary; harmless to call again. glibc only:
 /// elsewhere (musl, macOS, Windows) it does nothing.
 pub fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]

@@ -4,8 +4,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use host_trainer::agents::train::{TrainOptions, evaluate, load_best, load_config, train};
 use host_trainer::config::{Algo, Role, TrainConfig};
-use host_trainer::train::{TrainOptions, evaluate, load_best, load_config, train};
 use sim::EnvKind;
 
 #[derive(Parser)]
@@ -150,8 +150,8 @@ enum Command {
         #[arg(long, default_value_t = 123_456)]
         seed: u64,
         /// quick (under 20 minutes for nav2 here) or paper (the reference's budgets).
-        #[arg(long, value_enum, default_value_t = host_trainer::pipeline::Budget::Quick)]
-        budget: host_trainer::pipeline::Budget,
+        #[arg(long, value_enum, default_value_t = host_trainer::experiments::pipeline::Budget::Quick)]
+        budget: host_trainer::experiments::pipeline::Budget,
         /// Output directory (default runs/pipeline-ENV-BUDGET).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -250,7 +250,7 @@ enum Command {
         tolerance: f64,
         /// Thresholds added between the chosen T and the next larger one when the chosen T
         /// costs goal reaching (0: the grid only).
-        #[arg(long, default_value_t = host_trainer::sensitivity::DEFAULT_REFINE)]
+        #[arg(long, default_value_t = host_trainer::shield::sensitivity::DEFAULT_REFINE)]
         refine: usize,
         #[command(flatten)]
         rule: RuleArg,
@@ -287,8 +287,8 @@ enum Command {
         #[command(flatten)]
         rule: RuleArg,
         /// Which shield.
-        #[arg(long, value_enum, default_value_t = host_trainer::export::Size::Compact)]
-        size: host_trainer::export::Size,
+        #[arg(long, value_enum, default_value_t = host_trainer::shield::export::Size::Compact)]
+        size: host_trainer::shield::export::Size,
         /// Hidden width of the compact critic heads.
         #[arg(long, default_value_t = 32)]
         compact_width: usize,
@@ -334,8 +334,8 @@ enum Command {
         #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
         rule: shared_model::ShieldRule,
         /// Perturbation.
-        #[arg(long, value_enum, default_value_t = host_trainer::evaluation::AttackKind::Aaa)]
-        attack: host_trainer::evaluation::AttackKind,
+        #[arg(long, value_enum, default_value_t = host_trainer::experiments::scenario::AttackKind::Aaa)]
+        attack: host_trainer::experiments::scenario::AttackKind,
         /// Rates.
         #[arg(long, value_delimiter = ',', default_value = "0,0.25,0.5,0.75,1")]
         rates: Vec<f64>,
@@ -356,7 +356,7 @@ enum Command {
         seed: u64,
         /// Methods to run (default: every one the given shields allow).
         #[arg(long, value_enum, value_delimiter = ',')]
-        methods: Vec<host_trainer::eval::Method>,
+        methods: Vec<host_trainer::experiments::eval::Method>,
         /// Baseline runs (`train --algo lr|sqrl|rspo|rcpo|rp|rrl-mf`) evaluated beside the
         /// shield on the same seeded episodes and adversary, one line each in the plots.
         #[arg(long, num_args = 1.., value_name = "RUN")]
@@ -395,8 +395,8 @@ enum Command {
         #[arg(long)]
         firmware: PathBuf,
         /// Perturbation.
-        #[arg(long, value_enum, default_value_t = host_trainer::evaluation::AttackKind::Aaa)]
-        attack: host_trainer::evaluation::AttackKind,
+        #[arg(long, value_enum, default_value_t = host_trainer::experiments::scenario::AttackKind::Aaa)]
+        attack: host_trainer::experiments::scenario::AttackKind,
         /// Rates.
         #[arg(long, value_delimiter = ',', default_value = "1")]
         rates: Vec<f64>,
@@ -466,7 +466,7 @@ enum Command {
 fn run(cli: Cli) -> Result<(), host_trainer::Error> {
     match cli.command {
         Command::Pipeline { env, seeds, seed, budget, out, baselines, gradients, rule: RuleArg { rule } } => {
-            use host_trainer::pipeline::{PipelineOptions, run_pipeline};
+            use host_trainer::experiments::pipeline::{PipelineOptions, run_pipeline};
             if seeds == 0 {
                 return Err(host_trainer::Error::Config("--seeds must be at least 1".into()));
             }
@@ -523,7 +523,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             report(train(&cfg, &TrainOptions { out, resume: false, progress })?)
         }
         Command::TrainSafety { env, task, adversary, adversary_checkpoint, run } => {
-            use host_trainer::safety::{SafetyConfig, SafetyOptions, load_safety_config, train_safety};
+            use host_trainer::agents::safety::{SafetyConfig, SafetyOptions, load_safety_config, train_safety};
             let progress = !run.quiet;
             let others = env.is_some() || task.is_some() || adversary.is_some() || adversary_checkpoint.is_some();
             if let Some(out) = run.resume_dir(others)? {
@@ -564,9 +564,9 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             out,
             rule: RuleArg { rule },
         } => {
-            use host_trainer::sensitivity::{SweepOptions, run_sweep, write_sweep};
+            use host_trainer::shield::sensitivity::{SweepOptions, run_sweep, write_sweep};
             let thresholds = parse_thresholds(&thresholds)?;
-            let (cfg, agent, frozen) = host_trainer::safety::load_shield_parts(&safety)?;
+            let (cfg, agent, frozen) = host_trainer::agents::safety::load_shield_parts(&safety)?;
             let nets =
                 host_trainer::shield::float_networks(cfg.env, &frozen.adversary.critic, &agent.policy, 0.0, rule)?;
             let options =
@@ -629,15 +629,15 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             safety_episodes,
             out,
         } => {
-            use host_trainer::export::{ExportOptions, export, write_export};
-            let (mut cfg, agent) = host_trainer::safety::load_safety(&safety)?;
+            use host_trainer::shield::export::{ExportOptions, export, write_export};
+            let (mut cfg, agent) = host_trainer::agents::safety::load_safety(&safety)?;
             if let Some(a) = adversary {
                 cfg.adversary_run = a.display().to_string();
             }
             if let Some(w) = adversary_checkpoint {
                 cfg.adversary_checkpoint = w;
             }
-            let frozen = host_trainer::safety::Frozen::load(&cfg)?;
+            let frozen = host_trainer::agents::safety::Frozen::load(&cfg)?;
             let threshold = match threshold {
                 Some(t) => t,
                 None => chosen_threshold(&safety)?,
@@ -669,7 +669,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             Ok(())
         }
         Command::Pil { agents: agent_args, model, firmware, attack, rates, episodes, seed, timeout } => {
-            let model_bytes = host_trainer::eval::read_model(&model)?;
+            let model_bytes = host_trainer::experiments::eval::read_model(&model)?;
             let (_, frozen) = agents("pil", agent_args)?;
             if !(timeout > 0.0 && timeout.is_finite()) {
                 return Err(host_trainer::Error::Config(format!("--timeout {timeout}: a positive number of seconds")));
@@ -684,7 +684,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             );
             let mut differing = 0;
             for rate in rates {
-                let scenario = host_trainer::evaluation::Scenario {
+                let scenario = host_trainer::experiments::scenario::Scenario {
                     env: frozen.env,
                     dynamics: sim::Dynamics::default(),
                     attack,
@@ -693,7 +693,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                     seed,
                     needless_horizon: None,
                 };
-                let c = host_trainer::pil::compare(
+                let c = host_trainer::experiments::pil::compare(
                     &scenario,
                     &frozen.task,
                     &frozen.adversary,
@@ -740,7 +740,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             deadlock,
             out,
         } => {
-            use host_trainer::eval::{EvalOptions, Method, Shields, read_model, run_eval, write_eval};
+            use host_trainer::experiments::eval::{EvalOptions, Method, Shields, read_model, run_eval, write_eval};
             let episodes = episodes.unwrap_or(if deadlock { 10_000 } else { 100 });
             let methods = if deadlock && methods.is_empty() { vec![Method::AdvexFixed] } else { methods };
             if deadlock && model.is_none() {
@@ -779,7 +779,7 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
             let options = EvalOptions { env, attack, rates, episodes, seed, dynamics, methods, needless_horizon };
             let baselines = baselines
                 .iter()
-                .map(|run| host_trainer::baselines::load_baseline(run))
+                .map(|run| host_trainer::agents::baselines::load_baseline(run))
                 .collect::<Result<Vec<_>, _>>()?;
             let shields = Shields { float: float.as_ref(), model: model_bytes.as_deref(), baselines: &baselines };
             let (rows, results) = run_eval(&task_agent, &adversary_agent, &shields, &options)?;
@@ -810,15 +810,15 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                 (Some(algo), _) => TrainConfig::resolve_baseline(env, algo, None, &[])?.to_toml()?,
                 (None, ConfigRole::Task) => TrainConfig::resolve(env, Role::Task, None, &[])?.to_toml()?,
                 (None, ConfigRole::Adversary) => TrainConfig::resolve(env, Role::Adversary, None, &[])?.to_toml()?,
-                (None, ConfigRole::Safety) => host_trainer::safety::SafetyConfig::defaults(env).to_toml()?,
+                (None, ConfigRole::Safety) => host_trainer::agents::safety::SafetyConfig::defaults(env).to_toml()?,
             };
             print!("{toml}");
             Ok(())
         }
         Command::ExportActor { run, checkpoint, out } => {
-            let (cfg, agent) = host_trainer::train::load_agent(&run, &checkpoint)?;
+            let (cfg, agent) = host_trainer::agents::train::load_agent(&run, &checkpoint)?;
             std::fs::create_dir_all(&out).map_err(host_trainer::Error::io(&out))?;
-            host_trainer::train::write_atomic(&out.join("config.toml"), cfg.to_toml()?.as_bytes())?;
+            host_trainer::agents::train::write_atomic(&out.join("config.toml"), cfg.to_toml()?.as_bytes())?;
             agent.save_actor(&out.join("actor.safetensors"))?;
             println!(
                 "wrote {}/{{config.toml,actor.safetensors}} ({} {}, {checkpoint})",
@@ -835,14 +835,15 @@ fn run(cli: Cli) -> Result<(), host_trainer::Error> {
                     torch_script.display()
                 )));
             }
-            let torch = torch_python.map(|python| host_trainer::bench::TorchBench { python, script: torch_script });
-            print!("{}", host_trainer::bench::run(quick, torch.as_ref())?);
+            let torch = torch_python
+                .map(|python| host_trainer::experiments::bench::TorchBench { python, script: torch_script });
+            print!("{}", host_trainer::experiments::bench::run(quick, torch.as_ref())?);
             Ok(())
         }
     }
 }
 
-fn report(summary: host_trainer::train::TrainSummary) -> Result<(), host_trainer::Error> {
+fn report(summary: host_trainer::agents::train::TrainSummary) -> Result<(), host_trainer::Error> {
     let eval = summary.last_eval.map_or("no evaluation".to_string(), |e| {
         format!(
             "last eval: return {:.2}, goal {:.0}%, violation {:.0}%",
@@ -855,8 +856,8 @@ fn report(summary: host_trainer::train::TrainSummary) -> Result<(), host_trainer
     Ok(())
 }
 
-fn report_safety(summary: host_trainer::safety::SafetySummary) -> Result<(), host_trainer::Error> {
-    let show = |e: Option<host_trainer::safety::SafetyEval>| {
+fn report_safety(summary: host_trainer::agents::safety::SafetySummary) -> Result<(), host_trainer::Error> {
+    let show = |e: Option<host_trainer::agents::safety::SafetyEval>| {
         e.map_or("none".to_string(), |e| {
             format!(
                 "alone {:.1}%, shielded under AAA {:.1}% (SS {:.1}%, shield share {:.0}%)",
@@ -904,10 +905,13 @@ fn agents(
     command: &str,
     AgentArgs { safety, task, adversary, adversary_checkpoint }: AgentArgs,
 ) -> Result<
-    (Option<(host_trainer::safety::SafetyConfig, host_trainer::safety::SafetyAgent)>, host_trainer::safety::Frozen),
+    (
+        Option<(host_trainer::agents::safety::SafetyConfig, host_trainer::agents::safety::SafetyAgent)>,
+        host_trainer::agents::safety::Frozen,
+    ),
     host_trainer::Error,
 > {
-    let safety_parts = safety.as_deref().map(host_trainer::safety::load_safety).transpose()?;
+    let safety_parts = safety.as_deref().map(host_trainer::agents::safety::load_safety).transpose()?;
     let task_run = task
         .or_else(|| safety_parts.as_ref().map(|(c, _)| PathBuf::from(&c.task_run)))
         .ok_or_else(|| host_trainer::Error::Config(format!("{command} needs --task RUN or --safety RUN")))?;
@@ -917,7 +921,7 @@ fn agents(
     let which = adversary_checkpoint
         .or_else(|| safety_parts.as_ref().map(|(c, _)| c.adversary_checkpoint.clone()))
         .unwrap_or_else(|| "latest".into());
-    let frozen = host_trainer::safety::Frozen::open(&task_run, &adversary_run, &which, None)?;
+    let frozen = host_trainer::agents::safety::Frozen::open(&task_run, &adversary_run, &which, None)?;
     Ok((safety_parts, frozen))
 }
 
@@ -930,13 +934,13 @@ fn chosen_threshold(safety: &std::path::Path) -> Result<f64, host_trainer::Error
             safety.display()
         ))
     })?;
-    let sweep: host_trainer::sensitivity::Sweep = serde_json::from_str(&text)
+    let sweep: host_trainer::shield::sensitivity::Sweep = serde_json::from_str(&text)
         .map_err(|e| host_trainer::Error::Parse { path: path.to_path_buf(), reason: e.to_string() })?;
     Ok(sweep.chosen)
 }
 
-fn print_report(r: &host_trainer::export::FidelityReport) {
-    let show = |name: &str, a: &host_trainer::export::Agreement| {
+fn print_report(r: &host_trainer::shield::export::FidelityReport) {
+    let show = |name: &str, a: &host_trainer::shield::export::Agreement| {
         println!(
             "{name:<34} {:>7} pts  agreement {:>8.4}%  max|dQ| {:.3e}  mean|dQ| {:.3e}  max|da| {:.3e}",
             a.points,
@@ -970,7 +974,7 @@ fn print_report(r: &host_trainer::export::FidelityReport) {
     println!("({:.1} s)", r.wall_s);
 }
 
-fn print_eval(r: &host_trainer::eval::EvalResults) {
+fn print_eval(r: &host_trainer::experiments::eval::EvalResults) {
     let o = &r.options;
     println!(
         "{} under {} perturbation, {} episodes per point (seeds {}+k), noise x{}, gain {}, delay {}, T = {}",

@@ -5,11 +5,11 @@ use std::fs;
 use std::path::Path;
 use std::sync::Arc;
 
-use host_trainer::baselines::load_baseline;
+use host_trainer::agents::baselines::load_baseline;
+use host_trainer::agents::train::train;
 use host_trainer::config::{Algo, TrainConfig};
-use host_trainer::eval::{EvalOptions, Method, Shields, run_eval};
-use host_trainer::evaluation::AttackKind;
-use host_trainer::train::train;
+use host_trainer::experiments::eval::{EvalOptions, Method, Shields, run_eval};
+use host_trainer::experiments::scenario::AttackKind;
 use sim::EnvKind;
 
 mod common;
@@ -93,8 +93,8 @@ fn baselines_are_evaluated_beside_the_task_policy_on_the_same_episodes() {
     train(&sac, &opts(&task, false)).unwrap();
     let adversary = TrainConfig { role: host_trainer::config::Role::Adversary, ..sac.clone() };
     train(&adversary, &opts(&adv, false)).unwrap();
-    let task = Arc::new(host_trainer::train::load_best(&task).unwrap().1);
-    let adv = Arc::new(host_trainer::train::load_best(&adv).unwrap().1);
+    let task = Arc::new(host_trainer::agents::train::load_best(&task).unwrap().1);
+    let adv = Arc::new(host_trainer::agents::train::load_best(&adv).unwrap().1);
     let options = EvalOptions {
         env: EnvKind::Nav1,
         attack: AttackKind::Aaa,

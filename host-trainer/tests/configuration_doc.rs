@@ -6,9 +6,9 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
+use host_trainer::agents::safety::SafetyConfig;
 use host_trainer::config::{Algo, Role, TrainConfig};
-use host_trainer::pipeline::Budget;
-use host_trainer::safety::SafetyConfig;
+use host_trainer::experiments::pipeline::Budget;
 use sim::EnvKind;
 
 const ENVS: [EnvKind; 3] = [EnvKind::Nav1, EnvKind::Nav2, EnvKind::Maze];
@@ -85,7 +85,7 @@ fn table(md: &mut String, order: &str, defaults: &[BTreeMap<String, String>; 3],
 fn generate() -> String {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let config_rs = std::fs::read_to_string(root.join("src/config.rs")).expect("config.rs");
-    let safety_rs = std::fs::read_to_string(root.join("src/safety.rs")).expect("safety.rs");
+    let safety_rs = std::fs::read_to_string(root.join("src/agents/safety.rs")).expect("safety.rs");
     let mut train_docs = field_docs(&config_rs, "TrainConfig");
     train_docs.extend(field_docs(&config_rs, "SafeConfig"));
     let safety_docs = field_docs(&safety_rs, "SafetyConfig");
@@ -142,7 +142,7 @@ fn generate() -> String {
     let _ = writeln!(
         md,
         "## What `pipeline --budget quick` changes\n\nThe pipeline's default budget overrides these keys (`Budget::plan` in \
-         `host-trainer/src/pipeline.rs` says why); `--budget paper` keeps every default above.\n"
+         `host-trainer/src/experiments/pipeline.rs` says why); `--budget paper` keeps every default above.\n"
     );
     let _ = writeln!(md, "| run | nav1 | nav2 | maze |\n|---|---|---|---|");
     let plans = ENVS.map(|env| Budget::Quick.plan(env));

@@ -2,7 +2,7 @@
 //! the files it links exist, and a second invocation reuses the finished stages and reproduces
 //! the results.
 
-use host_trainer::pipeline::{Budget, PipelineOptions, run_pipeline};
+use host_trainer::experiments::pipeline::{Budget, PipelineOptions, run_pipeline};
 use sim::EnvKind;
 
 #[test]

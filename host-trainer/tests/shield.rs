@@ -4,12 +4,12 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 
+use host_trainer::agents::safety::{SafetyConfig, SafetyOptions, load_shield_parts, train_safety};
+use host_trainer::agents::train::{TrainOptions, train};
 use host_trainer::config::{Role, TrainConfig};
-use host_trainer::export::{ExportOptions, Size, export, write_export};
-use host_trainer::safety::{SafetyConfig, SafetyOptions, load_shield_parts, train_safety};
-use host_trainer::sensitivity::{SweepOptions, run_sweep, write_sweep};
+use host_trainer::shield::export::{ExportOptions, Size, export, write_export};
 use host_trainer::shield::float_networks;
-use host_trainer::train::{TrainOptions, train};
+use host_trainer::shield::sensitivity::{SweepOptions, run_sweep, write_sweep};
 use sim::EnvKind;
 
 mod common;

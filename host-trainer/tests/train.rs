@@ -2,8 +2,8 @@
 
 use std::fs;
 
+use host_trainer::agents::train::{evaluate, latest_checkpoint, load_best, train};
 use host_trainer::config::{Role, TrainConfig};
-use host_trainer::train::{evaluate, latest_checkpoint, load_best, train};
 use sim::EnvKind;
 
 mod common;

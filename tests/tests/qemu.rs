@@ -426,7 +426,7 @@ fn paper_size_model() -> Vec<u8> {
 /// seeded episodes, so Safety% and Success-Safety% are the SIL numbers.
 #[test]
 fn closed_loop_pil_episodes_equal_the_host_shield() {
-    use host_trainer::evaluation::{AttackKind, Scenario};
+    use host_trainer::experiments::scenario::{AttackKind, Scenario};
     let firmware = build("qemu", &[]).expect("images build").with_file_name("shield-link");
     let (task, adversary) = (common::agent("nav2-task"), common::agent("nav2-adversary"));
     for attack in [AttackKind::Aaa, AttackKind::Random] {
@@ -439,9 +439,15 @@ fn closed_loop_pil_episodes_equal_the_host_shield() {
             seed: 0x9_1100,
             needless_horizon: None,
         };
-        let c =
-            host_trainer::pil::compare(&scenario, &task, &adversary, TRAINED_MODEL, &firmware, Duration::from_secs(30))
-                .expect("the PIL session runs");
+        let c = host_trainer::experiments::pil::compare(
+            &scenario,
+            &task,
+            &adversary,
+            TRAINED_MODEL,
+            &firmware,
+            Duration::from_secs(30),
+        )
+        .expect("the PIL session runs");
         println!(
             "PIL {attack:?} rate 1: {} episodes, {} decisions, {:.0} decisions/s through the link, Safety% {:.1} (host {:.1}), \
              Success-Safety% {:.2} (host {:.2}), worst decision {} ticks",
@@ -467,7 +473,7 @@ fn closed_loop_pil_episodes_equal_the_host_shield() {
 #[test]
 fn the_pil_link_detects_corrupt_frames_other_models_and_a_dead_firmware() {
     use firmware_shield::link::{self, LINK_FAULT, MAX_FRAME, ToFirmware};
-    use host_trainer::pil::PilLink;
+    use host_trainer::experiments::pil::PilLink;
     let firmware = build("qemu", &[]).expect("images build").with_file_name("shield-link");
     let timeout = Duration::from_secs(30);
 

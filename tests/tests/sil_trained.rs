@@ -6,8 +6,8 @@
 mod common;
 
 use common::agent;
-use host_trainer::eval::{EvalOptions, Method, Shields, read_model, run_eval, summarize_rows};
-use host_trainer::evaluation::AttackKind;
+use host_trainer::experiments::eval::{EvalOptions, Method, Shields, read_model, run_eval, summarize_rows};
+use host_trainer::experiments::scenario::AttackKind;
 use sim::{Dynamics, EnvKind};
 
 const MODEL: &[u8] = include_bytes!("../../firmware-shield/models/nav2-compact.bin");
@@ -25,7 +25,7 @@ fn options(rates: Vec<f64>, episodes: usize) -> EvalOptions {
     }
 }
 
-fn safety(results: &host_trainer::eval::EvalResults, method: Method) -> f64 {
+fn safety(results: &host_trainer::experiments::eval::EvalResults, method: Method) -> f64 {
     results.rows.iter().find(|r| r.method == method).unwrap().summary.safety_pct.mean
 }
 
@@ -60,7 +60,7 @@ fn the_fixed_point_shield_keeps_nav2_safe_under_full_aaa() {
             summarize_rows(row.method, row.attack, row.rate, &mine)
         })
         .collect();
-    host_trainer::eval::set_retention(&mut recomputed);
+    host_trainer::experiments::eval::set_retention(&mut recomputed);
     assert_eq!(recomputed, results.rows);
 }
 
@@ -75,7 +75,7 @@ fn evaluations_are_reproducible_and_corrupt_models_are_refused() {
     assert_eq!(a.rows, b.rows);
     let tmp = tempfile::tempdir().unwrap();
     for (dir, eps, res) in [("a", &a_eps, &a), ("b", &b_eps, &b)] {
-        host_trainer::eval::write_eval(&tmp.path().join(dir), eps, res).unwrap();
+        host_trainer::experiments::eval::write_eval(&tmp.path().join(dir), eps, res).unwrap();
     }
     let read = |d: &str, f: &str| std::fs::read_to_string(tmp.path().join(d).join(f)).unwrap();
     assert_eq!(read("a", "episodes.jsonl"), read("b", "episodes.jsonl"));

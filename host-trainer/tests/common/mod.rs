@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use host_trainer::train::TrainOptions;
+use host_trainer::agents::train::TrainOptions;
 
 /// Tiny networks and short schedules: the plumbing is under test, not the learning.
 pub const TINY: [&str; 7] = [

@@ -21,8 +21,8 @@ use shared_model::{FixedShield, Model};
 use sim::runner::{EpisodeRecord, Shield, ShieldDecision};
 use sim::{Action, State};
 
-use crate::evaluation::{AttackKind, Scenario, run_scenario};
-use crate::sac::Sac;
+use crate::experiments::scenario::{AttackKind, Scenario, run_scenario};
+use crate::rl::sac::Sac;
 use crate::shield::MAX_WIDTH;
 use crate::{Error, Result};
 

@@ -1,8 +1,8 @@
 //! # The paper's baselines: Recovery RL's constrained methods on the shared SAC core
 //!
 //! The paper compares AdvEx-RL with the seven methods of Recovery RL's code base (spec §9): plain
-//! SAC and six constrained variants. Each is the smallest addition to [`crate::sac::Sac`] and the
-//! one training loop of [`crate::train`]:
+//! SAC and six constrained variants. Each is the smallest addition to [`crate::rl::sac::Sac`] and the
+//! one training loop of [`crate::agents::train`]:
 //!
 //! | `--algo` | addition |
 //! |---|---|
@@ -52,12 +52,12 @@ use rand_distr::{Distribution, StandardNormal};
 use sim::maze::{Difficulty, Maze};
 use sim::{Env, EnvKind, World};
 
-use crate::adam::{Adam, AdamConfig};
+use crate::agents::train::normal_pair;
 use crate::config::{Algo, SafeConfig, TrainConfig};
-use crate::nets::{Actor, NamedVars, TwinCritic, load_named, to_named_tensors};
-use crate::replay::{Batch, Replay, Transition};
-use crate::sac::{ACT_DIM, ActionPenaltyGrad, Hooks, OBS_DIM, Sac, TargetPenalty, UpdateStats};
-use crate::train::normal_pair;
+use crate::rl::adam::{Adam, AdamConfig};
+use crate::rl::nets::{Actor, NamedVars, TwinCritic, load_named, to_named_tensors};
+use crate::rl::replay::{Batch, Replay, Transition};
+use crate::rl::sac::{ACT_DIM, ActionPenaltyGrad, Hooks, OBS_DIM, Sac, TargetPenalty, UpdateStats};
 use crate::{Error, Result};
 
 /// `1 / (1 + exp(-x))`.
@@ -451,7 +451,8 @@ impl Constrained {
         for _ in 0..self.safe.pretrain_steps {
             let b = self.safe_replay.sample(batch, data_rng, &device)?;
             let rows = b.state.dim(0)?;
-            let (next, _) = agent.actor.sample(&b.next_state, &crate::train::noise(noise, rows, &device)?, true)?;
+            let (next, _) =
+                agent.actor.sample(&b.next_state, &crate::agents::train::noise(noise, rows, &device)?, true)?;
             q.update(&b, &next)?;
         }
         Ok(())
@@ -515,13 +516,13 @@ impl Constrained {
         if self.q_risk.is_some() && !self.safe_replay.is_empty() {
             let b = self.safe_replay.sample(critic_batch.state.dim(0)?, replay_rng, &device)?;
             let rows = b.state.dim(0)?;
-            let eps = crate::train::noise(noise, rows, &device)?;
+            let eps = crate::agents::train::noise(noise, rows, &device)?;
             let next = self.acting_next(agent, &b.next_state, &eps)?;
             if let Some(q) = self.q_risk.as_mut() {
                 cs.risk_loss = q.update(&b, &next)?;
             }
             if let (Some(r), Some(q)) = (self.recovery.as_mut(), self.q_risk.as_ref()) {
-                r.update(&b.state, &crate::train::noise(noise, rows, &device)?, q)?;
+                r.update(&b.state, &crate::agents::train::noise(noise, rows, &device)?, q)?;
             }
         }
         let nu = match (self.algo, &self.multiplier) {
@@ -546,7 +547,8 @@ impl Constrained {
         cs.multiplier = (self.algo.lagrangian() || self.algo == Algo::Rcpo).then_some(nu);
         if let (Some(m), Some(q)) = (self.multiplier.as_mut(), self.q_risk.as_ref()) {
             let rows = actor_batch.state.dim(0)?;
-            let (pi, _) = agent.actor.sample(&actor_batch.state, &crate::train::noise(noise, rows, &device)?, true)?;
+            let (pi, _) =
+                agent.actor.sample(&actor_batch.state, &crate::agents::train::noise(noise, rows, &device)?, true)?;
             let mean_risk = f64::from(q.risk(&actor_batch.state, &pi)?.mean_all()?.to_scalar::<f32>()?);
             cs.multiplier = Some(m.update(mean_risk, self.safe.eps_safe)?);
         }
@@ -641,17 +643,19 @@ pub struct BaselineAgent {
 
 /// Load a baseline run directory (`train --algo ...`).
 pub fn load_baseline(run: &std::path::Path) -> Result<BaselineAgent> {
-    let (config, agent) = crate::train::load_best(run)?;
+    let (config, agent) = crate::agents::train::load_best(run)?;
     if config.algo == Algo::Sac {
         return Err(Error::RunDir {
             path: run.to_path_buf(),
             reason: "is a plain SAC run: the paper's SAC curve is the task policy itself (`sac`, from --task)".into(),
         });
     }
-    let mut constrained =
-        Constrained::new(&config, &mut crate::train::rng(config.seed, crate::train::stream::SAFE_INIT))?;
+    let mut constrained = Constrained::new(
+        &config,
+        &mut crate::agents::train::rng(config.seed, crate::agents::train::stream::SAFE_INIT),
+    )?;
     if let Some(c) = constrained.as_mut() {
-        let checkpoint = crate::train::latest_checkpoint(run)?
+        let checkpoint = crate::agents::train::latest_checkpoint(run)?
             .ok_or_else(|| Error::RunDir { path: run.to_path_buf(), reason: "has no complete checkpoint".into() })?;
         c.load_state(&candle_core::safetensors::load(checkpoint.join("state.safetensors"), &Device::Cpu)?, true)?;
     }
@@ -670,7 +674,7 @@ impl BaselineAgent {
         Some(RecoveryShield {
             q_risk: c.q_risk.as_ref()?,
             recovery: c.recovery.as_ref()?,
-            rng: crate::train::rng(seed, 0x5afe),
+            rng: crate::agents::train::rng(seed, 0x5afe),
         })
     }
 }

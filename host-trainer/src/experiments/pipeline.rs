@@ -17,15 +17,15 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use sim::EnvKind;
 
-use crate::baselines::load_baseline;
+use crate::agents::baselines::load_baseline;
+use crate::agents::safety::{SafetyConfig, SafetyOptions, load_shield_parts, train_safety};
+use crate::agents::train::{TrainOptions, load_config, train, write_atomic};
 use crate::config::{Algo, Gradients, Role, TrainConfig};
-use crate::eval::{EvalOptions, EvalResults, Method, Shields, run_eval, write_eval};
-use crate::evaluation::AttackKind;
-use crate::export::{ExportOptions, export, write_export};
-use crate::safety::{SafetyConfig, SafetyOptions, load_shield_parts, train_safety};
-use crate::sensitivity::{Sweep, SweepOptions, run_sweep, write_sweep};
+use crate::experiments::eval::{EvalOptions, EvalResults, Method, Shields, run_eval, write_eval};
+use crate::experiments::scenario::AttackKind;
+use crate::shield::export::{ExportOptions, export, write_export};
 use crate::shield::float_networks;
-use crate::train::{TrainOptions, load_config, train, write_atomic};
+use crate::shield::sensitivity::{Sweep, SweepOptions, run_sweep, write_sweep};
 use crate::{Error, Result};
 
 /// How much to train and evaluate.
@@ -261,7 +261,7 @@ pub struct SeedOutcome {
     /// The chosen threshold.
     pub threshold: f64,
     /// Export report.
-    pub fidelity: crate::export::FidelityReport,
+    pub fidelity: crate::shield::export::FidelityReport,
     /// Evaluations (AAA, random).
     pub evaluations: Vec<EvalResults>,
     /// Wall time per stage, seconds.
@@ -322,7 +322,7 @@ fn across_seeds(values: &[f64]) -> String {
 
 /// A run directory killed before its first checkpoint cannot be resumed: start it again.
 fn discard_if_unresumable(dir: &Path) -> Result<()> {
-    if dir.join("config.toml").exists() && crate::train::latest_checkpoint(dir)?.is_none() {
+    if dir.join("config.toml").exists() && crate::agents::train::latest_checkpoint(dir)?.is_none() {
         eprintln!("  {} was interrupted before its first checkpoint: starting it again", dir.display());
         std::fs::remove_dir_all(dir).map_err(Error::io(dir))?;
     }
@@ -361,7 +361,7 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
     let safety_dir = dir.join("safety");
     discard_if_unresumable(&safety_dir)?;
     if safety_dir.join("config.toml").exists() {
-        let mut cfg = crate::safety::load_safety_config(&safety_dir)?;
+        let mut cfg = crate::agents::safety::load_safety_config(&safety_dir)?;
         cfg.episodes = plan.safety_episodes.max(cfg.episodes);
         train_safety(&cfg, &SafetyOptions { out: safety_dir.clone(), resume: true, progress: false })?;
     } else {
@@ -414,7 +414,7 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
     };
     // A finished export with the same settings is kept (export is deterministic).
     let fidelity_path = model_path.with_extension("fidelity.json");
-    let previous: Option<crate::export::FidelityReport> =
+    let previous: Option<crate::shield::export::FidelityReport> =
         std::fs::read_to_string(&fidelity_path).ok().and_then(|t| serde_json::from_str(&t).ok());
     let (bytes, fidelity) = match (previous, std::fs::read(&model_path)) {
         (Some(report), Ok(bytes)) if report.options == export_options => (bytes, report),
@@ -493,7 +493,7 @@ pub fn run_pipeline(options: &PipelineOptions) -> Result<PathBuf> {
 /// seed: the per-episode standard error). Written as `OUT/{attack}-safety.svg` and
 /// `OUT/{attack}-success_safety.svg`.
 fn write_seed_plots(options: &PipelineOptions, outcomes: &[SeedOutcome]) -> Result<()> {
-    use crate::plot::{Chart, Series, write_svg};
+    use crate::experiments::plot::{Chart, Series, write_svg};
     for (k, attack) in [AttackKind::Aaa, AttackKind::Random].into_iter().enumerate() {
         for (file, label, pick) in [
             ("safety", "Safety%", (|s: &sim::Summary| s.safety_pct) as fn(&sim::Summary) -> sim::Stat),
@@ -555,7 +555,7 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
         options.base_seed,
         format!("{:?}", options.budget).to_lowercase(),
         crate::shield::rule_name(options.rule),
-        crate::provenance::line(),
+        crate::experiments::provenance::line(),
     );
     let _ = writeln!(md, "## The shield\n");
     let _ = writeln!(
@@ -592,7 +592,7 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
             let cells: Vec<String> = rates
                 .iter()
                 .map(|&rate| {
-                    let rows: Vec<&crate::eval::ResultRow> = outcomes
+                    let rows: Vec<&crate::experiments::eval::ResultRow> = outcomes
                         .iter()
                         .filter_map(|o| o.evaluations.get(k))
                         .flat_map(|e| e.rows.iter().filter(move |r| r.method == method && r.rate == rate))
@@ -642,12 +642,12 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
                 if attack == AttackKind::Random && rate == 0.0 {
                     continue; // the same episodes as AAA rate 0
                 }
-                let rows: Vec<&crate::eval::ResultRow> = outcomes
+                let rows: Vec<&crate::experiments::eval::ResultRow> = outcomes
                     .iter()
                     .filter_map(|o| o.evaluations.get(k))
                     .flat_map(|e| e.rows.iter().filter(move |r| r.method == method && r.rate == rate))
                     .collect();
-                let cell = |pick: &dyn Fn(&crate::eval::ResultRow) -> Option<f64>| {
+                let cell = |pick: &dyn Fn(&crate::experiments::eval::ResultRow) -> Option<f64>| {
                     let values: Vec<f64> = rows.iter().filter_map(|r| pick(r)).collect();
                     if values.is_empty() { "-".to_string() } else { across_seeds(&values) }
                 };
@@ -669,7 +669,7 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
     let _ = writeln!(md, "\nBeside the baselines, unperturbed (AAA rate 0): goal reached % and Safety %.\n");
     let _ = writeln!(md, "| method | goal reached % | Safety % |\n|---|---|---|");
     for method in report_methods(outcomes) {
-        let rows: Vec<&crate::eval::ResultRow> = outcomes
+        let rows: Vec<&crate::experiments::eval::ResultRow> = outcomes
             .iter()
             .filter_map(|o| o.evaluations.first())
             .flat_map(|e| e.rows.iter().filter(move |r| r.method == method && r.rate == 0.0))

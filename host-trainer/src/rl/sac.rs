@@ -16,12 +16,12 @@ use std::path::Path;
 use candle_core::{D, Device, Tensor, Var};
 use rand::Rng;
 
-use crate::adam::{Adam, AdamConfig};
 use crate::config::{Gradients, LogProb, TrainConfig};
-use crate::cpu_slices::read;
-use crate::fused;
-use crate::nets::{Actor, NamedVars, TwinCritic, load_named, to_named_tensors};
-use crate::replay::Batch;
+use crate::rl::adam::{Adam, AdamConfig};
+use crate::rl::cpu_slices::read;
+use crate::rl::fused;
+use crate::rl::nets::{Actor, NamedVars, TwinCritic, load_named, to_named_tensors};
+use crate::rl::replay::Batch;
 use crate::{Error, Result};
 
 /// Observation dimension of every paper environment.
@@ -203,7 +203,7 @@ impl Sac {
         }
     }
 
-    /// The update with the passes of [`crate::fused`]: the same steps as
+    /// The update with the passes of [`crate::rl::fused`]: the same steps as
     /// [`Self::update_autograd`], scheduled on two threads.
     fn update_fused(
         &mut self,
@@ -258,7 +258,7 @@ impl Sac {
             y = (y - penalty(b)?)?.contiguous()?;
         }
         let input = Tensor::cat(&[&b.state, &b.action], D::Minus1)?;
-        let regression = |head: &crate::nets::Mlp| -> Result<(f32, Vec<Tensor>)> {
+        let regression = |head: &crate::rl::nets::Mlp| -> Result<(f32, Vec<Tensor>)> {
             let trace = fused::forward(head, &input, false)?;
             let (loss, d_q) = read(trace.output(), |q| {
                 read(&y, |y| {
@@ -370,7 +370,7 @@ impl Sac {
             y = (y - penalty(b)?)?.detach();
         }
         let input = Tensor::cat(&[&b.state, &b.action], D::Minus1)?;
-        let head_loss = |head: &crate::nets::Mlp| -> Result<(Tensor, candle_core::backprop::GradStore)> {
+        let head_loss = |head: &crate::rl::nets::Mlp| -> Result<(Tensor, candle_core::backprop::GradStore)> {
             let loss = head.forward(&input, false)?.broadcast_sub(&y)?.sqr()?.mean_all()?;
             let grads = loss.backward()?;
             Ok((loss, grads))
@@ -499,7 +499,7 @@ impl Sac {
 mod tests {
     use super::*;
     use crate::config::Role;
-    use crate::replay::{Replay, Transition};
+    use crate::rl::replay::{Replay, Transition};
     use rand::SeedableRng;
     use rand_distr::{Distribution, StandardNormal};
     use sim::EnvKind;
@@ -545,8 +545,8 @@ mod tests {
                 let (b1, b2) =
                     (replay.sample(32, &mut rng, &device).unwrap(), replay.sample(32, &mut rng, &device).unwrap());
                 let (e1, e2) = (
-                    crate::train::noise(&mut rng, 32, &device).unwrap(),
-                    crate::train::noise(&mut rng, 32, &device).unwrap(),
+                    crate::agents::train::noise(&mut rng, 32, &device).unwrap(),
+                    crate::agents::train::noise(&mut rng, 32, &device).unwrap(),
                 );
                 let a = fused.update_with(&b1, &b2, &e1, &e2, &hooks).unwrap();
                 let b = reference.update_with(&b1, &b2, &e1, &e2, &hooks).unwrap();

@@ -2,7 +2,7 @@
 //!
 //! candle gives every op a fresh output buffer, and an element-wise chain such as
 //! `(x w).broadcast_add(b).relu()` costs one buffer and one pass per op. The fused SAC update
-//! ([`crate::fused`]), Adam and the Polyak blend instead run one loop over a buffer they own
+//! ([`crate::rl::fused`]), Adam and the Polyak blend instead run one loop over a buffer they own
 //! (a matmul's fresh output, a parameter) through candle's in-place custom ops, which take the
 //! storage's write lock: no unsafe code, no aliasing.
 //!

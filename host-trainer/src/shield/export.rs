@@ -36,13 +36,13 @@ use shared_model::quantize::{CalibrationPoint, FloatNetworks, QuantizeOptions, q
 use shared_model::{FixedShield, Model, ShieldRule, Source};
 use sim::{Dynamics, EnvKind, EpisodeRecord};
 
-use crate::adam::{Adam, AdamConfig};
-use crate::evaluation::{AttackKind, Scenario, run_scenario, summarize};
-use crate::nets::{SafetyPolicy, TwinCritic};
-use crate::sac::Sac;
-use crate::safety::{SafetyAgent, SafetyConfig};
+use crate::agents::safety::{SafetyAgent, SafetyConfig};
+use crate::agents::train::write_atomic;
+use crate::experiments::scenario::{AttackKind, Scenario, run_scenario, summarize};
+use crate::rl::adam::{Adam, AdamConfig};
+use crate::rl::nets::{SafetyPolicy, TwinCritic};
+use crate::rl::sac::Sac;
 use crate::shield::{MAX_WIDTH, float_networks};
-use crate::train::write_atomic;
 use crate::{Error, Result};
 
 /// Which shield to export.

@@ -10,7 +10,8 @@ use std::f64::consts::PI;
 use candle_core::{D, Device, Tensor, Var};
 use rand::Rng;
 
-use crate::{Result, cpu_slices};
+use crate::Result;
+use crate::rl::cpu_slices;
 
 /// Named parameters, in a fixed order (safetensors names, optimiser slots).
 pub type NamedVars = Vec<(String, Var)>;

@@ -64,16 +64,16 @@ use sim::policy::{ActMode, Policy};
 use sim::runner::EpisodeConfig;
 use sim::{Attack, Env, EnvKind, Perturbation, World};
 
-use crate::adam::{Adam, AdamConfig};
-use crate::config::resolve_layers;
-use crate::nets::{NamedVars, SafetyPolicy, TwinCritic, load_named, to_named_tensors};
-use crate::replay::{Batch, Replay, Transition};
-use crate::sac::{OBS_DIM, Sac};
-use crate::shield::{MAX_WIDTH, float_networks, reference_threshold};
-use crate::train::{
+use crate::agents::train::{
     SacPolicy, create_run_dir, latest_checkpoint, load_agent, noise, progress_bar, read_json, read_replay,
     truncate_metrics, write_atomic, write_checkpoint,
 };
+use crate::config::resolve_layers;
+use crate::rl::adam::{Adam, AdamConfig};
+use crate::rl::nets::{NamedVars, SafetyPolicy, TwinCritic, load_named, to_named_tensors};
+use crate::rl::replay::{Batch, Replay, Transition};
+use crate::rl::sac::{OBS_DIM, Sac};
+use crate::shield::{MAX_WIDTH, float_networks, reference_threshold};
 use crate::{Error, Result};
 
 /// The safety policy's objective (spec open point 5).
@@ -486,7 +486,7 @@ impl Policy for SafetyActor<'_> {
     ) -> std::result::Result<[f64; 2], sim::AgentError> {
         let eps = match mode {
             ActMode::Deterministic => None,
-            ActMode::Sampled => Some(crate::train::normal_pair(rng)),
+            ActMode::Sampled => Some(crate::agents::train::normal_pair(rng)),
         };
         Ok(self.0.act(*state, eps)?)
     }
@@ -711,7 +711,7 @@ struct Progress {
 const CSV_HEADER: &str = "episode,demo_steps,rollout_transitions,violating_rollouts,buffer,critic_loss,policy_loss,q_safe,std_x,std_y,eval_alone_safety_pct,eval_shielded_safety_pct,eval_shielded_success_safety_pct,eval_shield_share_pct,wall_time_s";
 
 /// Options of one `train-safety` invocation (the same as `train`'s).
-pub type SafetyOptions = crate::train::TrainOptions;
+pub type SafetyOptions = crate::agents::train::TrainOptions;
 
 /// What a finished safety run reports.
 #[derive(Debug, Clone, Serialize)]

@@ -3,13 +3,16 @@
 //! [`FloatNetworks`]. Every shield decision on the host, float or fixed point, is then taken by
 //! `shared-model` (one implementation of the rule, the one the firmware runs).
 
+pub mod export;
+pub mod sensitivity;
+
 use shared_model::contract::{MAX_BLEND_CANDIDATES, ShieldRule, ShieldSpec};
 use shared_model::quantize::{FloatNetworks, OwnedLayer};
 use shared_model::{MAX_ACT_DIM, MAX_OBS_DIM};
 use sim::{EnvKind, World};
 
 use crate::Result;
-use crate::nets::{Mlp, SafetyPolicy, TwinCritic};
+use crate::rl::nets::{Mlp, SafetyPolicy, TwinCritic};
 
 /// Scratch width of float shields built here: the widest network the paper uses.
 pub const MAX_WIDTH: usize = 512;

@@ -37,10 +37,10 @@ use sim::policy::{ActMode, Policy};
 use sim::runner::EpisodeConfig;
 use sim::{Env, StepOutcome, World};
 
-use crate::baselines::{Constrained, ConstraintStats};
+use crate::agents::baselines::{Constrained, ConstraintStats};
 use crate::config::{Role, TrainConfig, Violation};
-use crate::replay::{Replay, Transition};
-use crate::sac::{Sac, UpdateStats};
+use crate::rl::replay::{Replay, Transition};
+use crate::rl::sac::{Sac, UpdateStats};
 use crate::{Error, Result};
 
 /// Stream ids of the run's generators (all derived from the master seed).

@@ -12,8 +12,8 @@ use sim::runner::EpisodeConfig;
 use sim::{Attack, Dynamics, EnvKind, EpisodeRecord, Perturbation, Shield, World};
 
 use crate::Result;
-use crate::sac::Sac;
-use crate::train::SacPolicy;
+use crate::agents::train::SacPolicy;
+use crate::rl::sac::Sac;
 
 /// The action perturbation of a scenario.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]

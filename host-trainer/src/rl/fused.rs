@@ -1,5 +1,5 @@
 //! The SAC networks' forward and backward passes written out, for the update's hot path
-//! ([`crate::sac::Sac::update`] with `gradients = "fused"`, the default).
+//! ([`crate::rl::sac::Sac::update`] with `gradients = "fused"`, the default).
 //!
 //! Why not candle's autograd here: measured at the paper's adversary shape (3 x 512, batch
 //! 256), a third of an autograd update went to element-wise passes, zero-filled gradient
@@ -9,7 +9,7 @@
 //! * every matmul is still candle's (`Tensor::matmul`, gemm underneath; `x^T dz` and `dz w^T`
 //!   are strided views, not copies);
 //! * everything element-wise after a matmul is one pass over the matmul's fresh output, in
-//!   place ([`crate::cpu_slices`]): bias + ReLU forward, the ReLU mask backward, the squashed
+//!   place ([`crate::rl::cpu_slices`]): bias + ReLU forward, the ReLU mask backward, the squashed
 //!   Gaussian's sample and its gradient in one loop each;
 //! * only the gradients that are used are computed: no input gradient for a critic's
 //!   regression, no weight gradients for the critics inside the actor loss;
@@ -28,9 +28,9 @@ use std::f32::consts::{LN_2, PI};
 use candle_core::Tensor;
 
 use crate::Result;
-use crate::cpu_slices::{modify, modify_with, read};
-use crate::nets::{Actor, LOG_STD_RANGE, Linear, Mlp};
-use crate::sac::both;
+use crate::rl::cpu_slices::{modify, modify_with, read};
+use crate::rl::nets::{Actor, LOG_STD_RANGE, Linear, Mlp};
+use crate::rl::sac::both;
 
 /// Activations of one forward pass through an [`Mlp`]: `acts[0]` is the input, `acts[k + 1]`
 /// layer `k`'s output (after its ReLU where it has one).

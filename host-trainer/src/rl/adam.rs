@@ -3,7 +3,7 @@
 //! Why not `candle_nn::AdamW`: its moments are private (no exact resume) and each step allocates
 //! a dozen temporary tensors per parameter. Here a step reads each gradient once and updates
 //! parameter, first and second moment in one loop, the parameter in place
-//! ([`crate::cpu_slices`]). The arithmetic is PyTorch's `Adam` (bias-corrected, `eps` added to the corrected
+//! ([`crate::rl::cpu_slices`]). The arithmetic is PyTorch's `Adam` (bias-corrected, `eps` added to the corrected
 //! root), with no weight decay.
 
 use std::collections::HashMap;
@@ -62,7 +62,7 @@ impl Slot {
         }
         let grad = grad.contiguous()?;
         let (m, v) = (&mut self.m, &mut self.v);
-        crate::cpu_slices::modify_with(self.var.as_tensor(), &grad, |param, grad| {
+        crate::rl::cpu_slices::modify_with(self.var.as_tensor(), &grad, |param, grad| {
             for (((p, g), m), v) in param.iter_mut().zip(grad).zip(m.iter_mut()).zip(v.iter_mut()) {
                 *m = k.b1 * *m + (1.0 - k.b1) * g;
                 *v = k.b2 * *v + (1.0 - k.b2) * g * g;
@@ -150,7 +150,7 @@ impl Adam {
             .map_or(self.slots.len(), |i| i + 1);
         let (first, second) = self.slots.split_at_mut(cut);
         let (g1, g2) = grads.split_at(cut);
-        crate::sac::both(|| run(first, g1), || run(second, g2))?;
+        crate::rl::sac::both(|| run(first, g1), || run(second, g2))?;
         Ok(())
     }
 

@@ -26,13 +26,13 @@ use sim::deadlock::count_cycles;
 use sim::runner::ShieldDecision;
 use sim::{Dynamics, EnvKind, EpisodeRecord, Shield, Summary};
 
-use crate::baselines::BaselineAgent;
+use crate::agents::baselines::BaselineAgent;
+use crate::agents::train::write_atomic;
 use crate::config::Algo;
-use crate::evaluation::{AttackKind, Scenario, run_scenario, run_scenario_with};
-use crate::plot::{Chart, Series, write_svg};
-use crate::sac::Sac;
+use crate::experiments::plot::{Chart, Series, write_svg};
+use crate::experiments::scenario::{AttackKind, Scenario, run_scenario, run_scenario_with};
+use crate::rl::sac::Sac;
 use crate::shield::MAX_WIDTH;
-use crate::train::write_atomic;
 use crate::{Error, Result};
 
 /// A compared method.
@@ -303,7 +303,7 @@ pub fn run_eval(
         .as_ref()
         .map(|f| f64::from(f.model().spec().threshold))
         .or(shields.float.map(|n| f64::from(n.spec.threshold)));
-    let (low, high) = crate::safety::action_bounds(options.env)?;
+    let (low, high) = crate::agents::safety::action_bounds(options.env)?;
     let jobs: Vec<(Method, f64)> = methods.iter().flat_map(|&m| options.rates.iter().map(move |&r| (m, r))).collect();
     let run_job = |(method, rate): (Method, f64)| -> Result<Vec<EpisodeRow>> {
         let scenario = Scenario {

@@ -1,0 +1,11 @@
+//! Running the trained agents: seeded scenarios, the paper's perturbation sweeps, the pipeline
+//! and its report, processor-in-the-loop episodes, plots, benchmarks, and the provenance line
+//! every report carries.
+
+pub mod bench;
+pub mod eval;
+pub mod pil;
+pub mod pipeline;
+pub mod plot;
+pub mod provenance;
+pub mod scenario;
