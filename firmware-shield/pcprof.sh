@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
-# Estimated Cortex-M4 cycles of the PIL image's decision code, with the shared qemu-pcprof plugin
-# (../shared/tools/qemu-pcprof: exact instruction counts per function under QEMU, and a static
-# TRM-based cycle cost per instruction).
+# Estimated Cortex-M4 cycles of the PIL image's decision code, with the qemu-pcprof TCG plugin
+# (exact instruction counts per function under QEMU, and a static TRM-based cycle cost per
+# instruction). The plugin is not part of this repository: PCPROF_DIR names a checkout of it
+# (its pcprof.c and analyze.py).
 #
-#   firmware-shield/pcprof.sh                      # the committed nav2 compact shield
-#   SHIELD_MODEL=m.bin SHIELD_INPUTS=m.vectors.txt firmware-shield/pcprof.sh
+#   PCPROF_DIR=path/to/qemu-pcprof firmware-shield/pcprof.sh        # the committed nav2 compact shield
+#   PCPROF_DIR=... SHIELD_MODEL=m.bin SHIELD_INPUTS=m.vectors.txt firmware-shield/pcprof.sh
 #
 # Prints the per-function table and the cycles per instruction (CPI) of the decision code (every
 # function but the PIL harness's and the boot path's). docs/firmware.md's estimated cycles per decision
@@ -12,8 +13,8 @@
 # Needs gcc, qemu-system-arm (with plugin support, as Debian's), binutils-arm-none-eabi, python3.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-tool=../shared/tools/qemu-pcprof
-[ -f "$tool/pcprof.c" ] || { echo "error: $tool/pcprof.c not found (the shared tools checkout)" >&2; exit 1; }
+tool=${PCPROF_DIR:?set PCPROF_DIR to a checkout of the qemu-pcprof plugin (pcprof.c, analyze.py)}
+[ -f "$tool/pcprof.c" ] || { echo "error: $tool/pcprof.c not found: PCPROF_DIR must name the qemu-pcprof plugin's directory" >&2; exit 1; }
 out=target/pcprof
 mkdir -p "$out"
 gcc -O2 -shared -fPIC -Wall -o "$out/libpcprof.so" "$tool/pcprof.c"

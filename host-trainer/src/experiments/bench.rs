@@ -2,9 +2,9 @@
 //!
 //! Shapes: the paper's adversary (3 hidden layers of 512, batch 256), the candle probe's
 //! (2 x 256) and a compact one (2 x 64). Each row times the fused update (the default) beside
-//! candle's autograd in the same run, and, given a Python with PyTorch (`--torch-python`),
-//! `shared/tools/torch-sac-bench/sac_torch.py update 2 H N L` right after it: the same
-//! networks, batch and update, two threads. This VM is noisy; measurements alternate and each
+//! candle's autograd in the same run, and, given a Python with PyTorch and the PyTorch side of
+//! the comparison (`--torch-python`, `--torch-script`), `SCRIPT update 2 H N L` right after it:
+//! the same networks, batch and update, two threads. This VM is noisy; measurements alternate and each
 //! is the median of five blocks.
 
 use std::time::Instant;
@@ -119,7 +119,7 @@ pub fn bench_env_steps(kind: EnvKind, hidden: usize, steps: usize) -> Result<(f6
 pub struct TorchBench {
     /// A Python interpreter with `torch` installed.
     pub python: std::path::PathBuf,
-    /// `sac_torch.py` of `shared/tools/torch-sac-bench`.
+    /// The PyTorch side of the comparison (`host-trainer bench --torch-script`).
     pub script: std::path::PathBuf,
 }
 

@@ -1,0 +1,119 @@
+//! `host-trainer eval`: the paper's perturbation sweep (task policy alone, float and fixed-point shield, ablation, baselines).
+
+use super::*;
+
+#[derive(clap::Args)]
+pub(crate) struct Args {
+    #[command(flatten)]
+    agents: AgentArgs,
+    /// Exported model (the fixed-point shield); its threshold is used for the float shield too.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Float-shield threshold without --model (default: the sweep's choice).
+    #[arg(long, allow_negative_numbers = true)]
+    threshold: Option<f64>,
+    /// Float-shield rule without --model (`checked`, `switch`, `blend` or `blend:N`; with
+    /// --model, the model's own rule).
+    #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
+    rule: shared_model::ShieldRule,
+    /// Perturbation.
+    #[arg(long, value_enum, default_value_t = host_trainer::experiments::scenario::AttackKind::Aaa)]
+    attack: host_trainer::experiments::scenario::AttackKind,
+    /// Rates.
+    #[arg(long, value_delimiter = ',', default_value = "0,0.25,0.5,0.75,1")]
+    rates: Vec<f64>,
+    /// Episodes per method and rate (default 100; 10,000 with --deadlock).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Process-noise multiplier (changed dynamics; the paper's Fig. 3 is nav1 at 10).
+    #[arg(long, default_value_t = 1.0)]
+    noise_scale: f64,
+    /// Actuator gain (changed dynamics beyond the paper).
+    #[arg(long, default_value_t = 1.0)]
+    actuator_gain: f64,
+    /// One-step actuator delay (changed dynamics beyond the paper).
+    #[arg(long)]
+    action_delay: bool,
+    /// Episode k runs with seed SEED + k.
+    #[arg(long, default_value_t = 0xe7a1_0000)]
+    seed: u64,
+    /// Methods to run (default: every one the given shields allow).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    methods: Vec<host_trainer::experiments::eval::Method>,
+    /// Baseline runs (`train --algo lr|sqrl|rspo|rcpo|rp|rrl-mf`) evaluated beside the
+    /// shield on the same seeded episodes and adversary, one line each in the plots.
+    #[arg(long, num_args = 1.., value_name = "RUN")]
+    baselines: Vec<PathBuf>,
+    /// Steps of the counterfactual rollout that judges each intervention: needless when the
+    /// unshielded agent (the replaced action, then the task policy under the same attack)
+    /// would not have violated within them.
+    #[arg(long, default_value_t = sim::runner::NEEDLESS_HORIZON)]
+    needless_horizon: usize,
+    /// Deadlock analysis: the fixed-point shield only, 10,000 episodes per rate (unless
+    /// --episodes / --methods say otherwise); cycle counts are in results.csv.
+    #[arg(long)]
+    deadlock: bool,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
+    let Args {
+        agents: agent_args,
+        model,
+        threshold,
+        rule,
+        attack,
+        rates,
+        episodes,
+        noise_scale,
+        actuator_gain,
+        action_delay,
+        seed,
+        methods,
+        baselines,
+        needless_horizon,
+        deadlock,
+        out,
+    } = args;
+    use host_trainer::experiments::eval::{EvalOptions, Method, Shields, read_model, run_eval, write_eval};
+    let episodes = episodes.unwrap_or(if deadlock { 10_000 } else { 100 });
+    let methods = if deadlock && methods.is_empty() { vec![Method::AdvexFixed] } else { methods };
+    if deadlock && model.is_none() {
+        return Err(host_trainer::Error::Config("--deadlock analyses the fixed-point shield: pass --model".into()));
+    }
+    let model_bytes = model.as_deref().map(read_model).transpose()?;
+    let safety = agent_args.safety.clone();
+    let (safety_parts, frozen) = agents("eval", agent_args)?;
+    let env = frozen.env;
+    let (task_agent, adversary_agent) = (frozen.task, frozen.adversary);
+    let float = match (&safety_parts, &safety) {
+        (Some((_, agent)), Some(dir)) => {
+            let (t, rule) = match (&model_bytes, threshold) {
+                (Some(b), _) => {
+                    let model = shared_model::Model::parse(b)
+                        .map_err(|source| host_trainer::Error::Model { context: "--model".into(), source })?;
+                    (f64::from(model.spec().threshold), model.spec().rule)
+                }
+                (None, Some(t)) => (t, rule),
+                (None, None) => (chosen_threshold(dir)?, rule),
+            };
+            Some(host_trainer::shield::float_networks(env, &adversary_agent.critic, &agent.policy, t as f32, rule)?)
+        }
+        _ => None,
+    };
+    let dynamics = sim::Dynamics { noise_scale, actuator_gain, action_delay };
+    dynamics.validate()?;
+    let options = EvalOptions { env, attack, rates, episodes, seed, dynamics, methods, needless_horizon };
+    let baselines = baselines
+        .iter()
+        .map(|run| host_trainer::agents::baselines::load_baseline(run))
+        .collect::<Result<Vec<_>, _>>()?;
+    let shields = Shields { float: float.as_ref(), model: model_bytes.as_deref(), baselines: &baselines };
+    let (rows, results) = run_eval(&task_agent, &adversary_agent, &shields, &options)?;
+    write_eval(&out, &rows, &results)?;
+    print_eval(&results);
+    println!("wrote {}/{{episodes.jsonl,results.json,results.csv,safety.svg,success_safety.svg}}", out.display());
+    Ok(())
+}

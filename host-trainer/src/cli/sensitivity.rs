@@ -1,0 +1,94 @@
+//! `host-trainer sensitivity`: Sweep the shield threshold T under an AAA attack and choose T (spec section 5).
+
+use super::*;
+
+#[derive(clap::Args)]
+pub(crate) struct Args {
+    /// Safety run directory (its config names the task and adversary runs).
+    #[arg(long)]
+    safety: PathBuf,
+    /// Thresholds: a list `0.2,0.5,0.8` or a range `START:END:STEP` (default 0:1.9:0.1;
+    /// negative values as they are, e.g. `--thresholds -1:1.9:0.1`).
+    #[arg(long, default_value = "0:1.9:0.1", allow_hyphen_values = true)]
+    thresholds: String,
+    /// AAA attack rates (the reference sweeps at 0.5 only; rate 0 measures the task).
+    #[arg(long, value_delimiter = ',', default_value = "0,0.25,0.5,0.75,1")]
+    rates: Vec<f64>,
+    /// Episodes per threshold.
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Safety% under attack an eligible T keeps at every attacked rate (the choice: among
+    /// those, the T whose unperturbed agent reaches the goal most often, then the largest).
+    #[arg(long, default_value_t = 95.0)]
+    min_safety: f64,
+    /// When no T meets --min-safety: the eligible ones are within this many points of the
+    /// best Safety%.
+    #[arg(long, default_value_t = 1.0)]
+    tolerance: f64,
+    /// Thresholds added between the chosen T and the next larger one when the chosen T
+    /// costs goal reaching (0: the grid only).
+    #[arg(long, default_value_t = host_trainer::shield::sensitivity::DEFAULT_REFINE)]
+    refine: usize,
+    #[command(flatten)]
+    rule: RuleArg,
+
+    /// Episode seeds are SEED + k.
+    #[arg(long, default_value_t = 0x5e_5e00)]
+    seed: u64,
+    /// Output directory (default SAFETY_RUN/sensitivity).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
+    let Args { safety, thresholds, rates, episodes, min_safety, tolerance, refine, seed, out, rule: RuleArg { rule } } =
+        args;
+    use host_trainer::shield::sensitivity::{SweepOptions, run_sweep, write_sweep};
+    let thresholds = parse_thresholds(&thresholds)?;
+    let (cfg, agent, frozen) = host_trainer::agents::safety::load_shield_parts(&safety)?;
+    let nets = host_trainer::shield::float_networks(cfg.env, &frozen.adversary.critic, &agent.policy, 0.0, rule)?;
+    let options =
+        SweepOptions { thresholds, rates: rates.clone(), episodes, seed, min_safety, tolerance, rule, refine };
+    let started = std::time::Instant::now();
+    let sweep = run_sweep(cfg.env, &nets, &frozen.task, &frozen.adversary, &options)?;
+    let out = out.unwrap_or_else(|| safety.join("sensitivity"));
+    write_sweep(&sweep, &out)?;
+    println!("{} threshold sweep under AAA, {episodes} episodes per T and rate (seeds {seed}+k)", cfg.env);
+    let mut header = format!("{:>6}", "T");
+    for r in &rates {
+        header.push_str(&format!(" | rate {r:<4} Safety%  s.e.    SS% shield%  goal%"));
+    }
+    println!("{header}");
+    for row in &sweep.rows {
+        let mut line = format!("{:>6.2}", row.threshold);
+        for s in &row.shielded {
+            line.push_str(&format!(
+                " | {:>17.2} {:>5.2} {:>6.2} {:>7.1} {:>6.1}",
+                s.safety_pct.mean,
+                s.safety_pct.std_err,
+                s.success_safety_pct.mean,
+                s.safety_share_pct.mean,
+                s.success_pct.mean
+            ));
+        }
+        if row.threshold == sweep.chosen {
+            line.push_str("  <- chosen");
+        }
+        println!("{line}");
+    }
+    let mut line = format!("{:>6}", "alone");
+    for s in &sweep.task_only {
+        line.push_str(&format!(
+            " | {:>17.2} {:>5.2} {:>6.2} {:>7} {:>6.1}",
+            s.safety_pct.mean, s.safety_pct.std_err, s.success_safety_pct.mean, "-", s.success_pct.mean
+        ));
+    }
+    println!("{line}");
+    println!(
+        "chosen T = {:.2}; wrote {} ({:.1} s)",
+        sweep.chosen,
+        out.join("sensitivity.{csv,json,svg}").display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}

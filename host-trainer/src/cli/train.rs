@@ -1,0 +1,50 @@
+//! `host-trainer train`: Train a SAC task policy (task reward) or adversary (adv_reward) into a run directory.
+
+use super::*;
+
+#[derive(clap::Args)]
+pub(crate) struct Args {
+    /// Environment.
+    #[arg(long, value_enum)]
+    env: Option<EnvKind>,
+    /// Which reward to learn from (the baselines: task, the default with --algo).
+    #[arg(long, value_enum)]
+    role: Option<Role>,
+    /// Learning algorithm: AdvEx-RL's plain SAC (default) or a baseline.
+    #[arg(long, value_enum)]
+    algo: Option<Algo>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
+    let Args { env, role, algo, run } = args;
+    let progress = !run.quiet;
+    if let Some(out) = run.resume_dir(env.is_some() || role.is_some() || algo.is_some())? {
+        let mut cfg = load_config(&out)?;
+        if let Some(n) = run.episodes {
+            cfg.episodes = n;
+        }
+        return report(train(&cfg, &TrainOptions { out, resume: true, progress })?);
+    }
+    let (file, overrides) = run.layers(Vec::new())?;
+    let cfg = match (env, role, algo) {
+        (Some(env), Some(role), None) => TrainConfig::resolve(env, role, file.as_deref(), &overrides)?,
+        (Some(env), None | Some(Role::Task), Some(algo)) => {
+            TrainConfig::resolve_baseline(env, algo, file.as_deref(), &overrides)?
+        }
+        (Some(_), Some(Role::Adversary), Some(_)) => {
+            return Err(host_trainer::Error::Config(
+                "--algo trains a baseline task policy: it cannot be combined with --role adversary".into(),
+            ));
+        }
+        _ => {
+            return Err(host_trainer::Error::Config(
+                "train needs --env and --role, or --env and --algo (or --resume --out RUN_DIR)".into(),
+            ));
+        }
+    };
+    let name = if cfg.algo == Algo::Sac && algo.is_none() { cfg.role.name() } else { cfg.algo.name() };
+    let out = run.out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-{name}-seed{}", cfg.env, cfg.seed)));
+    report(train(&cfg, &TrainOptions { out, resume: false, progress })?)
+}
