@@ -62,7 +62,7 @@ pub mod shield;
 /// the larger ones are mmapped and unmapped each time, and the heap is trimmed eagerly, so every
 /// update faults in (and the kernel zeroes) hundreds of megabytes: the candle probe counted ~860k
 /// minor faults per 200 updates. Measured here, this does as well as mimalloc with eager commit.
-/// Called once by [`agents::train::train`] and by the binary; harmless to call again. glibc only:
+/// Called once by [`agents::train::train_with`] and by the binary; harmless to call again. glibc only:
 /// elsewhere (musl, macOS, Windows) it does nothing.
 pub fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]

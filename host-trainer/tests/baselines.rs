@@ -6,7 +6,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use host_trainer::agents::baselines::load_baseline;
-use host_trainer::agents::train::train;
+use host_trainer::agents::train_run;
 use host_trainer::config::{Algo, TrainConfig};
 use host_trainer::experiments::eval::{EvalOptions, Method, Shields, run_eval};
 use host_trainer::experiments::scenario::AttackKind;
@@ -35,15 +35,15 @@ fn every_baseline_resumes_to_the_same_run() {
     for algo in [Algo::Lr, Algo::Sqrl, Algo::Rspo, Algo::Rcpo, Algo::Rp, Algo::RrlMf] {
         let full = small(EnvKind::Nav2, algo, 12);
         let a = tmp.path().join(format!("{}-full", algo.name()));
-        train(&full, &opts(&a, false)).unwrap();
+        train_run(&full, &opts(&a, false)).unwrap();
         // "Killed" after episode 7 of the same run: the newest checkpoint is after episode 5,
         // metrics.csv runs further; everything after the checkpoint is redone on resume.
         let b = tmp.path().join(format!("{}-cut", algo.name()));
-        train(&full, &opts(&b, false)).unwrap();
+        train_run(&full, &opts(&b, false)).unwrap();
         for later in ["ep-0000010", "ep-0000012"] {
             fs::remove_dir_all(b.join("checkpoints").join(later)).unwrap();
         }
-        train(&full, &opts(&b, true)).unwrap();
+        train_run(&full, &opts(&b, true)).unwrap();
         assert_eq!(metrics(&a), metrics(&b), "{} resumed differently", algo.name());
     }
 }
@@ -55,17 +55,17 @@ fn the_mechanisms_show_in_the_metrics() {
     let dir = tmp.path().join("rspo");
     let mut config = small(EnvKind::Nav2, Algo::Rspo, 10);
     config.safe.nu = 100.0;
-    train(&config, &opts(&dir, false)).unwrap();
+    train_run(&config, &opts(&dir, false)).unwrap();
     let nu: Vec<f64> = column(&dir, "multiplier").iter().filter_map(|v| v.parse().ok()).collect();
     assert!(!nu.is_empty() && nu.windows(2).all(|w| w[1] < w[0]), "{nu:?}");
     assert!(nu.last().unwrap() <= &20.0, "{nu:?}");
     // RP has no safety critic and no multiplier; RRL-MF reports its recovery steps.
     let dir = tmp.path().join("rp");
-    train(&small(EnvKind::Nav2, Algo::Rp, 4), &opts(&dir, false)).unwrap();
+    train_run(&small(EnvKind::Nav2, Algo::Rp, 4), &opts(&dir, false)).unwrap();
     assert!(column(&dir, "risk_loss").iter().all(String::is_empty));
     assert!(column(&dir, "multiplier").iter().all(String::is_empty));
     let dir = tmp.path().join("rrl");
-    train(&small(EnvKind::Nav2, Algo::RrlMf, 6), &opts(&dir, false)).unwrap();
+    train_run(&small(EnvKind::Nav2, Algo::RrlMf, 6), &opts(&dir, false)).unwrap();
     assert!(column(&dir, "recovered_steps").iter().all(|v| v.parse::<usize>().is_ok()));
     assert!(column(&dir, "risk_loss").iter().any(|v| v.parse::<f64>().is_ok()));
 }
@@ -77,7 +77,7 @@ fn baselines_are_evaluated_beside_the_task_policy_on_the_same_episodes() {
     let mut runs = Vec::new();
     for algo in [Algo::Lr, Algo::RrlMf, Algo::Sqrl] {
         let dir = tmp.path().join(algo.name());
-        train(&small(EnvKind::Nav1, algo, 6), &opts(&dir, false)).unwrap();
+        train_run(&small(EnvKind::Nav1, algo, 6), &opts(&dir, false)).unwrap();
         runs.push(load_baseline(&dir).unwrap());
         methods.push(Method::of(algo).unwrap());
     }
@@ -90,9 +90,9 @@ fn baselines_are_evaluated_beside_the_task_policy_on_the_same_episodes() {
         episodes: 3,
         ..TrainConfig::defaults(EnvKind::Nav1, host_trainer::config::Role::Task)
     };
-    train(&sac, &opts(&task, false)).unwrap();
+    train_run(&sac, &opts(&task, false)).unwrap();
     let adversary = TrainConfig { role: host_trainer::config::Role::Adversary, ..sac.clone() };
-    train(&adversary, &opts(&adv, false)).unwrap();
+    train_run(&adversary, &opts(&adv, false)).unwrap();
     let task = Arc::new(host_trainer::agents::train::load_best(&task).unwrap().1);
     let adv = Arc::new(host_trainer::agents::train::load_best(&adv).unwrap().1);
     let options = EvalOptions {

@@ -5,7 +5,8 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use host_trainer::agents::safety::{SafetyConfig, SafetyOptions, load_shield_parts, train_safety};
-use host_trainer::agents::train::{TrainOptions, train};
+use host_trainer::agents::train::TrainOptions;
+use host_trainer::agents::train_run;
 use host_trainer::config::{Role, TrainConfig};
 use host_trainer::shield::export::{ExportOptions, Size, export, write_export};
 use host_trainer::shield::float_networks;
@@ -22,7 +23,7 @@ fn agents(root: &Path, env: EnvKind) -> (PathBuf, PathBuf) {
         let overrides: Vec<String> = TINY.iter().map(|s| s.to_string()).chain(["episodes=12".into()]).collect();
         let cfg = TrainConfig::resolve(env, role, None, &overrides).unwrap();
         let out = root.join(role.name());
-        train(&cfg, &TrainOptions { out: out.clone(), resume: false, progress: false }).unwrap();
+        train_run(&cfg, &TrainOptions { out: out.clone(), resume: false, progress: false }).unwrap();
         dirs.push(out);
     }
     (dirs[0].clone(), dirs[1].clone())

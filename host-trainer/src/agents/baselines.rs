@@ -52,7 +52,7 @@ use rand_distr::{Distribution, StandardNormal};
 use sim::maze::{Difficulty, Maze};
 use sim::{Env, EnvKind, World};
 
-use crate::agents::train::normal_pair;
+use crate::agents::train::{Choice, ConstraintStats, Extension, normal_pair};
 use crate::config::{Algo, SafeConfig, TrainConfig};
 use crate::rl::adam::{Adam, AdamConfig};
 use crate::rl::nets::{Actor, NamedVars, TwinCritic, load_named, to_named_tensors};
@@ -369,16 +369,6 @@ fn recovery_action(r: &Recovery, state: [f64; 2], rng: &mut dyn RngCore) -> Resu
     Ok([f64::from(a[0]), f64::from(a[1])])
 }
 
-/// What one step's action choice produced.
-pub struct Choice {
-    /// Executed by the plant (and stored in the safe replay).
-    pub executed: [f64; 2],
-    /// Stored in the task replay (the task's proposal when RRL-MF recovered).
-    pub stored: [f64; 2],
-    /// Whether the recovery policy acted.
-    pub recovered: bool,
-}
-
 /// A baseline's state beyond the SAC agent: `Q_risk`, the recovery policy, the multipliers and
 /// the safe replay. Built only for `algo != sac`.
 pub struct Constrained {
@@ -394,15 +384,6 @@ pub struct Constrained {
     scheduled_nu: f64,
     /// Offline and online constraint transitions.
     pub safe_replay: Replay,
-}
-
-/// Losses of the constrained part of one update, for `metrics.csv`.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct ConstraintStats {
-    /// `Q_risk`'s loss.
-    pub risk_loss: f32,
-    /// The multiplier after the update: `nu` (LR, SQRL, RSPO), `lambda` (RCPO); none otherwise.
-    pub multiplier: Option<f64>,
 }
 
 impl Constrained {
@@ -622,6 +603,60 @@ impl Constrained {
         self.scheduled_nu = strip.get("scheduled_nu").ok_or_else(|| missing("safe.scheduled_nu"))?.to_vec1::<f64>()?[0];
         Ok(())
     }
+}
+
+/// The training loop's view of a baseline: every hook is the inherent method of the same name.
+impl Extension for Constrained {
+    fn load_state(&mut self, state: &HashMap<String, Tensor>) -> Result<()> {
+        Constrained::load_state(self, state, false)
+    }
+
+    fn pretrain(
+        &mut self,
+        env: EnvKind,
+        agent: &Sac,
+        data: &mut ChaCha8Rng,
+        noise: &mut ChaCha8Rng,
+        batch: usize,
+    ) -> Result<()> {
+        Constrained::pretrain(self, env, agent, data, noise, batch)
+    }
+
+    fn act(&self, agent: &Sac, state: [f64; 2], explore: &mut ChaCha8Rng) -> Result<Choice> {
+        Constrained::act(self, agent, state, explore)
+    }
+
+    fn shape_reward(&self, reward: f64, constraint: bool) -> f64 {
+        Constrained::shape_reward(self, reward, constraint)
+    }
+
+    fn observe(&mut self, state: [f64; 2], executed: [f64; 2], constraint: bool, next: [f64; 2]) {
+        Constrained::observe(self, state, executed, constraint, next);
+    }
+
+    fn update(
+        &mut self,
+        agent: &mut Sac,
+        batches: [&Batch; 2],
+        eps: [&Tensor; 2],
+        replay_rng: &mut ChaCha8Rng,
+        noise: &mut ChaCha8Rng,
+    ) -> Result<(UpdateStats, ConstraintStats)> {
+        Constrained::update(self, agent, batches[0], batches[1], eps[0], eps[1], replay_rng, noise)
+    }
+
+    fn end_episode(&mut self, episode: usize) {
+        Constrained::end_episode(self, episode);
+    }
+
+    fn state(&self) -> Result<HashMap<String, Tensor>> {
+        Constrained::state(self)
+    }
+}
+
+/// The extension `config` trains with: a baseline, or none for plain SAC.
+pub fn extension(config: &TrainConfig, rng: &mut ChaCha8Rng) -> Result<Option<Box<dyn Extension>>> {
+    Ok(Constrained::new(config, rng)?.map(|c| Box::new(c) as Box<dyn Extension>))
 }
 
 /// The risk threshold of the reference's evaluation for every environment (spec §9:

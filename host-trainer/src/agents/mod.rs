@@ -5,3 +5,12 @@
 pub mod baselines;
 pub mod safety;
 pub mod train;
+
+use crate::Result;
+use crate::config::TrainConfig;
+
+/// Train `config`'s agent into a run directory: plain SAC (the task policy or the adversary), or
+/// a baseline plugged into the same loop ([`train::Extension`]).
+pub fn train_run(config: &TrainConfig, options: &train::TrainOptions) -> Result<train::TrainSummary> {
+    train::train_with(config, options, |rng| baselines::extension(config, rng))
+}

@@ -23,6 +23,7 @@
 //! evaluation on a separate environment instance, over fixed starts, scores the policy; the best
 //! score (`>=`, as the reference) is kept.
 
+use std::collections::HashMap;
 use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -35,13 +36,66 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 use sim::policy::{ActMode, Policy};
 use sim::runner::EpisodeConfig;
-use sim::{Env, StepOutcome, World};
+use sim::{Env, EnvKind, StepOutcome, World};
 
-use crate::agents::baselines::{Constrained, ConstraintStats};
 use crate::config::{Role, TrainConfig, Violation};
-use crate::rl::replay::{Replay, Transition};
+use crate::rl::replay::{Batch, Replay, Transition};
 use crate::rl::sac::{Sac, UpdateStats};
 use crate::{Error, Result};
+
+/// What one step's action choice produced.
+pub struct Choice {
+    /// Executed by the plant (and stored in the safe replay).
+    pub executed: [f64; 2],
+    /// Stored in the task replay (the task's proposal when RRL-MF recovered).
+    pub stored: [f64; 2],
+    /// Whether the recovery policy acted.
+    pub recovered: bool,
+}
+
+/// Losses of the constrained part of one update, for `metrics.csv`.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ConstraintStats {
+    /// `Q_risk`'s loss.
+    pub risk_loss: f32,
+    /// The multiplier after the update: `nu` (LR, SQRL, RSPO), `lambda` (RCPO); none otherwise.
+    pub multiplier: Option<f64>,
+}
+
+/// What a training run adds to plain SAC: the paper's constrained baselines plug in here
+/// (`agents::baselines`), so this loop knows none of them.
+pub trait Extension {
+    /// Restore the extension's part of a checkpoint.
+    fn load_state(&mut self, state: &HashMap<String, Tensor>) -> Result<()>;
+    /// Before the first episode of a fresh run (offline data, pre-training).
+    fn pretrain(
+        &mut self,
+        env: EnvKind,
+        agent: &Sac,
+        data: &mut ChaCha8Rng,
+        noise: &mut ChaCha8Rng,
+        batch: usize,
+    ) -> Result<()>;
+    /// The executed and the stored action for `state`, exploring with standard-normal draws.
+    fn act(&self, agent: &Sac, state: [f64; 2], explore: &mut ChaCha8Rng) -> Result<Choice>;
+    /// The reward stored for a step.
+    fn shape_reward(&self, reward: f64, constraint: bool) -> f64;
+    /// Every executed transition.
+    fn observe(&mut self, state: [f64; 2], executed: [f64; 2], constraint: bool, next: [f64; 2]);
+    /// One update in place of SAC's: `batches` and `eps` are the critic's and the actor's.
+    fn update(
+        &mut self,
+        agent: &mut Sac,
+        batches: [&Batch; 2],
+        eps: [&Tensor; 2],
+        replay_rng: &mut ChaCha8Rng,
+        noise: &mut ChaCha8Rng,
+    ) -> Result<(UpdateStats, ConstraintStats)>;
+    /// After an episode's updates.
+    fn end_episode(&mut self, episode: usize);
+    /// The extension's part of a checkpoint.
+    fn state(&self) -> Result<HashMap<String, Tensor>>;
+}
 
 /// Stream ids of the run's generators (all derived from the master seed).
 pub(crate) mod stream {
@@ -284,14 +338,19 @@ pub struct TrainSummary {
     pub wall_s: f64,
 }
 
-/// Train a SAC agent into a run directory (fresh, or resumed from its last checkpoint).
-pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummary> {
+/// Train a SAC agent into a run directory (fresh, or resumed from its last checkpoint), with the
+/// [`Extension`] that `extension` builds from its generator (`None`: plain SAC).
+pub fn train_with(
+    config: &TrainConfig,
+    options: &TrainOptions,
+    extension: impl FnOnce(&mut ChaCha8Rng) -> Result<Option<Box<dyn Extension>>>,
+) -> Result<TrainSummary> {
     crate::keep_freed_memory();
     let out = &options.out;
     let started = Instant::now();
     let device = Device::Cpu;
     let mut agent = Sac::new(config, &mut rng(config.seed, stream::INIT))?;
-    let mut constrained = Constrained::new(config, &mut rng(config.seed, stream::SAFE_INIT))?;
+    let mut constrained = extension(&mut rng(config.seed, stream::SAFE_INIT))?;
     let mut replay = Replay::new(config.replay_capacity);
     let mut explore = rng(config.seed, stream::EXPLORE);
     let mut update_noise = rng(config.seed, stream::UPDATE_NOISE);
@@ -309,7 +368,7 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
         let state = candle_core::safetensors::load(checkpoint.join("state.safetensors"), &device)?;
         agent.load_state(&state)?;
         if let Some(c) = constrained.as_mut() {
-            c.load_state(&state, false)?;
+            c.load_state(&state)?;
         }
         replay = read_replay(&checkpoint, config.replay_capacity, progress.replay_next, progress.replay_len)?;
         explore = progress.explore.restore(config.seed)?;
@@ -390,7 +449,7 @@ pub fn train(config: &TrainConfig, options: &TrainOptions) -> Result<TrainSummar
                     None => row.stats = agent.update(&b1, &b2, &e1, &e2)?,
                     Some(c) => {
                         let (stats, cs) =
-                            c.update(&mut agent, &b1, &b2, &e1, &e2, &mut replay_rng, &mut update_noise)?;
+                            c.update(&mut agent, [&b1, &b2], [&e1, &e2], &mut replay_rng, &mut update_noise)?;
                         row.stats = stats;
                         row.constraint = Some(cs);
                     }

@@ -15,7 +15,8 @@ mod train_safety;
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
-use host_trainer::agents::train::{TrainOptions, evaluate, load_best, load_config, train};
+use host_trainer::agents::train::{TrainOptions, evaluate, load_best, load_config};
+use host_trainer::agents::train_run;
 use host_trainer::config::{Algo, Role, TrainConfig};
 use sim::EnvKind;
 

@@ -25,7 +25,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         if let Some(n) = run.episodes {
             cfg.episodes = n;
         }
-        return report(train(&cfg, &TrainOptions { out, resume: true, progress })?);
+        return report(train_run(&cfg, &TrainOptions { out, resume: true, progress })?);
     }
     let (file, overrides) = run.layers(Vec::new())?;
     let cfg = match (env, role, algo) {
@@ -46,5 +46,5 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     };
     let name = if cfg.algo == Algo::Sac && algo.is_none() { cfg.role.name() } else { cfg.algo.name() };
     let out = run.out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-{name}-seed{}", cfg.env, cfg.seed)));
-    report(train(&cfg, &TrainOptions { out, resume: false, progress })?)
+    report(train_run(&cfg, &TrainOptions { out, resume: false, progress })?)
 }

@@ -19,7 +19,8 @@ use sim::EnvKind;
 
 use crate::agents::baselines::load_baseline;
 use crate::agents::safety::{SafetyConfig, SafetyOptions, load_shield_parts, train_safety};
-use crate::agents::train::{TrainOptions, load_config, train, write_atomic};
+use crate::agents::train::{TrainOptions, load_config, write_atomic};
+
 use crate::config::{Algo, Gradients, Role, TrainConfig};
 use crate::experiments::eval::{EvalOptions, EvalResults, Method, Shields, run_eval, write_eval};
 use crate::experiments::scenario::AttackKind;
@@ -297,7 +298,7 @@ fn train_run(
     discard_if_unresumable(dir)?;
     if dir.join("config.toml").exists() {
         let cfg = load_config(dir)?;
-        train(&cfg, &TrainOptions { out: dir.to_path_buf(), resume: true, progress: false })?;
+        crate::agents::train_run(&cfg, &TrainOptions { out: dir.to_path_buf(), resume: true, progress: false })?;
         return Ok(());
     }
     let mut overrides = vec![format!("seed={seed}"), format!("gradients={}", gradients.name())];
@@ -306,7 +307,7 @@ fn train_run(
         overrides.push(format!("episodes={n}"));
     }
     let cfg = resolve(&overrides)?;
-    train(&cfg, &TrainOptions { out: dir.to_path_buf(), resume: false, progress: false })?;
+    crate::agents::train_run(&cfg, &TrainOptions { out: dir.to_path_buf(), resume: false, progress: false })?;
     Ok(())
 }
 
