@@ -37,8 +37,8 @@
 //!
 //! * Every random number (initial weights, exploration noise, replay sampling, episode starts)
 //!   comes from seeded ChaCha streams of this crate; candle's own RNG, which cannot be seeded, is
-//!   never used. With one thread (`RAYON_NUM_THREADS=1`, set by the binary) a run is a pure
-//!   function of its configuration.
+//!   never used. A run is a pure function of its configuration, whatever the thread count
+//!   (`--threads`, [`parallel`]; candle's own per-op threads stay off, `RAYON_NUM_THREADS=1`).
 //! * A run directory is always loadable: checkpoints are written to a temporary directory and
 //!   renamed into place.
 //!
@@ -53,6 +53,7 @@
 pub mod agents;
 pub mod config;
 pub mod experiments;
+pub mod parallel;
 pub mod rl;
 pub mod shield;
 

@@ -23,6 +23,11 @@ use sim::EnvKind;
 #[derive(Parser)]
 #[command(name = "host-trainer", version, about = "Train the AdvEx-RL agents: SAC task policy and adversary")]
 pub(crate) struct Cli {
+    /// Worker threads for everything that runs side by side (the update's independent passes,
+    /// evaluation and sweep episodes, the pipeline's concurrent training runs). Results do not
+    /// depend on it. Default: the cores available.
+    #[arg(long, global = true, value_name = "N")]
+    threads: Option<usize>,
     #[command(subcommand)]
     command: Command,
 }
@@ -240,6 +245,7 @@ enum Command {
 }
 
 pub(crate) fn run(cli: Cli) -> Result<(), host_trainer::Error> {
+    host_trainer::parallel::configure(cli.threads.unwrap_or_else(host_trainer::parallel::available_threads))?;
     match cli.command {
         Command::Pipeline(args) => pipeline::run(args),
         Command::Train(args) => train::run(args),

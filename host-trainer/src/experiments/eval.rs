@@ -355,18 +355,7 @@ pub fn run_eval(
         };
         episode_rows(options, method, rate, &records)
     };
-    // Two workers, jobs interleaved; results put back in job order.
-    let (even, odd) = std::thread::scope(|scope| {
-        let handle = scope.spawn(|| jobs.iter().skip(1).step_by(2).map(|&j| run_job(j)).collect::<Result<Vec<_>>>());
-        let even = jobs.iter().step_by(2).map(|&j| run_job(j)).collect::<Result<Vec<_>>>();
-        (even, handle.join())
-    });
-    let (even, odd) = (even?, odd.map_err(|_| Error::Internal("evaluation worker thread panicked".into()))??);
-    let mut per_job: Vec<Vec<EpisodeRow>> = Vec::with_capacity(jobs.len());
-    let (mut e, mut o) = (even.into_iter(), odd.into_iter());
-    for k in 0..jobs.len() {
-        per_job.push(if k % 2 == 0 { e.next() } else { o.next() }.unwrap_or_default());
-    }
+    let per_job: Vec<Vec<EpisodeRow>> = crate::parallel::try_map(&jobs, |&j| run_job(j))?;
     let mut rows: Vec<ResultRow> = jobs
         .iter()
         .zip(&per_job)

@@ -1,6 +1,6 @@
 //! `host-trainer pipeline`: the product's main job, end to end on one environment.
 //!
-//! Per training seed: task policy and adversary (trained side by side, one per core), safety
+//! Per training seed: task policy and adversary (trained side by side), safety
 //! policy, threshold sweep, compact fixed-point export, and the evaluation under AAA and random
 //! perturbation; then `report.md` with the tables and links to the plots. Every stage writes
 //! into `OUT/seed-N/` with the conventions of its own command, and a stage whose output is
@@ -107,8 +107,9 @@ impl Budget {
     ///   episodes of contact left and rated the task policy's path as dangerous as the block (any
     ///   threshold safe under attack stopped the task); with 1600 its shield lets the task
     ///   through at the same threshold as the other seeds.
-    /// * The maze's compact shield distils for 40,000 steps (the export's default) instead of
-    ///   20,000: its sharper critic is harder to fit in 2 x 32 heads.
+    /// * The maze's compact shield distils for 80,000 steps on 10 rollout episodes per attack and
+    ///   rate instead of 20,000 on 5: its sharper critic is harder to fit in 2 x 32 heads (seed
+    ///   123456: 94.8% agreement with the paper-size shield with 40,000 on 5, 98.1% with these).
     /// * Safety policies train 100 episodes on Navigation and the maze's default 600 (its
     ///   episodes are short: about a minute).
     pub fn plan(self, env: EnvKind) -> Plan {
@@ -129,10 +130,13 @@ impl Budget {
                 },
                 sweep_episodes: 20,
                 distill_steps: match env {
-                    EnvKind::Maze => 40_000,
+                    EnvKind::Maze => 80_000,
                     EnvKind::Nav1 | EnvKind::Nav2 => 20_000,
                 },
-                export_episodes: 5,
+                export_episodes: match env {
+                    EnvKind::Maze => 10,
+                    EnvKind::Nav1 | EnvKind::Nav2 => 5,
+                },
                 eval_episodes: 50,
                 sac_overrides: &[],
                 task_overrides: match env {
@@ -237,7 +241,7 @@ fn report_methods(outcomes: &[SeedOutcome]) -> Vec<Method> {
     methods
 }
 
-/// Train (or finish) the baselines of one seed in `dir/baselines/ALGO`, two at a time.
+/// Train (or finish) the baselines of one seed in `dir/baselines/ALGO`, in parallel.
 fn train_baselines(env: EnvKind, seed: u64, plan: &Plan, gradients: Gradients, dir: &Path) -> Result<Vec<PathBuf>> {
     let runs: Vec<(Algo, PathBuf)> = BASELINES.iter().map(|&a| (a, dir.join("baselines").join(a.name()))).collect();
     let one = |(algo, run): &(Algo, PathBuf)| -> Result<()> {
@@ -245,12 +249,7 @@ fn train_baselines(env: EnvKind, seed: u64, plan: &Plan, gradients: Gradients, d
             TrainConfig::resolve_baseline(env, *algo, None, overrides)
         })
     };
-    let (a, b) = std::thread::scope(|scope| {
-        let h = scope.spawn(|| runs.iter().skip(1).step_by(2).try_for_each(one));
-        (runs.iter().step_by(2).try_for_each(one), h.join())
-    });
-    a?;
-    b.map_err(|_| Error::Internal("baseline training thread panicked".into()))??;
+    crate::parallel::try_map(&runs, one)?;
     Ok(runs.into_iter().map(|(_, r)| r).collect())
 }
 
@@ -341,18 +340,18 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
 
     let t = Instant::now();
     let (task_dir, adv_dir) = (dir.join("task"), dir.join("adversary"));
-    let (a, b) = std::thread::scope(|scope| {
-        let h = scope.spawn(|| train_role(env, Role::Adversary, seed, &plan, options.gradients, &adv_dir));
-        (train_role(env, Role::Task, seed, &plan, options.gradients, &task_dir), h.join())
-    });
+    let (a, b) = crate::parallel::join(
+        || train_role(env, Role::Task, seed, &plan, options.gradients, &task_dir),
+        || train_role(env, Role::Adversary, seed, &plan, options.gradients, &adv_dir),
+    );
     a?;
-    b.map_err(|_| Error::Internal("adversary training thread panicked".into()))??;
+    b?;
     stage("task policy and adversary", t, &mut times);
 
     let baseline_runs = if options.baselines {
         let t = Instant::now();
         let runs = train_baselines(env, seed, &plan, options.gradients, &dir)?;
-        stage("baselines (six, two at a time)", t, &mut times);
+        stage("baselines (six, in parallel)", t, &mut times);
         runs
     } else {
         Vec::new()

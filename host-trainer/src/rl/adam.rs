@@ -121,8 +121,8 @@ impl Adam {
     }
 
     /// One update from gradients given in slot order (one per variable, as passed to
-    /// [`Self::new`]). With `split`, the slots are updated on two threads, cut where the
-    /// parameter count halves (for a twin critic: between the heads).
+    /// [`Self::new`]). With `split`, the slots are updated in two halves side by side
+    /// ([`crate::parallel`]), cut where the parameter count halves (for a twin critic: between the heads).
     pub fn step_grads(&mut self, grads: &[Tensor], split: bool) -> Result<()> {
         if grads.len() != self.slots.len() {
             return Err(crate::Error::Config(format!(

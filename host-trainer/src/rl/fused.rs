@@ -14,7 +14,7 @@
 //! * only the gradients that are used are computed: no input gradient for a critic's
 //!   regression, no weight gradients for the critics inside the actor loss;
 //! * the actor's backward overlaps each layer's weight gradient with the input gradient of
-//!   the next one down, on two threads.
+//!   the next one down, side by side ([`crate::parallel`]).
 //!
 //! Invariant: the maths is that of the autograd graph (`gradients = "autograd"`, kept as the
 //! reference and for run directories recorded with it); `sac::tests` holds one update of
@@ -99,7 +99,7 @@ pub struct Wanted {
     pub params: bool,
     /// The gradient with respect to the network's input.
     pub input: bool,
-    /// Run each layer's weight gradient beside the next input gradient, on two threads (for a
+    /// Run each layer's weight gradient beside the next input gradient, side by side (for a
     /// network that has the machine to itself).
     pub two_threads: bool,
     /// The last layer has a ReLU (the actor's trunk).

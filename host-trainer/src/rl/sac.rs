@@ -42,18 +42,14 @@ pub struct UpdateStats {
     pub log_prob: f32,
 }
 
-/// Run two independent computations on two threads (the critic heads); the first runs on the
-/// calling thread.
+/// Run two independent computations side by side (the critic heads, the actor's samples) on the
+/// trainer's pool ([`crate::parallel`]).
 pub(crate) fn both<A: Send, B: Send>(
     a: impl FnOnce() -> Result<A> + Send,
     b: impl FnOnce() -> Result<B> + Send,
 ) -> Result<(A, B)> {
-    std::thread::scope(|scope| {
-        let handle = scope.spawn(b);
-        let ra = a();
-        let rb = handle.join().map_err(|_| Error::Internal("critic worker thread panicked".into()))?;
-        Ok((ra?, rb?))
-    })
+    let (ra, rb) = crate::parallel::join(a, b);
+    Ok((ra?, rb?))
 }
 
 /// A critic-target penalty: `[B, 1]` for a critic minibatch.
@@ -204,7 +200,7 @@ impl Sac {
     }
 
     /// The update with the passes of [`crate::rl::fused`]: the same steps as
-    /// [`Self::update_autograd`], scheduled on two threads.
+    /// [`Self::update_autograd`], with its independent passes side by side.
     fn update_fused(
         &mut self,
         critic_batch: &Batch,

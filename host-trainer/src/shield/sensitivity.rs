@@ -159,8 +159,8 @@ pub struct Sweep {
     pub chosen: f64,
 }
 
-/// Run the sweep with the float shield `networks` (their threshold is replaced per row).
-/// Thresholds are split over two threads.
+/// Run the sweep with the float shield `networks` (their threshold is replaced per row), the
+/// thresholds in parallel ([`crate::parallel`]).
 pub fn run_sweep(
     env: EnvKind,
     networks: &FloatNetworks,
@@ -203,17 +203,7 @@ pub fn run_sweep(
             .collect::<Result<Vec<_>>>()?;
         Ok(SweepRow { threshold, shielded })
     };
-    let sweep_all = |thresholds: &[f64]| -> Result<Vec<SweepRow>> {
-        let half = thresholds.len().div_ceil(2);
-        let (first, second) = thresholds.split_at(half);
-        let (a, b) = std::thread::scope(|scope| {
-            let handle = scope.spawn(|| second.iter().map(|&t| one(t)).collect::<Result<Vec<_>>>());
-            (first.iter().map(|&t| one(t)).collect::<Result<Vec<_>>>(), handle.join())
-        });
-        let mut rows = a?;
-        rows.extend(b.map_err(|_| Error::Internal("sweep worker thread panicked".into()))??);
-        Ok(rows)
-    };
+    let sweep_all = |thresholds: &[f64]| crate::parallel::try_map(thresholds, |&t| one(t));
     let mut all = sweep_all(&options.thresholds)?;
     let mut chosen = choose(&all, &options.rates, options.min_safety, options.tolerance);
     let alone_goal = task_only.iter().zip(&options.rates).find(|(_, r)| **r == 0.0).map(|(s, _)| s.success_pct.mean);
