@@ -38,7 +38,8 @@ pub enum Budget {
     /// The reference's budgets.
     Paper,
     /// Tiny networks and a few episodes: exercises every stage in seconds, for tests. Its
-    /// numbers mean nothing.
+    /// numbers mean nothing (hidden from `--help`).
+    #[value(hide = true)]
     Smoke,
 }
 

@@ -43,11 +43,12 @@ enum Command {
         /// deterministic. The maze has no noise.
         #[arg(long, default_value_t = 1.0, allow_hyphen_values = true)]
         noise_scale: f64,
-        /// Actuator gain (the plant executes gain * clip(a)).
-        #[arg(long, default_value_t = 1.0, allow_hyphen_values = true)]
+        /// Actuator gain (the plant executes gain * clip(a)); the same option as `host-trainer
+        /// eval`'s.
+        #[arg(long = "actuator-gain", visible_alias = "gain", default_value_t = 1.0, allow_hyphen_values = true)]
         gain: f64,
-        /// One-step actuator delay.
-        #[arg(long)]
+        /// One-step actuator delay (as `host-trainer eval --action-delay`).
+        #[arg(long = "action-delay", visible_alias = "delay")]
         delay: bool,
         /// Seed of the process noise.
         #[arg(long, default_value_t = 0)]
