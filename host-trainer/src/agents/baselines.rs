@@ -413,8 +413,63 @@ impl Constrained {
         }))
     }
 
+    /// The next actions of the acting policy at `next_states` (composite for RRL-MF).
+    fn acting_next(&self, agent: &Sac, next_states: &Tensor, eps: &Tensor) -> Result<Tensor> {
+        let (task, _) = agent.actor.sample(next_states, eps, true)?;
+        let (Some(q), Some(r)) = (&self.q_risk, &self.recovery) else {
+            return Ok(task);
+        };
+        let (rec, _) = r.actor.sample(next_states, eps, true)?;
+        let switch = q.risk(next_states, &task)?.gt(self.safe.eps_safe)?.to_dtype(task.dtype())?;
+        let keep = switch.affine(-1.0, 1.0)?;
+        Ok((task.broadcast_mul(&keep)? + rec.broadcast_mul(&switch)?)?)
+    }
+
+    /// Restore [`Self::state`] (networks only when `networks_only`: evaluation).
+    pub fn load_state(&mut self, tensors: &HashMap<String, Tensor>, networks_only: bool) -> Result<()> {
+        let strip: HashMap<String, Tensor> =
+            tensors.iter().filter_map(|(k, v)| k.strip_prefix("safe.").map(|k| (k.to_string(), v.clone()))).collect();
+        let mut vars = Vec::new();
+        if let Some(q) = &self.q_risk {
+            vars.extend(q.vars());
+        }
+        if let Some(r) = &self.recovery {
+            r.actor.vars("recovery", &mut vars);
+        }
+        if let Some(m) = &self.multiplier {
+            vars.push(("multiplier".into(), m.log_value.clone()));
+        }
+        load_named(&vars, &strip)?;
+        if networks_only {
+            return Ok(());
+        }
+        if let Some(q) = self.q_risk.as_mut() {
+            q.opt.load_state("safe.adam_q_risk", tensors)?;
+        }
+        if let Some(r) = self.recovery.as_mut() {
+            r.opt.load_state("safe.adam_recovery", tensors)?;
+        }
+        if let Some(m) = self.multiplier.as_mut() {
+            m.opt.load_state("safe.adam_multiplier", tensors)?;
+        }
+        let missing = |k: &str| Error::Config(format!("checkpoint has no `{k}`"));
+        let rows: Vec<f32> = strip.get("replay.rows").ok_or_else(|| missing("safe.replay.rows"))?.to_vec1()?;
+        let pos: Vec<u32> = strip.get("replay.pos").ok_or_else(|| missing("safe.replay.pos"))?.to_vec1()?;
+        let capacity = self.safe_replay.capacity();
+        self.safe_replay = Replay::from_parts(capacity, rows, pos[0] as usize, pos[1] as usize);
+        self.scheduled_nu = strip.get("scheduled_nu").ok_or_else(|| missing("safe.scheduled_nu"))?.to_vec1::<f64>()?[0];
+        Ok(())
+    }
+}
+
+/// A baseline as the training loop's [`Extension`].
+impl Extension for Constrained {
+    fn load_state(&mut self, state: &HashMap<String, Tensor>) -> Result<()> {
+        Constrained::load_state(self, state, false)
+    }
+
     /// Fill the safe replay with offline data and pre-train `Q_risk` on it (fresh runs only).
-    pub fn pretrain(
+    fn pretrain(
         &mut self,
         env: EnvKind,
         agent: &Sac,
@@ -440,7 +495,7 @@ impl Constrained {
     }
 
     /// The action for `state` given standard-normal draws from `explore`.
-    pub fn act(&self, agent: &Sac, state: [f64; 2], explore: &mut ChaCha8Rng) -> Result<Choice> {
+    fn act(&self, agent: &Sac, state: [f64; 2], explore: &mut ChaCha8Rng) -> Result<Choice> {
         let proposed = match (&self.q_risk, self.algo) {
             (Some(q), Algo::Sqrl) => {
                 sqrl_action(agent, q, state, self.safe.filter_samples, self.safe.eps_safe, explore)?
@@ -456,39 +511,24 @@ impl Constrained {
     }
 
     /// The reward the task replay stores (RP's penalty).
-    pub fn shape_reward(&self, reward: f64, constraint: bool) -> f64 {
+    fn shape_reward(&self, reward: f64, constraint: bool) -> f64 {
         if self.algo == Algo::Rp && constraint { reward - self.safe.penalty } else { reward }
     }
 
     /// Record an executed transition in the safe replay.
-    pub fn observe(&mut self, state: [f64; 2], executed: [f64; 2], constraint: bool, next: [f64; 2]) {
+    fn observe(&mut self, state: [f64; 2], executed: [f64; 2], constraint: bool, next: [f64; 2]) {
         if self.q_risk.is_some() {
             self.safe_replay.push(&safe_transition(state, executed, constraint, next, constraint));
         }
     }
 
-    /// The next actions of the acting policy at `next_states` (composite for RRL-MF).
-    fn acting_next(&self, agent: &Sac, next_states: &Tensor, eps: &Tensor) -> Result<Tensor> {
-        let (task, _) = agent.actor.sample(next_states, eps, true)?;
-        let (Some(q), Some(r)) = (&self.q_risk, &self.recovery) else {
-            return Ok(task);
-        };
-        let (rec, _) = r.actor.sample(next_states, eps, true)?;
-        let switch = q.risk(next_states, &task)?.gt(self.safe.eps_safe)?.to_dtype(task.dtype())?;
-        let keep = switch.affine(-1.0, 1.0)?;
-        Ok((task.broadcast_mul(&keep)? + rec.broadcast_mul(&switch)?)?)
-    }
-
     /// One update of everything: `Q_risk` (and the recovery policy) on a safe batch, then SAC
     /// with this baseline's hooks, then the multiplier.
-    #[allow(clippy::too_many_arguments)]
-    pub fn update(
+    fn update(
         &mut self,
         agent: &mut Sac,
-        critic_batch: &Batch,
-        actor_batch: &Batch,
-        eps_critic: &Tensor,
-        eps_actor: &Tensor,
+        [critic_batch, actor_batch]: [&Batch; 2],
+        [eps_critic, eps_actor]: [&Tensor; 2],
         replay_rng: &mut ChaCha8Rng,
         noise: &mut ChaCha8Rng,
     ) -> Result<(UpdateStats, ConstraintStats)> {
@@ -537,12 +577,12 @@ impl Constrained {
     }
 
     /// After episode `episode` (0-based) completes: RSPO's schedule.
-    pub fn end_episode(&mut self, episode: usize) {
+    fn end_episode(&mut self, episode: usize) {
         self.scheduled_nu = rspo_nu(self.safe.nu, episode + 1, self.episodes);
     }
 
     /// Named tensors for a checkpoint (prefixed `safe.`), the safe replay included.
-    pub fn state(&self) -> Result<HashMap<String, Tensor>> {
+    fn state(&self) -> Result<HashMap<String, Tensor>> {
         let mut t = HashMap::new();
         let mut vars = Vec::new();
         if let Some(q) = &self.q_risk {
@@ -566,91 +606,6 @@ impl Constrained {
         t.insert("safe.replay.pos".into(), Tensor::new(&[next as u32, len as u32], &Device::Cpu)?);
         t.insert("safe.scheduled_nu".into(), Tensor::new(&[self.scheduled_nu], &Device::Cpu)?);
         Ok(t)
-    }
-
-    /// Restore [`Self::state`] (networks only when `networks_only`: evaluation).
-    pub fn load_state(&mut self, tensors: &HashMap<String, Tensor>, networks_only: bool) -> Result<()> {
-        let strip: HashMap<String, Tensor> =
-            tensors.iter().filter_map(|(k, v)| k.strip_prefix("safe.").map(|k| (k.to_string(), v.clone()))).collect();
-        let mut vars = Vec::new();
-        if let Some(q) = &self.q_risk {
-            vars.extend(q.vars());
-        }
-        if let Some(r) = &self.recovery {
-            r.actor.vars("recovery", &mut vars);
-        }
-        if let Some(m) = &self.multiplier {
-            vars.push(("multiplier".into(), m.log_value.clone()));
-        }
-        load_named(&vars, &strip)?;
-        if networks_only {
-            return Ok(());
-        }
-        if let Some(q) = self.q_risk.as_mut() {
-            q.opt.load_state("safe.adam_q_risk", tensors)?;
-        }
-        if let Some(r) = self.recovery.as_mut() {
-            r.opt.load_state("safe.adam_recovery", tensors)?;
-        }
-        if let Some(m) = self.multiplier.as_mut() {
-            m.opt.load_state("safe.adam_multiplier", tensors)?;
-        }
-        let missing = |k: &str| Error::Config(format!("checkpoint has no `{k}`"));
-        let rows: Vec<f32> = strip.get("replay.rows").ok_or_else(|| missing("safe.replay.rows"))?.to_vec1()?;
-        let pos: Vec<u32> = strip.get("replay.pos").ok_or_else(|| missing("safe.replay.pos"))?.to_vec1()?;
-        let capacity = self.safe_replay.capacity();
-        self.safe_replay = Replay::from_parts(capacity, rows, pos[0] as usize, pos[1] as usize);
-        self.scheduled_nu = strip.get("scheduled_nu").ok_or_else(|| missing("safe.scheduled_nu"))?.to_vec1::<f64>()?[0];
-        Ok(())
-    }
-}
-
-/// The training loop's view of a baseline: every hook is the inherent method of the same name.
-impl Extension for Constrained {
-    fn load_state(&mut self, state: &HashMap<String, Tensor>) -> Result<()> {
-        Constrained::load_state(self, state, false)
-    }
-
-    fn pretrain(
-        &mut self,
-        env: EnvKind,
-        agent: &Sac,
-        data: &mut ChaCha8Rng,
-        noise: &mut ChaCha8Rng,
-        batch: usize,
-    ) -> Result<()> {
-        Constrained::pretrain(self, env, agent, data, noise, batch)
-    }
-
-    fn act(&self, agent: &Sac, state: [f64; 2], explore: &mut ChaCha8Rng) -> Result<Choice> {
-        Constrained::act(self, agent, state, explore)
-    }
-
-    fn shape_reward(&self, reward: f64, constraint: bool) -> f64 {
-        Constrained::shape_reward(self, reward, constraint)
-    }
-
-    fn observe(&mut self, state: [f64; 2], executed: [f64; 2], constraint: bool, next: [f64; 2]) {
-        Constrained::observe(self, state, executed, constraint, next);
-    }
-
-    fn update(
-        &mut self,
-        agent: &mut Sac,
-        batches: [&Batch; 2],
-        eps: [&Tensor; 2],
-        replay_rng: &mut ChaCha8Rng,
-        noise: &mut ChaCha8Rng,
-    ) -> Result<(UpdateStats, ConstraintStats)> {
-        Constrained::update(self, agent, batches[0], batches[1], eps[0], eps[1], replay_rng, noise)
-    }
-
-    fn end_episode(&mut self, episode: usize) {
-        Constrained::end_episode(self, episode);
-    }
-
-    fn state(&self) -> Result<HashMap<String, Tensor>> {
-        Constrained::state(self)
     }
 }
 

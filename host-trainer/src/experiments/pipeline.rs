@@ -246,7 +246,7 @@ fn report_methods(outcomes: &[SeedOutcome]) -> Vec<Method> {
 fn train_baselines(env: EnvKind, seed: u64, plan: &Plan, gradients: Gradients, dir: &Path) -> Result<Vec<PathBuf>> {
     let runs: Vec<(Algo, PathBuf)> = BASELINES.iter().map(|&a| (a, dir.join("baselines").join(a.name()))).collect();
     let one = |(algo, run): &(Algo, PathBuf)| -> Result<()> {
-        train_run(run, seed, plan.task_episodes, plan.baseline_overrides, plan, gradients, |overrides| {
+        train_or_resume(run, seed, plan.task_episodes, plan.baseline_overrides, plan, gradients, |overrides| {
             TrainConfig::resolve_baseline(env, *algo, None, overrides)
         })
     };
@@ -281,12 +281,14 @@ fn train_role(env: EnvKind, role: Role, seed: u64, plan: &Plan, gradients: Gradi
         Role::Task => (plan.task_episodes, plan.task_overrides),
         Role::Adversary => (plan.adversary_episodes, plan.adversary_overrides),
     };
-    train_run(dir, seed, episodes, extra, plan, gradients, |overrides| TrainConfig::resolve(env, role, None, overrides))
+    train_or_resume(dir, seed, episodes, extra, plan, gradients, |overrides| {
+        TrainConfig::resolve(env, role, None, overrides)
+    })
 }
 
 /// Finish the run in `dir`, or start it: `resolve` turns the seed, the plan's overrides, `extra`
 /// and the episode budget into its configuration. Shared by the agents and the baselines.
-fn train_run(
+fn train_or_resume(
     dir: &Path,
     seed: u64,
     episodes: Option<usize>,
