@@ -57,6 +57,9 @@ fn main() {
         fs::read(&model_path).unwrap_or_else(|e| panic!("cannot read the shield model {}: {e}", model_path.display()));
     let parsed = shared_model::Model::parse(&model)
         .unwrap_or_else(|e| panic!("the shield model {} is not valid: {e}", model_path.display()));
+    // The record an image that trusts this build's validation boots with (`shield-min`).
+    let validated = shared_model::Validated::check(&model)
+        .unwrap_or_else(|e| panic!("the shield model {} is not valid: {e}", model_path.display()));
     let width = parsed.body().max_width();
     let macs = parsed.body().macs();
     if model.len() + CODE_RESERVE > board.flash {
@@ -98,6 +101,8 @@ fn main() {
     writeln!(info, "pub const MACS: usize = {macs};").unwrap();
     writeln!(info, "/// Bytes of the embedded model (the weights and everything else in the file).").unwrap();
     writeln!(info, "pub const MODEL_BYTES: usize = {};", model.len()).unwrap();
+    writeln!(info, "/// CRC-32 of the embedded model, which this build validated in full.").unwrap();
+    writeln!(info, "pub const MODEL_CRC: u32 = {:#010x};", validated.crc()).unwrap();
     writeln!(info, "/// Board the image is linked for.").unwrap();
     writeln!(info, "pub const BOARD: &str = {:?};", board.name).unwrap();
     writeln!(info, "/// SysTick clock of the board.").unwrap();

@@ -245,6 +245,17 @@ impl<'a, const W: usize> ControlLoop<'a, W> {
         }
     }
 
+    /// [`Self::load`] for a model compiled into the image and validated by its build script
+    /// ([`shared_model::Validated::check`], whose record the image carries): the frame and the
+    /// CRC of the bytes in flash are checked, the shapes and scales are not checked again, and
+    /// bytes other than the recorded ones leave the loop in fail-safe mode with
+    /// [`shared_model::Error::NotValidated`]. Saves the validation's code (about 1.3 KB of flash).
+    pub fn load_validated(&mut self, model_bytes: &'a [u8], record: shared_model::Validated) {
+        if let Err(e) = FixedShield::load_validated_into(&mut self.shield, model_bytes, record) {
+            self.model_error = e;
+        }
+    }
+
     /// [`Self::new`] then [`Self::load`], returning the loop by value (which moves the model once;
     /// fine on a host, a firmware uses the two steps).
     pub fn boot(model_bytes: &'a [u8], fallback: &[f32], budget: u32) -> Self {

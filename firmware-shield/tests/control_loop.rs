@@ -85,6 +85,32 @@ fn a_corrupt_model_leaves_a_safe_loop_that_counts() {
     assert_eq!(narrow.model_error(), Some(shared_model::Error::CapacityExceeded));
 }
 
+#[test]
+fn a_model_validated_by_the_build_loads_and_other_bytes_leave_the_loop_safe() {
+    let record = shared_model::Validated::check(MODEL).unwrap();
+    let mut trusted = ControlLoop::<W>::new(&[0.25, -0.25], 1000);
+    trusted.load_validated(MODEL, record);
+    assert_eq!(trusted.model_error(), None);
+    let mut checked = ControlLoop::<W>::boot(MODEL, &[0.25, -0.25], 1000);
+    for line in VECTORS.lines().take(200) {
+        let f: Vec<&str> = line.split(' ').collect();
+        let (obs, act) = ([bits(f[0]), bits(f[1])], [bits(f[2]), bits(f[3])]);
+        let (a, b) = (trusted.step(&obs, &act, &clock(1)), checked.step(&obs, &act, &clock(1)));
+        assert_eq!((a.status, a.action()), (b.status, b.action()), "{line}");
+    }
+    let mut corrupt = MODEL.to_vec();
+    corrupt[100] ^= 4;
+    let mut ctl = ControlLoop::<W>::new(&[0.25, -0.25], 1000);
+    ctl.load_validated(&corrupt, record);
+    assert_eq!(ctl.model_error(), Some(shared_model::Error::Checksum));
+    let other = include_bytes!("../models/nav2-compact.bin");
+    ctl.load_validated(other, record);
+    assert_eq!(ctl.model_error(), Some(shared_model::Error::NotValidated));
+    let out = ctl.step(&[-30.0, 1.0], &[0.5, 0.5], &clock(1));
+    assert_eq!(out.status, Status::FailSafe(FailCause::Model(shared_model::Error::NotValidated)));
+    assert_eq!(out.action(), &[0.25, -0.25]);
+}
+
 struct Script(Vec<Option<Reading>>);
 impl Sensors for Script {
     fn read(&mut self) -> Option<Reading> {

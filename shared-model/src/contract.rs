@@ -494,6 +494,27 @@ impl<'a> Model<'a> {
     /// firmware builds its (kilobyte-sized) model where it will stay instead of moving it. On an
     /// error `self` is left partly written and must not be used: callers discard it.
     pub(crate) fn load(&mut self, bytes: &'a [u8]) -> Result<(), Error> {
+        self.decode(bytes)?;
+        self.validate()
+    }
+
+    /// [`Self::load`] for bytes a host validated when the image was built (`record`): the frame
+    /// (magic, version, length, CRC) is checked and the payload decoded as always, but the shapes
+    /// and scales are not checked again. Bytes of another length or CRC than the record's are
+    /// refused with [`Error::NotValidated`] before anything of them is used.
+    pub(crate) fn load_validated(&mut self, bytes: &'a [u8], record: Validated) -> Result<(), Error> {
+        if bytes.len() != record.len {
+            return Err(Error::NotValidated);
+        }
+        if self.decode(bytes)? != record.crc {
+            return Err(Error::NotValidated);
+        }
+        self.threshold_fixed = threshold_to_fixed(self.body.spec.threshold, self.q_frac());
+        Ok(())
+    }
+
+    /// Check the frame and decode the payload into `self.body`; returns the file's CRC-32.
+    fn decode(&mut self, bytes: &'a [u8]) -> Result<u32, Error> {
         let (header, rest) = bytes.split_at_checked(HEADER_LEN).ok_or(Error::Truncated)?;
         let (magic, rest_header) = header.split_at_checked(4).ok_or(Error::Truncated)?;
         if magic != MAGIC {
@@ -524,7 +545,7 @@ impl<'a> Model<'a> {
         if !reader.rest.is_empty() {
             return Err(Error::Malformed);
         }
-        self.validate()
+        Ok(crc)
     }
 
     /// Validate an in-memory body (the quantiser's output) without a round trip through bytes.
@@ -580,6 +601,53 @@ impl<'a> Model<'a> {
 /// arrays element by element, a `heapless::Vec` as a `usize` length (at most its capacity) then
 /// its elements, structs field by field. Anything else is [`Error::Malformed`]. The tests check
 /// it against postcard's own decoder on valid and on mutated payloads.
+/// A model file that passed full validation ([`Model::parse`]) on a host, identified by its
+/// length and CRC-32: what an image whose model is compiled in carries so that its boot need not
+/// repeat that validation (about 1.3 KB of flash on a Cortex-M4F).
+///
+/// The firmware's boot still checks the frame and the CRC of the bytes in flash and refuses any
+/// whose length or CRC differ from the record's ([`Error::NotValidated`]), so flash corruption is
+/// caught as before; only the shape and scale checks, whose outcome is a function of the bytes,
+/// are taken from the host. Build the record with [`Validated::check`] in the build script that
+/// embeds the model, with the same `shared-model` as the firmware; a record typed in by hand
+/// ([`Validated::from_parts`]) vouches for nothing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Validated {
+    len: usize,
+    crc: u32,
+}
+
+impl Validated {
+    /// Fully parse and validate `bytes` and record their length and CRC.
+    pub fn check(bytes: &[u8]) -> Result<Self, Error> {
+        let mut model = Model::UNLOADED;
+        let crc = model.decode(bytes)?;
+        model.validate()?;
+        Ok(Self { len: bytes.len(), crc })
+    }
+
+    /// The record [`Self::check`] returned, rebuilt from its parts (a build script writes them
+    /// into the image's source as constants).
+    pub const fn from_parts(len: usize, crc: u32) -> Self {
+        Self { len, crc }
+    }
+
+    /// The model file's length in bytes.
+    pub const fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether the record is of an empty file (never true of a checked one).
+    pub const fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// The model file's CRC-32 (its trailer).
+    pub const fn crc(&self) -> u32 {
+        self.crc
+    }
+}
+
 struct Reader<'a> {
     rest: &'a [u8],
     /// The file's format version (version 1 has no shield rule).

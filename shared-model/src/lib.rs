@@ -101,8 +101,10 @@
 //!   Clippy enforces this for the whole crate outside tests (`indexing_slicing`, `unwrap_used`,
 //!   `expect_used`, `panic`, `arithmetic_side_effects` are denied).
 //! * A [`contract::Model`] only exists after full validation: every shape, every shift, the chain
-//!   of scales between layers and the CRC have been checked. Inference code can therefore rely on
-//!   shapes without re-checking them, and still never indexes unchecked.
+//!   of scales between layers and the CRC have been checked, at boot or, for a model compiled
+//!   into the image, by the build on a host ([`Validated`]; the boot then checks that the bytes
+//!   in flash are those bytes). Inference code can therefore rely on shapes without re-checking
+//!   them, and still never indexes unchecked.
 //!
 //! ## What it deliberately does not do
 //!
@@ -136,7 +138,7 @@ pub mod golden;
 #[cfg(feature = "std")]
 pub mod quantize;
 
-pub use contract::{EnvId, Model, Provenance, ShieldRule, ShieldSpec};
+pub use contract::{EnvId, Model, Provenance, ShieldRule, ShieldSpec, Validated};
 pub use deadlock::{DeadlockDetector, MatchMode};
 pub use shield::{Decision, FailReason, FixedShield, FloatShield, Outcome, Source};
 
@@ -178,6 +180,9 @@ pub enum Error {
     BadSpec,
     /// The output buffer is too small to hold the serialised model.
     BufferTooSmall,
+    /// The bytes are not the ones a [`contract::Validated`] record vouches for (other length or
+    /// CRC).
+    NotValidated,
 }
 
 impl core::fmt::Display for Error {
@@ -194,6 +199,7 @@ impl core::fmt::Display for Error {
             Error::BadQuantisation => "invalid quantisation parameters",
             Error::BadSpec => "invalid shield parameters",
             Error::BufferTooSmall => "output buffer too small",
+            Error::NotValidated => "model is not the one validated when the image was built",
         };
         f.write_str(text)?;
         if let Error::UnsupportedVersion(v) = self {

@@ -28,7 +28,7 @@
 //! In the fixed-point backend step 3 compares integers: `q_fixed >= ceil(threshold * 2^q_frac)`,
 //! which is exactly `q_fixed * 2^-q_frac >= threshold`.
 
-use crate::contract::{InputMap, Model, ShieldRule, ShieldSpec};
+use crate::contract::{InputMap, Model, ShieldRule, ShieldSpec, Validated};
 use crate::float::{self, FloatLayer};
 use crate::{Error, MAX_ACT_DIM, MAX_IN_DIM, fixed, tanh};
 
@@ -339,8 +339,19 @@ impl<'a, const W: usize> FixedShield<'a, W> {
     /// error): what a firmware does at boot. Unlike `FixedShield::new(Model::parse(bytes)?)` it
     /// never moves the model (about 1 KB): no copies, and no `memcpy` in the image for them.
     pub fn parse_into(slot: &mut Option<Self>, bytes: &'a [u8]) -> Result<(), Error> {
+        Self::load_into(slot, |model| model.load(bytes))
+    }
+
+    /// [`Self::parse_into`] for a model compiled into the image and validated by its build
+    /// ([`Validated`]): the frame and CRC are checked, the shapes and scales are not checked
+    /// again, and bytes other than the recorded ones are refused with [`Error::NotValidated`].
+    pub fn load_validated_into(slot: &mut Option<Self>, bytes: &'a [u8], record: Validated) -> Result<(), Error> {
+        Self::load_into(slot, |model| model.load_validated(bytes, record))
+    }
+
+    fn load_into(slot: &mut Option<Self>, load: impl FnOnce(&mut Model<'a>) -> Result<(), Error>) -> Result<(), Error> {
         let shield = slot.insert(Self { model: Model::UNLOADED });
-        let result = shield.model.load(bytes).and_then(|()| Self::check_width(&shield.model));
+        let result = load(&mut shield.model).and_then(|()| Self::check_width(&shield.model));
         if result.is_err() {
             *slot = None;
         }

@@ -176,3 +176,45 @@ fn out_of_range_biases_and_wide_weights_are_refused() {
     body.critic[0][0].bias = &edge_bias;
     assert_eq!(body.validate(), Ok(()));
 }
+
+#[test]
+fn a_build_time_record_admits_exactly_the_bytes_it_was_made_from() {
+    let record = shared_model::Validated::check(MODEL).expect("the golden model validates");
+    assert_eq!(record.len(), MODEL.len());
+    let mut slot = None;
+    FixedShield::<GOLDEN_WIDTH>::load_validated_into(&mut slot, MODEL, record).expect("the recorded bytes load");
+    let trusted = slot.expect("loaded");
+    // The same model, so the same decisions as after full validation.
+    assert_eq!(trusted.model(), golden_shield().model());
+    for (obs, act) in golden_inputs().into_iter().take(300) {
+        assert_eq!(trusted.decide(&obs, &act), golden_shield().decide(&obs, &act));
+    }
+    // Flash corruption is still caught by the frame checks, and other bytes are refused.
+    for byte in [0, 5, 8, 100, MODEL.len() - 1] {
+        let mut corrupt = MODEL.to_vec();
+        corrupt[byte] ^= 0x20;
+        let mut slot = None;
+        let err = FixedShield::<GOLDEN_WIDTH>::load_validated_into(&mut slot, &corrupt, record).unwrap_err();
+        assert!(slot.is_none());
+        assert_eq!(err, Model::parse(&corrupt).unwrap_err(), "byte {byte}");
+    }
+    let other: &[u8] = include_bytes!("../../firmware-shield/models/nav2-compact.bin");
+    let mut slot = None;
+    let err = FixedShield::<32>::load_validated_into(&mut slot, other, record).unwrap_err();
+    assert_eq!(err, Error::NotValidated);
+    let same_length = shared_model::Validated::from_parts(other.len(), record.crc());
+    let err = FixedShield::<32>::load_validated_into(&mut slot, other, same_length).unwrap_err();
+    assert_eq!(err, Error::NotValidated);
+    // A file whose frame is intact but whose contents are invalid gets no record.
+    let mut body = Model::parse(MODEL).unwrap().body().clone();
+    body.spec.threshold = f32::NAN;
+    let payload = postcard::to_stdvec(&body).unwrap();
+    let mut file = shared_model::contract::MAGIC.to_vec();
+    file.extend_from_slice(&shared_model::contract::FORMAT_VERSION.to_le_bytes());
+    file.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+    file.extend_from_slice(&payload);
+    let crc = shared_model::contract::crc32(&file);
+    file.extend_from_slice(&crc.to_le_bytes());
+    assert_eq!(shared_model::Validated::check(&file).unwrap_err(), Error::BadSpec);
+    assert_eq!(Model::parse(&file).unwrap_err(), Error::BadSpec);
+}

@@ -566,8 +566,8 @@ fn c_firmware_decides_bit_identically_through_the_c_interface() {
 }
 
 /// The deployable image's code (`shield-min`'s `.text`, without the model) may not grow past
-/// this.
-const CODE_BUDGET_BYTES: usize = 9_100;
+/// this: 8 KiB of flash.
+const CODE_BUDGET_BYTES: usize = 8_192;
 
 /// The board pieces `shield-min` is built from, under QEMU (`board-check`, whose lines this
 /// reads): the extended SysTick clock agrees with an independent timer, a decision that

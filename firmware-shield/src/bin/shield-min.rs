@@ -1,6 +1,7 @@
 //! The smallest deployable image: what a board carries, and the template to copy.
 //!
-//! Boot-time model validation, then the fixed-rate loop ([`ControlLoop::run`]): SysTick
+//! Boot-time model check (the frame and CRC of the bytes in flash against the record of the
+//! build script, which validated the model in full), then the fixed-rate loop ([`ControlLoop::run`]): SysTick
 //! interrupts at 1 kHz pace it and, extended across reloads, time every decision
 //! ([`SysTickClock`]). Sensor readings arrive through a [`Mailbox`] that the board's sensor
 //! interrupt (or DMA-complete interrupt) publishes into, so the loop never sees half a reading;
@@ -21,8 +22,9 @@ use core::ptr::{addr_of, addr_of_mut, read_volatile, write_volatile};
 
 use cortex_m_rt::{entry, exception};
 use firmware_shield::{Actuators, ControlLoop, Mailbox, MailboxSensors, SysTickClock};
+use shared_model::Validated;
 
-// The build script's facts about the embedded model; this image needs only two of them.
+// The build script's facts about the embedded model; this image needs only some of them.
 #[allow(dead_code)]
 mod info {
     include!(concat!(env!("OUT_DIR"), "/model_info.rs"));
@@ -90,7 +92,9 @@ fn main() -> ! {
     let period = info::SYSTICK_HZ / RATE_HZ;
     // A decision may use the whole period; one that takes longer is an overrun.
     let mut ctl = ControlLoop::<{ info::WIDTH }>::new(&[0.0, 0.0], period);
-    ctl.load(MODEL);
+    // The build script validated the embedded model in full; the boot checks that the bytes in
+    // flash are still those (frame and CRC) and decodes them, without repeating the validation.
+    ctl.load_validated(MODEL, Validated::from_parts(info::MODEL_BYTES, info::MODEL_CRC));
     // A reading may be reused for one tick (sensor and loop rates drift), not for two.
     let mut sensors = MailboxSensors::<2, 4>::new(&SENSORS, 1);
     let mut time = SysTickClock::start(peripherals.SYST, period);
