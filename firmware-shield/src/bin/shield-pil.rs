@@ -24,6 +24,8 @@ use cortex_m_rt::{entry, exception};
 use cortex_m_semihosting::hio;
 use firmware_shield::{ControlLoop, Pacer, Status, SysTickClock};
 
+// The build script's facts about the embedded model; this image prints most of them.
+#[allow(dead_code)]
 mod info {
     include!(concat!(env!("OUT_DIR"), "/model_info.rs"));
 }
