@@ -109,6 +109,7 @@ pub trait Actuators {
 
 /// Why the loop fell back to a fail-safe action.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum FailCause {
     /// The shield rejected the inputs.
     Input(FailReason),
@@ -120,6 +121,7 @@ pub enum FailCause {
 
 /// What one tick did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum Status {
     /// The task policy's action went through.
     Task,
@@ -155,6 +157,7 @@ impl Status {
 
 /// Event counters since boot (saturating).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct Counters {
     /// Ticks run.
     pub ticks: u32,

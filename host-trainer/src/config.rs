@@ -445,9 +445,9 @@ impl TrainConfig {
         toml::to_string(self).map_err(|e| Error::Internal(format!("serialising the configuration: {e}")))
     }
 
-    /// [`shared_model::contract::fnv1a64`] of [`Self::to_toml`]: the digest recorded with models.
+    /// [`shared_model::Provenance::config_digest_of`] [`Self::to_toml`]: the digest recorded with models.
     pub fn digest(&self) -> Result<u64> {
-        Ok(shared_model::contract::fnv1a64(self.to_toml()?.as_bytes()))
+        Ok(shared_model::Provenance::config_digest_of(self.to_toml()?.as_bytes()))
     }
 }
 

@@ -6,8 +6,9 @@
 #![allow(missing_docs)]
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use shared_model::golden::SplitMix64;
 use shared_model::golden::{nav_like_spec, random_mlp};
-use shared_model::quantize::{FloatNetworks, QuantizeOptions, SplitMix64, quantize};
+use shared_model::quantize::{FloatNetworks, QuantizeOptions, quantize};
 use shared_model::{EnvId, FixedShield, Model, Provenance};
 use std::hint::black_box;
 

@@ -69,14 +69,15 @@ pub fn crc32(bytes: &[u8]) -> u32 {
     CRC.checksum(bytes)
 }
 
-/// FNV-1a, 64 bit: the digest of a resolved training configuration recorded in [`Provenance`].
-pub fn fnv1a64(bytes: &[u8]) -> u64 {
+/// FNV-1a, 64 bit ([`Provenance::config_digest_of`]).
+fn fnv1a64(bytes: &[u8]) -> u64 {
     bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3))
 }
 
 /// Which environment a model was trained for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[cfg_attr(feature = "std", derive(Deserialize))]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum EnvId {
     /// Navigation 1 (two long walls and a back wall).
     Navigation1,
@@ -123,6 +124,7 @@ pub struct ShieldSpec {
 /// What the shield executes when the critic rejects the proposed action.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[cfg_attr(feature = "std", derive(Deserialize))]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum ShieldRule {
     /// The paper's switch: the safety policy's action.
     Switch,
@@ -317,7 +319,7 @@ pub type Net<'a> = heapless::Vec<LayerData<'a>, MAX_LAYERS>;
 pub struct Provenance<'a> {
     /// Training seed.
     pub seed: u64,
-    /// [`fnv1a64`] of the resolved training configuration text.
+    /// [`Self::config_digest_of`] the resolved training configuration text.
     pub config_digest: u64,
     /// Free text (UTF-8 by convention): the tool that wrote the model and what it contains.
     /// Bytes rather than `&str`: the shield never reads it, and checking UTF-8 on the firmware
@@ -331,6 +333,12 @@ pub struct Provenance<'a> {
 }
 
 impl Provenance<'_> {
+    /// The digest recorded as `config_digest` for a configuration's text: FNV-1a, 64 bit. It
+    /// tells configurations apart; it is no cryptographic hash.
+    pub fn config_digest_of(text: &[u8]) -> u64 {
+        fnv1a64(text)
+    }
+
     /// The description's bytes (empty when there is none).
     pub fn description(&self) -> &[u8] {
         self.description.unwrap_or(&[])
@@ -480,6 +488,22 @@ pub struct Model<'a> {
 
 impl<'a> Model<'a> {
     /// Parse and fully validate a model file. Never panics, whatever the bytes.
+    ///
+    /// ```
+    /// use shared_model::{EnvId, Error, Model, ShieldRule};
+    ///
+    /// let bytes: &[u8] = include_bytes!("../../firmware-shield/models/nav2-compact.bin");
+    /// let model = Model::parse(bytes)?;
+    /// assert_eq!(model.body().env, EnvId::Navigation2);
+    /// assert_eq!(model.spec().rule, ShieldRule::Checked);
+    /// assert_eq!((model.spec().obs_len(), model.spec().act_len()), (2, 2));
+    /// assert_eq!(model.required_width(), 32); // the scratch width a `FixedShield` needs
+    ///
+    /// // What each kind of damage is reported as.
+    /// assert_eq!(Model::parse(&bytes[..bytes.len() - 1]).unwrap_err(), Error::Truncated);
+    /// assert_eq!(Model::parse(b"not a model").unwrap_err(), Error::BadMagic);
+    /// # Ok::<(), Error>(())
+    /// ```
     pub fn parse(bytes: &'a [u8]) -> Result<Self, Error> {
         let mut model = Self::UNLOADED;
         model.load(bytes)?;
@@ -611,6 +635,25 @@ impl<'a> Model<'a> {
 /// are taken from the host. Build the record with [`Validated::check`] in the build script that
 /// embeds the model, with the same `shared-model` as the firmware; a record typed in by hand
 /// ([`Validated::from_parts`]) vouches for nothing.
+///
+/// ```
+/// use shared_model::{Error, FixedShield, Validated};
+///
+/// let bytes: &[u8] = include_bytes!("../../firmware-shield/models/nav2-compact.bin");
+/// // In the build script, on the host: validate in full, keep the record's parts.
+/// let record = Validated::check(bytes)?;
+/// let (len, crc) = (record.len(), record.crc());
+/// // At boot, on the target: the parts, compiled in, vouch for exactly these bytes.
+/// let mut slot = None;
+/// FixedShield::<32>::load_validated_into(&mut slot, bytes, Validated::from_parts(len, crc))?;
+/// assert!(slot.is_some());
+/// // A flipped bit in flash is still refused.
+/// let mut corrupt = bytes.to_vec();
+/// corrupt[500] ^= 1;
+/// let refused = FixedShield::<32>::load_validated_into(&mut None, &corrupt, record);
+/// assert_eq!(refused.unwrap_err(), Error::Checksum);
+/// # Ok::<(), Error>(())
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Validated {
     len: usize,

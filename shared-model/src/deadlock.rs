@@ -37,6 +37,18 @@ pub enum MatchMode<T> {
 }
 
 /// Ring buffer of the last `L` states of dimension `D`, plus the cycle count.
+///
+/// ```
+/// use shared_model::{DeadlockDetector, MatchMode};
+///
+/// // The last 10 positions; a step counts when the safety policy acted and the agent came
+/// // back within 0.5 of where it was.
+/// let mut detector = DeadlockDetector::<f32, 2, 10>::new(MatchMode::Tolerance(0.5));
+/// assert!(!detector.step(&[0.0, 0.0], true, &[1.0, 0.0])); // moved on
+/// assert!(detector.step(&[1.0, 0.0], true, &[0.2, 0.1])); // back where it was two steps ago
+/// assert!(!detector.step(&[0.2, 0.1], false, &[1.0, 0.0])); // the task policy acted: no cycle
+/// assert_eq!(detector.cycles(), 1);
+/// ```
 #[derive(Debug, Clone)]
 pub struct DeadlockDetector<T: Scalar, const D: usize, const L: usize> {
     states: [[T; D]; L],

@@ -11,7 +11,7 @@ use std::string::String;
 use std::vec::Vec;
 
 use crate::contract::{EnvId, Model, Provenance, ShieldSpec};
-use crate::quantize::{CalibrationPoint, FloatNetworks, OwnedLayer, QuantizeOptions, SplitMix64, quantize};
+use crate::quantize::{CalibrationPoint, FloatNetworks, OwnedLayer, QuantizeOptions, quantize};
 use crate::{Error, FixedShield, MAX_ACT_DIM, MAX_OBS_DIM, Source};
 
 /// Scratch width the golden model needs.
@@ -129,7 +129,7 @@ pub fn golden_model_bytes() -> Result<Vec<u8>, Error> {
         inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.to_vec(), action: a.to_vec() }).collect();
     let provenance = Provenance {
         seed: GOLDEN_SEED,
-        config_digest: crate::contract::fnv1a64(b"golden: critic 4-32-32-32-1 x2, policy 2-32-32-2"),
+        config_digest: Provenance::config_digest_of(b"golden: critic 4-32-32-32-1 x2, policy 2-32-32-2"),
         description: Some(b"shared-model golden vectors"),
     };
     quantize(&networks, &calibration, provenance, &QuantizeOptions::default())
@@ -185,4 +185,26 @@ pub fn first_critic_hidden(model: &Model<'_>, obs: &[f32], act: &[f32]) -> Optio
     let mut hidden = vec![0i16; usize::from(first.out_dim)];
     crate::fixed::dense_hidden(first, &x, &mut hidden);
     Some(hidden)
+}
+
+/// SplitMix64: the tiny deterministic generator behind the golden and test models and the
+/// quantiser's calibration points (seeded by [`QuantizeOptions::seed`]).
+#[derive(Debug, Clone)]
+pub struct SplitMix64(pub u64);
+
+impl SplitMix64 {
+    /// Next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in `[lo, hi)`.
+    pub fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
+        let unit = (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+        lo + (hi - lo) * unit
+    }
 }

@@ -24,6 +24,8 @@
 //! * **The deadlock window** ([`deadlock`]), a fixed-capacity detector usable on the firmware.
 //! * With the `std` feature only: the quantiser ([`quantize`]) that turns float networks into a
 //!   model file, and the golden-vector generator ([`golden`]).
+//! * With the `defmt` feature: `defmt::Format` for the types a firmware logs ([`Error`],
+//!   [`Decision`], [`Outcome`], [`Source`], [`FailReason`], [`ShieldRule`], [`EnvId`]).
 //!
 //! ## Number formats (all documented again where they are used)
 //!
@@ -156,6 +158,7 @@ pub const MAX_LAYERS: usize = 6;
 /// Small and `Copy` so that firmware can store and report it without allocation. New reasons may
 /// be added in later versions, so a `match` on it needs a catch-all arm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 #[non_exhaustive]
 pub enum Error {
     /// The byte stream is shorter than its header or its declared length.

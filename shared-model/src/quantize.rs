@@ -22,6 +22,7 @@ use std::vec::Vec;
 
 use crate::contract::{EnvId, InputMap, LayerData, MAX_FRAC, ModelBody, Net, Provenance, ShieldSpec};
 use crate::float::FloatLayer;
+use crate::golden::SplitMix64;
 use crate::{Error, FloatShield, MAX_IN_DIM};
 
 /// A float layer that owns its parameters (`weights` row-major `[out][in]`).
@@ -388,25 +389,4 @@ fn net_of<'a>(layers: &'a [LayerBytes], plan: &'a Plan) -> Result<Net<'a>, Error
         .map_err(|_| Error::CapacityExceeded)?;
     }
     Ok(net)
-}
-
-/// SplitMix64: a tiny deterministic generator, enough for calibration points and test models.
-#[derive(Debug, Clone)]
-pub struct SplitMix64(pub u64);
-
-impl SplitMix64 {
-    /// Next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in `[lo, hi)`.
-    pub fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-        let unit = (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
-        lo + (hi - lo) * unit
-    }
 }

@@ -34,6 +34,7 @@ use crate::{Error, MAX_ACT_DIM, MAX_IN_DIM, fixed, tanh};
 
 /// Which policy produced the executed action.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum Source {
     /// The task policy's (proposed) action.
     Task,
@@ -59,6 +60,7 @@ impl Source {
 
 /// Why a decision fell back to the fail-safe action.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum FailReason {
     /// The observation or action slice has the wrong length.
     DimensionMismatch,
@@ -79,6 +81,14 @@ pub struct ActionVec {
     len: u8,
 }
 
+/// Logged as the slice of its values.
+#[cfg(feature = "defmt")]
+impl defmt::Format for ActionVec {
+    fn format(&self, f: defmt::Formatter<'_>) {
+        defmt::write!(f, "{=[?]}", self.as_slice());
+    }
+}
+
 impl ActionVec {
     fn from_prefix(values: [f32; MAX_ACT_DIM], len: usize) -> Self {
         Self { values, len: len.min(MAX_ACT_DIM) as u8 }
@@ -93,6 +103,7 @@ impl ActionVec {
 /// What a decision did: who produced the action, and for a fail-safe decision why (one value,
 /// so that a source and a reason can never disagree).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum Outcome {
     /// The task policy's action passed.
     Task,
@@ -129,6 +140,7 @@ impl Outcome {
 
 /// The outcome of one shield step.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct Decision {
     /// The action to actuate (clipped to the actuator bounds).
     pub action: ActionVec,
@@ -319,6 +331,26 @@ fn quantize_inputs(map: &InputMap, head: &[f32], tail: &[f32]) -> [i32; MAX_IN_D
 /// [`fixed::Scratch`] (accumulators and two `[i16; W]` buffers), on the stack or the caller's
 /// ([`Self::decide_in`]), and nothing else. `decide` takes `&self`, allocates nothing and cannot
 /// panic.
+///
+/// ```
+/// use shared_model::{FixedShield, Model, Outcome, Source, fixed::Scratch};
+///
+/// let bytes: &[u8] = include_bytes!("../../firmware-shield/models/nav2-compact.bin");
+/// let shield = FixedShield::<32>::new(Model::parse(bytes)?)?;
+/// // A control loop keeps one scratch across decisions.
+/// let mut scratch = Scratch::<32>::new();
+/// // Far west of the block, heading east: the critic passes the task's action.
+/// let far = shield.decide_in(&mut scratch, &[-60.0, 0.0], &[1.0, 0.0]);
+/// assert_eq!(far.outcome, Outcome::Task);
+/// assert_eq!(far.action.as_slice(), &[1.0, 0.0]);
+/// // Every decision that ran the critic carries its value, in real units and as the integer
+/// // the threshold was compared with.
+/// assert!(far.q_value.is_some() && far.q_fixed.is_some());
+/// // An action out of the task policy's range never reaches the networks.
+/// let bad = shield.decide_in(&mut scratch, &[-60.0, 0.0], &[7.0, 0.0]);
+/// assert_eq!(bad.source(), Source::FailSafe);
+/// # Ok::<(), shared_model::Error>(())
+/// ```
 #[derive(Debug, Clone)]
 pub struct FixedShield<'a, const W: usize> {
     model: Model<'a>,

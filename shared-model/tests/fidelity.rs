@@ -13,8 +13,9 @@
 //! activations reach 30 resolves about `1e-3`. Weights (per channel) and inputs (`i32`) add far
 //! less.
 
+use shared_model::golden::SplitMix64;
 use shared_model::golden::{nav_like_spec, random_mlp};
-use shared_model::quantize::{CalibrationPoint, FloatNetworks, QuantizeOptions, SplitMix64, quantize};
+use shared_model::quantize::{CalibrationPoint, FloatNetworks, QuantizeOptions, quantize};
 use shared_model::{EnvId, FixedShield, Model, Provenance, Source};
 
 const PROVENANCE: Provenance<'static> = Provenance { seed: 7, config_digest: 0, description: Some(b"fidelity test") };

@@ -65,7 +65,7 @@ proptest! {
         log_scale in -30.0f64..30.0,
         zero_layer in 0usize..4,
     ) {
-        let mut rng = shared_model::quantize::SplitMix64(seed);
+        let mut rng = shared_model::golden::SplitMix64(seed);
         let scale = log_scale.exp2();
         let mut layer = |i: usize, o: usize, relu: bool, k: usize| OwnedLayer {
             in_dim: i,

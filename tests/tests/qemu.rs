@@ -410,8 +410,8 @@ fn stm32f405_fits_the_compact_shield_and_refuses_the_paper_size_one() {
 }
 
 fn paper_size_model() -> Vec<u8> {
-    use shared_model::golden::{nav_like_spec, random_mlp};
-    use shared_model::quantize::{FloatNetworks, QuantizeOptions, SplitMix64, quantize};
+    use shared_model::golden::{SplitMix64, nav_like_spec, random_mlp};
+    use shared_model::quantize::{FloatNetworks, QuantizeOptions, quantize};
     let mut rng = SplitMix64(5);
     let critic = [random_mlp(&[4, 512, 512, 512, 1], &mut rng), random_mlp(&[4, 512, 512, 512, 1], &mut rng)];
     let policy = random_mlp(&[2, 512, 512, 2], &mut rng);

@@ -294,7 +294,7 @@ impl SafetyConfig {
 
     /// FNV-1a digest of [`Self::to_toml`] (recorded in exported models).
     pub fn digest(&self) -> Result<u64> {
-        Ok(shared_model::contract::fnv1a64(self.to_toml()?.as_bytes()))
+        Ok(shared_model::Provenance::config_digest_of(self.to_toml()?.as_bytes()))
     }
 }
 
