@@ -39,9 +39,13 @@ fn bad_configuration_is_refused_naming_the_key() {
         "/no/such.toml",
     );
     fails_with(&["train", "--env", "nav9", "--role", "task"], "invalid value 'nav9'");
-    fails_with(&["train", "--role", "task"], "needs --env and --role");
-    fails_with(&["train", "--resume"], "--resume needs --out");
-    fails_with(&["train", "--resume", "--out", out, "--seed", "3"], "only --episodes may be given");
+    fails_with(&["train", "--role", "task"], "required arguments were not provided:\n  --env <ENV>");
+    fails_with(&["train", "--env", "nav1"], "required arguments were not provided:\n  --role <ROLE>");
+    fails_with(&["train", "--resume"], "required arguments were not provided:\n  --out <OUT>");
+    fails_with(&["train", "--resume", "--out", out, "--seed", "3"], "'--resume' cannot be used with '--seed <SEED>'");
+    fails_with(&["train", "--resume", "--out", out, "--env", "nav1"], "'--resume' cannot be used with '--env <ENV>'");
+    fails_with(&["train-safety", "--env", "nav1"], "--task <TASK>\n  --adversary <ADVERSARY>");
+    fails_with(&["pipeline", "--seeds", "0"], "invalid value '0' for '--seeds <SEEDS>'");
     fails_with(&["train", "--resume", "--out", out], "config.toml");
     fails_with(&["score", "--run", out], "config.toml");
     // None of that created the run directory.

@@ -49,9 +49,9 @@ pub(crate) struct Args {
     /// would not have violated within them.
     #[arg(long, default_value_t = sim::runner::NEEDLESS_HORIZON)]
     needless_horizon: usize,
-    /// Deadlock analysis: the fixed-point shield only, 10,000 episodes per rate (unless
-    /// --episodes / --methods say otherwise); cycle counts are in results.csv.
-    #[arg(long)]
+    /// Deadlock analysis: the fixed-point shield only (so it needs --model), 10,000 episodes per
+    /// rate (unless --episodes / --methods say otherwise); cycle counts are in results.csv.
+    #[arg(long, requires = "model")]
     deadlock: bool,
     /// Output directory.
     #[arg(long)]
@@ -80,9 +80,6 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     use host_trainer::experiments::eval::{EvalOptions, Method, Shields, read_model, run_eval, write_eval};
     let episodes = episodes.unwrap_or(if deadlock { 10_000 } else { 100 });
     let methods = if deadlock && methods.is_empty() { vec![Method::AdvexFixed] } else { methods };
-    if deadlock && model.is_none() {
-        return Err(host_trainer::Error::Config("--deadlock analyses the fixed-point shield: pass --model".into()));
-    }
     let model_bytes = model.as_deref().map(read_model).transpose()?;
     let safety = agent_args.safety.clone();
     let (safety_parts, frozen) = agents("eval", agent_args)?;

@@ -39,10 +39,10 @@ struct AgentArgs {
     #[arg(long)]
     safety: Option<PathBuf>,
     /// Task policy run (default: the safety run's).
-    #[arg(long)]
+    #[arg(long, required_unless_present = "safety")]
     task: Option<PathBuf>,
     /// Adversary run, the AAA attacker (default: the safety run's).
-    #[arg(long)]
+    #[arg(long, required_unless_present = "safety")]
     adversary: Option<PathBuf>,
     /// Which adversary agent: best, latest or ep-N (default: the safety run's, else latest).
     #[arg(long, value_name = "WHICH")]
@@ -80,7 +80,7 @@ struct RunArgs {
     #[arg(long)]
     out: Option<PathBuf>,
     /// Continue the run in --out from its newest checkpoint (only --episodes may change).
-    #[arg(long)]
+    #[arg(long, requires = "out", conflicts_with_all = ["config", "set", "seed"])]
     resume: bool,
     /// No progress bar.
     #[arg(long)]
@@ -88,17 +88,16 @@ struct RunArgs {
 }
 
 impl RunArgs {
-    /// `--resume` takes the configuration from the run directory: refuse anything else.
-    fn resume_dir(&self, others_given: bool) -> Result<Option<PathBuf>, host_trainer::Error> {
+    /// The run directory to continue with `--resume` (clap has refused every other setting: the
+    /// configuration is the run directory's).
+    fn resume_dir(&self) -> Result<Option<PathBuf>, host_trainer::Error> {
         if !self.resume {
             return Ok(None);
         }
-        let out = self.out.clone().ok_or_else(|| host_trainer::Error::Config("--resume needs --out RUN_DIR".into()))?;
-        if others_given || self.config.is_some() || !self.set.is_empty() || self.seed.is_some() {
-            return Err(host_trainer::Error::Config(
-                "--resume continues the run as configured in RUN_DIR/config.toml; only --episodes may be given".into(),
-            ));
-        }
+        let out = self
+            .out
+            .clone()
+            .ok_or_else(|| host_trainer::Error::Internal("clap lets --resume through without --out".into()))?;
         Ok(Some(out))
     }
 
@@ -330,12 +329,15 @@ fn agents(
     host_trainer::Error,
 > {
     let safety_parts = safety.as_deref().map(host_trainer::agents::safety::load_safety).transpose()?;
+    // clap requires --task and --adversary unless --safety names them.
+    let missing =
+        |what: &str| host_trainer::Error::Internal(format!("{command}: clap lets no --{what} and no --safety through"));
     let task_run = task
         .or_else(|| safety_parts.as_ref().map(|(c, _)| PathBuf::from(&c.task_run)))
-        .ok_or_else(|| host_trainer::Error::Config(format!("{command} needs --task RUN or --safety RUN")))?;
+        .ok_or_else(|| missing("task"))?;
     let adversary_run = adversary
         .or_else(|| safety_parts.as_ref().map(|(c, _)| PathBuf::from(&c.adversary_run)))
-        .ok_or_else(|| host_trainer::Error::Config(format!("{command} needs --adversary RUN or --safety RUN")))?;
+        .ok_or_else(|| missing("adversary"))?;
     let which = adversary_checkpoint
         .or_else(|| safety_parts.as_ref().map(|(c, _)| c.adversary_checkpoint.clone()))
         .unwrap_or_else(|| "latest".into());

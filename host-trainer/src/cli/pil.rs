@@ -25,7 +25,7 @@ pub(crate) struct Args {
     #[arg(long, default_value_t = 0xe7a1_0000)]
     seed: u64,
     /// Seconds to wait for one answer before the firmware counts as hung.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, value_parser = positive_seconds, allow_negative_numbers = true)]
     timeout: f64,
 }
 
@@ -33,9 +33,6 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let Args { agents: agent_args, model, firmware, attack, rates, episodes, seed, timeout } = args;
     let model_bytes = host_trainer::experiments::eval::read_model(&model)?;
     let (_, frozen) = agents("pil", agent_args)?;
-    if !(timeout > 0.0 && timeout.is_finite()) {
-        return Err(host_trainer::Error::Config(format!("--timeout {timeout}: a positive number of seconds")));
-    }
     println!(
         "{} under {attack:?}, {episodes} episodes per rate (seeds {seed}+k), firmware {}",
         frozen.env,
@@ -81,4 +78,12 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     }
     println!("every decision identical to the host's fixed-point shield");
     Ok(())
+}
+
+/// A positive, finite number of seconds.
+fn positive_seconds(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(v) if v > 0.0 && v.is_finite() => Ok(v),
+        _ => Err(format!("`{text}` is not a positive number of seconds")),
+    }
 }

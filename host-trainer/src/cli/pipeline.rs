@@ -8,8 +8,8 @@ pub(crate) struct Args {
     #[arg(long, value_enum, default_value_t = EnvKind::Nav2)]
     env: EnvKind,
     /// Training seeds (SEED, SEED+1, ...).
-    #[arg(long, default_value_t = 1)]
-    seeds: usize,
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..))]
+    seeds: u16,
     /// First training seed.
     #[arg(long, default_value_t = 123_456)]
     seed: u64,
@@ -34,14 +34,19 @@ pub(crate) struct Args {
 pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let Args { env, seeds, seed, budget, out, baselines, gradients, rule: RuleArg { rule } } = args;
     use host_trainer::experiments::pipeline::{PipelineOptions, run_pipeline};
-    if seeds == 0 {
-        return Err(host_trainer::Error::Config("--seeds must be at least 1".into()));
-    }
     let out =
         out.unwrap_or_else(|| PathBuf::from(format!("runs/pipeline-{env}-{}", format!("{budget:?}").to_lowercase())));
     let started = std::time::Instant::now();
-    let report =
-        run_pipeline(&PipelineOptions { env, seeds, base_seed: seed, budget, out, baselines, gradients, rule })?;
+    let report = run_pipeline(&PipelineOptions {
+        env,
+        seeds: usize::from(seeds),
+        base_seed: seed,
+        budget,
+        out,
+        baselines,
+        gradients,
+        rule,
+    })?;
     println!("{}", std::fs::read_to_string(&report).map_err(host_trainer::Error::io(&report))?);
     eprintln!("pipeline finished in {:.1} min; report: {}", started.elapsed().as_secs_f64() / 60.0, report.display());
     Ok(())

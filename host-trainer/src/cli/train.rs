@@ -5,13 +5,13 @@ use super::*;
 #[derive(clap::Args)]
 pub(crate) struct Args {
     /// Environment.
-    #[arg(long, value_enum)]
+    #[arg(long, value_enum, required_unless_present = "resume", conflicts_with = "resume")]
     env: Option<EnvKind>,
     /// Which reward to learn from (the baselines: task, the default with --algo).
-    #[arg(long, value_enum)]
+    #[arg(long, value_enum, required_unless_present_any = ["resume", "algo"], conflicts_with = "resume")]
     role: Option<Role>,
     /// Learning algorithm: AdvEx-RL's plain SAC (default) or a baseline.
-    #[arg(long, value_enum)]
+    #[arg(long, value_enum, conflicts_with = "resume")]
     algo: Option<Algo>,
     #[command(flatten)]
     run: RunArgs,
@@ -20,7 +20,7 @@ pub(crate) struct Args {
 pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let Args { env, role, algo, run } = args;
     let progress = !run.quiet;
-    if let Some(out) = run.resume_dir(env.is_some() || role.is_some() || algo.is_some())? {
+    if let Some(out) = run.resume_dir()? {
         let mut cfg = load_config(&out)?;
         if let Some(n) = run.episodes {
             cfg.episodes = n;
@@ -38,9 +38,9 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
                 "--algo trains a baseline task policy: it cannot be combined with --role adversary".into(),
             ));
         }
-        _ => {
-            return Err(host_trainer::Error::Config(
-                "train needs --env and --role, or --env and --algo (or --resume --out RUN_DIR)".into(),
+        (None, ..) | (Some(_), None, None) => {
+            return Err(host_trainer::Error::Internal(
+                "clap lets train through without --env and --role or --algo".into(),
             ));
         }
     };

@@ -5,16 +5,16 @@ use super::*;
 #[derive(clap::Args)]
 pub(crate) struct Args {
     /// Environment (default: the task run's).
-    #[arg(long, value_enum)]
+    #[arg(long, value_enum, conflicts_with = "resume")]
     env: Option<EnvKind>,
     /// Task policy run directory (its best model).
-    #[arg(long)]
+    #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
     task: Option<PathBuf>,
     /// Adversary run directory (its critic becomes the shield).
-    #[arg(long)]
+    #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
     adversary: Option<PathBuf>,
     /// Which adversary agent: best, latest or ep-N.
-    #[arg(long, value_name = "WHICH")]
+    #[arg(long, value_name = "WHICH", conflicts_with = "resume")]
     adversary_checkpoint: Option<String>,
     #[command(flatten)]
     run: RunArgs,
@@ -24,8 +24,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let Args { env, task, adversary, adversary_checkpoint, run } = args;
     use host_trainer::agents::safety::{SafetyConfig, SafetyOptions, load_safety_config, train_safety};
     let progress = !run.quiet;
-    let others = env.is_some() || task.is_some() || adversary.is_some() || adversary_checkpoint.is_some();
-    if let Some(out) = run.resume_dir(others)? {
+    if let Some(out) = run.resume_dir()? {
         let mut cfg = load_safety_config(&out)?;
         if let Some(n) = run.episodes {
             cfg.episodes = n;
@@ -33,8 +32,8 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         return report_safety(train_safety(&cfg, &SafetyOptions { out, resume: true, progress })?);
     }
     let (Some(task), Some(adversary)) = (task, adversary) else {
-        return Err(host_trainer::Error::Config(
-            "train-safety needs --task RUN_DIR and --adversary RUN_DIR (or --resume --out RUN_DIR)".into(),
+        return Err(host_trainer::Error::Internal(
+            "clap lets train-safety through without --task and --adversary".into(),
         ));
     };
     let env = match env {
