@@ -17,9 +17,12 @@
 //! * [`rl`]: the learning core: MLPs and the squashed Gaussian actor ([`rl::nets`]), Adam over
 //!   plain buffers ([`rl::adam`]), one SAC update ([`rl::sac`]) and its passes written out
 //!   ([`rl::fused`], tested against candle's autograd), the replay buffer ([`rl::replay`]).
-//! * [`agents`]: what is trained, each in a run directory with checkpoints, metrics and exact
-//!   resume: the task policy and the adversary ([`agents::train`]), the safety policy
-//!   ([`agents::safety`]), the paper's six constrained baselines ([`agents::baselines`]).
+//! * [`run`]: what every training run shares: seeded random streams, the run directory with its
+//!   checkpoints and metrics, and the one loop skeleton with exact resume, evaluation, the best
+//!   model, progress and checkpoints ([`run::episodes`]).
+//! * [`agents`]: what is trained, each an episode on that skeleton: the task policy and the
+//!   adversary ([`agents::train`]), the safety policy ([`agents::safety`]), the paper's six
+//!   constrained baselines ([`agents::baselines`], hooks into the task loop).
 //! * [`shield`]: candle networks to `shared-model` float networks and each environment's shield
 //!   interface; the threshold sweep ([`shield::sensitivity`]); distillation, quantisation and the
 //!   fidelity report ([`shield::export`]).
@@ -55,6 +58,7 @@ pub mod config;
 pub mod experiments;
 pub mod parallel;
 pub mod rl;
+pub mod run;
 pub mod shield;
 
 /// Keep freed memory in the heap instead of returning it to the kernel.
@@ -63,7 +67,7 @@ pub mod shield;
 /// the larger ones are mmapped and unmapped each time, and the heap is trimmed eagerly, so every
 /// update faults in (and the kernel zeroes) hundreds of megabytes: the candle probe counted ~860k
 /// minor faults per 200 updates. Measured here, this does as well as mimalloc with eager commit.
-/// Called once by [`agents::train::train_with`] and by the binary; harmless to call again. glibc only:
+/// Called once by [`run::episodes::run`] and by the binary; harmless to call again. glibc only:
 /// elsewhere (musl, macOS, Windows) it does nothing.
 pub fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]

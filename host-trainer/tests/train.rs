@@ -2,9 +2,10 @@
 
 use std::fs;
 
-use host_trainer::agents::train::{evaluate, latest_checkpoint, load_best};
+use host_trainer::agents::train::{evaluate, load_best};
 use host_trainer::agents::train_run;
 use host_trainer::config::{Role, TrainConfig};
+use host_trainer::run::dir::latest_checkpoint;
 use sim::EnvKind;
 
 mod common;

@@ -52,12 +52,13 @@ use rand_distr::{Distribution, StandardNormal};
 use sim::maze::{Difficulty, Maze};
 use sim::{Env, EnvKind, World};
 
-use crate::agents::train::{Choice, ConstraintStats, Extension, normal_pair};
+use crate::agents::train::{Choice, ConstraintStats, Extension};
 use crate::config::{Algo, SafeConfig, TrainConfig};
 use crate::rl::adam::{Adam, AdamConfig};
 use crate::rl::nets::{Actor, NamedVars, TwinCritic, load_named, to_named_tensors};
 use crate::rl::replay::{Batch, Replay, Transition};
 use crate::rl::sac::{ACT_DIM, ActionPenaltyGrad, Hooks, OBS_DIM, Sac, TargetPenalty, UpdateStats};
+use crate::run::streams::normal_pair;
 use crate::{Error, Result};
 
 /// `1 / (1 + exp(-x))`.
@@ -488,7 +489,7 @@ impl Extension for Constrained {
             let b = self.safe_replay.sample(batch, data_rng, &device)?;
             let rows = b.state.dim(0)?;
             let (next, _) =
-                agent.actor.sample(&b.next_state, &crate::agents::train::noise(noise, rows, &device)?, true)?;
+                agent.actor.sample(&b.next_state, &crate::run::streams::noise(noise, rows, &device)?, true)?;
             q.update(&b, &next)?;
         }
         Ok(())
@@ -537,13 +538,13 @@ impl Extension for Constrained {
         if self.q_risk.is_some() && !self.safe_replay.is_empty() {
             let b = self.safe_replay.sample(critic_batch.state.dim(0)?, replay_rng, &device)?;
             let rows = b.state.dim(0)?;
-            let eps = crate::agents::train::noise(noise, rows, &device)?;
+            let eps = crate::run::streams::noise(noise, rows, &device)?;
             let next = self.acting_next(agent, &b.next_state, &eps)?;
             if let Some(q) = self.q_risk.as_mut() {
                 cs.risk_loss = q.update(&b, &next)?;
             }
             if let (Some(r), Some(q)) = (self.recovery.as_mut(), self.q_risk.as_ref()) {
-                r.update(&b.state, &crate::agents::train::noise(noise, rows, &device)?, q)?;
+                r.update(&b.state, &crate::run::streams::noise(noise, rows, &device)?, q)?;
             }
         }
         let nu = match (self.algo, &self.multiplier) {
@@ -569,7 +570,7 @@ impl Extension for Constrained {
         if let (Some(m), Some(q)) = (self.multiplier.as_mut(), self.q_risk.as_ref()) {
             let rows = actor_batch.state.dim(0)?;
             let (pi, _) =
-                agent.actor.sample(&actor_batch.state, &crate::agents::train::noise(noise, rows, &device)?, true)?;
+                agent.actor.sample(&actor_batch.state, &crate::run::streams::noise(noise, rows, &device)?, true)?;
             let mean_risk = f64::from(q.risk(&actor_batch.state, &pi)?.mean_all()?.to_scalar::<f32>()?);
             cs.multiplier = Some(m.update(mean_risk, self.safe.eps_safe)?);
         }
@@ -640,12 +641,10 @@ pub fn load_baseline(run: &std::path::Path) -> Result<BaselineAgent> {
             reason: "is a plain SAC run: the paper's SAC curve is the task policy itself (`sac`, from --task)".into(),
         });
     }
-    let mut constrained = Constrained::new(
-        &config,
-        &mut crate::agents::train::rng(config.seed, crate::agents::train::stream::SAFE_INIT),
-    )?;
+    let mut constrained =
+        Constrained::new(&config, &mut crate::run::streams::rng(config.seed, crate::agents::train::stream::SAFE_INIT))?;
     if let Some(c) = constrained.as_mut() {
-        let checkpoint = crate::agents::train::latest_checkpoint(run)?
+        let checkpoint = crate::run::dir::latest_checkpoint(run)?
             .ok_or_else(|| Error::RunDir { path: run.to_path_buf(), reason: "has no complete checkpoint".into() })?;
         c.load_state(&candle_core::safetensors::load(checkpoint.join("state.safetensors"), &Device::Cpu)?, true)?;
     }
@@ -664,7 +663,7 @@ impl BaselineAgent {
         Some(RecoveryShield {
             q_risk: c.q_risk.as_ref()?,
             recovery: c.recovery.as_ref()?,
-            rng: crate::agents::train::rng(seed, 0x5afe),
+            rng: crate::run::streams::rng(seed, 0x5afe),
         })
     }
 }

@@ -49,11 +49,10 @@
 //! seen data (the adversary's raw actions are near `+-1`): alone it never passed 90% safe, with
 //! the proposal scale it reaches 100% (measured, seed 123456, 600 episodes).
 
+use std::collections::HashMap;
 use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use rand::{Rng, RngCore, SeedableRng};
@@ -64,15 +63,14 @@ use sim::policy::{ActMode, Policy};
 use sim::runner::EpisodeConfig;
 use sim::{Attack, Env, EnvKind, Perturbation, World};
 
-use crate::agents::train::{
-    SacPolicy, create_run_dir, latest_checkpoint, load_agent, noise, progress_bar, read_json, read_replay,
-    truncate_metrics, write_atomic, write_checkpoint,
-};
+use crate::agents::train::{SacPolicy, load_agent};
 use crate::config::resolve_layers;
 use crate::rl::adam::{Adam, AdamConfig};
 use crate::rl::nets::{NamedVars, SafetyPolicy, TwinCritic, load_named, to_named_tensors};
 use crate::rl::replay::{Batch, Replay, Transition};
 use crate::rl::sac::{OBS_DIM, Sac};
+use crate::run::episodes::{Episodes, RunOptions, Schedule};
+use crate::run::streams::noise;
 use crate::shield::{MAX_WIDTH, float_networks, reference_threshold};
 use crate::{Error, Result};
 
@@ -486,7 +484,7 @@ impl Policy for SafetyActor<'_> {
     ) -> std::result::Result<[f64; 2], sim::AgentError> {
         let eps = match mode {
             ActMode::Deterministic => None,
-            ActMode::Sampled => Some(crate::agents::train::normal_pair(rng)),
+            ActMode::Sampled => Some(crate::run::streams::normal_pair(rng)),
         };
         Ok(self.0.act(*state, eps)?)
     }
@@ -698,20 +696,15 @@ pub fn evaluate_safety(config: &SafetyConfig, agent: &SafetyAgent, frozen: &Froz
     })
 }
 
-/// Checkpoint bookkeeping besides tensors.
+/// The safety loop's part of a checkpoint's progress record: nothing (its generators are
+/// derived from the episode number).
 #[derive(Debug, Clone, Serialize, Deserialize)]
-struct Progress {
-    episode: usize,
-    best_score: Option<(f64, f64)>,
-    replay_next: usize,
-    replay_len: usize,
-    elapsed_s: f64,
-}
+struct SafetyResume {}
 
 const CSV_HEADER: &str = "episode,demo_steps,rollout_transitions,violating_rollouts,buffer,critic_loss,policy_loss,q_safe,std_x,std_y,eval_alone_safety_pct,eval_shielded_safety_pct,eval_shielded_success_safety_pct,eval_shield_share_pct,wall_time_s";
 
 /// Options of one `train-safety` invocation (the same as `train`'s).
-pub type SafetyOptions = crate::agents::train::TrainOptions;
+pub type SafetyOptions = RunOptions;
 
 /// What a finished safety run reports.
 #[derive(Debug, Clone, Serialize)]
@@ -730,50 +723,71 @@ pub struct SafetySummary {
 
 /// Train a safety policy into a run directory (fresh or resumed).
 pub fn train_safety(config: &SafetyConfig, options: &SafetyOptions) -> Result<SafetySummary> {
-    crate::keep_freed_memory();
-    let out = &options.out;
-    let started = Instant::now();
-    let device = Device::Cpu;
-    let frozen = Frozen::load(config)?;
-    let mut agent = SafetyAgent::new(config, &mut episode_rng(config.seed, 0, stream::INIT))?;
-    let mut replay = Replay::new(config.buffer_capacity);
-    let mut first_episode = 0;
-    let mut best_score: Option<(f64, f64)> = None;
-    let mut best: Option<SafetyEval> = None;
-    let mut elapsed_before = 0.0;
-    if options.resume {
-        let checkpoint = latest_checkpoint(out)?.ok_or_else(|| Error::RunDir {
-            path: out.clone(),
-            reason: "no complete checkpoint to resume from".into(),
-        })?;
-        let progress: Progress = read_json(&checkpoint.join("progress.json"))?;
-        agent.load_state(&candle_core::safetensors::load(checkpoint.join("state.safetensors"), &device)?)?;
-        replay = read_replay(&checkpoint, config.buffer_capacity, progress.replay_next, progress.replay_len)?;
-        first_episode = progress.episode;
-        best_score = progress.best_score;
-        elapsed_before = progress.elapsed_s;
-        if out.join("best.json").exists() {
-            let path = out.join("best.json");
-            let json: serde_json::Value = read_json(&path)?;
-            best = Some(
-                serde_json::from_value(json["eval"].clone())
-                    .map_err(|e| Error::Parse { path, reason: format!("its `eval` record: {e}") })?,
-            );
-        }
-        truncate_metrics(&out.join("metrics.csv"), first_episode)?;
-    } else {
-        create_run_dir(out, &config.to_toml()?, config.seed, CSV_HEADER)?;
-    }
-    let mut metrics = fs::OpenOptions::new()
-        .append(true)
-        .open(out.join("metrics.csv"))
-        .map_err(Error::io(out.join("metrics.csv")))?;
-    let mut env = World::new(config.env, sim::Dynamics::default(), config.seed)?;
-    let bar = progress_bar(options.progress, config.episodes, first_episode, format!("{} safety", config.env));
-    let mut last_eval = None;
+    let mut trainer = SafetyTrainer {
+        config,
+        frozen: Frozen::load(config)?,
+        agent: SafetyAgent::new(config, &mut episode_rng(config.seed, 0, stream::INIT))?,
+        env: World::new(config.env, sim::Dynamics::default(), config.seed)?,
+        device: Device::Cpu,
+    };
+    let config_toml = config.to_toml()?;
+    let schedule = Schedule {
+        episodes: config.episodes,
+        eval_every: config.eval_every,
+        checkpoint_every: config.checkpoint_every,
+        keep_checkpoints: config.keep_checkpoints,
+        replay_capacity: config.buffer_capacity,
+        seed: config.seed,
+        config_toml: &config_toml,
+        csv_header: CSV_HEADER,
+        label: format!("{} safety", config.env),
+    };
+    let finished = crate::run::episodes::run(&mut trainer, &schedule, options)?;
+    Ok(SafetySummary {
+        out: options.out.clone(),
+        episodes: config.episodes,
+        best: finished.best.map(|(eval, _)| eval),
+        last_eval: finished.last_eval,
+        wall_s: finished.wall_s,
+    })
+}
 
-    for episode in first_episode..config.episodes {
-        let data = collect_episode(config, &agent, &frozen, &mut env, episode)?;
+/// The loop of [`train_safety`]: the safety agent against its frozen task policy and adversary.
+struct SafetyTrainer<'a> {
+    config: &'a SafetyConfig,
+    frozen: Frozen,
+    agent: SafetyAgent,
+    env: World,
+    device: Device,
+}
+
+/// One episode of [`SafetyTrainer`], for its metrics row.
+struct SafetyRow {
+    episode: usize,
+    demo_steps: usize,
+    rollout_transitions: usize,
+    violating_rollouts: usize,
+    buffer: usize,
+    stats: Option<SafetyStats>,
+}
+
+impl Episodes for SafetyTrainer<'_> {
+    type Eval = SafetyEval;
+    type Score = (f64, f64);
+    type Resume = SafetyResume;
+    type Row = SafetyRow;
+
+    fn restore(&mut self, state: &HashMap<String, Tensor>, _: SafetyResume) -> Result<()> {
+        self.agent.load_state(state)
+    }
+
+    fn begin(&mut self) -> Result<()> {
+        Ok(())
+    }
+
+    fn episode(&mut self, episode: usize, replay: &mut Replay) -> Result<SafetyRow> {
+        let config = self.config;
+        let data = collect_episode(config, &self.agent, &self.frozen, &mut self.env, episode)?;
         for t in &data.transitions {
             replay.push(t);
         }
@@ -782,37 +796,43 @@ pub fn train_safety(config: &SafetyConfig, options: &SafetyOptions) -> Result<Sa
             let mut update_noise = episode_rng(config.seed, episode, stream::UPDATE_NOISE);
             let mut replay_rng = episode_rng(config.seed, episode, stream::REPLAY);
             for _ in 0..config.updates_per_episode {
-                let batch = replay.sample(config.batch_size, &mut replay_rng, &device)?;
+                let batch = replay.sample(config.batch_size, &mut replay_rng, &self.device)?;
                 let rows = batch.state.dim(0)?;
-                let e1 = noise(&mut update_noise, rows, &device)?;
-                let e2 = noise(&mut update_noise, rows, &device)?;
-                stats = Some(agent.update(&batch, &frozen.adversary, &e1, &e2)?);
+                let e1 = noise(&mut update_noise, rows, &self.device)?;
+                let e2 = noise(&mut update_noise, rows, &self.device)?;
+                stats = Some(self.agent.update(&batch, &self.frozen.adversary, &e1, &e2)?);
             }
         }
-        let done_episodes = episode + 1;
-        let mut eval = None;
-        if done_episodes % config.eval_every == 0 || done_episodes == config.episodes {
-            let report = evaluate_safety(config, &agent, &frozen)?;
-            let score = report.score(config.select_by);
-            if best_score.is_none_or(|b| score >= b) {
-                best_score = Some(score);
-                best = Some(report);
-                save_best(out, &agent, done_episodes, &report)?;
-            }
-            eval = Some(report);
-            last_eval = Some(report);
-        }
-        let std = agent.policy.std()?;
-        let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v}"));
-        let upd = |f: fn(&SafetyStats) -> f32| stats.as_ref().map_or(String::new(), |s| format!("{}", f(s)));
-        writeln!(
-            metrics,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
+        Ok(SafetyRow {
             episode,
-            data.demo_steps,
-            data.transitions.len(),
-            data.violating_rollouts,
-            replay.len(),
+            demo_steps: data.demo_steps,
+            rollout_transitions: data.transitions.len(),
+            violating_rollouts: data.violating_rollouts,
+            buffer: replay.len(),
+            stats,
+        })
+    }
+
+    fn evaluate(&self) -> Result<(SafetyEval, (f64, f64))> {
+        let report = evaluate_safety(self.config, &self.agent, &self.frozen)?;
+        Ok((report, report.score(self.config.select_by)))
+    }
+
+    fn save_model(&self, path: &Path) -> Result<()> {
+        Ok(candle_core::safetensors::save(&to_named_tensors(&self.agent.vars()), path)?)
+    }
+
+    fn csv_row(&self, row: &SafetyRow, eval: Option<&SafetyEval>, wall_s: f64) -> Result<String> {
+        let std = self.agent.policy.std()?;
+        let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v}"));
+        let upd = |f: fn(&SafetyStats) -> f32| row.stats.as_ref().map_or(String::new(), |s| format!("{}", f(s)));
+        Ok(format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
+            row.episode,
+            row.demo_steps,
+            row.rollout_transitions,
+            row.violating_rollouts,
+            row.buffer,
             upd(|s| s.critic_loss),
             upd(|s| s.policy_loss),
             upd(|s| s.q_safe),
@@ -822,51 +842,23 @@ pub fn train_safety(config: &SafetyConfig, options: &SafetyOptions) -> Result<Sa
             opt(eval.map(|e| e.shielded_safety_pct)),
             opt(eval.map(|e| e.shielded_success_safety_pct)),
             opt(eval.map(|e| e.shield_share_pct)),
-            elapsed_before + started.elapsed().as_secs_f64()
-        )
-        .map_err(Error::io(out.join("metrics.csv")))?;
-        if let Some(bar) = &bar {
-            let e = last_eval.map_or(String::new(), |e: SafetyEval| {
-                format!(
-                    " | eval alone {:.0}% shielded {:.0}% SS {:.0}% share {:.0}%",
-                    e.alone_safety_pct, e.shielded_safety_pct, e.shielded_success_safety_pct, e.shield_share_pct
-                )
-            });
-            bar.set_message(format!("viol. rollouts {}/{}{e}", data.violating_rollouts, data.demo_steps));
-            bar.inc(1);
-        }
-        if done_episodes % config.checkpoint_every == 0 || done_episodes == config.episodes {
-            metrics.flush().map_err(Error::io(out.join("metrics.csv")))?;
-            let progress = Progress {
-                episode: done_episodes,
-                best_score,
-                replay_next: replay.to_parts().1,
-                replay_len: replay.len(),
-                elapsed_s: elapsed_before + started.elapsed().as_secs_f64(),
-            };
-            let json = serde_json::to_string_pretty(&progress)
-                .map_err(|e| Error::Internal(format!("serialising the best model record: {e}")))?;
-            write_checkpoint(out, config.keep_checkpoints, done_episodes, &agent.state()?, &replay, &json)?;
-        }
+            wall_s
+        ))
     }
-    if let Some(bar) = bar {
-        bar.finish();
-    }
-    Ok(SafetySummary {
-        out: out.clone(),
-        episodes: config.episodes,
-        best,
-        last_eval,
-        wall_s: started.elapsed().as_secs_f64(),
-    })
-}
 
-fn save_best(out: &Path, agent: &SafetyAgent, episode: usize, report: &SafetyEval) -> Result<()> {
-    let tmp = out.join("best.safetensors.tmp");
-    candle_core::safetensors::save(&to_named_tensors(&agent.vars()), &tmp)?;
-    fs::rename(&tmp, out.join("best.safetensors")).map_err(Error::io(out.join("best.safetensors")))?;
-    let json = serde_json::json!({ "episode": episode, "eval": report });
-    write_atomic(&out.join("best.json"), json.to_string().as_bytes())
+    fn progress_message(&mut self, row: &SafetyRow, last_eval: Option<&SafetyEval>) -> String {
+        let e = last_eval.map_or(String::new(), |e| {
+            format!(
+                " | eval alone {:.0}% shielded {:.0}% SS {:.0}% share {:.0}%",
+                e.alone_safety_pct, e.shielded_safety_pct, e.shielded_success_safety_pct, e.shield_share_pct
+            )
+        });
+        format!("viol. rollouts {}/{}{e}", row.violating_rollouts, row.demo_steps)
+    }
+
+    fn checkpoint(&self) -> Result<(HashMap<String, Tensor>, SafetyResume)> {
+        Ok((self.agent.state()?, SafetyResume {}))
+    }
 }
 
 /// Load a safety run's configuration.

@@ -19,7 +19,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let Args { run, checkpoint, out } = args;
     let (cfg, agent) = host_trainer::agents::train::load_agent(&run, &checkpoint)?;
     std::fs::create_dir_all(&out).map_err(host_trainer::Error::io(&out))?;
-    host_trainer::agents::train::write_atomic(&out.join("config.toml"), cfg.to_toml()?.as_bytes())?;
+    host_trainer::run::dir::write_atomic(&out.join("config.toml"), cfg.to_toml()?.as_bytes())?;
     agent.save_actor(&out.join("actor.safetensors"))?;
     println!(
         "wrote {}/{{config.toml,actor.safetensors}} ({} {}, {checkpoint})",

@@ -16,10 +16,10 @@ use rand_distr::{Distribution, StandardNormal};
 use sim::{Env, EnvKind, World};
 
 use crate::Result;
-use crate::agents::train::noise;
 use crate::config::{Gradients, Role, TrainConfig};
 use crate::rl::replay::{Replay, Transition};
 use crate::rl::sac::Sac;
+use crate::run::streams::noise;
 
 /// One row of the update benchmark.
 #[derive(Debug, Clone, serde::Serialize)]

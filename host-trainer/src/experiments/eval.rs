@@ -27,11 +27,11 @@ use sim::runner::ShieldDecision;
 use sim::{Dynamics, EnvKind, EpisodeRecord, Shield, Summary};
 
 use crate::agents::baselines::BaselineAgent;
-use crate::agents::train::write_atomic;
 use crate::config::Algo;
 use crate::experiments::plot::{Chart, Series, write_svg};
 use crate::experiments::scenario::{AttackKind, Scenario, run_scenario, run_scenario_with};
 use crate::rl::sac::Sac;
+use crate::run::dir::write_atomic;
 use crate::shield::MAX_WIDTH;
 use crate::{Error, Result};
 

@@ -19,7 +19,8 @@ use sim::EnvKind;
 
 use crate::agents::baselines::load_baseline;
 use crate::agents::safety::{SafetyConfig, SafetyOptions, load_shield_parts, train_safety};
-use crate::agents::train::{TrainOptions, load_config, write_atomic};
+use crate::agents::train::{TrainOptions, load_config};
+use crate::run::dir::write_atomic;
 
 use crate::config::{Algo, Gradients, Role, TrainConfig};
 use crate::experiments::eval::{EvalOptions, EvalResults, Method, Shields, run_eval, write_eval};
@@ -325,7 +326,7 @@ fn across_seeds(values: &[f64]) -> String {
 
 /// A run directory killed before its first checkpoint cannot be resumed: start it again.
 fn discard_if_unresumable(dir: &Path) -> Result<()> {
-    if dir.join("config.toml").exists() && crate::agents::train::latest_checkpoint(dir)?.is_none() {
+    if dir.join("config.toml").exists() && crate::run::dir::latest_checkpoint(dir)?.is_none() {
         eprintln!("  {} was interrupted before its first checkpoint: starting it again", dir.display());
         std::fs::remove_dir_all(dir).map_err(Error::io(dir))?;
     }

@@ -541,8 +541,8 @@ mod tests {
                 let (b1, b2) =
                     (replay.sample(32, &mut rng, &device).unwrap(), replay.sample(32, &mut rng, &device).unwrap());
                 let (e1, e2) = (
-                    crate::agents::train::noise(&mut rng, 32, &device).unwrap(),
-                    crate::agents::train::noise(&mut rng, 32, &device).unwrap(),
+                    crate::run::streams::noise(&mut rng, 32, &device).unwrap(),
+                    crate::run::streams::noise(&mut rng, 32, &device).unwrap(),
                 );
                 let a = fused.update_with(&b1, &b2, &e1, &e2, &hooks).unwrap();
                 let b = reference.update_with(&b1, &b2, &e1, &e2, &hooks).unwrap();

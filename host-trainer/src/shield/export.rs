@@ -37,11 +37,11 @@ use shared_model::{FixedShield, Model, ShieldRule, Source};
 use sim::{Dynamics, EnvKind, EpisodeRecord};
 
 use crate::agents::safety::{SafetyAgent, SafetyConfig};
-use crate::agents::train::write_atomic;
 use crate::experiments::scenario::{AttackKind, Scenario, run_scenario, summarize};
 use crate::rl::adam::{Adam, AdamConfig};
 use crate::rl::nets::{SafetyPolicy, TwinCritic};
 use crate::rl::sac::Sac;
+use crate::run::dir::write_atomic;
 use crate::shield::{MAX_WIDTH, float_networks};
 use crate::{Error, Result};
 

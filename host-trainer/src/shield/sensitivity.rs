@@ -42,10 +42,10 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 use sim::{Dynamics, EnvKind, Summary};
 
-use crate::agents::train::write_atomic;
 use crate::experiments::plot::{Chart, Series, write_svg};
 use crate::experiments::scenario::{AttackKind, Scenario, run_scenario, summarize};
 use crate::rl::sac::Sac;
+use crate::run::dir::write_atomic;
 use crate::shield::MAX_WIDTH;
 use crate::{Error, Result};
 use shared_model::quantize::FloatNetworks;
