@@ -5,7 +5,10 @@
 //! 1. Check the inputs. A dimension mismatch, a non-finite value, or a value outside the declared
 //!    bounds never reaches a network: the decision is the model's fail-safe action with
 //!    [`Source::FailSafe`] and a [`FailReason`].
-//! 2. `q = min(Q_adv,1, Q_adv,2)(s, a_task)`.
+//! 2. `q = min(Q_adv,1, Q_adv,2)(s, a_task)`. A component of `a_task` exactly at an actuator
+//!    bound (clipped there by a perturbation or a saturating driver) is judged at the task
+//!    range's bound on that side, where the adversary's critic has seen saturated actions; the
+//!    identity where the two ranges agree. The same holds for every action the rule judges.
 //! 3. If `q >= threshold` (the reference implementation's `>=`; a tie fires the shield), the
 //!    shield intervenes, as the model's [`ShieldRule`] says:
 //!    * [`ShieldRule::Switch`] (the paper's): the safety policy's deterministic action
@@ -230,7 +233,8 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
     }
     // Validated backends always produce values; `None` would be a broken invariant, and even
     // then the answer is the fail-safe action rather than a panic.
-    let Some(q) = backend.critic(scratch, obs, action) else {
+    let judged = critic_view(spec, action);
+    let Some(q) = judged.get(..action.len()).and_then(|a| backend.critic(scratch, obs, a)) else {
         return fail_safe(spec, FailReason::DimensionMismatch);
     };
     let (values, source) = if q.fires {
@@ -265,7 +269,40 @@ fn critic_passes<B: Backend>(
     action: &[f32; MAX_ACT_DIM],
     len: usize,
 ) -> bool {
-    action.get(..len).and_then(|a| backend.critic(scratch, obs, a)).is_some_and(|q| !q.fires)
+    let judged = critic_view(backend.spec(), action);
+    judged.get(..len).and_then(|a| backend.critic(scratch, obs, a)).is_some_and(|q| !q.fires)
+}
+
+/// The action the critic judges for `action`: each component exactly at an actuator bound is
+/// judged at the task range's bound on that side, every other component as it is.
+///
+/// A component exactly at the actuator bound was clipped there upstream (a perturbation, a
+/// saturating driver): the plant executes it as it executes every proposal beyond the bound,
+/// and the adversary's critic learned those on the task range, where the adversary acts, not at
+/// the bound itself. Where the two ranges are the same (Navigation) this is the identity; in the
+/// maze (actuators `+-0.1`, proposals `+-1`) the random attack's clipped actions are judged where
+/// the critic has seen saturated actions. A deviation from the reference, which judges the
+/// perturbed action as it is (docs/deviations.md).
+fn critic_view(spec: &ShieldSpec, action: &[f32]) -> [f32; MAX_ACT_DIM] {
+    let mut out = [0f32; MAX_ACT_DIM];
+    for (k, slot) in out.iter_mut().enumerate() {
+        if let (Some(&v), Some(&lo), Some(&hi), Some(&task_lo), Some(&task_hi)) = (
+            action.get(k),
+            spec.action_low.get(k),
+            spec.action_high.get(k),
+            spec.task_action_low.get(k),
+            spec.task_action_high.get(k),
+        ) {
+            *slot = if v == hi {
+                task_hi
+            } else if v == lo {
+                task_lo
+            } else {
+                v
+            };
+        }
+    }
+    out
 }
 
 /// [`ShieldRule::Blend`]: the first candidate between `task` and `safe` (nearest `task`

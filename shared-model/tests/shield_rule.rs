@@ -195,3 +195,50 @@ fn a_format_1_file_is_read_as_the_paper_switch() {
     mislabelled[n..].copy_from_slice(&crc.to_le_bytes());
     assert!(Model::parse(&mislabelled).is_err());
 }
+
+/// Critic heads with `Q(s, a) = a_x` (two ReLU units, `a_x` and `-a_x`, subtracted).
+fn q_is_action_x(spec: ShieldSpec) -> FloatNetworks {
+    let mut weights = vec![0.0; 32];
+    weights[2] = 1.0; // unit 0 reads input 2, a_x
+    weights[4 + 2] = -1.0; // unit 1 reads -a_x
+    let mut out = vec![0.0; 8];
+    out[0] = 1.0;
+    out[1] = -1.0;
+    let head = || {
+        vec![
+            OwnedLayer { in_dim: 4, out_dim: 8, weights: weights.clone(), bias: vec![0.0; 8], relu: true },
+            OwnedLayer { in_dim: 8, out_dim: 1, weights: out.clone(), bias: vec![0.0], relu: false },
+        ]
+    };
+    let mut networks = constant_networks(spec, 0.0, [0.0, 0.0]);
+    networks.critic = [head(), head()];
+    networks
+}
+
+#[test]
+fn an_action_clipped_to_the_actuator_bound_is_judged_at_the_task_range_bound() {
+    // Maze-like: the plant clips to +-0.1, proposals come on +-1.
+    let mut maze = nav_like_spec(10.0);
+    maze.action_low[..2].copy_from_slice(&[-0.1, -0.1]);
+    maze.action_high[..2].copy_from_slice(&[0.1, 0.1]);
+    maze.max_action[..2].copy_from_slice(&[0.1, 0.1]);
+    let networks = q_is_action_x(maze);
+    let bytes = model_bytes(&networks);
+    let fixed = FixedShield::<16>::new(Model::parse(&bytes).unwrap()).unwrap();
+    let views = networks.views();
+    let float = views.shield::<16>().unwrap();
+    for (a_x, judged) in [(0.1, 1.0), (-0.1, -1.0), (0.05, 0.05), (0.099, 0.099), (0.5, 0.5), (-1.0, -1.0)] {
+        for d in [fixed.decide(&[-30.0, 0.0], &[a_x, 0.0]), float.decide(&[-30.0, 0.0], &[a_x, 0.0])] {
+            let q = d.q_value.unwrap();
+            assert!((q - judged).abs() < 1e-3, "a_x {a_x}: judged {q}, expected {judged}");
+            assert_eq!(d.source(), Source::Task);
+        }
+    }
+    // Where the actuator and task ranges agree, every action is judged as it is.
+    let networks = q_is_action_x(nav_like_spec(10.0));
+    let views = networks.views();
+    let float = views.shield::<16>().unwrap();
+    for a_x in [1.0, 0.1, -0.1, -1.0] {
+        assert_eq!(float.decide(&[-30.0, 0.0], &[a_x, 0.0]).q_value, Some(a_x));
+    }
+}
