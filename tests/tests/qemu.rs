@@ -563,6 +563,9 @@ fn c_firmware_decides_bit_identically_through_the_c_interface() {
         assert!(n >= min, "only {n} `{codes}` decisions");
     }
     assert_eq!(summary(&stdout, "ticks"), host.len() as i64);
+    if let Some(text) = section_sizes(&elf).and_then(|sizes| sizes.into_iter().find(|(n, _)| n == ".text")) {
+        println!("C example (library and its own printing): .text {} bytes", text.1);
+    }
 }
 
 /// The deployable image's code (`shield-min`'s `.text`, without the model) may not grow past
