@@ -132,6 +132,14 @@ pub enum Error {
     /// The simulator refused a parameter.
     #[error(transparent)]
     Sim(#[from] sim::Error),
+    /// An external program this crate runs (Graphviz's `dot`) is missing or failed.
+    #[error("{tool}: {reason}")]
+    Tool {
+        /// The program.
+        tool: String,
+        /// What went wrong, and what to do about it.
+        reason: String,
+    },
     /// The processor-in-the-loop link failed: the firmware crashed, hung, answered wrongly or
     /// runs another model.
     #[error("processor in the loop ({}): {reason}", firmware.display())]

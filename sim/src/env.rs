@@ -251,6 +251,23 @@ impl World {
         }
     }
 
+    /// Whether a plant at `p` violates the constraint (inside an obstacle, touching a wall): the
+    /// region a map of the environment draws.
+    pub fn in_constraint(&self, p: State) -> bool {
+        match self {
+            World::Navigation(nav) => nav.layout().obstacle(p),
+            World::Maze(_) => crate::maze::in_contact(p),
+        }
+    }
+
+    /// The goal position.
+    pub fn goal(&self) -> State {
+        match self {
+            World::Navigation(nav) => nav.layout().goal,
+            World::Maze(_) => crate::maze::GOAL,
+        }
+    }
+
     fn inner(&self) -> &dyn Env {
         match self {
             World::Navigation(e) => e,

@@ -3,6 +3,7 @@
 mod bench;
 mod config;
 mod eval;
+mod explain;
 mod export;
 mod export_actor;
 mod pil;
@@ -209,6 +210,21 @@ enum Command {
         after_long_help = "Examples:\n  host-trainer eval --safety runs/nav2-safety --model models/nav2-compact.bin --out results/nav2-aaa\n  host-trainer eval --safety runs/nav1-safety --model models/nav1-compact.bin --attack random \\\n      --noise-scale 10 --out results/nav1-random-10x\n  host-trainer eval --safety runs/nav2-safety --model models/nav2-compact.bin --deadlock --out results/nav2-deadlock"
     )]
     Eval(eval::Args),
+    /// safety-CAPS: graphs that explain when and why the shield acts (the paper's
+    /// interpretability part).
+    ///
+    /// Runs seeded episodes of the task policy under the attack, alone and with the shield
+    /// (--model: the fixed-point one; else the float one at the sweep's T), finds abstract
+    /// states (a shallow tree over the observation: readable predicates), trains RE (a 64-64
+    /// risk estimate, scored on held-out states) and writes, into --out, one graph per rollout
+    /// set (DOT and SVG, laid out by Graphviz's `dot`: nodes with the action, the shield's
+    /// share, Q_adv against T, TS and RE; edges with who acted), a map of the environment,
+    /// explain.json and index.html, one self-contained page with all of it.
+    #[command(after_long_help = "Examples:
+  host-trainer explain --safety runs/pipeline-nav2-quick/seed-123456/safety \
+      --model runs/pipeline-nav2-quick/seed-123456/nav2-compact.bin --attack aaa --rate 1
+  host-trainer explain --safety runs/maze-safety --attack random --rate 0.75 --states 8 --out explain/maze")]
+    Explain(explain::Args),
     /// Closed-loop processor in the loop: the same seeded episodes with the firmware in QEMU as
     /// the shield (the `shield-link` image, over its UART) and with the host's fixed-point
     /// shield, compared step by step; prints Safety%, Success-Safety% and the link's decisions
@@ -252,6 +268,7 @@ pub(crate) fn run(cli: Cli) -> Result<(), host_trainer::Error> {
         Command::Sensitivity(args) => sensitivity::run(args),
         Command::Export(args) => export::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Explain(args) => explain::run(args),
         Command::Pil(args) => pil::run(args),
         Command::Config(args) => config::run(args),
         Command::ExportActor(args) => export_actor::run(args),
