@@ -24,6 +24,7 @@ fn explain(out: &std::path::Path) -> Explanation {
         needless_horizon: sim::runner::NEEDLESS_HORIZON,
         out: out.to_path_buf(),
         source: "the committed model".into(),
+        require_layout: true,
     };
     run_explain(&agent("nav2-task"), &agent("nav2-adversary"), ExplainedShield::Fixed(MODEL), &options).unwrap()
 }
@@ -82,4 +83,32 @@ fn explain_accounts_for_every_transition_and_is_a_function_of_its_seed() {
     for file in ["graph-alone.svg", "graph-shielded.svg", "risk-alone.safetensors", "risk-shielded.safetensors"] {
         assert!(tmp.path().join("a").join(file).exists(), "{file}");
     }
+    in_a_browser(&tmp.path().join("a/index.html"), &e);
+}
+
+/// The page in headless Chromium (Debian's `chromium`, which `.ci/run` installs): it loads
+/// without a console error, its DOM holds both graphs and the map, and it renders.
+fn in_a_browser(page: &std::path::Path, e: &Explanation) {
+    let chromium = |args: &[&str]| {
+        std::process::Command::new("chromium")
+            .args(["--headless", "--no-sandbox", "--disable-gpu", "--enable-logging=stderr", "--v=0"])
+            .args(args)
+            .arg(format!("file://{}", page.display()))
+            .output()
+            .expect("chromium is required for the page test (.ci/run installs Debian's chromium)")
+    };
+    let dom = chromium(&["--dump-dom"]);
+    assert!(dom.status.success(), "{}", String::from_utf8_lossy(&dom.stderr));
+    let (html, log) = (String::from_utf8_lossy(&dom.stdout), String::from_utf8_lossy(&dom.stderr));
+    assert!(!log.lines().any(|l| l.contains(":CONSOLE(")), "console messages: {log}");
+    assert_eq!(html.matches("<svg").count(), 3, "two graphs and the map");
+    assert!(html.contains("class=\"node\""), "the graphs have no nodes");
+    for n in &e.shielded.nodes {
+        assert!(html.contains(&format!("S{}: ", n.id)), "S{} is not drawn", n.id);
+    }
+    let shot = page.with_file_name("page.png");
+    let out = chromium(&["--window-size=1280,2400", &format!("--screenshot={}", shot.display())]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let png = std::fs::read(&shot).unwrap();
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 50_000, "a {}-byte screenshot", png.len());
 }

@@ -78,6 +78,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         needless_horizon: sim::runner::NEEDLESS_HORIZON,
         out: out.clone(),
         source: format!("{source} {}", host_trainer::experiments::provenance::line()),
+        require_layout: true,
     };
     let e = run_explain(&frozen.task, &frozen.adversary, shield, &options)?;
     println!(

@@ -471,8 +471,34 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
         evaluations.push(results);
     }
     stage("evaluation (AAA and random)", t, &mut times);
+
+    // safety-CAPS of the exported shield under the strongest attack: the report links its page.
+    let t = Instant::now();
+    let explain_options = crate::experiments::explain::ExplainOptions {
+        env,
+        attack: AttackKind::Aaa,
+        rate: 1.0,
+        episodes: plan.eval_episodes,
+        seed: 0xca95_0000,
+        states: 12,
+        min_steps: 40,
+        needless_horizon: sim::runner::NEEDLESS_HORIZON,
+        out: dir.join(EXPLAIN_DIR),
+        source: format!("Model {}, pipeline seed {seed}.", model_path.display()),
+        require_layout: false,
+    };
+    crate::experiments::explain::run_explain(
+        &frozen.task,
+        &frozen.adversary,
+        crate::experiments::explain::ExplainedShield::Fixed(&bytes),
+        &explain_options,
+    )?;
+    stage("safety-CAPS graphs (explain)", t, &mut times);
     Ok(SeedOutcome { seed, threshold: sweep.chosen, fidelity, evaluations, stage_s: times })
 }
+
+/// Where in a seed's directory the safety-CAPS page of the exported shield goes.
+const EXPLAIN_DIR: &str = "explain-aaa-1";
 
 /// Run every seed and write `report.md`; returns its path.
 pub fn run_pipeline(options: &PipelineOptions) -> Result<PathBuf> {
@@ -617,6 +643,17 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
                 writeln!(md, "\nSeed {}: [Safety%]({d}/safety.svg), [Success-Safety%]({d}/success_safety.svg)", o.seed);
         }
     }
+    let _ = writeln!(md, "\n## Why the shield acts (safety-CAPS)\n");
+    let pages: Vec<String> =
+        outcomes.iter().map(|o| format!("[seed {}](seed-{}/{EXPLAIN_DIR}/index.html)", o.seed, o.seed)).collect();
+    let _ = writeln!(
+        md,
+        "Abstract states, who acts where and why, steps to the goal (TS) and risk (RE), the task policy alone \
+         beside the fixed-point shield under AAA at rate 1: {} (`host-trainer explain --safety seed-S/safety \
+         --model seed-S/{}-compact.bin --attack aaa --rate 1` draws the same).",
+        pages.join(", "),
+        options.env
+    );
     // A method that is "safe" because it never reaches the goal, or one that intervenes where
     // it need not, shows here.
     let _ = writeln!(md, "\n## What the shield costs the task\n");

@@ -57,6 +57,10 @@ pub struct ExplainOptions {
     pub out: PathBuf,
     /// What the page's header says about where the shield came from.
     pub source: String,
+    /// Without Graphviz's `dot`: fail (`true`), or write the page with the DOT files and a note
+    /// instead of the drawings (`false`, the pipeline's choice: a report without drawings beats
+    /// no report).
+    pub require_layout: bool,
 }
 
 /// The shield to explain.
@@ -182,7 +186,7 @@ pub fn run_explain(
         source: options.source.clone(),
         wall_s: started.elapsed().as_secs_f64(),
     };
-    write_outputs(&explanation, &world, &alone, &shielded, [&risk_alone, &risk_shielded], &options.out)?;
+    write_outputs(&explanation, &world, &alone, &shielded, [&risk_alone, &risk_shielded], options)?;
     Ok(explanation)
 }
 
@@ -218,8 +222,9 @@ fn write_outputs(
     alone: &[EpisodeRecord],
     shielded: &[EpisodeRecord],
     risks: [&Risk; 2],
-    out: &Path,
+    options: &ExplainOptions,
 ) -> Result<()> {
+    let out = options.out.as_path();
     std::fs::create_dir_all(out).map_err(Error::io(out))?;
     let json = serde_json::to_string_pretty(explanation)
         .map_err(|e| Error::Internal(format!("serialising the explanation: {e}")))?;
@@ -231,8 +236,17 @@ fn write_outputs(
         let dot_path = out.join(format!("{name}.dot"));
         write_atomic(&dot_path, graph::to_dot(graph, explanation.threshold, page::MIN_EDGE_SHARE).as_bytes())?;
         let svg_path = out.join(format!("{name}.svg"));
-        render(&dot_path, &svg_path)?;
-        svgs.push(std::fs::read_to_string(&svg_path).map_err(Error::io(&svg_path))?);
+        match render(&dot_path, &svg_path) {
+            Ok(()) => svgs.push(std::fs::read_to_string(&svg_path).map_err(Error::io(&svg_path))?),
+            Err(e @ Error::Tool { .. }) if !options.require_layout => {
+                eprintln!("  {e}");
+                svgs.push(format!(
+                    "<p><i>Not drawn: Graphviz's <code>dot</code> was not found (Debian: <code>apt install graphviz</code>). \
+                     The graph is in <code>{name}.dot</code>; <code>dot -Tsvg {name}.dot</code> draws it.</i></p>"
+                ));
+            }
+            Err(e) => return Err(e),
+        }
     }
     let map = page::map_svg(explanation, world, alone, shielded);
     write_atomic(&out.join("map.svg"), map.as_bytes())?;
@@ -242,10 +256,9 @@ fn write_outputs(
 
 /// Lay a DOT file out with Graphviz's `dot`.
 fn render(dot_path: &Path, svg_path: &Path) -> Result<()> {
-    let tool = || "dot (Graphviz)".to_string();
     let out = Command::new("dot").arg("-Tsvg").arg(dot_path).arg("-o").arg(svg_path).output().map_err(|e| {
         Error::Tool {
-            tool: tool(),
+            tool: "dot (Graphviz)".into(),
             reason: format!(
                 "cannot run it ({e}); it lays out the graphs: install Graphviz (Debian: apt install graphviz). {} is written",
                 dot_path.display()
@@ -253,10 +266,12 @@ fn render(dot_path: &Path, svg_path: &Path) -> Result<()> {
         }
     })?;
     if !out.status.success() {
-        return Err(Error::Tool {
-            tool: tool(),
-            reason: format!("failed on {}: {}", dot_path.display(), String::from_utf8_lossy(&out.stderr).trim()),
-        });
+        // Graphviz is there and refused the DOT this module wrote: a bug here.
+        return Err(Error::Internal(format!(
+            "Graphviz's dot failed on {}: {}",
+            dot_path.display(),
+            String::from_utf8_lossy(&out.stderr).trim()
+        )));
     }
     Ok(())
 }
