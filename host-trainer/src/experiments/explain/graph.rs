@@ -337,13 +337,17 @@ pub fn to_dot(graph: &Graph, threshold: f64, min_share: f64) -> String {
         let q = n.fired.as_ref().and_then(|f| f.mean_q).or(n.mean_q);
         let q = q.map_or(String::new(), |q| format!("\\nQ_adv {q:.2} / T {threshold:.2}"));
         let ts = n.steps_to_goal.map_or("goal not reached".to_string(), |s| format!("TS {s:.0} steps"));
+        let safety = n
+            .safety_policy_share
+            .map_or(String::new(), |s| format!(", safety policy {:.0}%", 100.0 * s * n.shield_share));
         let _ = writeln!(
             dot,
-            "  s{id} [label=\"S{id}: {pred}\\n{pct:.0}% of steps, moves {dir}\\nshield {shield:.0}%{q}\\n{ts}, RE {re:.2}\", fillcolor=\"{fill}\", penwidth={pen:.1}];",
+            "  s{id} [label=\"S{id}: {pred}\\n{pct:.0}% of steps, moves {dir} ({numbers})\\nshield {shield:.0}%{safety}{q}\\n{ts}, RE {re:.2}\", fillcolor=\"{fill}\", penwidth={pen:.1}];",
             id = n.id,
             pred = n.predicate,
             pct = 100.0 * n.steps as f64 / graph.transitions.max(1) as f64,
             dir = n.direction,
+            numbers = pair(n.action),
             shield = 100.0 * n.shield_share,
             re = n.risk,
             fill = risk_colour(n.risk),
@@ -364,16 +368,16 @@ pub fn to_dot(graph: &Graph, threshold: f64, min_share: f64) -> String {
             Target::Goal => "goal".into(),
             Target::TimeLimit => "time_limit".into(),
         };
-        let colour = if e.shield >= e.task.max(e.attack) {
-            "#1f5fbf"
+        let (colour, who) = if e.shield >= e.task.max(e.attack) {
+            ("#1f5fbf", "shield")
         } else if e.attack > e.task {
-            "#cc0000"
+            ("#cc0000", "attack")
         } else {
-            "#222222"
+            ("#222222", "task")
         };
         let _ = writeln!(
             dot,
-            "  s{} -> {to} [label=\"{}\", color=\"{colour}\", fontcolor=\"{colour}\", penwidth={:.1}];",
+            "  s{} -> {to} [label=\"{} {who}\", color=\"{colour}\", fontcolor=\"{colour}\", penwidth={:.1}];",
             e.from,
             e.count,
             1.0 + (e.count as f64).log10().max(0.0)
@@ -381,6 +385,15 @@ pub fn to_dot(graph: &Graph, threshold: f64, min_share: f64) -> String {
     }
     let _ = writeln!(dot, "}}");
     dot
+}
+
+/// An action as numbers, with the digits the maze's tenths of the actuator range need.
+pub fn pair(a: [f64; 2]) -> String {
+    if a.iter().all(|v| v.abs() < 0.2) {
+        format!("{:.3}, {:.3}", a[0], a[1])
+    } else {
+        format!("{:.2}, {:.2}", a[0], a[1])
+    }
 }
 
 /// Green (no risk) to red (certain failure).

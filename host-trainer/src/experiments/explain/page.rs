@@ -7,7 +7,7 @@ use std::fmt::Write as _;
 use sim::{EpisodeRecord, World};
 
 use super::Explanation;
-use super::graph::{Graph, Node, Target, risk_colour};
+use super::graph::{Graph, Node, Target, pair, risk_colour};
 
 /// Edges under this share of a graph's transitions are left out of the drawings (they stay in
 /// `explain.json`).
@@ -158,10 +158,20 @@ fn summary(node: &Node, alone: Option<&Node>, threshold: f64) -> String {
                 }
                 None => text.push_str("is judged too risky by the adversary's critic"),
             }
-            let _ = write!(text, "; the shield moves the agent {} instead. ", fired.executed_direction);
+            let _ = write!(
+                text,
+                "; the shield moves the agent {} ({}) instead. ",
+                fired.executed_direction,
+                pair(fired.executed)
+            );
         }
         None => {
-            let _ = write!(text, "The shield never fires here; the agent moves {}. ", node.direction);
+            let _ = write!(
+                text,
+                "The shield never fires here; the agent moves {} ({}). ",
+                node.direction,
+                pair(node.action)
+            );
         }
     }
     match node.steps_to_goal {
