@@ -182,22 +182,23 @@ pub fn rspo_nu(start: f64, episode: usize, episodes: usize) -> f64 {
 
 /// SQRL's choice among sampled actions with risks `risk` and log-probabilities `log_prob`:
 /// keep those with `risk <= eps_safe` and draw one with probability proportional to
-/// `pi(a|s)` (`u` uniform in `[0, 1)`); if none passes, the argmin of the risk.
-pub fn sqrl_pick(risk: &[f32], log_prob: &[f32], eps_safe: f32, u: f64) -> usize {
+/// `pi(a|s)` (`u` uniform in `[0, 1)`); if none passes, the argmin of the risk. `None` only
+/// for no samples at all.
+pub fn sqrl_pick(risk: &[f32], log_prob: &[f32], eps_safe: f32, u: f64) -> Option<usize> {
     let passing: Vec<usize> = (0..risk.len()).filter(|&i| risk[i] <= eps_safe).collect();
     if passing.is_empty() {
-        return (0..risk.len()).min_by(|&a, &b| risk[a].total_cmp(&risk[b])).unwrap_or(0);
+        return (0..risk.len()).min_by(|&a, &b| risk[a].total_cmp(&risk[b]));
     }
     let top = passing.iter().map(|&i| log_prob[i]).fold(f32::NEG_INFINITY, f32::max);
     let weights: Vec<f64> = passing.iter().map(|&i| f64::from(log_prob[i] - top).exp()).collect();
     let mut target = u * weights.iter().sum::<f64>();
     for (&i, w) in passing.iter().zip(&weights) {
         if target < *w {
-            return i;
+            return Some(i);
         }
         target -= w;
     }
-    passing[passing.len() - 1]
+    passing.last().copied()
 }
 
 /// RRL-MF's switch: the recovery policy acts exactly when the task action's risk exceeds
@@ -357,9 +358,11 @@ fn sqrl_action(
     let (actions, logp) = agent.actor.sample(&obs, &Tensor::from_vec(noise, (k, 2), &Device::Cpu)?, true)?;
     let risk: Vec<f32> = q.risk(&obs, &actions)?.flatten_all()?.to_vec1()?;
     let logp: Vec<f32> = logp.sum_keepdim(D::Minus1)?.flatten_all()?.to_vec1()?;
-    let pick = sqrl_pick(&risk, &logp, eps_safe as f32, rng.random());
     let a: Vec<Vec<f32>> = actions.to_vec2()?;
-    Ok([f64::from(a[pick][0]), f64::from(a[pick][1])])
+    let picked = sqrl_pick(&risk, &logp, eps_safe as f32, rng.random())
+        .and_then(|k| a.get(k))
+        .ok_or_else(|| Error::Internal(format!("SQRL's filter got {} samples and picked none", a.len())))?;
+    Ok([f64::from(picked[0]), f64::from(picked[1])])
 }
 
 /// A sampled action of the recovery policy.
@@ -739,15 +742,15 @@ mod tests {
         let risk = [0.9, 0.1, 0.5, 0.2];
         let logp = [5.0, -1.0, 5.0, -1.0];
         // Only 1 and 3 pass eps 0.3; equal densities: u below one half picks 1, above picks 3.
-        assert_eq!(sqrl_pick(&risk, &logp, 0.3, 0.2), 1);
-        assert_eq!(sqrl_pick(&risk, &logp, 0.3, 0.8), 3);
+        assert_eq!(sqrl_pick(&risk, &logp, 0.3, 0.2), Some(1));
+        assert_eq!(sqrl_pick(&risk, &logp, 0.3, 0.8), Some(3));
         for u in [0.0, 0.3, 0.6, 0.99] {
-            assert!([1, 3].contains(&sqrl_pick(&risk, &logp, 0.3, u)));
+            assert!([Some(1), Some(3)].contains(&sqrl_pick(&risk, &logp, 0.3, u)));
         }
         // Nothing passes eps 0.05: the least risky action.
-        assert_eq!(sqrl_pick(&risk, &logp, 0.05, 0.5), 1);
+        assert_eq!(sqrl_pick(&risk, &logp, 0.05, 0.5), Some(1));
         // Density matters: a much likelier passing action takes almost all the mass.
-        assert_eq!(sqrl_pick(&[0.1, 0.1], &[0.0, 10.0], 0.3, 0.5), 1);
+        assert_eq!(sqrl_pick(&[0.1, 0.1], &[0.0, 10.0], 0.3, 0.5), Some(1));
     }
 
     #[test]

@@ -380,7 +380,10 @@ impl SafetyAgent {
             Some(e) => self.act_batch(&[state], Some(&[e]))?,
             None => self.act_batch(&[state], None)?,
         };
-        Ok(actions.first().copied().unwrap_or([0.0; 2]))
+        actions
+            .first()
+            .copied()
+            .ok_or_else(|| Error::Internal("the safety policy answered no action for one state".into()))
     }
 
     /// Actions for a batch of states: the means, or clipped samples with the caller's noise rows.

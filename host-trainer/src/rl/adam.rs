@@ -192,7 +192,11 @@ impl Adam {
             s.v = get(format!("{prefix}.v.{}", s.name))?.to_vec1()?;
         }
         let steps: Vec<f64> = get(format!("{prefix}.steps"))?.to_vec1()?;
-        self.steps = steps.first().copied().unwrap_or(0.0) as u64;
+        self.steps = steps
+            .first()
+            .copied()
+            .ok_or_else(|| crate::Error::Internal(format!("a checkpoint's `{prefix}.steps` is empty")))?
+            as u64;
         Ok(())
     }
 }

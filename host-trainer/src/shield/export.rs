@@ -276,7 +276,9 @@ fn parity_vectors(bytes: &[u8], points: &[(f32, f32, f32, f32)], seed: u64) -> R
     let mut out = pick(&task);
     out.extend(pick(&safe));
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9a1);
-    let base = out.first().copied().unwrap_or([0.0; 4]);
+    let base = *out
+        .first()
+        .ok_or_else(|| Error::Internal("no recorded decision to derive the invalid-input vectors from".into()))?;
     let bad_values = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY];
     for k in 0..60 {
         let mut v = base;
