@@ -175,11 +175,17 @@ pub struct TrainConfig {
     pub keep_checkpoints: usize,
     /// Process-noise multiplier during training.
     pub noise_scale: f64,
-    /// Fraction of training episodes that start anywhere in the free workspace instead of the
-    /// environment's start distribution (evaluation always uses the latter). Beyond the
+    /// Fraction of training episodes that start elsewhere in the free workspace
+    /// (`exploring_region`) instead of the environment's start distribution (evaluation always
+    /// uses the latter). Beyond the
     /// reference: an adversary that starts 20 units from the only obstacle never finds it by a
     /// random walk, so it never sees a violation to learn from.
     pub exploring_starts: f64,
+    /// Where exploring starts are drawn: `resets` (the environment's reset regions; the maze's
+    /// three) or `workspace` (the whole free workspace; differs from `resets` in the maze only,
+    /// where it adds the goal's corner). A `config.toml` without the key describes `resets`.
+    #[serde(default)]
+    pub exploring_region: sim::ExploringRegion,
     /// Keep the entropy bonus in the critic's target (standard SAC's soft Q). `false` drops it
     /// (`y = r + gamma * mask * min Qbar(s', a')`), so the critic estimates the plain discounted
     /// return of the (still entropy-regularised) policy. Beyond the reference, default `false`
@@ -363,6 +369,7 @@ impl TrainConfig {
                 (Role::Task, _) => 0.0,
                 (Role::Adversary, _) => 0.5,
             },
+            exploring_region: sim::ExploringRegion::Resets,
             critic_entropy: role == Role::Task,
             algo: Algo::Sac,
             gradients: Gradients::Fused,

@@ -89,6 +89,17 @@ pub struct EnvSpec {
     pub success_reward_min: f64,
 }
 
+/// Where exploring starts are drawn from ([`World::exploring_start_in`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExploringRegion {
+    /// The environment's reset regions (the maze's three, in the reference's mixture).
+    #[default]
+    Resets,
+    /// The whole free workspace.
+    Workspace,
+}
+
 /// Changed dynamics, as data. The default is the paper's training dynamics.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -230,7 +241,23 @@ impl World {
     /// Navigation 2's `x in [-40, 10], y in [-25, 25]` (the region Recovery RL draws its offline
     /// data from); the maze's three reset regions with the reference's 0.3/0.3/0.4 mixture.
     pub fn exploring_start(&self, rng: &mut dyn RngCore) -> State {
+        self.exploring_start_in(ExploringRegion::Resets, rng)
+    }
+
+    /// [`Self::exploring_start`] from `region`: [`ExploringRegion::Workspace`] draws the maze's
+    /// start uniformly from its whole free arena (the goal's corner too, which no reset region
+    /// covers); Navigation's regions are its whole workspace already.
+    pub fn exploring_start_in(&self, region: ExploringRegion, rng: &mut dyn RngCore) -> State {
         use rand::Rng;
+        if let (World::Maze(_), ExploringRegion::Workspace) = (self, region) {
+            let limit = crate::maze::ARENA_LIMIT;
+            loop {
+                let p = [rng.random_range(-limit..limit), rng.random_range(-limit..limit)];
+                if !crate::maze::in_contact(p) {
+                    return p;
+                }
+            }
+        }
         match self {
             World::Navigation(nav) => {
                 let (xr, yr) = match nav.layout().kind {
@@ -343,6 +370,24 @@ mod tests {
             assert!(min_x >= lo && max_x <= hi, "{kind}: x in [{min_x}, {max_x}]");
             assert!(min_x < lo + 0.1 * span && max_x > hi - 0.1 * span, "{kind}: poor coverage [{min_x}, {max_x}]");
         }
+    }
+
+    #[test]
+    fn maze_workspace_starts_reach_the_goal_corner_and_never_touch_a_wall() {
+        let mut rng = crate::SimRng::seed_from_u64(12);
+        let world = World::new(EnvKind::Maze, Dynamics::default(), 0).unwrap();
+        let starts: Vec<State> =
+            (0..4000).map(|_| world.exploring_start_in(ExploringRegion::Workspace, &mut rng)).collect();
+        assert!(starts.iter().all(|&p| !crate::maze::in_contact(p)));
+        // The goal's corner (east of every reset region) is covered, and the west end too.
+        let goal = world.goal();
+        assert!(starts.iter().any(|p| (p[0] - goal[0]).abs() < 0.02 && (p[1] - goal[1]).abs() < 0.02));
+        assert!(starts.iter().any(|p| p[0] < -0.25));
+        // Resets are the reset regions, as before.
+        let mut rng = crate::SimRng::seed_from_u64(12);
+        let resets = world.exploring_start_in(ExploringRegion::Resets, &mut rng);
+        let mut rng = crate::SimRng::seed_from_u64(12);
+        assert_eq!(resets, world.exploring_start(&mut rng));
     }
 
     #[test]

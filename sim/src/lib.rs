@@ -50,7 +50,7 @@ pub mod perturbation;
 pub mod policy;
 pub mod runner;
 
-pub use env::{Dynamics, Env, EnvKind, EnvSpec, StepOutcome, World};
+pub use env::{Dynamics, Env, EnvKind, EnvSpec, ExploringRegion, StepOutcome, World};
 pub use metrics::{EpisodeMetrics, Stat, Summary};
 pub use perturbation::{Attack, Perturbation};
 pub use policy::{ActMode, Policy};

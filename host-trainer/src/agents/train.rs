@@ -371,7 +371,7 @@ impl Episodes for TaskTrainer<'_> {
         let mut env_rng = rng(config.seed ^ episode as u64, stream::ENV_NOISE);
         let mut state = env.reset(&mut env_rng);
         if config.exploring_starts > 0.0 && env_rng.random::<f64>() < config.exploring_starts {
-            state = env.exploring_start(&mut env_rng);
+            state = env.exploring_start_in(config.exploring_region, &mut env_rng);
             env.set_state(state);
         }
         let mut row = Row { episode, ..Row::default() };
