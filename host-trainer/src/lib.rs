@@ -6,7 +6,8 @@
 //! **safety policy** (Eq. 10/11 with the rollout mechanism, spec section 4). It chooses the
 //! shield threshold by a sweep and exports the shield to `shared-model`'s fixed-point contract,
 //! as the paper-size networks or distilled into a compact shield that fits a Cortex-M4 tick.
-//! `eval` runs the paper's perturbation sweeps and `pipeline` chains everything into a report.
+//! `eval` runs the paper's perturbation sweeps, `explain` draws the paper's safety-CAPS graphs, and
+//! `pipeline` chains everything into a report.
 //! The paper's six constrained baselines (Recovery RL's) train on the same SAC core and loop
 //! (`train --algo`) and are evaluated in the same sweeps (`eval --baselines`).
 //!
@@ -27,7 +28,8 @@
 //!   interface; the threshold sweep ([`shield::sensitivity`]); distillation, quantisation and the
 //!   fidelity report ([`shield::export`]).
 //! * [`experiments`]: seeded scenarios ([`experiments::scenario`]), the paper's perturbation
-//!   sweeps ([`experiments::eval`]), the main job ([`experiments::pipeline`]), closed-loop
+//!   sweeps ([`experiments::eval`]), safety-CAPS graphs of when and why the shield acts
+//!   ([`experiments::explain`]), the main job ([`experiments::pipeline`]), closed-loop
 //!   processor in the loop ([`experiments::pil`]), plots, benchmarks and the provenance line of
 //!   every report.
 //!
