@@ -18,8 +18,8 @@ pub(crate) struct Args {
     #[arg(long, default_value_t = 1.0)]
     rate: f64,
     /// Episodes per rollout set (the task policy alone, and with the shield).
-    #[arg(long, default_value_t = 100)]
-    episodes: usize,
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u32).range(1..))]
+    episodes: u32,
     /// Most abstract states.
     #[arg(long, default_value_t = 12, value_parser = clap::value_parser!(u16).range(1..=64))]
     states: u16,
@@ -71,7 +71,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         env: cfg.env,
         attack,
         rate,
-        episodes,
+        episodes: episodes as usize,
         seed,
         states: usize::from(states),
         min_steps,
