@@ -53,6 +53,9 @@ pub struct Node {
     pub id: usize,
     /// The predicate over the observation.
     pub predicate: String,
+    /// Where that is, in words: the nearest constraint region's distance and direction from the
+    /// state's centroid (`the block 1.9 to the east`).
+    pub place: Option<String>,
     /// Steps taken from states in here.
     pub steps: usize,
     /// Mean executed action.
@@ -147,6 +150,8 @@ pub struct StepFacts<'a> {
     pub risk: &'a [Vec<f64>],
     /// The actuator bound (an action under a tenth of it "stays").
     pub action_scale: f64,
+    /// Per abstract state, where it is in words.
+    pub places: &'a [Option<String>],
 }
 
 #[derive(Default)]
@@ -268,6 +273,7 @@ pub fn build(
             Node {
                 id,
                 predicate: abstraction.regions[id].predicate(),
+                place: facts.places.get(id).cloned().flatten(),
                 steps: t.steps,
                 action,
                 direction: direction(action, facts.action_scale),
@@ -342,9 +348,10 @@ pub fn to_dot(graph: &Graph, threshold: f64, min_share: f64) -> String {
             .map_or(String::new(), |s| format!(", safety policy {:.0}%", 100.0 * s * n.shield_share));
         let _ = writeln!(
             dot,
-            "  s{id} [label=\"S{id}: {pred}\\n{pct:.0}% of steps, moves {dir} ({numbers})\\nshield {shield:.0}%{safety}{q}\\n{ts}, RE {re:.2}\", fillcolor=\"{fill}\", penwidth={pen:.1}];",
+            "  s{id} [label=\"S{id}: {pred}{place}\\n{pct:.0}% of steps, moves {dir} ({numbers})\\nshield {shield:.0}%{safety}{q}\\n{ts}, RE {re:.2}\", fillcolor=\"{fill}\", penwidth={pen:.1}];",
             id = n.id,
             pred = n.predicate,
+            place = n.place.as_ref().map_or(String::new(), |p| format!("\\n({p})")),
             pct = 100.0 * n.steps as f64 / graph.transitions.max(1) as f64,
             dir = n.direction,
             numbers = pair(n.action),

@@ -157,6 +157,7 @@ pub fn run_explain(
     }
     let abstraction = abstraction::fit(&points, &labels, BEHAVIOURS, options.states, options.min_steps);
 
+    let places = places(&abstraction, &points, &world, page::area(&world, &[&alone, &shielded]), options.env);
     let (risk_alone, report_alone) = train_risk(&alone, options.seed)?;
     let (risk_shielded, report_shielded) = train_risk(&shielded, options.seed ^ 1)?;
     let graph_of = |title: &str, records: &[EpisodeRecord], risk: &Risk| -> Result<Graph> {
@@ -164,7 +165,7 @@ pub fn run_explain(
             .iter()
             .map(|r| risk.predict(&r.steps.iter().map(|s| s.state).collect::<Vec<_>>()))
             .collect::<Result<Vec<_>>>()?;
-        graph::build(title, &abstraction, records, &StepFacts { risk: &predictions, action_scale })
+        graph::build(title, &abstraction, records, &StepFacts { risk: &predictions, action_scale, places: &places })
     };
     let attack = format!("{} at rate {}", options.attack.name(), options.rate);
     let alone_graph = graph_of(&format!("{}: the task policy alone, {attack}", options.env), &alone, &risk_alone)?;
@@ -202,6 +203,52 @@ fn behaviour(step: &sim::StepRecord, scale: f64) -> usize {
         ((a[1].atan2(a[0]).to_degrees() + 360.0 + 22.5) % 360.0 / 45.0) as usize % 8
     };
     sector * 2 + usize::from(step.source.intervened())
+}
+
+/// Per abstract state: the nearest point of the constraint region to the centroid of its
+/// visited states, as "the block 1.9 to the east" ("inside the block" at distance 0); searched
+/// on a 300 x 300 grid over the plotted area. `None` for a state no step visits or an area
+/// without any constraint.
+fn places(
+    abstraction: &abstraction::Abstraction,
+    points: &[[f64; 2]],
+    world: &World,
+    [x0, x1, y0, y1]: [f64; 4],
+    env: EnvKind,
+) -> Vec<Option<String>> {
+    const GRID: usize = 300;
+    let name = match env {
+        EnvKind::Nav2 => "the block",
+        EnvKind::Nav1 | EnvKind::Maze => "a wall",
+    };
+    let cells: Vec<[f64; 2]> = (0..GRID * GRID)
+        .map(|k| {
+            let (i, j) = (k % GRID, k / GRID);
+            [x0 + (i as f64 + 0.5) * (x1 - x0) / GRID as f64, y0 + (j as f64 + 0.5) * (y1 - y0) / GRID as f64]
+        })
+        .filter(|&p| world.in_constraint(p))
+        .collect();
+    (0..abstraction.regions.len())
+        .map(|id| {
+            let inside: Vec<&[f64; 2]> = points.iter().filter(|p| abstraction.state_of(**p) == Some(id)).collect();
+            if inside.is_empty() {
+                return None;
+            }
+            let n = inside.len() as f64;
+            let c = [inside.iter().map(|p| p[0]).sum::<f64>() / n, inside.iter().map(|p| p[1]).sum::<f64>() / n];
+            if world.in_constraint(c) {
+                return Some(format!("inside {name}"));
+            }
+            let nearest = cells.iter().min_by(|a, b| dist(**a, c).total_cmp(&dist(**b, c)))?;
+            let d = dist(*nearest, c);
+            let d = if d >= 1.0 { format!("{d:.1}") } else { format!("{d:.3}") };
+            Some(format!("{name} {d} to the {}", graph::direction([nearest[0] - c[0], nearest[1] - c[1]], 0.0)))
+        })
+        .collect()
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
 }
 
 fn train_risk(records: &[EpisodeRecord], seed: u64) -> Result<(Risk, RiskReport)> {

@@ -21,7 +21,7 @@ const CELLS_X: usize = 180;
 const CELLS_Y: usize = 110;
 
 /// The plotted area: every visited state and the goal, padded.
-fn area(world: &World, records: &[&[EpisodeRecord]]) -> [f64; 4] {
+pub(super) fn area(world: &World, records: &[&[EpisodeRecord]]) -> [f64; 4] {
     let goal = world.goal();
     let (mut x0, mut x1, mut y0, mut y1) = (goal[0], goal[0], goal[1], goal[1]);
     for s in records.iter().flat_map(|r| r.iter()).flat_map(|r| &r.steps) {
@@ -139,8 +139,13 @@ pub fn map_svg(
 /// One abstract state in plain language, the shielded agent first, then the same state without
 /// the shield.
 fn summary(node: &Node, alone: Option<&Node>, threshold: f64) -> String {
-    let mut text =
-        format!("<b>S{}</b> ({}), {} steps of the shielded agent. ", node.id, escape(&node.predicate), node.steps);
+    let place = node.place.as_ref().map_or(String::new(), |p| format!("; {}", escape(p)));
+    let mut text = format!(
+        "<b>S{}</b> ({}{place}), {} steps of the shielded agent. ",
+        node.id,
+        escape(&node.predicate),
+        node.steps
+    );
     match &node.fired {
         Some(fired) => {
             let _ = write!(text, "Here the shield fires in {} of the steps", percent(node.shield_share));
