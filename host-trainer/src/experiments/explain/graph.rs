@@ -315,14 +315,19 @@ pub fn build(
     })
 }
 
+/// The compass sector of an action (0 east, counter-clockwise in steps of 45 degrees), `None`
+/// for an action under a tenth of `scale` (it stays).
+pub fn sector(a: [f64; 2], scale: f64) -> Option<usize> {
+    if a[0].hypot(a[1]) < 0.1 * scale {
+        return None;
+    }
+    Some(((a[1].atan2(a[0]).to_degrees() + 360.0 + 22.5) % 360.0 / 45.0) as usize % 8)
+}
+
 /// A compass direction in words (`stays` for an action under a tenth of `scale`).
 pub fn direction(a: [f64; 2], scale: f64) -> String {
-    if a[0].hypot(a[1]) < 0.1 * scale {
-        return "stays".into();
-    }
     const WORDS: [&str; 8] = ["east", "north-east", "north", "north-west", "west", "south-west", "south", "south-east"];
-    let sector = ((a[1].atan2(a[0]).to_degrees() + 360.0 + 22.5) % 360.0 / 45.0) as usize;
-    WORDS[sector % 8].into()
+    sector(a, scale).map_or("stays", |k| WORDS[k]).into()
 }
 
 /// The graph as Graphviz DOT: nodes filled by RE (green safe, red risky), outlined as thick as

@@ -196,13 +196,9 @@ pub fn run_explain(
 const BEHAVIOURS: usize = 18;
 
 fn behaviour(step: &sim::StepRecord, scale: f64) -> usize {
-    let a = step.executed;
-    let sector = if a[0].hypot(a[1]) < 0.1 * scale {
-        8
-    } else {
-        ((a[1].atan2(a[0]).to_degrees() + 360.0 + 22.5) % 360.0 / 45.0) as usize % 8
-    };
-    sector * 2 + usize::from(step.source.intervened())
+    /// The ninth direction class: the action stays (no sector).
+    const STAYS: usize = 8;
+    graph::sector(step.executed, scale).unwrap_or(STAYS) * 2 + usize::from(step.source.intervened())
 }
 
 /// Per abstract state: the nearest point of the constraint region to the centroid of its
