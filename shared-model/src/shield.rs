@@ -233,8 +233,7 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
     }
     // Validated backends always produce values; `None` would be a broken invariant, and even
     // then the answer is the fail-safe action rather than a panic.
-    let judged = critic_view(spec, action);
-    let Some(q) = judged.get(..action.len()).and_then(|a| backend.critic(scratch, obs, a)) else {
+    let Some(q) = judge(backend, scratch, obs, action) else {
         return fail_safe(spec, FailReason::DimensionMismatch);
     };
     let (values, source) = if q.fires {
@@ -269,12 +268,12 @@ fn critic_passes<B: Backend>(
     action: &[f32; MAX_ACT_DIM],
     len: usize,
 ) -> bool {
-    let judged = critic_view(backend.spec(), action);
-    judged.get(..len).and_then(|a| backend.critic(scratch, obs, a)).is_some_and(|q| !q.fires)
+    action.get(..len).and_then(|a| judge(backend, scratch, obs, a)).is_some_and(|q| !q.fires)
 }
 
-/// The action the critic judges for `action`: each component exactly at an actuator bound is
-/// judged at the task range's bound on that side, every other component as it is.
+/// The critic's verdict on `action`, every rule's one way in: each component exactly at an
+/// actuator bound is judged at the task range's bound on that side, every other component as it
+/// is.
 ///
 /// A component exactly at the actuator bound was clipped there upstream (a perturbation, a
 /// saturating driver): the plant executes it as it executes every proposal beyond the bound,
@@ -283,9 +282,10 @@ fn critic_passes<B: Backend>(
 /// maze (actuators `+-0.1`, proposals `+-1`) the random attack's clipped actions are judged where
 /// the critic has seen saturated actions. A deviation from the reference, which judges the
 /// perturbed action as it is (docs/deviations.md).
-fn critic_view(spec: &ShieldSpec, action: &[f32]) -> [f32; MAX_ACT_DIM] {
-    let mut out = [0f32; MAX_ACT_DIM];
-    for (k, slot) in out.iter_mut().enumerate() {
+fn judge<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], action: &[f32]) -> Option<CriticValue> {
+    let spec = backend.spec();
+    let mut judged = [0f32; MAX_ACT_DIM];
+    for (k, slot) in judged.iter_mut().enumerate() {
         if let (Some(&v), Some(&lo), Some(&hi), Some(&task_lo), Some(&task_hi)) = (
             action.get(k),
             spec.action_low.get(k),
@@ -302,7 +302,7 @@ fn critic_view(spec: &ShieldSpec, action: &[f32]) -> [f32; MAX_ACT_DIM] {
             };
         }
     }
-    out
+    judged.get(..action.len()).and_then(|a| backend.critic(scratch, obs, a))
 }
 
 /// [`ShieldRule::Blend`]: the first candidate between `task` and `safe` (nearest `task`
