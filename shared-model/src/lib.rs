@@ -66,7 +66,7 @@
 //! every tick; nothing allocates. The scratch width `W` of [`FixedShield`] must be at least
 //! [`Model::required_width`] (the widest layer; 32 for the compact shields), or `new` fails with
 //! [`Error::CapacityExceeded`]. Its scratch ([`fixed::Scratch`]) takes `8 * 32 + 4 * W` bytes;
-//! one whole decision of a compact shield measures 560 bytes of stack on a Cortex-M4F.
+//! one whole decision of a compact shield measures 520 bytes of stack on a Cortex-M4F.
 //!
 //! ```
 //! use shared_model::{FixedShield, Model, Source};
