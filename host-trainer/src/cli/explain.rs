@@ -42,25 +42,21 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     }
     let (cfg, agent, frozen) = host_trainer::agents::safety::load_shield_parts(&safety)?;
     let model_bytes = model.as_deref().map(host_trainer::experiments::eval::read_model).transpose()?;
-    let threshold = match &model_bytes {
-        Some(b) => f64::from(
-            shared_model::Model::parse(b)
-                .map_err(|source| host_trainer::Error::Model { context: "--model".into(), source })?
-                .spec()
-                .threshold,
-        ),
-        None => chosen_threshold(&safety)?,
-    };
-    let float = host_trainer::shield::float_networks(
-        cfg.env,
-        &frozen.adversary.critic,
-        &agent.policy,
-        threshold as f32,
-        shared_model::ShieldRule::Checked,
-    )?;
+    // The float shield only when no model is given (a model carries its own threshold).
+    let float;
     let shield = match &model_bytes {
         Some(b) => ExplainedShield::Fixed(b),
-        None => ExplainedShield::Float(&float),
+        None => {
+            let threshold = chosen_threshold(&safety)? as f32;
+            float = host_trainer::shield::float_networks(
+                cfg.env,
+                &frozen.adversary.critic,
+                &agent.policy,
+                threshold,
+                shared_model::ShieldRule::Checked,
+            )?;
+            ExplainedShield::Float(&float)
+        }
     };
     let out = out.unwrap_or_else(|| safety.join(format!("explain-{}-{rate}", attack.name())));
     let source = match &model {

@@ -157,7 +157,8 @@ pub fn run_explain(
     }
     let abstraction = abstraction::fit(&points, &labels, BEHAVIOURS, options.states, options.min_steps);
 
-    let places = places(&abstraction, &points, &world, page::area(&world, &[&alone, &shielded]), options.env);
+    let area = page::area(&world, &[&alone, &shielded]);
+    let places = places(&abstraction, &points, &world, area, options.env);
     let (risk_alone, report_alone) = train_risk(&alone, options.seed)?;
     let (risk_shielded, report_shielded) = train_risk(&shielded, options.seed ^ 1)?;
     let graph_of = |title: &str, records: &[EpisodeRecord], risk: &Risk| -> Result<Graph> {
@@ -187,7 +188,8 @@ pub fn run_explain(
         source: options.source.clone(),
         wall_s: started.elapsed().as_secs_f64(),
     };
-    write_outputs(&explanation, &world, &alone, &shielded, [&risk_alone, &risk_shielded], options)?;
+    let map = page::map_svg(&explanation, &world, area, &alone, &shielded);
+    write_outputs(&explanation, &map, [&risk_alone, &risk_shielded], options)?;
     Ok(explanation)
 }
 
@@ -224,14 +226,21 @@ fn places(
         })
         .filter(|&p| world.in_constraint(p))
         .collect();
-    (0..abstraction.regions.len())
-        .map(|id| {
-            let inside: Vec<&[f64; 2]> = points.iter().filter(|p| abstraction.state_of(**p) == Some(id)).collect();
-            if inside.is_empty() {
+    // One pass over the points: per state, the sum of its points and their count.
+    let mut sums = vec![([0.0f64; 2], 0usize); abstraction.regions.len()];
+    for p in points {
+        if let Some((sum, n)) = abstraction.state_of(*p).and_then(|k| sums.get_mut(k)) {
+            sum[0] += p[0];
+            sum[1] += p[1];
+            *n += 1;
+        }
+    }
+    sums.into_iter()
+        .map(|(sum, n)| {
+            if n == 0 {
                 return None;
             }
-            let n = inside.len() as f64;
-            let c = [inside.iter().map(|p| p[0]).sum::<f64>() / n, inside.iter().map(|p| p[1]).sum::<f64>() / n];
+            let c = [sum[0] / n as f64, sum[1] / n as f64];
             if world.in_constraint(c) {
                 return Some(format!("inside {name}"));
             }
@@ -259,14 +268,7 @@ fn train_risk(records: &[EpisodeRecord], seed: u64) -> Result<(Risk, RiskReport)
     Risk::train(&states, &failed, seed)
 }
 
-fn write_outputs(
-    explanation: &Explanation,
-    world: &World,
-    alone: &[EpisodeRecord],
-    shielded: &[EpisodeRecord],
-    risks: [&Risk; 2],
-    options: &ExplainOptions,
-) -> Result<()> {
+fn write_outputs(explanation: &Explanation, map: &str, risks: [&Risk; 2], options: &ExplainOptions) -> Result<()> {
     let out = options.out.as_path();
     std::fs::create_dir_all(out).map_err(Error::io(out))?;
     let json = serde_json::to_string_pretty(explanation)
@@ -291,9 +293,8 @@ fn write_outputs(
             Err(e) => return Err(e),
         }
     }
-    let map = page::map_svg(explanation, world, alone, shielded);
     write_atomic(&out.join("map.svg"), map.as_bytes())?;
-    let html = page::html(explanation, [&svgs[0], &svgs[1]], &map);
+    let html = page::html(explanation, [&svgs[0], &svgs[1]], map);
     write_atomic(&out.join("index.html"), html.as_bytes())
 }
 

@@ -20,7 +20,7 @@ const MAP_H: f64 = 440.0;
 const CELLS_X: usize = 180;
 const CELLS_Y: usize = 110;
 
-/// The plotted area: every visited state and the goal, padded.
+/// The plotted area `[x0, x1, y0, y1]`: every visited state and the goal, padded.
 pub(super) fn area(world: &World, records: &[&[EpisodeRecord]]) -> [f64; 4] {
     let goal = world.goal();
     let (mut x0, mut x1, mut y0, mut y1) = (goal[0], goal[0], goal[1], goal[1]);
@@ -44,10 +44,10 @@ pub(super) fn area(world: &World, records: &[&[EpisodeRecord]]) -> [f64; 4] {
 pub fn map_svg(
     explanation: &Explanation,
     world: &World,
+    [x0, x1, y0, y1]: [f64; 4],
     alone: &[EpisodeRecord],
     shielded: &[EpisodeRecord],
 ) -> String {
-    let [x0, x1, y0, y1] = area(world, &[alone, shielded]);
     let sx = |x: f64| (x - x0) / (x1 - x0) * MAP_W;
     let sy = |y: f64| (y1 - y) / (y1 - y0) * MAP_H;
     let mut svg = String::new();
