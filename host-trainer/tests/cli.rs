@@ -46,6 +46,28 @@ fn bad_configuration_is_refused_naming_the_key() {
     fails_with(&["train", "--resume", "--out", out, "--env", "nav1"], "'--resume' cannot be used with '--env <ENV>'");
     fails_with(&["train-safety", "--env", "nav1"], "--task <TASK>\n  --adversary <ADVERSARY>");
     fails_with(&["pipeline", "--seeds", "0"], "invalid value '0' for '--seeds <SEEDS>'");
+    fails_with(&["pipeline", "--baselines", "sac"], "`sac` is not a baseline");
+    fails_with(&["pipeline", "--baselines", "lr,nope"], "invalid value 'nope' for '--baselines");
+    fails_with(&["pipeline", "--ray-address", "auto"], "--ray-address needs --executor ray");
+    fails_with(&["pipeline", "--stage", "sweep", "--seeds", "2"], "--stage runs one seed");
+    fails_with(&["pipeline", "--stage", "evaluate"], "unknown pipeline stage `evaluate`");
+    fails_with(&["pipeline", "--stage", "sweep", "--executor", "ray"], "cannot be used with");
+    // A stage whose inputs are missing names the stage to run first.
+    let none = tmp.path().join("no-pipeline");
+    fails_with(
+        &["pipeline", "--env", "nav1", "--budget", "smoke", "--out", none.to_str().unwrap(), "--stage", "export"],
+        "seed-123456/safety",
+    );
+    // The Ray executor without Ray says how to install it.
+    let (ok, stderr) = {
+        let out = Command::new(env!("CARGO_BIN_EXE_host-trainer"))
+            .args(["pipeline", "--budget", "smoke", "--out", none.to_str().unwrap(), "--executor", "ray"])
+            .env("ADVEX_PYTHON", "/no/such/python")
+            .output()
+            .expect("runs");
+        (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    assert!(!ok && stderr.contains("scripts/python-env.sh ray"), "{stderr}");
     fails_with(&["train", "--resume", "--out", out], "config.toml");
     fails_with(&["score", "--run", out], "config.toml");
     // None of that created the run directory.

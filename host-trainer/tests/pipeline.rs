@@ -14,7 +14,8 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
         base_seed: 7,
         budget: Budget::Smoke,
         out: tmp.path().into(),
-        baselines: false,
+        baselines: Vec::new(),
+        executor: host_trainer::experiments::pipeline::Executor::Local,
         gradients: host_trainer::config::Gradients::Fused,
         rule: host_trainer::shield::DEFAULT_RULE,
     };
@@ -85,7 +86,11 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
 
     // With the baselines: six more runs per seed, the evaluations redone to include them (the
     // AdvEx-RL rows unchanged: same seeded episodes), one report line each.
-    let report = run_pipeline(&PipelineOptions { baselines: true, ..options }).unwrap();
+    let report = run_pipeline(&PipelineOptions {
+        baselines: host_trainer::experiments::pipeline::BASELINES.to_vec(),
+        ..options
+    })
+    .unwrap();
     let text = std::fs::read_to_string(&report).unwrap();
     for algo in ["lr", "sqrl", "rspo", "rcpo", "rp", "rrl-mf"] {
         assert!(seed.join("baselines").join(algo).join("best.safetensors").exists(), "missing the {algo} run");

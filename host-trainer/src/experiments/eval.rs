@@ -471,9 +471,6 @@ pub fn write_eval(dir: &Path, episodes: &[EpisodeRow], results: &EvalResults) ->
         jsonl.push('\n');
     }
     write_atomic(&dir.join("episodes.jsonl"), jsonl.as_bytes())?;
-    let json =
-        serde_json::to_string_pretty(results).map_err(|e| Error::Internal(format!("serialising the results: {e}")))?;
-    write_atomic(&dir.join("results.json"), json.as_bytes())?;
     let mut csv = String::from(
         "method,attack,rate,episodes,safety_pct,safety_se,safety_ci95_low,safety_ci95_high,success_safety_pct,success_safety_se,success_safety_ci95_low,success_safety_ci95_high,success_pct,retention_pct,shield_share_pct,needless_share_pct,needless_of_interventions_pct,deadlocks_per_episode,deadlocks_near_per_episode,episodes_with_deadlock_near,needless_horizon,seed\n",
     );
@@ -540,5 +537,10 @@ pub fn write_eval(dir: &Path, episodes: &[EpisodeRow], results: &EvalResults) ->
         };
         write_svg(&chart, &dir.join(file))?;
     }
+    // Written last: a pipeline takes results.json as the mark of a finished evaluation, so a
+    // process killed before it redoes the evaluation instead of keeping half of its files.
+    let json =
+        serde_json::to_string_pretty(results).map_err(|e| Error::Internal(format!("serialising the results: {e}")))?;
+    write_atomic(&dir.join("results.json"), json.as_bytes())?;
     Ok(())
 }

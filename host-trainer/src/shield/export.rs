@@ -515,14 +515,15 @@ pub fn write_export(path: &Path, exported: &Exported) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
     }
     write_atomic(path, &exported.bytes)?;
-    let json = serde_json::to_string_pretty(&exported.report)
-        .map_err(|e| Error::Internal(format!("serialising the fidelity report: {e}")))?;
-    write_atomic(&path.with_extension("fidelity.json"), json.as_bytes())?;
     let mut text = String::new();
     for v in &exported.vectors {
         let hex: Vec<String> = v.iter().map(|x| format!("{:08x}", x.to_bits())).collect();
         text.push_str(&hex.join(" "));
         text.push('\n');
     }
-    write_atomic(&path.with_extension("vectors.txt"), text.as_bytes())
+    write_atomic(&path.with_extension("vectors.txt"), text.as_bytes())?;
+    // Last: a pipeline keeps an export whose fidelity report is there.
+    let json = serde_json::to_string_pretty(&exported.report)
+        .map_err(|e| Error::Internal(format!("serialising the fidelity report: {e}")))?;
+    write_atomic(&path.with_extension("fidelity.json"), json.as_bytes())
 }

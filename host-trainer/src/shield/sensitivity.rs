@@ -290,9 +290,6 @@ pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
         }
     }
     write_atomic(&dir.join("sensitivity.csv"), csv.as_bytes())?;
-    let json =
-        serde_json::to_string_pretty(sweep).map_err(|e| Error::Internal(format!("serialising the sweep: {e}")))?;
-    write_atomic(&dir.join("sensitivity.json"), json.as_bytes())?;
     let safety = |s: &Summary| (s.safety_pct.mean, s.safety_pct.std_err);
     let ss = |s: &Summary| (s.success_safety_pct.mean, s.success_safety_pct.std_err);
     let mut series = Vec::new();
@@ -332,7 +329,11 @@ pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
         marker: Some((sweep.chosen, format!("chosen T = {:.2}", sweep.chosen))),
         y_range: None,
     };
-    write_svg(&chart, &dir.join("sensitivity.svg"))
+    write_svg(&chart, &dir.join("sensitivity.svg"))?;
+    // Last: a pipeline keeps a sweep whose sensitivity.json is there.
+    let json =
+        serde_json::to_string_pretty(sweep).map_err(|e| Error::Internal(format!("serialising the sweep: {e}")))?;
+    write_atomic(&dir.join("sensitivity.json"), json.as_bytes())
 }
 
 #[cfg(test)]

@@ -6,6 +6,11 @@
 //! into `OUT/seed-N/` with the conventions of its own command, and a stage whose output is
 //! complete is not redone: an interrupted pipeline continues where it stopped.
 //!
+//! Executors: `local` runs the seeds one after the other in this process; `ray` (in [`ray`])
+//! hands every [`Stage`] of every seed to a Ray cluster as a `host-trainer pipeline --stage`
+//! process and then writes the same report from the files the stages left. Both run the same
+//! stage functions on the same seeded streams, so results do not depend on the executor.
+//!
 //! Budgets: `quick` (the default; under 20 minutes for nav2 on this 2-core machine) trains
 //! shorter and evaluates on fewer episodes; `paper` uses the reference's budgets (the defaults of
 //! every command).
@@ -25,10 +30,15 @@ use crate::run::dir::write_atomic;
 use crate::config::{Algo, Gradients, Role, TrainConfig};
 use crate::experiments::eval::{EvalOptions, EvalResults, Method, Shields, run_eval, write_eval};
 use crate::experiments::scenario::AttackKind;
-use crate::shield::export::{ExportOptions, export, write_export};
+use crate::shield::export::{ExportOptions, FidelityReport, export, write_export};
 use crate::shield::float_networks;
 use crate::shield::sensitivity::{Sweep, SweepOptions, run_sweep, write_sweep};
 use crate::{Error, Result};
+
+pub mod ray;
+pub mod stages;
+
+pub use stages::Stage;
 
 /// How much to train and evaluate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -186,6 +196,7 @@ impl Budget {
                     "train_start=2",
                     "eval_every=5",
                     "eval_episodes=2",
+                    "checkpoint_every=4",
                 ],
                 task_overrides: &[],
                 adversary_overrides: &[],
@@ -197,6 +208,7 @@ impl Budget {
                     "eval_episodes=2",
                     "horizon=30",
                     "rollout_horizon=20",
+                    "checkpoint_every=2",
                 ],
                 baseline_overrides: &["safe.offline_transitions=300", "safe.pretrain_steps=5", "safe.filter_samples=4"],
                 thresholds: (-2, 2),
@@ -219,14 +231,26 @@ pub struct PipelineOptions {
     pub budget: Budget,
     /// Output directory.
     pub out: PathBuf,
-    /// Also train the paper's six constrained baselines per seed (`train --algo`, the task
-    /// policy's budget) and evaluate them beside the shield.
-    pub baselines: bool,
+    /// The paper's constrained baselines to train per seed (`train --algo`, the task policy's
+    /// budget) and evaluate beside the shield, in report order; empty: none.
+    pub baselines: Vec<Algo>,
     /// How the SAC agents and baselines compute gradients (new runs; a resumed run keeps its
     /// own). `autograd` runs candle's autograd, the reference the fused update is tested against.
     pub gradients: Gradients,
     /// The shield rule swept, exported and evaluated.
     pub rule: shared_model::ShieldRule,
+    /// Where the stages run.
+    pub executor: Executor,
+}
+
+/// Where a pipeline's stages run. Results do not depend on it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Executor {
+    /// In this process, one seed after the other, the stages of a seed in order (concurrent
+    /// training runs side by side on the thread pool).
+    Local,
+    /// Every stage of every seed as a task on a Ray cluster, as soon as what it needs is done.
+    Ray(ray::RayOptions),
 }
 
 /// The baselines a `--baselines` pipeline trains, in report order.
@@ -241,18 +265,6 @@ fn report_methods(outcomes: &[SeedOutcome]) -> Vec<Method> {
         }
     }
     methods
-}
-
-/// Train (or finish) the baselines of one seed in `dir/baselines/ALGO`, in parallel.
-fn train_baselines(env: EnvKind, seed: u64, plan: &Plan, gradients: Gradients, dir: &Path) -> Result<Vec<PathBuf>> {
-    let runs: Vec<(Algo, PathBuf)> = BASELINES.iter().map(|&a| (a, dir.join("baselines").join(a.name()))).collect();
-    let one = |(algo, run): &(Algo, PathBuf)| -> Result<()> {
-        train_or_resume(run, seed, plan.task_episodes, plan.baseline_overrides, plan, gradients, |overrides| {
-            TrainConfig::resolve_baseline(env, *algo, None, overrides)
-        })
-    };
-    crate::parallel::try_map(&runs, one)?;
-    Ok(runs.into_iter().map(|(_, r)| r).collect())
 }
 
 /// What one seed produced.
@@ -274,17 +286,6 @@ fn stage(name: &str, started: Instant, times: &mut Vec<(String, f64)>) {
     let s = started.elapsed().as_secs_f64();
     eprintln!("  {name}: {s:.1} s");
     times.push((name.to_string(), s));
-}
-
-/// Train (or finish training) an agent in `dir`.
-fn train_role(env: EnvKind, role: Role, seed: u64, plan: &Plan, gradients: Gradients, dir: &Path) -> Result<()> {
-    let (episodes, extra) = match role {
-        Role::Task => (plan.task_episodes, plan.task_overrides),
-        Role::Adversary => (plan.adversary_episodes, plan.adversary_overrides),
-    };
-    train_or_resume(dir, seed, episodes, extra, plan, gradients, |overrides| {
-        TrainConfig::resolve(env, role, None, overrides)
-    })
 }
 
 /// Finish the run in `dir`, or start it: `resolve` turns the seed, the plan's overrides, `extra`
@@ -333,80 +334,142 @@ fn discard_if_unresumable(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// One seed, every stage.
-pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
-    let env = options.env;
-    let plan = options.budget.plan(env);
-    let dir = options.out.join(format!("seed-{seed}"));
-    std::fs::create_dir_all(&dir).map_err(Error::io(&dir))?;
-    let mut times = Vec::new();
-    eprintln!("{env} seed {seed} ({:?} budget) -> {}", options.budget, dir.display());
+/// Where one seed's stages write.
+struct SeedPaths {
+    dir: PathBuf,
+    task: PathBuf,
+    adversary: PathBuf,
+    safety: PathBuf,
+    model: PathBuf,
+}
 
-    let t = Instant::now();
-    let (task_dir, adv_dir) = (dir.join("task"), dir.join("adversary"));
-    let (a, b) = crate::parallel::join(
-        || train_role(env, Role::Task, seed, &plan, options.gradients, &task_dir),
-        || train_role(env, Role::Adversary, seed, &plan, options.gradients, &adv_dir),
-    );
-    a?;
-    b?;
-    stage("task policy and adversary", t, &mut times);
+impl SeedPaths {
+    fn new(options: &PipelineOptions, seed: u64) -> Self {
+        let dir = options.out.join(format!("seed-{seed}"));
+        SeedPaths {
+            task: dir.join("task"),
+            adversary: dir.join("adversary"),
+            safety: dir.join("safety"),
+            model: dir.join(format!("{}-compact.bin", options.env)),
+            dir,
+        }
+    }
 
-    let baseline_runs = if options.baselines {
-        let t = Instant::now();
-        let runs = train_baselines(env, seed, &plan, options.gradients, &dir)?;
-        stage("baselines (six, in parallel)", t, &mut times);
-        runs
-    } else {
-        Vec::new()
-    };
+    fn baseline(&self, algo: Algo) -> PathBuf {
+        self.dir.join("baselines").join(algo.name())
+    }
 
-    let t = Instant::now();
-    let safety_dir = dir.join("safety");
-    discard_if_unresumable(&safety_dir)?;
+    fn eval(&self, attack: AttackKind) -> PathBuf {
+        self.dir.join(format!("eval-{}", attack.name()))
+    }
+
+    fn sweep(&self) -> PathBuf {
+        self.safety.join("sensitivity")
+    }
+
+    /// The finished output of `stage`, or the error that says it is missing.
+    fn need<T>(&self, finished: Option<T>, stage: Stage) -> Result<T> {
+        finished.ok_or_else(|| Error::RunDir {
+            path: self.dir.clone(),
+            reason: format!("the pipeline stage `{}` has not finished; run it first", stage.name()),
+        })
+    }
+}
+
+/// What the stages after the safety policy work on.
+struct ShieldParts {
+    cfg: SafetyConfig,
+    agent: crate::agents::safety::SafetyAgent,
+    frozen: crate::agents::safety::Frozen,
+    /// The paper-size float shield (threshold 0: the sweep and the evaluation set their own).
+    paper: shared_model::quantize::FloatNetworks,
+}
+
+fn load_parts(options: &PipelineOptions, paths: &SeedPaths) -> Result<ShieldParts> {
+    let (cfg, agent, frozen) = load_shield_parts(&paths.safety)?;
+    let paper = float_networks(options.env, &frozen.adversary.critic, &agent.policy, 0.0, options.rule)?;
+    Ok(ShieldParts { cfg, agent, frozen, paper })
+}
+
+/// Train (or finish training) the task policy, the adversary or a baseline.
+fn train_stage(options: &PipelineOptions, seed: u64, paths: &SeedPaths, stage: Stage) -> Result<()> {
+    let (env, plan, gradients) = (options.env, options.budget.plan(options.env), options.gradients);
+    match stage {
+        Stage::Task | Stage::Adversary => {
+            let (role, dir, episodes, extra) = match stage {
+                Stage::Task => (Role::Task, &paths.task, plan.task_episodes, plan.task_overrides),
+                _ => (Role::Adversary, &paths.adversary, plan.adversary_episodes, plan.adversary_overrides),
+            };
+            train_or_resume(dir, seed, episodes, extra, &plan, gradients, |overrides| {
+                TrainConfig::resolve(env, role, None, overrides)
+            })
+        }
+        Stage::Baseline(algo) => train_or_resume(
+            &paths.baseline(algo),
+            seed,
+            plan.task_episodes,
+            plan.baseline_overrides,
+            &plan,
+            gradients,
+            |overrides| TrainConfig::resolve_baseline(env, algo, None, overrides),
+        ),
+        other => Err(Error::Internal(format!("`{}` is not a training stage", other.name()))),
+    }
+}
+
+/// Train (or finish training) the safety policy.
+fn safety_stage(options: &PipelineOptions, seed: u64, paths: &SeedPaths) -> Result<()> {
+    let plan = options.budget.plan(options.env);
+    let safety_dir = &paths.safety;
+    discard_if_unresumable(safety_dir)?;
     if safety_dir.join("config.toml").exists() {
-        let mut cfg = crate::agents::safety::load_safety_config(&safety_dir)?;
+        let mut cfg = crate::agents::safety::load_safety_config(safety_dir)?;
         cfg.episodes = plan.safety_episodes.max(cfg.episodes);
         train_safety(&cfg, &SafetyOptions { out: safety_dir.clone(), resume: true, progress: false })?;
     } else {
         let quote = |p: &Path| toml::Value::String(p.display().to_string()).to_string();
         let mut overrides = vec![
-            format!("task_run={}", quote(&task_dir)),
-            format!("adversary_run={}", quote(&adv_dir)),
+            format!("task_run={}", quote(&paths.task)),
+            format!("adversary_run={}", quote(&paths.adversary)),
             format!("seed={seed}"),
             format!("episodes={}", plan.safety_episodes),
         ];
         overrides.extend(plan.safety_overrides.iter().map(|s| s.to_string()));
-        let cfg = SafetyConfig::resolve(env, None, &overrides)?;
+        let cfg = SafetyConfig::resolve(options.env, None, &overrides)?;
         train_safety(&cfg, &SafetyOptions { out: safety_dir.clone(), resume: false, progress: false })?;
     }
-    stage("safety policy", t, &mut times);
+    Ok(())
+}
 
-    let t = Instant::now();
-    let (cfg, agent, frozen) = load_shield_parts(&safety_dir)?;
-    let paper = float_networks(env, &frozen.adversary.critic, &agent.policy, 0.0, options.rule)?;
-    let sweep_path = safety_dir.join("sensitivity").join("sensitivity.json");
-    let sweep_options = SweepOptions {
+fn sweep_options(options: &PipelineOptions) -> SweepOptions {
+    let plan = options.budget.plan(options.env);
+    SweepOptions {
         thresholds: (plan.thresholds.0..=plan.thresholds.1).map(|k| f64::from(k) / 10.0).collect(),
         episodes: plan.sweep_episodes,
         rule: options.rule,
         ..SweepOptions::default()
-    };
-    // A finished sweep with the same settings is kept (the sweep is deterministic).
-    let previous: Option<Sweep> = std::fs::read_to_string(&sweep_path).ok().and_then(|t| serde_json::from_str(&t).ok());
-    let sweep = match previous {
-        Some(s) if s.options == sweep_options => s,
-        _ => {
-            let sweep = run_sweep(env, &paper, &frozen.task, &frozen.adversary, &sweep_options)?;
-            write_sweep(&sweep, &safety_dir.join("sensitivity"))?;
-            sweep
-        }
-    };
-    stage("threshold sweep", t, &mut times);
+    }
+}
 
-    let t = Instant::now();
-    let model_path = dir.join(format!("{env}-compact.bin"));
-    let export_options = ExportOptions {
+/// A finished sweep with the same settings (the sweep is deterministic, so it is kept).
+fn finished_sweep(options: &PipelineOptions, paths: &SeedPaths) -> Option<Sweep> {
+    let text = std::fs::read_to_string(paths.sweep().join("sensitivity.json")).ok()?;
+    serde_json::from_str::<Sweep>(&text).ok().filter(|s| s.options == sweep_options(options))
+}
+
+fn sweep_stage(options: &PipelineOptions, parts: &ShieldParts, paths: &SeedPaths) -> Result<Sweep> {
+    if let Some(sweep) = finished_sweep(options, paths) {
+        return Ok(sweep);
+    }
+    let f = &parts.frozen;
+    let sweep = run_sweep(options.env, &parts.paper, &f.task, &f.adversary, &sweep_options(options))?;
+    write_sweep(&sweep, &paths.sweep())?;
+    Ok(sweep)
+}
+
+fn export_options(options: &PipelineOptions, sweep: &Sweep) -> ExportOptions {
+    let plan = options.budget.plan(options.env);
+    ExportOptions {
         threshold: sweep.chosen,
         rule: options.rule,
         compact_width: plan.compact_width,
@@ -415,99 +478,226 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
         episodes: plan.export_episodes,
         safety_episodes: plan.eval_episodes,
         ..ExportOptions::default()
-    };
-    // A finished export with the same settings is kept (export is deterministic).
-    let fidelity_path = model_path.with_extension("fidelity.json");
-    let previous: Option<crate::shield::export::FidelityReport> =
-        std::fs::read_to_string(&fidelity_path).ok().and_then(|t| serde_json::from_str(&t).ok());
-    let (bytes, fidelity) = match (previous, std::fs::read(&model_path)) {
-        (Some(report), Ok(bytes)) if report.options == export_options => (bytes, report),
-        _ => {
-            let exported = export(&cfg, &agent, &frozen.task, &frozen.adversary, &export_options)?;
-            write_export(&model_path, &exported)?;
-            (exported.bytes, exported.report)
-        }
-    };
-    stage("export (distil, quantise, report)", t, &mut times);
+    }
+}
 
-    let t = Instant::now();
-    let mut nets = paper.clone();
-    nets.spec.threshold = sweep.chosen as f32;
-    let baselines = baseline_runs.iter().map(|r| load_baseline(r)).collect::<Result<Vec<_>>>()?;
+/// A finished export with the same settings (export is deterministic, so it is kept): the model
+/// file and its fidelity report.
+fn finished_export(options: &PipelineOptions, paths: &SeedPaths, sweep: &Sweep) -> Option<(Vec<u8>, FidelityReport)> {
+    let text = std::fs::read_to_string(paths.model.with_extension("fidelity.json")).ok()?;
+    let report = serde_json::from_str::<FidelityReport>(&text).ok()?;
+    let bytes = std::fs::read(&paths.model).ok()?;
+    (report.options == export_options(options, sweep)).then_some((bytes, report))
+}
+
+fn export_stage(
+    options: &PipelineOptions,
+    parts: &ShieldParts,
+    paths: &SeedPaths,
+    sweep: &Sweep,
+) -> Result<(Vec<u8>, FidelityReport)> {
+    if let Some(done) = finished_export(options, paths, sweep) {
+        return Ok(done);
+    }
+    let f = &parts.frozen;
+    let exported = export(&parts.cfg, &parts.agent, &f.task, &f.adversary, &export_options(options, sweep))?;
+    write_export(&paths.model, &exported)?;
+    Ok((exported.bytes, exported.report))
+}
+
+fn eval_options(options: &PipelineOptions, attack: AttackKind) -> EvalOptions {
+    EvalOptions {
+        env: options.env,
+        attack,
+        rates: vec![0.0, 0.25, 0.5, 0.75, 1.0],
+        episodes: options.budget.plan(options.env).eval_episodes,
+        seed: 0xe7a1_0000,
+        dynamics: sim::Dynamics::default(),
+        methods: Vec::new(),
+        needless_horizon: sim::runner::NEEDLESS_HORIZON,
+    }
+}
+
+/// A finished evaluation with the same settings, of this model, holding every method the
+/// pipeline evaluates (a new export or another set of baselines redoes it).
+fn finished_eval(
+    options: &PipelineOptions,
+    paths: &SeedPaths,
+    bytes: &[u8],
+    attack: AttackKind,
+) -> Option<EvalResults> {
+    let text = std::fs::read_to_string(paths.eval(attack).join("results.json")).ok()?;
+    let results = serde_json::from_str::<EvalResults>(&text).ok()?;
     let expected: Vec<Method> = [Method::Sac, Method::AdvexFloat, Method::AdvexFixed, Method::Ablation]
         .into_iter()
-        .chain(baselines.iter().filter_map(|b| Method::of(b.config.algo)))
+        .chain(options.baselines.iter().filter_map(|&a| Method::of(a)))
         .collect();
-    let model_crc32 = Some(shared_model::contract::file_checksum(&bytes));
-    let mut evaluations = Vec::new();
-    for attack in [AttackKind::Aaa, AttackKind::Random] {
-        let eval_options = EvalOptions {
-            env,
-            attack,
-            rates: vec![0.0, 0.25, 0.5, 0.75, 1.0],
-            episodes: plan.eval_episodes,
-            seed: 0xe7a1_0000,
-            dynamics: sim::Dynamics::default(),
-            methods: Vec::new(),
-            needless_horizon: sim::runner::NEEDLESS_HORIZON,
-        };
-        let eval_dir = dir.join(format!("eval-{}", attack.name()));
-        let previous: Option<EvalResults> = std::fs::read_to_string(eval_dir.join("results.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok())
-            .filter(|r: &EvalResults| r.options == eval_options)
-            // A new export (other options, other training) invalidates the fixed shield's rows.
-            .filter(|r: &EvalResults| r.model_crc32 == model_crc32)
-            .filter(|r: &EvalResults| expected.iter().all(|m| r.rows.iter().any(|row| row.method == *m)));
-        let results = match previous {
-            Some(r) => r,
-            None => {
-                let shields = Shields { float: Some(&nets), model: Some(&bytes), baselines: &baselines };
-                let (rows, results) = run_eval(&frozen.task, &frozen.adversary, &shields, &eval_options)?;
-                write_eval(&eval_dir, &rows, &results)?;
-                results
-            }
-        };
-        evaluations.push(results);
-    }
-    stage("evaluation (AAA and random)", t, &mut times);
+    let current = results.options == eval_options(options, attack)
+        && results.model_crc32 == Some(shared_model::contract::file_checksum(bytes))
+        && expected.iter().all(|m| results.rows.iter().any(|row| row.method == *m));
+    current.then_some(results)
+}
 
-    // safety-CAPS of the exported shield under the strongest attack: the report links its page.
-    let t = Instant::now();
+fn eval_stage(
+    options: &PipelineOptions,
+    parts: &ShieldParts,
+    paths: &SeedPaths,
+    (sweep, bytes): (&Sweep, &[u8]),
+    attack: AttackKind,
+) -> Result<EvalResults> {
+    if let Some(results) = finished_eval(options, paths, bytes, attack) {
+        return Ok(results);
+    }
+    let mut nets = parts.paper.clone();
+    nets.spec.threshold = sweep.chosen as f32;
+    let baselines = options.baselines.iter().map(|&a| load_baseline(&paths.baseline(a))).collect::<Result<Vec<_>>>()?;
+    let shields = Shields { float: Some(&nets), model: Some(bytes), baselines: &baselines };
+    let f = &parts.frozen;
+    let (rows, results) = run_eval(&f.task, &f.adversary, &shields, &eval_options(options, attack))?;
+    write_eval(&paths.eval(attack), &rows, &results)?;
+    Ok(results)
+}
+
+/// safety-CAPS of the exported shield under the strongest attack: the report links its page.
+fn explain_stage(
+    options: &PipelineOptions,
+    seed: u64,
+    parts: &ShieldParts,
+    paths: &SeedPaths,
+    bytes: &[u8],
+) -> Result<()> {
     let explain_options = crate::experiments::explain::ExplainOptions {
-        env,
+        env: options.env,
         attack: AttackKind::Aaa,
         rate: 1.0,
-        episodes: plan.eval_episodes,
+        episodes: options.budget.plan(options.env).eval_episodes,
         seed: 0xca95_0000,
         states: 12,
         min_steps: 40,
         needless_horizon: sim::runner::NEEDLESS_HORIZON,
-        out: dir.join(EXPLAIN_DIR),
-        source: format!("Model {}, pipeline seed {seed}.", model_path.display()),
+        out: paths.dir.join(EXPLAIN_DIR),
+        source: format!("Model {}, pipeline seed {seed}.", paths.model.display()),
         require_layout: false,
     };
+    let f = &parts.frozen;
     crate::experiments::explain::run_explain(
-        &frozen.task,
-        &frozen.adversary,
-        crate::experiments::explain::ExplainedShield::Fixed(&bytes),
+        &f.task,
+        &f.adversary,
+        crate::experiments::explain::ExplainedShield::Fixed(bytes),
         &explain_options,
     )?;
+    Ok(())
+}
+
+/// One seed, every stage, in this process.
+pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
+    let paths = SeedPaths::new(options, seed);
+    std::fs::create_dir_all(&paths.dir).map_err(Error::io(&paths.dir))?;
+    let mut times = Vec::new();
+    eprintln!("{} seed {seed} ({:?} budget) -> {}", options.env, options.budget, paths.dir.display());
+
+    let t = Instant::now();
+    let (a, b) = crate::parallel::join(
+        || train_stage(options, seed, &paths, Stage::Task),
+        || train_stage(options, seed, &paths, Stage::Adversary),
+    );
+    a?;
+    b?;
+    stage("task policy and adversary", t, &mut times);
+
+    if !options.baselines.is_empty() {
+        let t = Instant::now();
+        crate::parallel::try_map(&options.baselines, |&algo| {
+            train_stage(options, seed, &paths, Stage::Baseline(algo))
+        })?;
+        stage(&format!("baselines ({}, in parallel)", options.baselines.len()), t, &mut times);
+    }
+
+    let t = Instant::now();
+    safety_stage(options, seed, &paths)?;
+    stage("safety policy", t, &mut times);
+
+    let t = Instant::now();
+    let parts = load_parts(options, &paths)?;
+    let sweep = sweep_stage(options, &parts, &paths)?;
+    stage("threshold sweep", t, &mut times);
+
+    let t = Instant::now();
+    let (bytes, fidelity) = export_stage(options, &parts, &paths, &sweep)?;
+    stage("export (distil, quantise, report)", t, &mut times);
+
+    let t = Instant::now();
+    let evaluations = [AttackKind::Aaa, AttackKind::Random]
+        .into_iter()
+        .map(|attack| eval_stage(options, &parts, &paths, (&sweep, &bytes), attack))
+        .collect::<Result<Vec<_>>>()?;
+    stage("evaluation (AAA and random)", t, &mut times);
+
+    let t = Instant::now();
+    explain_stage(options, seed, &parts, &paths, &bytes)?;
     stage("safety-CAPS graphs (explain)", t, &mut times);
     Ok(SeedOutcome { seed, threshold: sweep.chosen, fidelity, evaluations, stage_s: times })
+}
+
+/// One stage of one seed (what the Ray executor runs as a task): what it needs must have
+/// finished; a finished stage with the same settings is kept.
+pub fn run_stage(options: &PipelineOptions, seed: u64, stage: Stage) -> Result<()> {
+    let paths = SeedPaths::new(options, seed);
+    std::fs::create_dir_all(&paths.dir).map_err(Error::io(&paths.dir))?;
+    match stage {
+        Stage::Task | Stage::Adversary | Stage::Baseline(_) => return train_stage(options, seed, &paths, stage),
+        Stage::Safety => return safety_stage(options, seed, &paths),
+        Stage::Sweep | Stage::Export | Stage::Eval(_) | Stage::Explain => {}
+    }
+    let parts = load_parts(options, &paths)?;
+    if stage == Stage::Sweep {
+        return sweep_stage(options, &parts, &paths).map(drop);
+    }
+    let sweep = paths.need(finished_sweep(options, &paths), Stage::Sweep)?;
+    if stage == Stage::Export {
+        return export_stage(options, &parts, &paths, &sweep).map(drop);
+    }
+    let (bytes, _) = paths.need(finished_export(options, &paths, &sweep), Stage::Export)?;
+    match stage {
+        Stage::Eval(attack) => eval_stage(options, &parts, &paths, (&sweep, &bytes), attack).map(drop),
+        _ => explain_stage(options, seed, &parts, &paths, &bytes),
+    }
+}
+
+/// What a seed's finished stages produced, read from its directory (after the Ray executor ran
+/// them); `stage_s` are their wall times.
+fn collect_seed(options: &PipelineOptions, seed: u64, stage_s: Vec<(String, f64)>) -> Result<SeedOutcome> {
+    let paths = SeedPaths::new(options, seed);
+    let sweep = paths.need(finished_sweep(options, &paths), Stage::Sweep)?;
+    let (bytes, fidelity) = paths.need(finished_export(options, &paths, &sweep), Stage::Export)?;
+    let evaluations = [AttackKind::Aaa, AttackKind::Random]
+        .into_iter()
+        .map(|attack| paths.need(finished_eval(options, &paths, &bytes, attack), Stage::Eval(attack)))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(SeedOutcome { seed, threshold: sweep.chosen, fidelity, evaluations, stage_s })
 }
 
 /// Where in a seed's directory the safety-CAPS page of the exported shield goes.
 const EXPLAIN_DIR: &str = "explain-aaa-1";
 
+/// The training seeds of a pipeline.
+fn seeds(options: &PipelineOptions) -> impl Iterator<Item = u64> + '_ {
+    (0..options.seeds).map(|k| options.base_seed + k as u64)
+}
+
 /// Run every seed and write `report.md`; returns its path.
 pub fn run_pipeline(options: &PipelineOptions) -> Result<PathBuf> {
     let started = Instant::now();
     std::fs::create_dir_all(&options.out).map_err(Error::io(&options.out))?;
-    let mut outcomes = Vec::new();
-    for k in 0..options.seeds {
-        outcomes.push(run_seed(options, options.base_seed + k as u64)?);
-    }
+    let outcomes = match &options.executor {
+        Executor::Local => seeds(options).map(|seed| run_seed(options, seed)).collect::<Result<Vec<_>>>()?,
+        Executor::Ray(ray_options) => {
+            let mut times = ray::run(options, ray_options)?;
+            seeds(options)
+                .map(|seed| collect_seed(options, seed, times.remove(&seed).unwrap_or_default()))
+                .collect::<Result<Vec<_>>>()?
+        }
+    };
     write_seed_plots(options, &outcomes)?;
     let report = render_report(options, &outcomes, started.elapsed().as_secs_f64());
     let path = options.out.join("report.md");
