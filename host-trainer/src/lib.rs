@@ -29,7 +29,8 @@
 //!   fidelity report ([`shield::export`]).
 //! * [`experiments`]: seeded scenarios ([`experiments::scenario`]), the paper's perturbation
 //!   sweeps ([`experiments::eval`]), safety-CAPS graphs of when and why the shield acts
-//!   ([`experiments::explain`]), the main job ([`experiments::pipeline`]), closed-loop
+//!   ([`experiments::explain`]), the main job ([`experiments::pipeline`]: its stages, run in
+//!   this process or as tasks on a Ray cluster, [`experiments::pipeline::ray`]), closed-loop
 //!   processor in the loop ([`experiments::pil`]), plots, benchmarks and the provenance line of
 //!   every report.
 //!

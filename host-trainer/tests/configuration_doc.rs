@@ -142,7 +142,7 @@ fn generate() -> String {
     let _ = writeln!(
         md,
         "## What `pipeline --budget quick` changes\n\nThe pipeline's default budget overrides these keys (`Budget::plan` in \
-         `host-trainer/src/experiments/pipeline.rs` says why); `--budget paper` keeps every default above.\n"
+         `host-trainer/src/experiments/pipeline/mod.rs` says why); `--budget paper` keeps every default above.\n"
     );
     let _ = writeln!(md, "| run | nav1 | nav2 | maze |\n|---|---|---|---|");
     let plans = ENVS.map(|env| Budget::Quick.plan(env));

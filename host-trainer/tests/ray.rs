@@ -172,10 +172,10 @@ fn the_ray_executor_writes_what_the_local_one_does_through_a_dead_worker_and_a_f
     let cluster = Cluster::start(&tmp.path().join("ray"));
     let on_ray = ["--executor", "ray", "--ray-address", cluster.address.as_str()];
     let stderr = succeeded(&pipeline(&out, &on_ray, &[]));
-    assert!(stderr.contains("ray: 20/20 stages done"), "no progress of the graph:\n{stderr}");
+    assert!(stderr.contains("ray: 26/26 stages done"), "no progress of the graph:\n{stderr}");
     assert_same(&local, &out, "ray");
     let result = driver_result(&out);
-    assert_eq!(result["stages"].as_array().unwrap().len(), 20);
+    assert_eq!(result["stages"].as_array().unwrap().len(), 26);
     std::fs::remove_dir_all(&out).unwrap();
 
     // The worker running seed 7's task policy dies once its first checkpoint is written.
@@ -196,7 +196,8 @@ fn the_ray_executor_writes_what_the_local_one_does_through_a_dead_worker_and_a_f
     let failed = pipeline(&out, &on_ray, &[]);
     let stderr = String::from_utf8_lossy(&failed.stderr);
     assert!(!failed.status.success(), "the pipeline went through a failed stage:\n{stderr}");
-    for needle in ["stage seed-7/sweep failed (exit status 1)", "sensitivity", "Every finished stage is kept"] {
+    // (Any of the sweep's parts may be the first to fail.)
+    for needle in ["stage seed-7/sweep-", "failed (exit status 1)", "sensitivity", "Every finished stage is kept"] {
         assert!(stderr.contains(needle), "the error lacks `{needle}`:\n{stderr}");
     }
     assert!(!out.join("report.md").exists(), "a report was written after a failure");

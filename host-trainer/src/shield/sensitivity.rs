@@ -168,10 +168,19 @@ pub fn run_sweep(
     adversary: &Arc<Sac>,
     options: &SweepOptions,
 ) -> Result<Sweep> {
+    let rows = sweep_rows(env, networks, task, adversary, options, &options.thresholds)?;
+    finish_sweep(env, networks, task, adversary, options, rows)
+}
+
+fn check(options: &SweepOptions) -> Result<()> {
     if options.thresholds.is_empty() || options.episodes == 0 || options.rates.is_empty() {
         return Err(Error::Config("the sweep needs at least one threshold, one rate and one episode".into()));
     }
-    let scenario = |rate: f64| Scenario {
+    Ok(())
+}
+
+fn scenario(env: EnvKind, options: &SweepOptions, rate: f64) -> Scenario {
+    Scenario {
         env,
         dynamics: Dynamics::default(),
         attack: AttackKind::Aaa,
@@ -179,12 +188,21 @@ pub fn run_sweep(
         episodes: options.episodes,
         seed: options.seed,
         needless_horizon: None,
-    };
-    let task_only = options
-        .rates
-        .iter()
-        .map(|&r| summarize(env, &run_scenario(&scenario(r), task, adversary, None)?))
-        .collect::<Result<Vec<_>>>()?;
+    }
+}
+
+/// The rows of `thresholds` (the whole grid of `options`, a part of it, or a refinement), in
+/// parallel ([`crate::parallel`]). A threshold's row depends on nothing but the threshold and
+/// `options`, so a grid swept in parts gives the rows of the grid swept at once.
+pub fn sweep_rows(
+    env: EnvKind,
+    networks: &FloatNetworks,
+    task: &Arc<Sac>,
+    adversary: &Arc<Sac>,
+    options: &SweepOptions,
+    thresholds: &[f64],
+) -> Result<Vec<SweepRow>> {
+    check(options)?;
     let one = |threshold: f64| -> Result<SweepRow> {
         let mut nets = networks.clone();
         nets.spec.threshold = threshold as f32;
@@ -198,18 +216,39 @@ pub fn run_sweep(
             .iter()
             .map(|&r| {
                 let mut s = shield;
-                summarize(env, &run_scenario(&scenario(r), task, adversary, Some(&mut s))?)
+                summarize(env, &run_scenario(&scenario(env, options, r), task, adversary, Some(&mut s))?)
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(SweepRow { threshold, shielded })
     };
-    let sweep_all = |thresholds: &[f64]| crate::parallel::try_map(thresholds, |&t| one(t));
-    let mut all = sweep_all(&options.thresholds)?;
+    crate::parallel::try_map(thresholds, |&t| one(t))
+}
+
+/// The sweep from the rows of its whole grid (`options.thresholds`, in order): the unshielded
+/// task policy on the same episodes, the choice of `T`, and the refinement.
+pub fn finish_sweep(
+    env: EnvKind,
+    networks: &FloatNetworks,
+    task: &Arc<Sac>,
+    adversary: &Arc<Sac>,
+    options: &SweepOptions,
+    grid_rows: Vec<SweepRow>,
+) -> Result<Sweep> {
+    check(options)?;
+    if grid_rows.iter().map(|r| r.threshold).ne(options.thresholds.iter().copied()) {
+        return Err(Error::Internal("the sweep's rows are not those of its grid".into()));
+    }
+    let task_only = options
+        .rates
+        .iter()
+        .map(|&r| summarize(env, &run_scenario(&scenario(env, options, r), task, adversary, None)?))
+        .collect::<Result<Vec<_>>>()?;
+    let mut all = grid_rows;
     let mut chosen = choose(&all, &options.rates, options.min_safety, options.tolerance);
     let alone_goal = task_only.iter().zip(&options.rates).find(|(_, r)| **r == 0.0).map(|(s, _)| s.success_pct.mean);
     let extra = refinement(&all, &options.rates, alone_goal, chosen, &options.thresholds, options.refine);
     if !extra.is_empty() {
-        all.extend(sweep_all(&extra)?);
+        all.extend(sweep_rows(env, networks, task, adversary, options, &extra)?);
         all.sort_by(|a, b| a.threshold.total_cmp(&b.threshold));
         chosen = choose(&all, &options.rates, options.min_safety, options.tolerance);
     }

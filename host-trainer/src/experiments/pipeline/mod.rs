@@ -32,7 +32,7 @@ use crate::experiments::eval::{EvalOptions, EvalResults, Method, Shields, run_ev
 use crate::experiments::scenario::AttackKind;
 use crate::shield::export::{ExportOptions, FidelityReport, export, write_export};
 use crate::shield::float_networks;
-use crate::shield::sensitivity::{Sweep, SweepOptions, run_sweep, write_sweep};
+use crate::shield::sensitivity::{Sweep, SweepOptions, SweepRow, finish_sweep, sweep_rows, write_sweep};
 use crate::{Error, Result};
 
 pub mod ray;
@@ -457,13 +457,77 @@ fn finished_sweep(options: &PipelineOptions, paths: &SeedPaths) -> Option<Sweep>
     serde_json::from_str::<Sweep>(&text).ok().filter(|s| s.options == sweep_options(options))
 }
 
+/// The thresholds of the grid's part `group` (the grid cut into [`stages::SWEEP_GROUPS`]
+/// consecutive parts).
+fn group_thresholds(options: &PipelineOptions, group: u8) -> Vec<f64> {
+    let grid = sweep_options(options).thresholds;
+    let (n, groups, k) = (grid.len(), usize::from(stages::SWEEP_GROUPS), usize::from(group));
+    grid[k * n / groups..(k + 1) * n / groups].to_vec()
+}
+
+fn group_path(paths: &SeedPaths, group: u8) -> PathBuf {
+    paths.sweep().join(format!("group-{group}.json"))
+}
+
+/// The rows of a part of the grid, swept by its own stage.
+#[derive(Serialize, Deserialize)]
+struct SweepGroup {
+    options: SweepOptions,
+    rows: Vec<SweepRow>,
+}
+
+/// A swept part of the grid with the same settings.
+fn finished_group(options: &PipelineOptions, paths: &SeedPaths, group: u8) -> Option<Vec<SweepRow>> {
+    let text = std::fs::read_to_string(group_path(paths, group)).ok()?;
+    let part = serde_json::from_str::<SweepGroup>(&text).ok()?;
+    let current = part.options == sweep_options(options)
+        && part.rows.iter().map(|r| r.threshold).eq(group_thresholds(options, group));
+    current.then_some(part.rows)
+}
+
+/// Sweep one part of the grid (nothing to do once the whole sweep has finished).
+fn sweep_group_stage(options: &PipelineOptions, parts: &ShieldParts, paths: &SeedPaths, group: u8) -> Result<()> {
+    if finished_sweep(options, paths).is_some() || finished_group(options, paths, group).is_some() {
+        return Ok(());
+    }
+    let (f, sweep) = (&parts.frozen, sweep_options(options));
+    let rows = sweep_rows(options.env, &parts.paper, &f.task, &f.adversary, &sweep, &group_thresholds(options, group))?;
+    let json = serde_json::to_string(&SweepGroup { options: sweep, rows })
+        .map_err(|e| Error::Internal(format!("serialising a sweep part: {e}")))?;
+    std::fs::create_dir_all(paths.sweep()).map_err(Error::io(paths.sweep()))?;
+    write_atomic(&group_path(paths, group), json.as_bytes())
+}
+
+/// The sweep: the grid's parts that their stages swept are read, the others swept here (in one
+/// parallel pass), then the choice and its refinement. The parts' files go once the sweep's are
+/// written.
 fn sweep_stage(options: &PipelineOptions, parts: &ShieldParts, paths: &SeedPaths) -> Result<Sweep> {
     if let Some(sweep) = finished_sweep(options, paths) {
         return Ok(sweep);
     }
-    let f = &parts.frozen;
-    let sweep = run_sweep(options.env, &parts.paper, &f.task, &f.adversary, &sweep_options(options))?;
+    let (f, sweep_opts) = (&parts.frozen, sweep_options(options));
+    let groups: Vec<Option<Vec<SweepRow>>> =
+        (0..stages::SWEEP_GROUPS).map(|g| finished_group(options, paths, g)).collect();
+    let missing: Vec<f64> = (0..stages::SWEEP_GROUPS)
+        .filter(|&g| groups[usize::from(g)].is_none())
+        .flat_map(|g| group_thresholds(options, g))
+        .collect();
+    let mut swept = sweep_rows(options.env, &parts.paper, &f.task, &f.adversary, &sweep_opts, &missing)?.into_iter();
+    let mut rows = Vec::new();
+    for (g, group) in groups.into_iter().enumerate() {
+        match group {
+            Some(found) => rows.extend(found),
+            None => rows.extend(swept.by_ref().take(group_thresholds(options, g as u8).len())),
+        }
+    }
+    let sweep = finish_sweep(options.env, &parts.paper, &f.task, &f.adversary, &sweep_opts, rows)?;
     write_sweep(&sweep, &paths.sweep())?;
+    for g in 0..stages::SWEEP_GROUPS {
+        match std::fs::remove_file(group_path(paths, g)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(Error::io(group_path(paths, g))(e)),
+            _ => {}
+        }
+    }
     Ok(sweep)
 }
 
@@ -647,9 +711,12 @@ pub fn run_stage(options: &PipelineOptions, seed: u64, stage: Stage) -> Result<(
     match stage {
         Stage::Task | Stage::Adversary | Stage::Baseline(_) => return train_stage(options, seed, &paths, stage),
         Stage::Safety => return safety_stage(options, seed, &paths),
-        Stage::Sweep | Stage::Export | Stage::Eval(_) | Stage::Explain => {}
+        Stage::SweepGroup(_) | Stage::Sweep | Stage::Export | Stage::Eval(_) | Stage::Explain => {}
     }
     let parts = load_parts(options, &paths)?;
+    if let Stage::SweepGroup(group) = stage {
+        return sweep_group_stage(options, &parts, &paths, group);
+    }
     if stage == Stage::Sweep {
         return sweep_stage(options, &parts, &paths).map(drop);
     }

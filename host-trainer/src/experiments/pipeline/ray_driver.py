@@ -25,7 +25,11 @@ import subprocess
 import sys
 import time
 
-import ray
+# The driver reports the first failed stage itself and cancels the rest; Ray's warnings about the
+# errors of those it never fetched would only repeat it.
+os.environ.setdefault("RAY_IGNORE_UNHANDLED_ERRORS", "1")
+
+import ray  # noqa: E402
 
 
 class StageFailed(Exception):

@@ -8,6 +8,9 @@ use crate::config::Algo;
 use crate::experiments::scenario::AttackKind;
 use crate::{Error, Result};
 
+/// The parts the threshold grid is swept in as separate stages.
+pub const SWEEP_GROUPS: u8 = 3;
+
 /// One unit of a seed's work; it reads its inputs from, and writes its outputs into, the seed's
 /// directory.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -20,7 +23,11 @@ pub enum Stage {
     Baseline(Algo),
     /// Train the safety policy (`safety/`).
     Safety,
-    /// Sweep the threshold (`safety/sensitivity/`).
+    /// Sweep one part of the threshold grid (`safety/sensitivity/group-K.json`; `K` from 0 to
+    /// [`SWEEP_GROUPS`] - 1).
+    SweepGroup(u8),
+    /// Sweep the threshold (`safety/sensitivity/`): the grid's parts (those not swept yet), the
+    /// task policy alone, the choice and its refinement.
     Sweep,
     /// Distil, quantise and check the compact shield (`ENV-compact.bin` and its reports).
     Export,
@@ -35,8 +42,9 @@ impl Stage {
     pub fn all(baselines: &[Algo]) -> Vec<Stage> {
         let mut stages = vec![Stage::Task, Stage::Adversary];
         stages.extend(baselines.iter().map(|&a| Stage::Baseline(a)));
+        stages.extend([Stage::Safety]);
+        stages.extend((0..SWEEP_GROUPS).map(Stage::SweepGroup));
         stages.extend([
-            Stage::Safety,
             Stage::Sweep,
             Stage::Export,
             Stage::Eval(AttackKind::Aaa),
@@ -51,7 +59,8 @@ impl Stage {
         match self {
             Stage::Task | Stage::Adversary | Stage::Baseline(_) => Vec::new(),
             Stage::Safety => vec![Stage::Task, Stage::Adversary],
-            Stage::Sweep => vec![Stage::Safety],
+            Stage::SweepGroup(_) => vec![Stage::Safety],
+            Stage::Sweep => (0..SWEEP_GROUPS).map(Stage::SweepGroup).collect(),
             Stage::Export => vec![Stage::Sweep],
             Stage::Eval(_) => {
                 let mut needs = vec![Stage::Export];
@@ -62,14 +71,15 @@ impl Stage {
         }
     }
 
-    /// The name `--stage` takes: `task`, `adversary`, `baseline-ALGO`, `safety`, `sweep`,
-    /// `export`, `eval-aaa`, `eval-random`, `explain`.
+    /// The name `--stage` takes: `task`, `adversary`, `baseline-ALGO`, `safety`, `sweep-K` (K
+    /// from 1), `sweep`, `export`, `eval-aaa`, `eval-random`, `explain`.
     pub fn name(self) -> String {
         match self {
             Stage::Task => "task".into(),
             Stage::Adversary => "adversary".into(),
             Stage::Baseline(a) => format!("baseline-{}", a.name()),
             Stage::Safety => "safety".into(),
+            Stage::SweepGroup(k) => format!("sweep-{}", k + 1),
             Stage::Sweep => "sweep".into(),
             Stage::Export => "export".into(),
             Stage::Eval(attack) => format!("eval-{}", attack.name()),
