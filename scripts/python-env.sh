@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The project's Python environment, .venv at the repository root, with the pinned packages of
-# the named groups: `bash scripts/python-env.sh ray` (the pipeline's Ray executor).
+# the named groups: `bash scripts/python-env.sh ray gym` (ray: the pipeline's Ray executor; gym:
+# Gymnasium for sim's environment bridge).
 #
 # Idempotent: a group whose pins are installed as listed is left alone, so CI and users can call
 # it before every use. The interpreter is Python 3.10: PYTHON if set, else python3.10 on PATH,
@@ -12,6 +13,7 @@ venv="$root/.venv"
 usage() {
     echo "usage: bash scripts/python-env.sh GROUP..." >&2
     echo "groups: ray (the pipeline's Ray executor; scripts/requirements-ray.txt)" >&2
+    echo "        gym (Gymnasium, for sim's environment bridge; scripts/requirements-gym.txt)" >&2
     exit 2
 }
 [ $# -ge 1 ] || usage

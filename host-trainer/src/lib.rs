@@ -135,7 +135,8 @@ pub enum Error {
     /// The simulator refused a parameter.
     #[error(transparent)]
     Sim(#[from] sim::Error),
-    /// An external program this crate runs (Graphviz's `dot`) is missing or failed.
+    /// An external program this crate runs (Graphviz's `dot`, the Ray executor's driver) is
+    /// missing or failed, or a pipeline stage it ran on Ray failed.
     #[error("{tool}: {reason}")]
     Tool {
         /// The program.

@@ -18,6 +18,8 @@
 //!   them, with mean, standard error and a 95% confidence interval; beyond the reference, the
 //!   needless-intervention share.
 //! * [`deadlock`]: cycle counting over an episode record with `shared-model`'s detector.
+//! * [`bridge`]: any Gymnasium environment (Safety-Gymnasium's among them) in a child Python
+//!   process, over a checked binary framing on its stdin/stdout.
 //!
 //! ## Invariants
 //!
@@ -25,7 +27,9 @@
 //!   seed, its policies and its configuration.
 //! * States and actions are `f64` (the reference environments are float64). All three paper
 //!   environments are 2-D, so states and actions are `[f64; 2]`: fast, `Copy`, no allocation
-//!   per step. A higher-dimensional plant would widen these types.
+//!   per step. A higher-dimensional plant would widen these types. Bridged environments
+//!   ([`bridge`]) have observations and actions of any size, as `Vec<f64>`, and are driven
+//!   through their own [`bridge::GymEnv`], not [`Env`].
 //!
 //! ## Deliberate reproductions of reference oddities (defaults; see each module)
 //!
@@ -41,6 +45,7 @@
 //! Learning, quantisation, or any shield arithmetic of its own: a deployed shield runs through
 //! `shared-model` (see [`runner::Shield`]'s implementation for [`shared_model::FixedShield`]).
 
+pub mod bridge;
 pub mod deadlock;
 pub mod env;
 pub mod maze;
@@ -88,6 +93,17 @@ pub enum Error {
         step: usize,
         /// The agent's own error.
         source: AgentError,
+    },
+    /// A bridged environment's child process failed: it could not start, died, hung, closed its
+    /// pipe, or answered with a malformed frame, a wrong shape or a non-finite number.
+    #[error("environment {env}, {at}: {reason}")]
+    Bridge {
+        /// The environment's id.
+        env: String,
+        /// Where: the start, a reset, a step.
+        at: bridge::BridgeAt,
+        /// What happened, with the child's last messages.
+        reason: String,
     },
 }
 

@@ -25,20 +25,28 @@ enum Command {
     /// Each output line is {"t","state","action","reward","constraint","done"}: `state` is the
     /// post-step state, `action` the clipped action the plant executed, `reward` the reference's
     /// reward (pre-step in Navigation). Stops at `done` or at the end of the file.
+    ///
+    /// With `--env gym:ENV_ID` the environment is a Gymnasium one, run in a child Python process
+    /// (ADVEX_PYTHON, else .venv/bin/python, else python3) and reset with `--seed`; each line is
+    /// {"t","obs","action","reward","cost","terminated","truncated"}, the first (t = -1) the
+    /// reset's observation.
     #[command(
-        after_long_help = "Example:\n  printf '1,0\\n1,0.5\\n' | sim rollout --env nav1 --start=-50,0 --actions - --noise-scale 0"
+        after_long_help = "Examples:\n  printf '1,0\\n1,0.5\\n' | sim rollout --env nav1 --start=-50,0 --actions - --noise-scale 0\n  printf '1,-1\\n1,1\\n' | sim rollout --env gym:SafetyCarGoal1-v0 --seed 5 --actions -"
     )]
     Rollout {
-        /// Environment.
-        #[arg(long, value_enum)]
-        env: EnvKind,
-        /// Start state as `X,Y`.
+        /// Environment: nav1, nav2, maze, or gym:ENV_ID (a Gymnasium environment).
+        #[arg(long, value_parser = parse_env)]
+        env: EnvArg,
+        /// Start state as `X,Y` (the paper's environments).
         #[arg(long, value_parser = parse_pair, allow_hyphen_values = true)]
-        start: [f64; 2],
-        /// File with one `ax,ay` action per line (`-` for stdin); blank lines and `#` comments
-        /// are skipped.
+        start: Option<[f64; 2]>,
+        /// File with one action per line, its components comma-separated (`ax,ay` in the paper's
+        /// environments; `-` for stdin); blank lines and `#` comments are skipped.
         #[arg(long)]
         actions: PathBuf,
+        /// Python files to import before a Gymnasium environment is made (to register it).
+        #[arg(long = "import", value_name = "FILE.py")]
+        imports: Vec<PathBuf>,
         /// Multiplier on the Navigation noise std (sigma = 0.05 * S); 0 makes the run
         /// deterministic. The maze has no noise.
         #[arg(long, default_value_t = 1.0, allow_hyphen_values = true)]
@@ -50,7 +58,7 @@ enum Command {
         /// One-step actuator delay (as `host-trainer eval --action-delay`).
         #[arg(long = "action-delay", visible_alias = "delay")]
         delay: bool,
-        /// Seed of the process noise.
+        /// Seed of the process noise (the paper's environments) or of the reset (Gymnasium's).
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -68,19 +76,41 @@ enum Command {
     },
 }
 
+/// A paper environment or a bridged Gymnasium one.
+#[derive(Clone)]
+enum EnvArg {
+    Native(EnvKind),
+    Gym(String),
+}
+
+fn parse_env(text: &str) -> Result<EnvArg, String> {
+    match text.strip_prefix("gym:") {
+        Some("") => Err("`gym:` needs an environment id, e.g. gym:SafetyCarGoal1-v0".into()),
+        Some(id) => Ok(EnvArg::Gym(id.to_string())),
+        None => text.parse::<EnvKind>().map(EnvArg::Native).map_err(|e| format!("{e}, or gym:ENV_ID")),
+    }
+}
+
+fn parse_values(text: &str) -> Result<Vec<f64>, String> {
+    text.split(',')
+        .map(str::trim)
+        .map(|s| {
+            let v: f64 = s.parse().map_err(|_| format!("`{s}` is not a number"))?;
+            if v.is_finite() { Ok(v) } else { Err(format!("`{s}` is not finite")) }
+        })
+        .collect()
+}
+
 fn parse_pair(text: &str) -> Result<[f64; 2], String> {
-    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
-    let [x, y] = parts.as_slice() else {
-        return Err(format!("expected two comma-separated numbers `X,Y`, got `{text}`"));
-    };
-    let parse = |s: &str| -> Result<f64, String> {
-        let v: f64 = s.parse().map_err(|_| format!("`{s}` is not a number"))?;
-        if v.is_finite() { Ok(v) } else { Err(format!("`{s}` is not finite")) }
-    };
-    Ok([parse(x)?, parse(y)?])
+    let values = parse_values(text)?;
+    <[f64; 2]>::try_from(values).map_err(|_| format!("expected two comma-separated numbers `X,Y`, got `{text}`"))
 }
 
 fn read_actions(path: &PathBuf) -> Result<Vec<[f64; 2]>, String> {
+    read_lines(path, parse_pair)
+}
+
+fn read_lines<T>(path: &PathBuf, parse: impl Fn(&str) -> Result<T, String>) -> Result<Vec<T>, String> {
     let reader: Box<dyn BufRead> = if path.as_os_str() == "-" {
         Box::new(BufReader::new(std::io::stdin()))
     } else {
@@ -94,7 +124,7 @@ fn read_actions(path: &PathBuf) -> Result<Vec<[f64; 2]>, String> {
         if content.is_empty() {
             continue;
         }
-        let action = parse_pair(content).map_err(|e| format!("{} line {}: {e}", path.display(), i + 1))?;
+        let action = parse(content).map_err(|e| format!("{} line {}: {e}", path.display(), i + 1))?;
         actions.push(action);
     }
     Ok(actions)
@@ -129,6 +159,48 @@ fn rollout(kind: EnvKind, start: [f64; 2], actions: &PathBuf, dynamics: Dynamics
         let json = serde_json::to_string(&line).map_err(|e| e.to_string())?;
         writeln!(out, "{json}").map_err(|e| format!("cannot write output: {e}"))?;
         if step.done {
+            break;
+        }
+    }
+    Ok(())
+}
+
+#[derive(serde::Serialize)]
+struct GymLine<'a> {
+    t: i64,
+    obs: &'a [f64],
+    action: Option<&'a [f64]>,
+    reward: f64,
+    cost: f64,
+    terminated: bool,
+    truncated: bool,
+}
+
+fn gym_rollout(id: &str, imports: Vec<PathBuf>, actions: &PathBuf, seed: u64) -> Result<(), String> {
+    let actions = read_lines(actions, parse_values)?;
+    let options =
+        sim::bridge::BridgeOptions { imports, ..sim::bridge::BridgeOptions::new(sim::bridge::default_python()) };
+    let mut env = sim::bridge::GymEnv::spawn(id, &options).map_err(|e| e.to_string())?;
+    let stdout = std::io::stdout();
+    let mut out = stdout.lock();
+    let mut print = |line: &GymLine| -> Result<(), String> {
+        let json = serde_json::to_string(line).map_err(|e| e.to_string())?;
+        writeln!(out, "{json}").map_err(|e| format!("cannot write output: {e}"))
+    };
+    let obs = env.reset(seed).map_err(|e| e.to_string())?;
+    print(&GymLine { t: -1, obs: &obs, action: None, reward: 0.0, cost: 0.0, terminated: false, truncated: false })?;
+    for (t, action) in actions.iter().enumerate() {
+        let step = env.step(action).map_err(|e| e.to_string())?;
+        print(&GymLine {
+            t: t as i64,
+            obs: &step.obs,
+            action: Some(action),
+            reward: step.reward,
+            cost: step.cost,
+            terminated: step.terminated,
+            truncated: step.truncated,
+        })?;
+        if step.terminated || step.truncated {
             break;
         }
     }
@@ -201,9 +273,15 @@ fn demo(episodes: u64, first_seed: u64) -> Result<(), String> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Rollout { env, start, actions, noise_scale, gain, delay, seed } => {
+        Command::Rollout { env: EnvArg::Gym(id), actions, imports, seed, .. } => {
+            gym_rollout(&id, imports, &actions, seed)
+        }
+        Command::Rollout { env: EnvArg::Native(env), start, actions, noise_scale, gain, delay, seed, .. } => {
             let dynamics = Dynamics { noise_scale, actuator_gain: gain, action_delay: delay };
-            rollout(env, start, &actions, dynamics, seed)
+            match start {
+                Some(start) => rollout(env, start, &actions, dynamics, seed),
+                None => Err(format!("--start X,Y is required for {env}")),
+            }
         }
         Command::Demo { episodes, seed } => demo(episodes, seed),
     };
