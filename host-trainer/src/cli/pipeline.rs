@@ -102,7 +102,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         ExecutorKind::Local => Executor::Local,
         ExecutorKind::Ray => Executor::Ray(host_trainer::experiments::pipeline::ray::RayOptions {
             address: ray_address,
-            python: host_trainer::experiments::pipeline::ray::default_python(),
+            python: sim::bridge::default_python(),
             cpus_per_stage: ray_cpus_per_stage,
         }),
     };

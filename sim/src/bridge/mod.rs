@@ -90,8 +90,9 @@ impl BridgeOptions {
     }
 }
 
-/// `ADVEX_PYTHON` if set, else the project's environment `.venv/bin/python` if it exists here,
-/// else `python3`.
+/// The project's Python: `ADVEX_PYTHON` if set, else its environment `.venv/bin/python` (what
+/// `scripts/python-env.sh` creates) if it exists here, else `python3`. The bridge's and the
+/// pipeline's Ray executor's default.
 pub fn default_python() -> PathBuf {
     if let Some(p) = std::env::var_os("ADVEX_PYTHON") {
         return PathBuf::from(p);

@@ -37,20 +37,11 @@ pub struct RayOptions {
     /// A running cluster's address (`HOST:PORT`, or `auto` for the one `ray start` left on this
     /// machine); `None` starts a one-node cluster for this pipeline and stops it at the end.
     pub address: Option<String>,
-    /// The Python interpreter that has Ray (see [`default_python`]).
+    /// The Python interpreter that has Ray (`sim::bridge::default_python`: the project's
+    /// environment unless `ADVEX_PYTHON` names another).
     pub python: PathBuf,
     /// CPUs every stage declares, and the worker threads it runs.
     pub cpus_per_stage: u16,
-}
-
-/// `ADVEX_PYTHON` if set, else the project's environment `.venv/bin/python` (what
-/// `scripts/python-env.sh` creates) if it exists here, else `python3`.
-pub fn default_python() -> PathBuf {
-    if let Some(p) = std::env::var_os("ADVEX_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let venv = PathBuf::from(".venv/bin/python");
-    if venv.exists() { venv } else { PathBuf::from("python3") }
 }
 
 /// The graph the driver runs.
