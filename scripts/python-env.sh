@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The project's Python environment, .venv at the repository root, with the pinned packages of
-# the named groups: `bash scripts/python-env.sh ray gym` (ray: the pipeline's Ray executor; gym:
-# Gymnasium for sim's environment bridge).
+# the named groups: `bash scripts/python-env.sh ray safety-gym` (ray: the pipeline's Ray executor;
+# gym: Gymnasium for sim's environment bridge; safety-gym: Safety-Gymnasium, Gymnasium included).
 #
 # Idempotent: a group whose pins are installed as listed is left alone, so CI and users can call
 # it before every use. The interpreter is Python 3.10: PYTHON if set, else python3.10 on PATH,
@@ -14,6 +14,7 @@ usage() {
     echo "usage: bash scripts/python-env.sh GROUP..." >&2
     echo "groups: ray (the pipeline's Ray executor; scripts/requirements-ray.txt)" >&2
     echo "        gym (Gymnasium, for sim's environment bridge; scripts/requirements-gym.txt)" >&2
+    echo "        safety-gym (Safety-Gymnasium 1.0.0 and Gymnasium; scripts/requirements-safety-gym.txt)" >&2
     exit 2
 }
 [ $# -ge 1 ] || usage

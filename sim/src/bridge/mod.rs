@@ -79,14 +79,22 @@ pub struct BridgeOptions {
     pub python: PathBuf,
     /// Python files imported before the environment is made (to register environments).
     pub imports: Vec<PathBuf>,
-    /// The longest wait for any one answer (Safety-Gymnasium resets take seconds).
+    /// The longest wait for any one answer.
     pub timeout: Duration,
+    /// Keep Safety-Gymnasium's rendering assets. Without them (the default) a reset takes
+    /// 0.03-0.06 s instead of 1.5-5.6 s, with the same observations, rewards and costs.
+    pub render_assets: bool,
 }
 
 impl BridgeOptions {
-    /// `python`, no imports, a 60-second time-out.
+    /// `python`, no imports, a 60-second time-out, no rendering assets.
     pub fn new(python: impl Into<PathBuf>) -> Self {
-        BridgeOptions { python: python.into(), imports: Vec::new(), timeout: Duration::from_secs(60) }
+        BridgeOptions {
+            python: python.into(),
+            imports: Vec::new(),
+            timeout: Duration::from_secs(60),
+            render_assets: false,
+        }
     }
 }
 
@@ -224,6 +232,9 @@ impl GymEnv {
         cmd.arg("-u").arg("-c").arg(SERVER).arg(id);
         for import in &options.imports {
             cmd.arg("--import").arg(import);
+        }
+        if options.render_assets {
+            cmd.arg("--render-assets");
         }
         let mut child = cmd
             .stdin(Stdio::piped())

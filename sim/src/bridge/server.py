@@ -1,6 +1,6 @@
 """The environment bridge's server: one Gymnasium environment, served over stdin/stdout.
 
-Run by sim's bridge as `python -u -c SOURCE ENV_ID [--import FILE.py]...`; the framing is
+Run by sim's bridge as `python -u -c SOURCE ENV_ID [--import FILE.py]... [--render-assets]`; the framing is
 described in sim/src/bridge/mod.rs. Anything the environment prints goes to stderr, so stdout
 carries frames only.
 """
@@ -54,9 +54,32 @@ def import_file(path):
     spec.loader.exec_module(module)
 
 
-def make(env_id):
+def without_skybox():
+    """Safety-Gymnasium decodes 24 MB of skybox images at every world build (a reset takes
+    seconds), for rendering only: a flat built-in skybox instead leaves observations, rewards
+    and costs bit for bit the same (checked by sim/tests/bridge_safety_gym.rs)."""
+    import safety_gymnasium.world as world
+    import yaml
+
+    class AssetsWithoutSkybox:
+        FullLoader = yaml.FullLoader
+
+        @staticmethod
+        def load(stream, Loader):
+            config = yaml.load(stream, Loader=Loader)  # noqa: S506 (the package's own file)
+            flat = {"@type": "skybox", "@builtin": "flat", "@rgb1": "0 0 0", "@width": "8", "@height": "8"}
+            config["textures"]["skybox"] = flat
+            return config
+
+    world.yaml = AssetsWithoutSkybox
+
+
+def make(env_id, render_assets):
     if env_id.startswith("Safety"):
         import safety_gymnasium
+
+        if not render_assets:
+            without_skybox()
 
         return safety_gymnasium.make(env_id)
     import gymnasium
@@ -73,12 +96,16 @@ def main(argv):
     try:
         import numpy as np
 
+        render_assets = False
         while rest:
-            if rest[0] != "--import" or len(rest) < 2:
+            if rest[0] == "--render-assets":
+                render_assets, rest = True, rest[1:]
+            elif rest[0] == "--import" and len(rest) >= 2:
+                import_file(rest[1])
+                rest = rest[2:]
+            else:
                 raise ValueError(f"unexpected arguments {rest!r}")
-            import_file(rest[1])
-            rest = rest[2:]
-        env = make(env_id)
+        env = make(env_id, render_assets)
         env.reset()  # the Car environments' first seeded reset differs from every later one
         low, high = flat(env.action_space.low, np), flat(env.action_space.high, np)
         obs_dim = int(np.prod(env.observation_space.shape))
