@@ -151,7 +151,14 @@ class Progress:
             return
         self.last_line = now
         starts = ray.get(tracker.snapshot.remote())
-        running = sum(1 for s in starts if s not in self.done)
+        # Running: the stages whose needs are done, as many as the cluster's CPUs hold (a task
+        # that just became ready may not have told the tracker yet).
+        ready = [
+            s for s_id, s in self.stages.items()
+            if s_id not in self.done and all(n in self.done for n in s["needs"])
+        ]
+        slots = int(self.cpus // max(1, max((s["cpus"] for s in ready), default=1)))
+        running = min(len(ready), max(1, slots))
         waiting = len(self.stages) - len(self.done) - running
         left = self.left(starts)
         eta = f"about {minutes(left)} left" if left is not None else "time left unknown yet"
