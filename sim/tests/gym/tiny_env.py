@@ -5,7 +5,8 @@
 [-1, 1]; the goal is drawn from the reset's seed, the cost is 1 beyond position 1, the episode is
 cut after 40 steps. The variants misbehave at step 3 of every episode: `TinyLineNaN-v0` returns a
 NaN observation, `TinyLineShape-v0` one value too many, `TinyLineCrash-v0` kills its process,
-`TinyLineHang-v0` sleeps for a minute, `TinyLineRaise-v0` raises.
+`TinyLineHang-v0` sleeps for a minute, `TinyLineRaise-v0` raises. `TinyNull-v0` (for the
+bridge's benchmark) does nothing.
 """
 
 import os
@@ -58,3 +59,21 @@ gym.register(id="TinyLine-v0", entry_point=TinyLine)
 for fault in ["nan", "shape", "crash", "hang", "raise"]:
     gym.register(id=f"TinyLine{fault.capitalize()}-v0" if fault != "nan" else "TinyLineNaN-v0",
                  entry_point=TinyLine, kwargs={"fault": fault})
+
+
+class Null(gym.Env):
+    """72 zeros whatever the action: the bridge's own cost per step (framing, pipe, Gymnasium's
+    wrappers), the size of a CarGoal1 observation."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(72,), dtype=np.float64)
+    action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float64)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(72), {}
+
+    def step(self, action):
+        return np.zeros(72), 0.0, False, False, {"cost": 0.0}
+
+
+gym.register(id="TinyNull-v0", entry_point=Null)
