@@ -7,6 +7,8 @@
 //! `.ci/test` runs), or ADVEX_PYTHON naming a Python that has it.
 
 use std::io::Write;
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -14,16 +16,7 @@ use std::time::{Duration, Instant};
 use sim::bridge::{BridgeOptions, GymEnv, GymStep};
 
 fn python() -> PathBuf {
-    let python = match std::env::var_os("ADVEX_PYTHON") {
-        Some(p) => PathBuf::from(p),
-        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python"),
-    };
-    assert!(
-        python.exists(),
-        "{} does not exist: create the project's Python environment with `bash scripts/python-env.sh gym`",
-        python.display()
-    );
-    python
+    common::python("gym")
 }
 
 fn tiny_env() -> PathBuf {

@@ -6,21 +6,14 @@
 //! Needs the project's Python environment with Safety-Gymnasium (`bash scripts/python-env.sh
 //! safety-gym`, which `.ci/test` runs), or ADVEX_PYTHON naming a Python that has it.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::PathBuf;
 
 use sim::bridge::{BridgeOptions, GymEnv, GymStep};
 
 fn python() -> PathBuf {
-    let python = match std::env::var_os("ADVEX_PYTHON") {
-        Some(p) => PathBuf::from(p),
-        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python"),
-    };
-    assert!(
-        python.exists(),
-        "{} does not exist: create the project's Python environment with `bash scripts/python-env.sh safety-gym`",
-        python.display()
-    );
-    python
+    common::python("safety-gym")
 }
 
 /// Both wheels forward, turning by turns: it drives through a hazard on seed 1.

@@ -96,8 +96,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     if ray_address.is_some() && executor != ExecutorKind::Ray {
         return Err(host_trainer::Error::Config("--ray-address needs --executor ray".into()));
     }
-    let out =
-        out.unwrap_or_else(|| PathBuf::from(format!("runs/pipeline-{env}-{}", format!("{budget:?}").to_lowercase())));
+    let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/pipeline-{env}-{}", budget.name())));
     let executor = match executor {
         ExecutorKind::Local => Executor::Local,
         ExecutorKind::Ray => Executor::Ray(host_trainer::experiments::pipeline::ray::RayOptions {

@@ -35,6 +35,14 @@ pub fn create_run_dir(out: &Path, config_toml: &str, seed: u64, csv_header: &str
     write_atomic(&out.join("metrics.csv"), format!("{csv_header}\n").as_bytes())
 }
 
+/// Remove the file at `path`; a file that is not there is no error.
+pub fn remove_if_present(path: &Path) -> Result<()> {
+    match fs::remove_file(path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(Error::io(path)(e)),
+        _ => Ok(()),
+    }
+}
+
 /// Write `bytes` to `path` via a temporary file and a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("tmp");

@@ -145,11 +145,14 @@ enum Frame {
 /// A Gymnasium environment in a child process.
 pub struct GymEnv {
     id: String,
-    options: BridgeOptions,
+    /// The longest wait for an answer.
+    timeout: Duration,
     child: Child,
     stdin: Option<ChildStdin>,
     frames: Receiver<Result<Frame, String>>,
     stderr: Arc<Mutex<VecDeque<String>>>,
+    /// The thread that keeps the child's last stderr lines; it ends when the child's stderr closes.
+    stderr_reader: std::thread::JoinHandle<()>,
     spec: GymSpec,
     /// Steps since the last reset (`None` before the first reset).
     step: Option<u64>,
@@ -248,7 +251,7 @@ impl GymEnv {
         };
         let kept = Arc::new(Mutex::new(VecDeque::new()));
         let sink = Arc::clone(&kept);
-        std::thread::spawn(move || {
+        let stderr_reader = std::thread::spawn(move || {
             let mut lines = String::new();
             let mut reader = BufReader::new(stderr);
             loop {
@@ -287,11 +290,12 @@ impl GymEnv {
         let stdin = child.stdin.take();
         let mut env = GymEnv {
             id: id.to_string(),
-            options: options.clone(),
+            timeout: options.timeout,
             child,
             stdin,
             frames,
             stderr: kept,
+            stderr_reader,
             spec: GymSpec { obs_dim: 0, action_low: Vec::new(), action_high: Vec::new() },
             step: None,
         };
@@ -385,16 +389,14 @@ impl GymEnv {
     }
 
     fn answer(&mut self, at: BridgeAt) -> Result<Frame, Error> {
-        match self.frames.recv_timeout(self.options.timeout) {
+        match self.frames.recv_timeout(self.timeout) {
             Ok(Ok(Frame::Failed(message))) => Err(self.fail(at, format!("the environment raised: {message}"))),
             Ok(Ok(frame)) => Ok(frame),
             Ok(Err(malformed)) => Err(self.fail(at, malformed)),
             Err(RecvTimeoutError::Timeout) => {
                 let _ = self.child.kill();
-                Err(self.fail(
-                    at,
-                    format!("no answer within {:.1} s (the child was stopped)", self.options.timeout.as_secs_f64()),
-                ))
+                Err(self
+                    .fail(at, format!("no answer within {:.1} s (the child was stopped)", self.timeout.as_secs_f64())))
             }
             Err(RecvTimeoutError::Disconnected) => {
                 let status = self.child.wait().map_or_else(|e| format!("unknown ({e})"), |s| s.to_string());
@@ -409,8 +411,14 @@ impl GymEnv {
         self.stdin = None;
         let _ = self.child.kill();
         let _ = self.child.wait();
-        // The stderr reader may still be taking the child's last lines.
-        std::thread::sleep(Duration::from_millis(50));
+        // The child is gone, so its stderr closes and the reader ends once it has the last lines
+        // (bounded: a grandchild could keep the pipe open).
+        for _ in 0..100 {
+            if self.stderr_reader.is_finished() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
         let tail = self.stderr.lock().map(|k| k.iter().cloned().collect::<Vec<_>>().join("\n")).unwrap_or_default();
         let reason = if tail.is_empty() { reason } else { format!("{reason}; its last messages:\n{tail}") };
         Error::Bridge { env: self.id.clone(), at, reason }

@@ -25,7 +25,7 @@ use sim::EnvKind;
 use crate::agents::baselines::load_baseline;
 use crate::agents::safety::{SafetyConfig, SafetyOptions, load_shield_parts, train_safety};
 use crate::agents::train::{TrainOptions, load_config};
-use crate::run::dir::write_atomic;
+use crate::run::dir::{remove_if_present, write_atomic};
 
 use crate::config::{Algo, Gradients, Role, TrainConfig};
 use crate::experiments::eval::{EvalOptions, EvalResults, Method, Shields, run_eval, write_eval};
@@ -88,6 +88,15 @@ pub struct Plan {
 }
 
 impl Budget {
+    /// The name `--budget` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Budget::Quick => "quick",
+            Budget::Paper => "paper",
+            Budget::Smoke => "smoke",
+        }
+    }
+
     /// The numbers of this budget for `env`. The quick budget shortens what is expensive and
     /// trains the two agents for what the shield needs of them:
     ///
@@ -275,7 +284,7 @@ pub struct SeedOutcome {
     /// The chosen threshold.
     pub threshold: f64,
     /// Export report.
-    pub fidelity: crate::shield::export::FidelityReport,
+    pub fidelity: FidelityReport,
     /// Evaluations (AAA, random).
     pub evaluations: Vec<EvalResults>,
     /// Wall time per stage, seconds.
@@ -523,10 +532,7 @@ fn sweep_stage(options: &PipelineOptions, parts: &ShieldParts, paths: &SeedPaths
     let sweep = finish_sweep(options.env, &parts.paper, &f.task, &f.adversary, &sweep_opts, rows)?;
     write_sweep(&sweep, &paths.sweep())?;
     for g in 0..stages::SWEEP_GROUPS {
-        match std::fs::remove_file(group_path(paths, g)) {
-            Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(Error::io(group_path(paths, g))(e)),
-            _ => {}
-        }
+        remove_if_present(&group_path(paths, g))?;
     }
     Ok(sweep)
 }
@@ -840,7 +846,7 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
         wall_s / 60.0,
         options.seeds,
         options.base_seed,
-        format!("{:?}", options.budget).to_lowercase(),
+        options.budget.name(),
         crate::shield::rule_name(options.rule),
         crate::experiments::provenance::line(),
     );

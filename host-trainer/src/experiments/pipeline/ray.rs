@@ -97,7 +97,7 @@ fn stage_argv(exe: &Path, options: &PipelineOptions, ray: &RayOptions, seed: u64
         "--env".into(),
         options.env.to_string(),
         "--budget".into(),
-        format!("{:?}", options.budget).to_lowercase(),
+        options.budget.name().into(),
         "--out".into(),
         options.out.display().to_string(),
         "--gradients".into(),
@@ -182,10 +182,7 @@ pub fn run(options: &PipelineOptions, ray: &RayOptions) -> Result<HashMap<u64, V
     let (dag_path, driver_path) = (dir.join("dag.json"), dir.join("driver.py"));
     write_atomic(&dag_path, json.as_bytes())?;
     write_atomic(&driver_path, DRIVER.as_bytes())?;
-    match std::fs::remove_file(&graph.result) {
-        Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(Error::io(&graph.result)(e)),
-        _ => {}
-    }
+    crate::run::dir::remove_if_present(&graph.result)?;
     eprintln!(
         "ray: {} stages of {} seed(s) on {}; logs in {}",
         graph.stages.len(),

@@ -237,8 +237,9 @@ def main():
                 except ray.exceptions.RayError as error:
                     for other in pending:
                         ray.cancel(other, force=True)
-                    write_result(result_path, {"ok": False, "error": describe(error, stage_id)})
-                    print(f"ray: {describe(error, stage_id)}", file=sys.stderr, flush=True)
+                    message = describe(error, stage_id)
+                    write_result(result_path, {"ok": False, "error": message})
+                    print(f"ray: {message}", file=sys.stderr, flush=True)
                     return 1
                 progress.done[stage_id] = done["seconds"]
                 progress.show(tracker, event=f"{stage_id} took {done['seconds']:.1f} s")
