@@ -1,6 +1,6 @@
 //! The model contract: one versioned, self-describing, checksummed binary format.
 //!
-//! ## Layout (format version 2)
+//! ## Layout (format version 3)
 //!
 //! | bytes | content |
 //! |---|---|
@@ -24,9 +24,19 @@
 //! layer widths up to `u16::MAX` (the scratch width of a [`crate::FixedShield`] bounds the
 //! hidden widths it accepts).
 //!
-//! Any incompatible change to [`ModelBody`] must bump [`FORMAT_VERSION`]. Version 2 added
-//! [`ShieldSpec::rule`] after the threshold; a version-1 file (the same payload without it) is
-//! still read, as the paper's switch ([`ShieldRule::Switch`]).
+//! Any incompatible change to [`ModelBody`] must bump [`FORMAT_VERSION`]. Older files are still
+//! read:
+//!
+//! * version 3 stores only the declared dimensions of the observation bounds (`obs_dim` values
+//!   each) and of the input maps (`obs_dim + act_dim` for the critic's, `obs_dim` for the
+//!   policy's), and adds [`InputMap::narrow`]; versions 1 and 2 stored those arrays at the old
+//!   capacities (8 observation values, 12 map entries), padding included, and always `i32`
+//!   inputs;
+//! * version 2 added [`ShieldSpec::rule`] after the threshold; a version-1 file is read as the
+//!   paper's switch ([`ShieldRule::Switch`]).
+//!
+//! Entries past the declared dimensions are zero in memory, whatever the file's version, so two
+//! decodings of the same model compare equal.
 
 #[cfg(feature = "std")]
 use serde::Deserialize;
@@ -37,7 +47,7 @@ use crate::{Error, MAX_ACT_DIM, MAX_IN_DIM, MAX_LAYERS, MAX_OBS_DIM};
 /// First four bytes of every model file.
 pub const MAGIC: [u8; 4] = *b"AXSH";
 /// The format version this build reads and writes.
-pub const FORMAT_VERSION: u16 = 2;
+pub const FORMAT_VERSION: u16 = 3;
 /// The oldest format version this build reads.
 pub const OLDEST_READ_VERSION: u16 = 1;
 /// Largest number of intermediate candidates of [`ShieldRule::Blend`].
@@ -50,6 +60,12 @@ pub const TRAILER_LEN: usize = 4;
 pub const MAX_FRAC: u8 = 40;
 /// Largest fraction-bit count of the quantised network inputs.
 pub const MAX_INPUT_FRAC: u8 = 30;
+/// Largest fraction-bit count of narrow (`i16`) network inputs ([`InputMap::narrow`]).
+pub const MAX_NARROW_INPUT_FRAC: u8 = 15;
+/// Observation values per bound array in files of format versions 1 and 2.
+const V2_OBS_VALUES: usize = 8;
+/// Entries per input-map array in files of format versions 1 and 2.
+const V2_MAP_VALUES: usize = 12;
 
 // Bitwise, without the 1 KB lookup table: a model is checked once, at boot (the 10 KB compact
 // shield: 562,000 more instructions than with the table, about 4 ms at 168 MHz, measured with
@@ -90,9 +106,9 @@ pub enum EnvId {
 }
 
 /// The shield's interface to the world: dimensions, accepted input ranges, actuator bounds,
-/// fail-safe action and threshold. Entries past `obs_dim` / `act_dim` are unused.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-#[cfg_attr(feature = "std", derive(Deserialize))]
+/// fail-safe action and threshold. Entries past `obs_dim` / `act_dim` are unused (the file stores
+/// the observation bounds' first `obs_dim` values only; see [`ModelBody`]'s encoding).
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ShieldSpec {
     /// Observation dimension.
     pub obs_dim: u8,
@@ -212,9 +228,10 @@ impl ShieldSpec {
     }
 }
 
-/// How real inputs map to the network's `i16` inputs: `q = round((v - offset) * scale * 2^frac)`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-#[cfg_attr(feature = "std", derive(Deserialize))]
+/// How real inputs map to the network's inputs: `q = round((v - offset) * scale * 2^frac)`,
+/// saturated to `+-2^30` as `i32`, or to `i16` when the map is [`Self::narrow`]. Entries past the
+/// network's input width are unused (and not stored).
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct InputMap {
     /// Per-input offset.
     pub offset: [f32; MAX_IN_DIM],
@@ -222,13 +239,19 @@ pub struct InputMap {
     pub scale: [f32; MAX_IN_DIM],
     /// Fraction bits of the quantised input.
     pub frac: u8,
+    /// `i16` network inputs (at most [`MAX_NARROW_INPUT_FRAC`] fraction bits) instead of `i32`.
+    /// The quantiser chooses them for wide observations (Safety Gym's 72 and 88 values): the
+    /// first layer then runs on the same `SMLAD` kernel as the hidden layers, about a third of
+    /// the instructions per weight of the `i32` path, at `2^-14` of the normalised range.
+    pub narrow: bool,
 }
 
 impl InputMap {
     fn validate(&self, used: usize) -> Result<(), Error> {
         let ok =
             self.offset.iter().zip(&self.scale).take(used).all(|(o, s)| o.is_finite() && s.is_finite() && *s != 0.0);
-        if !ok || self.frac > MAX_INPUT_FRAC {
+        let frac_limit = if self.narrow { MAX_NARROW_INPUT_FRAC } else { MAX_INPUT_FRAC };
+        if !ok || self.frac > frac_limit {
             return Err(Error::BadQuantisation);
         }
         Ok(())
@@ -355,8 +378,13 @@ fn deserialize_text<'de: 'a, 'a, D: serde::Deserializer<'de>>(deserializer: D) -
 }
 
 /// Everything inside the postcard payload.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-#[cfg_attr(feature = "std", derive(Deserialize))]
+///
+/// Encoded as a postcard tuple of its fields in order, with three arrays cut to the declared
+/// dimensions (format version 3): the spec's observation bounds to `obs_dim` values each, the
+/// critic's input map to `obs_dim + act_dim` entries and the policy's to `obs_dim` (offsets, then
+/// scales, then `frac` and `narrow`). The lengths are not repeated: the decoder has read the
+/// dimensions first.
+#[derive(Debug, Clone, PartialEq)]
 pub struct ModelBody<'a> {
     /// Environment the model was trained for.
     pub env: EnvId,
@@ -367,13 +395,10 @@ pub struct ModelBody<'a> {
     /// Input map of the safety policy (observation).
     pub policy_input: InputMap,
     /// The adversary's twin critic heads; `min` combines them.
-    #[serde(borrow)]
     pub critic: [Net<'a>; 2],
     /// The safety policy's mean network (before `tanh`).
-    #[serde(borrow)]
     pub policy: Net<'a>,
     /// Training provenance.
-    #[serde(borrow)]
     pub provenance: Provenance<'a>,
 }
 
@@ -395,8 +420,8 @@ impl ModelBody<'_> {
             threshold: 0.0,
             rule: ShieldRule::Switch,
         },
-        critic_input: InputMap { offset: [0.0; MAX_IN_DIM], scale: [0.0; MAX_IN_DIM], frac: 0 },
-        policy_input: InputMap { offset: [0.0; MAX_IN_DIM], scale: [0.0; MAX_IN_DIM], frac: 0 },
+        critic_input: InputMap::EMPTY,
+        policy_input: InputMap::EMPTY,
         critic: [Net::new(), Net::new()],
         policy: Net::new(),
         provenance: Provenance { seed: 0, config_digest: 0, description: None },
@@ -451,6 +476,192 @@ impl ModelBody<'_> {
         let crc = crc32(&out);
         out.extend_from_slice(&crc.to_le_bytes());
         Ok(out)
+    }
+}
+
+impl InputMap {
+    /// All zero (fails validation): the decoders' starting point.
+    pub(crate) const EMPTY: InputMap =
+        InputMap { offset: [0.0; MAX_IN_DIM], scale: [0.0; MAX_IN_DIM], frac: 0, narrow: false };
+}
+
+/// Upper bound of a spec's encoded elements (postcard ignores a tuple's announced length).
+const SPEC_ELEMENTS: usize = 2 + 2 * MAX_OBS_DIM + 6 + 2;
+
+impl Serialize for ShieldSpec {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeTuple;
+        let n = self.obs_len();
+        let mut t = serializer.serialize_tuple(SPEC_ELEMENTS)?;
+        t.serialize_element(&self.obs_dim)?;
+        t.serialize_element(&self.act_dim)?;
+        for v in self.obs_low.iter().take(n).chain(self.obs_high.iter().take(n)) {
+            t.serialize_element(v)?;
+        }
+        for array in [
+            &self.task_action_low,
+            &self.task_action_high,
+            &self.action_low,
+            &self.action_high,
+            &self.max_action,
+            &self.fail_safe_action,
+        ] {
+            t.serialize_element(array)?;
+        }
+        t.serialize_element(&self.threshold)?;
+        t.serialize_element(&self.rule)?;
+        t.end()
+    }
+}
+
+/// An input map with the network's input width, which its encoding cuts it to.
+struct MapPrefix<'m>(&'m InputMap, usize);
+
+impl Serialize for MapPrefix<'_> {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeTuple;
+        let MapPrefix(map, len) = *self;
+        let mut t = serializer.serialize_tuple(len.saturating_mul(2).saturating_add(2))?;
+        for v in map.offset.iter().take(len).chain(map.scale.iter().take(len)) {
+            t.serialize_element(v)?;
+        }
+        t.serialize_element(&map.frac)?;
+        t.serialize_element(&map.narrow)?;
+        t.end()
+    }
+}
+
+impl Serialize for ModelBody<'_> {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeTuple;
+        let (n, m) = (self.spec.obs_len(), self.spec.act_len());
+        let mut t = serializer.serialize_tuple(7)?;
+        t.serialize_element(&self.env)?;
+        t.serialize_element(&self.spec)?;
+        t.serialize_element(&MapPrefix(&self.critic_input, n.saturating_add(m)))?;
+        t.serialize_element(&MapPrefix(&self.policy_input, n))?;
+        t.serialize_element(&self.critic)?;
+        t.serialize_element(&self.policy)?;
+        t.serialize_element(&self.provenance)?;
+        t.end()
+    }
+}
+
+/// serde's side of the encoding: postcard's own decoder reads a payload through these, which is
+/// what the hand-written [`Reader`] is tested against.
+#[cfg(feature = "std")]
+mod decode_with_serde {
+    use core::marker::PhantomData;
+
+    use serde::de::{DeserializeSeed, Error as _, SeqAccess, Visitor};
+    use serde::{Deserialize, Deserializer};
+
+    use super::{InputMap, MAX_IN_DIM, MAX_OBS_DIM, ModelBody, SPEC_ELEMENTS, ShieldSpec};
+
+    fn next<'de, T: Deserialize<'de>, A: SeqAccess<'de>>(seq: &mut A) -> Result<T, A::Error> {
+        seq.next_element()?.ok_or_else(|| A::Error::custom("truncated"))
+    }
+
+    fn fill<'de, A: SeqAccess<'de>>(seq: &mut A, out: &mut [f32], len: usize) -> Result<(), A::Error> {
+        for slot in out.iter_mut().take(len) {
+            *slot = next(seq)?;
+        }
+        Ok(())
+    }
+
+    struct SpecVisitor;
+
+    impl<'de> Visitor<'de> for SpecVisitor {
+        type Value = ShieldSpec;
+        fn expecting(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+            f.write_str("a shield spec")
+        }
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<ShieldSpec, A::Error> {
+            let mut spec = ModelBody::EMPTY.spec;
+            spec.obs_dim = next(&mut seq)?;
+            spec.act_dim = next(&mut seq)?;
+            let n = spec.obs_len();
+            if n > MAX_OBS_DIM {
+                return Err(A::Error::custom("observation dimension over capacity"));
+            }
+            fill(&mut seq, &mut spec.obs_low, n)?;
+            fill(&mut seq, &mut spec.obs_high, n)?;
+            spec.task_action_low = next(&mut seq)?;
+            spec.task_action_high = next(&mut seq)?;
+            spec.action_low = next(&mut seq)?;
+            spec.action_high = next(&mut seq)?;
+            spec.max_action = next(&mut seq)?;
+            spec.fail_safe_action = next(&mut seq)?;
+            spec.threshold = next(&mut seq)?;
+            spec.rule = next(&mut seq)?;
+            Ok(spec)
+        }
+    }
+
+    impl<'de> Deserialize<'de> for ShieldSpec {
+        fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+            deserializer.deserialize_tuple(SPEC_ELEMENTS, SpecVisitor)
+        }
+    }
+
+    /// An input map of this many entries.
+    struct MapSeed(usize);
+
+    impl<'de> DeserializeSeed<'de> for MapSeed {
+        type Value = InputMap;
+        fn deserialize<D: Deserializer<'de>>(self, deserializer: D) -> Result<InputMap, D::Error> {
+            deserializer.deserialize_tuple(self.0.saturating_mul(2).saturating_add(2), self)
+        }
+    }
+
+    impl<'de> Visitor<'de> for MapSeed {
+        type Value = InputMap;
+        fn expecting(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+            f.write_str("an input map")
+        }
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<InputMap, A::Error> {
+            if self.0 > MAX_IN_DIM {
+                return Err(A::Error::custom("input width over capacity"));
+            }
+            let mut map = InputMap::EMPTY;
+            fill(&mut seq, &mut map.offset, self.0)?;
+            fill(&mut seq, &mut map.scale, self.0)?;
+            map.frac = next(&mut seq)?;
+            map.narrow = next(&mut seq)?;
+            Ok(map)
+        }
+    }
+
+    struct BodyVisitor<'a>(PhantomData<&'a ()>);
+
+    impl<'de: 'a, 'a> Visitor<'de> for BodyVisitor<'a> {
+        type Value = ModelBody<'a>;
+        fn expecting(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+            f.write_str("a model body")
+        }
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<ModelBody<'a>, A::Error> {
+            let env = next(&mut seq)?;
+            let spec: ShieldSpec = next(&mut seq)?;
+            let (n, m) = (spec.obs_len(), spec.act_len());
+            let truncated = || A::Error::custom("truncated");
+            let critic_input = seq.next_element_seed(MapSeed(n.saturating_add(m)))?.ok_or_else(truncated)?;
+            let policy_input = seq.next_element_seed(MapSeed(n))?.ok_or_else(truncated)?;
+            Ok(ModelBody {
+                env,
+                spec,
+                critic_input,
+                policy_input,
+                critic: next(&mut seq)?,
+                policy: next(&mut seq)?,
+                provenance: next(&mut seq)?,
+            })
+        }
+    }
+
+    impl<'de: 'a, 'a> Deserialize<'de> for ModelBody<'a> {
+        fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+            deserializer.deserialize_tuple(7, BodyVisitor(PhantomData))
+        }
     }
 }
 
@@ -755,7 +966,7 @@ impl<'a> Reader<'a> {
         Ok(f32::from_le_bytes(bytes.try_into().map_err(|_| Error::Malformed)?))
     }
 
-    /// One out-of-line loop for every float array (the spec has eight, inlined they cost flash).
+    /// One out-of-line loop for the spec's six action arrays (inlined they cost flash).
     #[inline(never)]
     fn fill(&mut self, out: &mut [f32]) -> Result<(), Error> {
         for slot in out {
@@ -773,13 +984,31 @@ impl<'a> Reader<'a> {
     // is about 1 KB, and every `Result` of it moved through `?` was a copy (the firmware spent
     // kilobytes of flash on those copies).
 
+    /// `stored` floats into the front of `out`, keeping the first `used` and zeroing the rest of
+    /// `out` (a file's padding, or a previous model's values, never survive a decode).
+    #[inline(never)]
+    fn fill_prefix(&mut self, out: &mut [f32], used: usize, stored: usize) -> Result<(), Error> {
+        if used > stored || used > out.len() {
+            return Err(Error::CapacityExceeded);
+        }
+        for k in 0..stored.max(out.len()) {
+            let value = if k < stored { self.f32()? } else { 0.0 };
+            if let Some(slot) = out.get_mut(k) {
+                *slot = if k < used { value } else { 0.0 };
+            }
+        }
+        Ok(())
+    }
+
     fn spec_into(&mut self, spec: &mut ShieldSpec) -> Result<(), Error> {
         spec.obs_dim = self.u8()?;
         spec.act_dim = self.u8()?;
+        let n = spec.obs_len();
+        let stored = if self.version < 3 { V2_OBS_VALUES } else { n };
+        self.fill_prefix(&mut spec.obs_low, n, stored)?;
+        self.fill_prefix(&mut spec.obs_high, n, stored)?;
         for array in [
-            &mut spec.obs_low[..],
-            &mut spec.obs_high,
-            &mut spec.task_action_low,
+            &mut spec.task_action_low[..],
             &mut spec.task_action_high,
             &mut spec.action_low,
             &mut spec.action_high,
@@ -802,10 +1031,13 @@ impl<'a> Reader<'a> {
         Ok(())
     }
 
-    fn input_map_into(&mut self, map: &mut InputMap) -> Result<(), Error> {
-        self.fill(&mut map.offset)?;
-        self.fill(&mut map.scale)?;
+    /// An input map of a network with `used` inputs.
+    fn input_map_into(&mut self, map: &mut InputMap, used: usize) -> Result<(), Error> {
+        let stored = if self.version < 3 { V2_MAP_VALUES } else { used };
+        self.fill_prefix(&mut map.offset, used, stored)?;
+        self.fill_prefix(&mut map.scale, used, stored)?;
         map.frac = self.u8()?;
+        map.narrow = if self.version < 3 { false } else { self.bool()? };
         Ok(())
     }
 
@@ -839,8 +1071,9 @@ impl<'a> Reader<'a> {
             _ => return Err(Error::Malformed),
         };
         self.spec_into(&mut body.spec)?;
-        self.input_map_into(&mut body.critic_input)?;
-        self.input_map_into(&mut body.policy_input)?;
+        let (n, m) = (body.spec.obs_len(), body.spec.act_len());
+        self.input_map_into(&mut body.critic_input, n.saturating_add(m))?;
+        self.input_map_into(&mut body.policy_input, n)?;
         let [head_a, head_b] = &mut body.critic;
         self.net_into(head_a)?;
         self.net_into(head_b)?;

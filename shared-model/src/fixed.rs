@@ -30,7 +30,7 @@
 //! `i64` sum can overflow (see `Acts`); QEMU parity tests check it, one on a model built to
 //! overflow.
 
-use crate::contract::LayerData;
+use crate::contract::{InputMap, LayerData};
 
 /// Largest right shift a layer may apply (validated at load; clamped here as well).
 pub const MAX_SHIFT: u8 = 62;
@@ -58,8 +58,9 @@ pub(crate) fn saturate_i32(v: i64) -> i32 {
     v.clamp(i64::from(i32::MIN), i64::from(i32::MAX)) as i32
 }
 
-/// Largest magnitude of a quantised network input (`2^30`): inputs are `i32`, so that the first
-/// layer, which is tiny (`in_dim <= 12`), keeps the full precision of an `f32` observation.
+/// Largest magnitude of a quantised network input (`2^30`): inputs are `i32`, so that a small
+/// first layer keeps the full precision of an `f32` observation. Narrow inputs
+/// ([`crate::contract::InputMap::narrow`]) saturate to `i16` instead.
 pub const INPUT_LIMIT: i32 = 1 << 30;
 
 /// Quantise one real input: `round((value - offset) * scale * 2^frac)`, saturated to
@@ -83,8 +84,9 @@ pub const WIDE_WEIGHT_LIMIT: i32 = 1 << 24;
 ///
 /// Overflow analysis of the `i64` accumulator: `i16 x i16 <= 2^30`, `i16 x wide <= 2^39`,
 /// `i32 x i16 <= 2^45`, `i32 x wide <= 2^54` (wide weights are at most [`WIDE_WEIGHT_LIMIT`]).
-/// Hidden layers have at most 65535 inputs (`< 2^16`, sums below `2^55`) and input layers at
-/// most 12 (`< 2^4`, sums below `2^58`): no overflow, so every kernel may add in any order.
+/// Hidden layers have at most 65535 inputs (`< 2^16`, sums below `2^55`) and `i32` input layers
+/// at most [`crate::MAX_IN_DIM`] (100, `< 2^7`: sums below `2^61`); with a bias of at most
+/// [`BIAS_LIMIT`] (`2^61`) no sum leaves `i64`, so every kernel may add in any order.
 #[derive(Debug, Clone, Copy)]
 pub(crate) enum Acts<'a> {
     /// The quantised network input.
@@ -94,6 +96,14 @@ pub(crate) enum Acts<'a> {
 }
 
 impl<'a> Acts<'a> {
+    /// How many values.
+    fn len(self) -> usize {
+        match self {
+            Self::Input(x) => x.len(),
+            Self::Hidden(x) => x.len(),
+        }
+    }
+
     /// The first `n` values, if there are that many.
     fn first(self, n: usize) -> Option<Self> {
         match self {
@@ -277,7 +287,7 @@ fn accumulate(
             written = written.saturating_add(1);
             continue;
         }
-        // |dot| < 2^58 and |bias| <= BIAS_LIMIT (validated): the sum cannot overflow.
+        // |dot| < 2^61 and |bias| <= BIAS_LIMIT (validated): the sum cannot overflow.
         *slot = dot(row, weight_bytes, x).wrapping_add(read_i64(bias, 0));
         written = written.saturating_add(1);
     }
@@ -774,21 +784,55 @@ fn run_layer(layer: &LayerData<'_>, x: Acts<'_>, mut out: Outs<'_>, acc: &mut Ac
     }
 }
 
-/// The working memory of a decision's network evaluations: the accumulators and two
-/// activation buffers of width `W`. One per decision serves every network evaluated in it (zeroing it is not free:
-/// about 190 instructions on a Cortex-M4 for `W = 32`).
+/// The working memory of a decision's network evaluations: the accumulators, two activation
+/// buffers of width `W` and the quantised network input (`i32`, or `i16` for a narrow input
+/// map; `W` is at least the input width, see [`crate::Model::required_width`]). One per decision
+/// serves every network evaluated in it (zeroing it is not free: about 190 instructions on a
+/// Cortex-M4 for `W = 32`).
 #[derive(Debug, Clone)]
 pub struct Scratch<const W: usize> {
     acc: Accumulators,
     a: [i16; W],
     b: [i16; W],
+    wide: [i32; W],
+    narrow: [i16; W],
 }
 
 impl<const W: usize> Scratch<W> {
     /// Zeroed scratch.
     pub const fn new() -> Self {
-        Self { acc: [0; CHUNK], a: [0; W], b: [0; W] }
+        Self { acc: [0; CHUNK], a: [0; W], b: [0; W], wide: [0; W], narrow: [0; W] }
     }
+
+    /// Quantise `head` then `tail` through `map` into the input buffer of the map's kind; the
+    /// input [`forward_with`] then reads, or `None` if they exceed the scratch width. One
+    /// out-of-line copy serves the critic (observation, action) and the policy (observation).
+    #[inline(never)]
+    pub(crate) fn quantize_input(&mut self, map: &InputMap, head: &[f32], tail: &[f32]) -> Option<NetInput> {
+        let len = head.len().checked_add(tail.len()).filter(|&n| n <= W)?;
+        let values = head.iter().chain(tail).zip(map.offset.iter().zip(&map.scale));
+        if map.narrow {
+            for (slot, (&v, (&o, &s))) in self.narrow.iter_mut().zip(values) {
+                let q = quantize_input(v, o, s, map.frac);
+                *slot = q.clamp(i32::from(i16::MIN), i32::from(i16::MAX)) as i16;
+            }
+            Some(NetInput::Narrow(len))
+        } else {
+            for (slot, (&v, (&o, &s))) in self.wide.iter_mut().zip(values) {
+                *slot = quantize_input(v, o, s, map.frac);
+            }
+            Some(NetInput::Wide(len))
+        }
+    }
+}
+
+/// Which of the scratch's input buffers a network reads, and how many of its values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum NetInput {
+    /// `i32` inputs.
+    Wide(usize),
+    /// `i16` inputs.
+    Narrow(usize),
 }
 
 impl<const W: usize> Default for Scratch<W> {
@@ -797,29 +841,36 @@ impl<const W: usize> Default for Scratch<W> {
     }
 }
 
-/// Run a whole network on a quantised input (`i32`, see [`INPUT_LIMIT`]) in caller-provided
-/// scratch (whatever it holds is overwritten before it is read). `W` is the scratch width: every
+/// Run a whole network on the quantised input in the scratch ([`Scratch::quantize_input`]; the
+/// rest of the scratch is overwritten before it is read). `W` is the scratch width: every
 /// hidden layer must be at most `W` wide (checked when a [`crate::FixedShield`] is built).
 /// Returns `false` (and leaves `out` untouched) if a shape does not fit.
 pub(crate) fn forward_with<const W: usize>(
     scratch: &mut Scratch<W>,
     layers: &[LayerData<'_>],
-    input: &[i32],
+    input: NetInput,
     out: &mut [i32],
 ) -> bool {
     let Some((last, hidden)) = layers.split_last() else {
         return false;
     };
     let in_dim = layers.first().map_or(0, |l| usize::from(l.in_dim));
-    if out.len() < usize::from(last.out_dim) || input.len() < in_dim {
+    let Scratch { acc, a, b, wide, narrow } = scratch;
+    let input = match input {
+        NetInput::Wide(n) => wide.get(..n).map(Acts::Input),
+        NetInput::Narrow(n) => narrow.get(..n).map(Acts::Hidden),
+    };
+    let Some(input) = input.filter(|x| x.len() >= in_dim) else {
+        return false;
+    };
+    if out.len() < usize::from(last.out_dim) {
         return false;
     }
-    let Scratch { acc, a, b } = scratch;
     // Hidden layer k writes buffer `a` for even k, `b` for odd k, and reads the other one.
     let mut width = 0;
     for (k, layer) in hidden.iter().enumerate() {
         let (src, dst) = if k % 2 == 0 { (&*b, &mut *a) } else { (&*a, &mut *b) };
-        let x = if k == 0 { Acts::Input(input) } else { Acts::Hidden(src.get(..width).unwrap_or(&[])) };
+        let x = if k == 0 { input } else { Acts::Hidden(src.get(..width).unwrap_or(&[])) };
         let out_dim = usize::from(layer.out_dim);
         let Some(y) = dst.get_mut(..out_dim) else {
             return false;
@@ -828,7 +879,7 @@ pub(crate) fn forward_with<const W: usize>(
         width = out_dim;
     }
     let x = match hidden.len() {
-        0 => Acts::Input(input),
+        0 => input,
         n if n % 2 == 1 => Acts::Hidden(a.get(..width).unwrap_or(&[])),
         _ => Acts::Hidden(b.get(..width).unwrap_or(&[])),
     };

@@ -138,11 +138,18 @@ pub fn golden_model_bytes() -> Result<Vec<u8>, Error> {
 /// One line per input: `obs0 obs1 act0 act1 source q_fixed out0 out1`, floats as 8 hex digits
 /// of their bit pattern, source `T`/`S`/`B`/`R`/`F`, `q_fixed` as a decimal or `-`.
 pub fn golden_vectors(model_bytes: &[u8]) -> Result<String, Error> {
+    let inputs: Vec<(Vec<f32>, Vec<f32>)> = golden_inputs().iter().map(|(o, a)| (o.to_vec(), a.to_vec())).collect();
+    decision_vectors::<GOLDEN_WIDTH>(model_bytes, &inputs)
+}
+
+/// [`golden_vectors`]' lines for any model and inputs: every observation value, every action
+/// value, the source, `q_fixed` and the executed action. `W` is the shield's scratch width.
+pub fn decision_vectors<const W: usize>(model_bytes: &[u8], inputs: &[(Vec<f32>, Vec<f32>)]) -> Result<String, Error> {
     let model = Model::parse(model_bytes)?;
-    let shield = FixedShield::<GOLDEN_WIDTH>::new(model)?;
+    let shield = FixedShield::<W>::new(model)?;
     let mut text = String::new();
-    for (obs, act) in golden_inputs() {
-        let d = shield.decide(&obs, &act);
+    for (obs, act) in inputs {
+        let d = shield.decide(obs, act);
         let source = match d.source() {
             Source::Task => 'T',
             Source::Safety => 'S',
@@ -150,21 +157,107 @@ pub fn golden_vectors(model_bytes: &[u8]) -> Result<String, Error> {
             Source::Retreat => 'R',
             Source::FailSafe => 'F',
         };
+        for v in obs.iter().chain(act) {
+            let _ = write!(text, "{:08x} ", v.to_bits());
+        }
         let q = d.q_fixed.map_or_else(|| "-".into(), |q| q.to_string());
-        let _ = write!(
-            text,
-            "{:08x} {:08x} {:08x} {:08x} {source} {q}",
-            obs[0].to_bits(),
-            obs[1].to_bits(),
-            act[0].to_bits(),
-            act[1].to_bits()
-        );
+        let _ = write!(text, "{source} {q}");
         for v in d.action.as_slice() {
             let _ = write!(text, " {:08x}", v.to_bits());
         }
         text.push('\n');
     }
     Ok(text)
+}
+
+/// A Safety-Gym-like spec for `obs_dim` observations, two actions in `[-1, 1]`: the last
+/// `16 * k` values (the largest such block that leaves at least 8) are lidar bins in `[0, 1]`,
+/// the first ones proprioception in `[-10, 10]` (the Car robots' accelerometer, velocimeter,
+/// gyro, magnetometer, ball joint). Rule `checked`.
+pub fn gym_like_spec(obs_dim: usize, threshold: f32) -> Result<ShieldSpec, Error> {
+    let n = u8::try_from(obs_dim).map_err(|_| Error::CapacityExceeded)?;
+    if obs_dim > MAX_OBS_DIM || obs_dim == 0 {
+        return Err(Error::CapacityExceeded);
+    }
+    let lidar = obs_dim.saturating_sub(8) / 16 * 16;
+    let mut spec = nav_like_spec(threshold);
+    spec.obs_dim = n;
+    for k in 0..obs_dim {
+        let (lo, hi) = if k >= obs_dim - lidar { (0.0, 1.0) } else { (-10.0, 10.0) };
+        spec.obs_low[k] = lo;
+        spec.obs_high[k] = hi;
+    }
+    spec.rule = crate::ShieldRule::Checked;
+    Ok(spec)
+}
+
+/// Seeded inputs for a [`gym_like_spec`] shield: `in_range` points drawn uniformly from the
+/// accepted box, then invalid ones (a NaN, an infinity or an out-of-range value at the first,
+/// a middle and the last observation, and in the action).
+pub fn gym_like_inputs(spec: &ShieldSpec, in_range: usize, seed: u64) -> Vec<(Vec<f32>, Vec<f32>)> {
+    let mut rng = SplitMix64(seed);
+    let (n, m) = (spec.obs_len(), spec.act_len());
+    let mut out: Vec<(Vec<f32>, Vec<f32>)> = (0..in_range)
+        .map(|_| {
+            let obs: Vec<f32> =
+                (0..n).map(|k| rng.uniform(f64::from(spec.obs_low[k]), f64::from(spec.obs_high[k])) as f32).collect();
+            let act: Vec<f32> = (0..m)
+                .map(|k| rng.uniform(f64::from(spec.task_action_low[k]), f64::from(spec.task_action_high[k])) as f32)
+                .collect();
+            (obs, act)
+        })
+        .collect();
+    let base = out.first().cloned().unwrap_or_else(|| (vec![0.0; n], vec![0.0; m]));
+    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e6, -1e6] {
+        for k in [0, n / 2, n - 1] {
+            let mut point = base.clone();
+            point.0[k] = bad;
+            out.push(point);
+        }
+        for k in 0..m {
+            let mut point = base.clone();
+            point.1[k] = bad;
+            out.push(point);
+        }
+    }
+    out
+}
+
+/// Random float networks of Safety Gym's size on a [`gym_like_spec`]: critic heads
+/// `obs_dim + 2 -> hidden... -> 1`, policy `obs_dim -> hidden... -> 2`.
+pub fn gym_like_networks(obs_dim: usize, hidden: &[usize], threshold: f32, seed: u64) -> Result<FloatNetworks, Error> {
+    let mut rng = SplitMix64(seed);
+    let widths = |input: usize, output: usize| [&[input][..], hidden, &[output]].concat();
+    let critic = [random_mlp(&widths(obs_dim + 2, 1), &mut rng), random_mlp(&widths(obs_dim + 2, 1), &mut rng)];
+    let policy = random_mlp(&widths(obs_dim, 2), &mut rng);
+    Ok(FloatNetworks { env: EnvId::Custom, spec: gym_like_spec(obs_dim, threshold)?, critic, policy })
+}
+
+/// [`gym_like_networks`] quantised (with narrow inputs, as the quantiser chooses for them), the
+/// threshold at the median float Q of `inputs` so that both task and safety decisions occur.
+/// What the QEMU tests cost and check on the firmware; no trained shield of that size is
+/// committed.
+pub fn gym_like_model(
+    obs_dim: usize,
+    hidden: &[usize],
+    inputs: &[(Vec<f32>, Vec<f32>)],
+    seed: u64,
+) -> Result<Vec<u8>, Error> {
+    let probe = gym_like_networks(obs_dim, hidden, 0.0, seed)?;
+    let views = probe.views();
+    let float = views.shield::<{ MAX_OBS_DIM + MAX_ACT_DIM }>()?;
+    let mut qs: Vec<f32> = inputs.iter().filter_map(|(o, a)| float.decide(o, a).q_value).collect();
+    qs.sort_by(f32::total_cmp);
+    let threshold = qs.get(qs.len() / 2).copied().unwrap_or(0.0);
+    let calibration: Vec<CalibrationPoint> =
+        inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.clone(), action: a.clone() }).collect();
+    let provenance = Provenance { seed, config_digest: 0, description: Some(b"shared-model gym-like random shield") };
+    quantize(
+        &gym_like_networks(obs_dim, hidden, threshold, seed)?,
+        &calibration,
+        provenance,
+        &QuantizeOptions::default(),
+    )
 }
 
 /// The first critic head's first hidden layer on `(obs, act)`, in fixed point (`None` on a shape
@@ -183,7 +276,12 @@ pub fn first_critic_hidden(model: &Model<'_>, obs: &[f32], act: &[f32]) -> Optio
         return None;
     }
     let mut hidden = vec![0i16; usize::from(first.out_dim)];
-    crate::fixed::dense_hidden(first, &x, &mut hidden);
+    if map.narrow {
+        let x: Vec<i16> = x.iter().map(|&v| v.clamp(i32::from(i16::MIN), i32::from(i16::MAX)) as i16).collect();
+        crate::fixed::dense_hidden(first, &x, &mut hidden);
+    } else {
+        crate::fixed::dense_hidden(first, &x, &mut hidden);
+    }
     Some(hidden)
 }
 

@@ -144,8 +144,11 @@ pub use contract::{EnvId, Model, Provenance, ShieldRule, ShieldSpec, Validated};
 pub use deadlock::{DeadlockDetector, MatchMode};
 pub use shield::{Decision, FailReason, FixedShield, FloatShield, Outcome, Source};
 
-/// Largest observation dimension a model may declare.
-pub const MAX_OBS_DIM: usize = 8;
+/// Largest observation dimension a model may declare: Safety-Gymnasium's Point and Car tasks
+/// (CarGoal1 72, CarButton1 88) with room to spare. Fixed arrays of this size sit in
+/// [`ShieldSpec`] and the firmware's sensor readings; the model file stores only the declared
+/// dimensions.
+pub const MAX_OBS_DIM: usize = 96;
 /// Largest action dimension a model may declare.
 pub const MAX_ACT_DIM: usize = 4;
 /// Largest network input (the critic sees observation and action side by side).

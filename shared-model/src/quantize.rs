@@ -3,8 +3,10 @@
 //! Steps, per network:
 //!
 //! 1. **Input map.** Each input `v` in `[low, high]` (from the [`ShieldSpec`]) is normalised to
-//!    `(v - mid) * 2 / (high - low)`, in `[-1, 1]`, with [`QuantizeOptions::input_frac`] fraction
-//!    bits. The first layer absorbs the map: `W' = W / scale` per column, `b' = b + W * mid`.
+//!    `(v - mid) * 2 / (high - low)`, in `[-1, 1]`, as `i32` with [`QuantizeOptions::input_frac`]
+//!    fraction bits, or, for a network of at least [`QuantizeOptions::narrow_inputs_from`] inputs,
+//!    as `i16` with [`QuantizeOptions::narrow_input_frac`]. The first layer absorbs the map:
+//!    `W' = W / scale` per column, `b' = b + W * mid`.
 //! 2. **Weights.** Output channel `o` gets `w_frac[o] = floor(log2(32767 / max|W'[o]|))`: the
 //!    largest power-of-two scale at which its row fits `i16`.
 //! 3. **Activations.** The float network runs on calibration inputs (the caller's recorded
@@ -109,6 +111,13 @@ pub struct QuantizeOptions {
     /// Fraction bits of the normalised inputs (`i32`; inputs are in `[-1, 1]`, 24 bits keep the
     /// full precision of an `f32` observation).
     pub input_frac: u8,
+    /// Networks with at least this many inputs get narrow (`i16`) inputs and `i16` first-layer
+    /// weights ([`InputMap::narrow`]): on wide observations the first layer dominates the
+    /// decision's cost, and `i16` lets it run on the `SMLAD` kernel.
+    pub narrow_inputs_from: usize,
+    /// Fraction bits of narrow inputs: 14 holds the normalised `[-1, 1]` with a factor of two
+    /// to spare, at a resolution of `2^-14`.
+    pub narrow_input_frac: u8,
     /// Hidden activation ranges are `headroom * max` over the calibration data.
     pub hidden_headroom: f64,
     /// Last-layer ranges (Q values, policy means) get a wider margin: values outside the
@@ -126,6 +135,8 @@ impl Default for QuantizeOptions {
     fn default() -> Self {
         Self {
             input_frac: 24,
+            narrow_inputs_from: 13,
+            narrow_input_frac: 14,
             hidden_headroom: 1.25,
             output_headroom: 4.0,
             max_output_frac: 24,
@@ -160,9 +171,10 @@ pub fn quantize(
     let critic_map = input_map(
         spec.obs_low.iter().take(n).chain(spec.task_action_low.iter().take(m)),
         spec.obs_high.iter().take(n).chain(spec.task_action_high.iter().take(m)),
-        options.input_frac,
+        n + m,
+        options,
     );
-    let policy_map = input_map(spec.obs_low.iter().take(n), spec.obs_high.iter().take(n), options.input_frac);
+    let policy_map = input_map(spec.obs_low.iter().take(n), spec.obs_high.iter().take(n), n, options);
 
     let mut rng = SplitMix64(options.seed);
     let mut critic_inputs = Vec::new();
@@ -184,9 +196,9 @@ pub fn quantize(
     let folded_a = fold_input(&networks.critic[0], &critic_map);
     let folded_b = fold_input(&networks.critic[1], &critic_map);
     let folded_p = fold_input(&networks.policy, &policy_map);
-    let plan_a = plan(&folded_a, &critic_inputs, options);
-    let plan_b = plan(&folded_b, &critic_inputs, options);
-    let plan_p = plan(&folded_p, &policy_inputs, options);
+    let plan_a = plan(&folded_a, &critic_inputs, &critic_map, options);
+    let plan_b = plan(&folded_b, &critic_inputs, &critic_map, options);
+    let plan_p = plan(&folded_p, &policy_inputs, &policy_map, options);
     // Both heads end on the smaller output scale.
     let q_frac = plan_a.last_out_frac().min(plan_b.last_out_frac());
     let plan_a = plan_a.with_last_out_frac(q_frac);
@@ -207,8 +219,15 @@ pub fn quantize(
     body.to_bytes()
 }
 
-fn input_map<'a>(low: impl Iterator<Item = &'a f32>, high: impl Iterator<Item = &'a f32>, frac: u8) -> InputMap {
-    let mut map = InputMap { offset: [0.0; MAX_IN_DIM], scale: [1.0; MAX_IN_DIM], frac };
+fn input_map<'a>(
+    low: impl Iterator<Item = &'a f32>,
+    high: impl Iterator<Item = &'a f32>,
+    inputs: usize,
+    options: &QuantizeOptions,
+) -> InputMap {
+    let narrow = inputs >= options.narrow_inputs_from;
+    let frac = if narrow { options.narrow_input_frac } else { options.input_frac };
+    let mut map = InputMap { offset: [0.0; MAX_IN_DIM], scale: [0.0; MAX_IN_DIM], frac, narrow };
     for ((o, s), (&lo, &hi)) in map.offset.iter_mut().zip(map.scale.iter_mut()).zip(low.zip(high)) {
         *o = (lo + hi) * 0.5;
         *s = 2.0 / (hi - lo);
@@ -266,6 +285,8 @@ fn forward_f64(net: &[FoldedLayer], input: &[f64], mut observe: impl FnMut(usize
 
 /// Fraction bits chosen for one network.
 struct Plan {
+    /// Narrow inputs: the first layer's weights are `i16` too.
+    narrow: bool,
     in_frac: Vec<u8>,
     out_frac: Vec<u8>,
     weight_frac: Vec<Vec<u8>>,
@@ -284,14 +305,19 @@ impl Plan {
     }
 }
 
-/// The input layer (index 0) is tiny and sees the widest raw ranges: it gets 4-byte weights with
-/// 23 significant bits; every other layer gets `i16`.
-fn weight_limit(layer: usize) -> f64 {
-    if layer == 0 { f64::from(1u32 << 23) } else { 32767.0 }
+/// The input layer (index 0) of an `i32`-input network is small and sees the widest raw ranges:
+/// it gets 4-byte weights with 23 significant bits; every other layer gets `i16`, and so does the
+/// input layer of a narrow-input network.
+fn wide_weights(layer: usize, narrow: bool) -> bool {
+    layer == 0 && !narrow
 }
 
-fn weight_bytes(layer: usize) -> u8 {
-    if layer == 0 { 4 } else { 2 }
+fn weight_limit(layer: usize, narrow: bool) -> f64 {
+    if wide_weights(layer, narrow) { f64::from(1u32 << 23) } else { 32767.0 }
+}
+
+fn weight_bytes(layer: usize, narrow: bool) -> u8 {
+    if wide_weights(layer, narrow) { 4 } else { 2 }
 }
 
 /// `floor(log2(limit / value))`, clamped to `0..=cap`; `cap` when `value` is 0.
@@ -303,7 +329,7 @@ fn frac_for(value: f64, limit: f64, cap: u8) -> u8 {
     f.clamp(0.0, f64::from(cap)) as u8
 }
 
-fn plan(net: &[FoldedLayer], inputs: &[Vec<f64>], options: &QuantizeOptions) -> Plan {
+fn plan(net: &[FoldedLayer], inputs: &[Vec<f64>], map: &InputMap, options: &QuantizeOptions) -> Plan {
     let mut max_abs = vec![0f64; net.len()];
     for x in inputs {
         forward_f64(net, x, |k, y| {
@@ -314,14 +340,17 @@ fn plan(net: &[FoldedLayer], inputs: &[Vec<f64>], options: &QuantizeOptions) -> 
     let mut in_frac = Vec::new();
     let mut out_frac = Vec::new();
     let mut weight_frac = Vec::new();
-    let mut frac = options.input_frac;
+    let mut frac = map.frac;
     let last = net.len() - 1;
     for (k, l) in net.iter().enumerate() {
         let wf: Vec<u8> = l
             .weights
             .chunks_exact(l.in_dim)
             // The accumulator scale in_frac + w_frac stays <= 48 so that biases up to 2^15 fit i64.
-            .map(|row| frac_for(row.iter().fold(0f64, |a, w| a.max(w.abs())), weight_limit(k), MAX_FRAC.min(48 - frac)))
+            .map(|row| {
+                let max = row.iter().fold(0f64, |a, w| a.max(w.abs()));
+                frac_for(max, weight_limit(k, map.narrow), MAX_FRAC.min(48 - frac))
+            })
             .collect();
         let min_wf = wf.iter().copied().min().unwrap_or(0);
         let of = if k == last {
@@ -336,7 +365,7 @@ fn plan(net: &[FoldedLayer], inputs: &[Vec<f64>], options: &QuantizeOptions) -> 
         weight_frac.push(wf);
         frac = of;
     }
-    Plan { in_frac, out_frac, weight_frac }
+    Plan { narrow: map.narrow, in_frac, out_frac, weight_frac }
 }
 
 struct LayerBytes {
@@ -351,12 +380,13 @@ fn encode(net: &[FoldedLayer], plan: &Plan) -> Vec<LayerBytes> {
     net.iter()
         .enumerate()
         .map(|(k, l)| {
-            let mut weights = Vec::with_capacity(l.weights.len() * usize::from(weight_bytes(k)));
+            let (limit, bytes) = (weight_limit(k, plan.narrow), weight_bytes(k, plan.narrow));
+            let mut weights = Vec::with_capacity(l.weights.len() * usize::from(bytes));
             let mut bias = Vec::with_capacity(l.bias.len() * 8);
             for ((row, &b), &wf) in l.weights.chunks_exact(l.in_dim).zip(&l.bias).zip(&plan.weight_frac[k]) {
                 for &w in row {
-                    let q = (w * f64::from(wf).exp2()).round().clamp(-weight_limit(k), weight_limit(k));
-                    if weight_bytes(k) == 4 {
+                    let q = (w * f64::from(wf).exp2()).round().clamp(-limit, limit);
+                    if bytes == 4 {
                         weights.extend_from_slice(&(q as i32).to_le_bytes());
                     } else {
                         weights.extend_from_slice(&(q as i16).to_le_bytes());
@@ -382,7 +412,7 @@ fn net_of<'a>(layers: &'a [LayerBytes], plan: &'a Plan) -> Result<Net<'a>, Error
             in_frac: plan.in_frac[k],
             out_frac: plan.out_frac[k],
             weight_frac: &plan.weight_frac[k],
-            weight_bytes: weight_bytes(k),
+            weight_bytes: weight_bytes(k, plan.narrow),
             weights: &l.weights,
             bias: &l.bias,
         })

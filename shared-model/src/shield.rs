@@ -31,7 +31,7 @@
 //! In the fixed-point backend step 3 compares integers: `q_fixed >= ceil(threshold * 2^q_frac)`,
 //! which is exactly `q_fixed * 2^-q_frac >= threshold`.
 
-use crate::contract::{InputMap, Model, ShieldRule, ShieldSpec, Validated};
+use crate::contract::{Model, ShieldRule, ShieldSpec, Validated};
 use crate::float::{self, FloatLayer};
 use crate::{Error, MAX_ACT_DIM, MAX_IN_DIM, fixed, tanh};
 
@@ -347,25 +347,10 @@ fn checked_safety<B: Backend>(
     (reverse, Outcome::Retreat)
 }
 
-/// Quantise network inputs, `head` then `tail`, through their input map (unused slots stay 0).
-/// One out-of-line copy serves the critic (observation, action) and the policy (observation).
-#[inline(never)]
-fn quantize_inputs(map: &InputMap, head: &[f32], tail: &[f32]) -> [i32; MAX_IN_DIM] {
-    // Built element by element (no zeroing pass first, which on the firmware is a `memclr` call).
-    let (offsets, scales) = (&map.offset, &map.scale);
-    core::array::from_fn(|k| {
-        let value = if k < head.len() { head.get(k) } else { tail.get(k.wrapping_sub(head.len())) };
-        match (value, offsets.get(k), scales.get(k)) {
-            (Some(&v), Some(&o), Some(&s)) => fixed::quantize_input(v, o, s, map.frac),
-            _ => 0,
-        }
-    })
-}
-
 /// The deployable shield: integer inference on a validated [`Model`].
 ///
 /// `W` is the scratch width (the widest layer it accepts); the decision uses one
-/// [`fixed::Scratch`] (accumulators and two `[i16; W]` buffers), on the stack or the caller's
+/// [`fixed::Scratch`] (accumulators, two `[i16; W]` buffers and the quantised input), on the stack or the caller's
 /// ([`Self::decide_in`]), and nothing else. `decide` takes `&self`, allocates nothing and cannot
 /// panic.
 ///
@@ -451,12 +436,11 @@ impl<'a, const W: usize> FixedShield<'a, W> {
 
     fn q_fixed_in(&self, scratch: &mut fixed::Scratch<W>, obs: &[f32], action: &[f32]) -> Option<i32> {
         let body = self.model.body();
-        let map = &body.critic_input;
-        let input = quantize_inputs(map, obs, action);
-        let used = input.get(..obs.len().saturating_add(action.len()))?;
+        let input = scratch.quantize_input(&body.critic_input, obs, action)?;
         let [head_a, head_b] = &body.critic;
         let (mut qa, mut qb) = ([0i32; 1], [0i32; 1]);
-        if !fixed::forward_with(scratch, head_a, used, &mut qa) || !fixed::forward_with(scratch, head_b, used, &mut qb)
+        if !fixed::forward_with(scratch, head_a, input, &mut qa)
+            || !fixed::forward_with(scratch, head_b, input, &mut qb)
         {
             return None;
         }
@@ -466,10 +450,9 @@ impl<'a, const W: usize> FixedShield<'a, W> {
     /// The safety policy's pre-`tanh` mean in fixed point, or `None` on a shape mismatch.
     fn policy_mean(&self, scratch: &mut fixed::Scratch<W>, obs: &[f32]) -> Option<[i32; MAX_ACT_DIM]> {
         let body = self.model.body();
-        let map = &body.policy_input;
-        let input = quantize_inputs(map, obs, &[]);
+        let input = scratch.quantize_input(&body.policy_input, obs, &[])?;
         let mut mean = [0i32; MAX_ACT_DIM];
-        fixed::forward_with(scratch, &body.policy, input.get(..obs.len())?, &mut mean).then_some(mean)
+        fixed::forward_with(scratch, &body.policy, input, &mut mean).then_some(mean)
     }
 }
 

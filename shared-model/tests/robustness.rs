@@ -106,7 +106,15 @@ fn every_single_bit_flip_is_rejected() {
             // Flips in the magic, version and length fields are named as such; the rest is the CRC.
             let expected = match byte {
                 0..=3 => Error::BadMagic,
-                4..=5 => Error::UnsupportedVersion(u16::from_le_bytes([corrupt[4], corrupt[5]])),
+                // A flip to another readable version leaves the frame intact: the CRC catches it.
+                4..=5 => match u16::from_le_bytes([corrupt[4], corrupt[5]]) {
+                    v if (shared_model::contract::OLDEST_READ_VERSION..=shared_model::contract::FORMAT_VERSION)
+                        .contains(&v) =>
+                    {
+                        Error::Checksum
+                    }
+                    v => Error::UnsupportedVersion(v),
+                },
                 6..=9 => err, // length: Truncated or LengthMismatch, depending on the direction
                 _ => Error::Checksum,
             };
@@ -135,7 +143,7 @@ fn error_messages_are_clear() {
     corrupt[last] ^= 0x10;
     let message = Model::parse(&corrupt).unwrap_err().to_string();
     assert_eq!(message, "model checksum mismatch (corrupted file)");
-    assert!(Error::UnsupportedVersion(9).to_string().contains("(9, this build reads 1 to 2)"));
+    assert!(Error::UnsupportedVersion(9).to_string().contains("(9, this build reads 1 to 3)"));
 }
 
 #[test]

@@ -172,12 +172,13 @@ fn blend_rules_outside_the_contract_are_refused() {
 #[test]
 fn a_format_1_file_is_read_as_the_paper_switch() {
     use shared_model::contract::{HEADER_LEN, crc32};
-    let networks = constant_networks(nav_like_spec(0.0), 0.5, [0.25, -3.0]);
-    let v2 = model_bytes(&networks);
-    // Version 1 is the same payload without the rule: the switch is variant 0, one byte after
-    // the env (1), the dimensions (2), eight float arrays (64 + 96) and the threshold (4).
+    // The committed version-2 file (rule `checked`, variant 2).
+    let v2: &[u8] = include_bytes!("../../firmware-shield/models/nav2-compact.bin");
+    assert_eq!(v2[4..6], 2u16.to_le_bytes());
+    // Version 1 is the same payload without the rule: one byte after the env (1), the
+    // dimensions (2), eight float arrays at the old capacities (64 + 96) and the threshold (4).
     let rule_at = HEADER_LEN + 1 + 2 + 64 + 96 + 4;
-    assert_eq!(v2[rule_at], 0);
+    assert_eq!(v2[rule_at], 2);
     let mut v1: Vec<u8> = [&v2[..rule_at], &v2[rule_at + 1..v2.len() - 4]].concat();
     v1[4..6].copy_from_slice(&1u16.to_le_bytes());
     let len = (v1.len() - HEADER_LEN) as u32;
@@ -186,7 +187,9 @@ fn a_format_1_file_is_read_as_the_paper_switch() {
     v1.extend_from_slice(&crc.to_le_bytes());
     let old = Model::parse(&v1).unwrap();
     assert_eq!(old.spec().rule, ShieldRule::Switch);
-    assert_eq!(old.body(), Model::parse(&v2).unwrap().body());
+    let mut expected = Model::parse(v2).unwrap().body().clone();
+    expected.spec.rule = ShieldRule::Switch;
+    assert_eq!(old.body(), &expected);
     // The same bytes labelled version 2 miss the rule and are malformed.
     let mut mislabelled = v1.clone();
     mislabelled[4..6].copy_from_slice(&2u16.to_le_bytes());
