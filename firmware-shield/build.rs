@@ -3,7 +3,8 @@
 //! * Embeds the shield model (`SHIELD_MODEL`, default: the trained Navigation 2 compact shield
 //!   in `models/`, exported by `host-trainer export`) after validating it with `shared-model`
 //!   itself, and the recorded inputs (`SHIELD_INPUTS`, default: the inputs that export recorded;
-//!   one input per line, its first four columns the observation and proposed action bits).
+//!   one input per line, its first `obs_dim + act_dim` columns the observation and proposed
+//!   action bits).
 //! * Picks the board's memory map and refuses, with a message, a model that does not fit it.
 //! * Passes `-Tlink.x` to binaries only (a `RUSTFLAGS` variable would otherwise drop it).
 
@@ -73,8 +74,8 @@ fn main() {
             CODE_RESERVE >> 10
         );
     }
-    // Two i16 scratch rows of the widest layer live on the stack during a decision.
-    let scratch = 4 * width;
+    // The scratch: accumulators, two i16 rows of the widest layer and the quantised input.
+    let scratch = 256 + 10 * width;
     if scratch + RAM_RESERVE > board.ram {
         panic!("\n\nthe shield's scratch ({scratch} bytes for width {width}) does not fit the {}'s RAM\n", board.name);
     }
@@ -82,11 +83,19 @@ fn main() {
 
     let text =
         fs::read_to_string(&inputs_path).unwrap_or_else(|e| panic!("cannot read {}: {e}", inputs_path.display()));
+    let (obs_dim, act_dim) = (parsed.spec().obs_len(), parsed.spec().act_len());
+    let columns = obs_dim + act_dim;
     let mut inputs = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let fields: Vec<&str> = line.split_whitespace().collect();
-        assert!(fields.len() >= 4, "{} line {}: expected at least 4 hex fields", inputs_path.display(), i + 1);
-        for f in &fields[..4] {
+        assert!(
+            fields.len() >= columns,
+            "{} line {}: expected at least {columns} hex fields (the model's {obs_dim} observations and {act_dim} \
+             actions)",
+            inputs_path.display(),
+            i + 1
+        );
+        for f in &fields[..columns] {
             let bits = u32::from_str_radix(f, 16)
                 .unwrap_or_else(|_| panic!("{} line {}: `{f}` is not hex", inputs_path.display(), i + 1));
             inputs.extend_from_slice(&bits.to_le_bytes());
@@ -97,6 +106,10 @@ fn main() {
     let mut info = String::new();
     writeln!(info, "/// Scratch width: the widest layer of the embedded model.").unwrap();
     writeln!(info, "pub const WIDTH: usize = {width};").unwrap();
+    writeln!(info, "/// Observation values the model takes.").unwrap();
+    writeln!(info, "pub const OBS_DIM: usize = {obs_dim};").unwrap();
+    writeln!(info, "/// Action values the model takes and returns.").unwrap();
+    writeln!(info, "pub const ACT_DIM: usize = {act_dim};").unwrap();
     writeln!(info, "/// Worst-case multiply-accumulates per decision.").unwrap();
     writeln!(info, "pub const MACS: usize = {macs};").unwrap();
     writeln!(info, "/// Bytes of the embedded model (the weights and everything else in the file).").unwrap();

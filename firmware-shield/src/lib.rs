@@ -61,44 +61,22 @@ pub use clock::{Clock, Pacer};
 pub use clock::{DwtClock, SysTickClock};
 pub use mailbox::{Mailbox, MailboxSensors, Snapshot};
 
-/// One sensor reading: the observation and the task policy's proposed action.
+/// One sensor reading: the observation and the task policy's proposed action, borrowed from the
+/// sensors' own storage, so that a tick copies nothing (a reading of Safety Gym's 88 values is
+/// 350 bytes). Their lengths are checked against the model by the shield: a reading of the wrong
+/// size is answered with the fail-safe action.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Reading {
-    /// Observation values (the first `obs_len` are used).
-    pub obs: [f32; MAX_OBS_DIM],
-    /// Observation dimension.
-    pub obs_len: usize,
-    /// Proposed action (the first `act_len` are used).
-    pub proposed: [f32; MAX_ACT_DIM],
-    /// Action dimension.
-    pub act_len: usize,
-}
-
-impl Reading {
-    /// A reading of `obs` and `proposed`; `None` when either is longer than its capacity.
-    // Inline, so it is compiled only into the images that call it (compiled into the library
-    // crate, it changed `shield-min`'s code by 20 bytes without being called there).
-    #[inline]
-    pub fn from_slices(obs: &[f32], proposed: &[f32]) -> Option<Self> {
-        if obs.len() > MAX_OBS_DIM || proposed.len() > MAX_ACT_DIM {
-            return None;
-        }
-        let mut reading = Reading {
-            obs: [0.0; MAX_OBS_DIM],
-            obs_len: obs.len(),
-            proposed: [0.0; MAX_ACT_DIM],
-            act_len: proposed.len(),
-        };
-        reading.obs.iter_mut().zip(obs).for_each(|(slot, &v)| *slot = v);
-        reading.proposed.iter_mut().zip(proposed).for_each(|(slot, &v)| *slot = v);
-        Some(reading)
-    }
+pub struct Reading<'s> {
+    /// Observation values.
+    pub obs: &'s [f32],
+    /// Proposed action.
+    pub proposed: &'s [f32],
 }
 
 /// Where readings come from. A failed read is a fault, answered with the fail-safe action.
 pub trait Sensors {
     /// The reading of this tick, or `None` on a sensor fault.
-    fn read(&mut self) -> Option<Reading>;
+    fn read(&mut self) -> Option<Reading<'_>>;
 }
 
 /// Where actions go.
@@ -352,11 +330,7 @@ impl<'a, const W: usize> ControlLoop<'a, W> {
         clock: &impl Clock,
     ) -> TickOutput {
         let out = match sensors.read() {
-            Some(r) => {
-                let obs = r.obs.get(..r.obs_len.min(MAX_OBS_DIM)).unwrap_or(&[]);
-                let proposed = r.proposed.get(..r.act_len.min(MAX_ACT_DIM)).unwrap_or(&[]);
-                self.step(obs, proposed, clock)
-            }
+            Some(r) => self.step(r.obs, r.proposed, clock),
             None => {
                 self.counters.ticks = self.counters.ticks.saturating_add(1);
                 self.counters.sensor_fault = self.counters.sensor_fault.saturating_add(1);

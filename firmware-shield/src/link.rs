@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use crate::{MAX_ACT_DIM, MAX_OBS_DIM};
 
 /// The longest frame on the wire, delimiter included.
-pub const MAX_FRAME: usize = 128;
+pub const MAX_FRAME: usize = 512;
 /// The longest message before framing.
 const MAX_MESSAGE: usize = MAX_FRAME - 8;
 
@@ -46,6 +46,9 @@ pub enum LinkError {
 }
 
 /// Host to firmware.
+// A request is decoded into one stack slot per step, whatever its kind; boxing the large
+// variant would need the heap the firmware does not have.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum ToFirmware {
     /// Open the session.

@@ -118,17 +118,19 @@ pub struct MailboxSensors<'a, const OBS: usize, const N: usize> {
     max_stale: u32,
     last: Option<u32>,
     stale: u32,
+    /// The latest reading's values, which [`crate::Reading`] borrows.
+    values: [f32; N],
 }
 
 impl<'a, const OBS: usize, const N: usize> MailboxSensors<'a, OBS, N> {
     /// Sensors reading `mailbox`; a reading may be reused for `max_stale` ticks.
     pub fn new(mailbox: &'a Mailbox<N>, max_stale: u32) -> Self {
-        Self { mailbox, max_stale, last: None, stale: 0 }
+        Self { mailbox, max_stale, last: None, stale: 0, values: [0.0; N] }
     }
 }
 
 impl<const OBS: usize, const N: usize> crate::Sensors for MailboxSensors<'_, OBS, N> {
-    fn read(&mut self) -> Option<crate::Reading> {
+    fn read(&mut self) -> Option<crate::Reading<'_>> {
         let snap = self.mailbox.read()?;
         if self.last == Some(snap.generation) {
             self.stale = self.stale.saturating_add(1);
@@ -139,15 +141,11 @@ impl<const OBS: usize, const N: usize> crate::Sensors for MailboxSensors<'_, OBS
             self.stale = 0;
             self.last = Some(snap.generation);
         }
-        // Built element by element: zeroing the arrays first would call `memclr`.
-        let word = |k: usize| snap.words.get(k).map_or(0.0, |&w| f32::from_bits(w));
-        let reading = crate::Reading {
-            obs: core::array::from_fn(|k| if k < OBS { word(k) } else { 0.0 }),
-            obs_len: OBS.min(N).min(crate::MAX_OBS_DIM),
-            proposed: core::array::from_fn(|k| word(OBS.saturating_add(k))),
-            act_len: N.saturating_sub(OBS).min(crate::MAX_ACT_DIM),
-        };
-        Some(reading)
+        for (slot, &w) in self.values.iter_mut().zip(&snap.words) {
+            *slot = f32::from_bits(w);
+        }
+        let (obs, proposed) = self.values.split_at(OBS.min(N));
+        Some(crate::Reading { obs, proposed })
     }
 }
 
@@ -163,7 +161,7 @@ mod tests {
         assert_eq!(sensors.read(), None);
         m.publish_f32(&[1.0, 2.0, 0.5, -0.5]);
         let r = sensors.read().unwrap();
-        assert_eq!((&r.obs[..r.obs_len], &r.proposed[..r.act_len]), (&[1.0, 2.0][..], &[0.5, -0.5][..]));
+        assert_eq!((r.obs, r.proposed), (&[1.0, 2.0][..], &[0.5, -0.5][..]));
         assert!(sensors.read().is_some(), "one stale tick is allowed");
         assert_eq!(sensors.read(), None, "the second is a fault");
         m.publish_f32(&[3.0, 4.0, 0.0, 0.0]);

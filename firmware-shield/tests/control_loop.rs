@@ -111,10 +111,16 @@ fn a_model_validated_by_the_build_loads_and_other_bytes_leave_the_loop_safe() {
     assert_eq!(out.action(), &[0.25, -0.25]);
 }
 
-struct Script(Vec<Option<Reading>>);
+/// Readings served last first (`None`: a sensor fault); the current one is kept so that the
+/// reading can borrow it.
+struct Script {
+    queue: Vec<Option<(Vec<f32>, Vec<f32>)>>,
+    current: (Vec<f32>, Vec<f32>),
+}
 impl Sensors for Script {
-    fn read(&mut self) -> Option<Reading> {
-        self.0.pop().flatten()
+    fn read(&mut self) -> Option<Reading<'_>> {
+        self.current = self.queue.pop().flatten()?;
+        Some(Reading { obs: &self.current.0, proposed: &self.current.1 })
     }
 }
 struct Log(Vec<Vec<f32>>);
@@ -127,8 +133,9 @@ impl Actuators for Log {
 #[test]
 fn ticks_read_decide_and_actuate_including_sensor_faults() {
     let mut ctl = ControlLoop::<W>::boot(MODEL, &[0.0, 0.0], 1000);
-    let reading = |obs: [f32; 2], act: [f32; 2]| Reading::from_slices(&obs, &act);
-    let mut sensors = Script(vec![reading([f32::NAN, 0.0], [0.1, 0.1]), None, reading([-30.0, 1.0], [0.5, 0.5])]);
+    let reading = |obs: [f32; 2], act: [f32; 2]| Some((obs.to_vec(), act.to_vec()));
+    let queue = vec![reading([f32::NAN, 0.0], [0.1, 0.1]), None, reading([-30.0, 1.0], [0.5, 0.5])];
+    let mut sensors = Script { queue, current: (vec![], vec![]) };
     let mut actuators = Log(Vec::new());
     let c = clock(1);
     let first = ctl.tick(&mut sensors, &mut actuators, &c);

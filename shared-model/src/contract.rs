@@ -239,14 +239,22 @@ pub struct InputMap {
     pub scale: [f32; MAX_IN_DIM],
     /// Fraction bits of the quantised input.
     pub frac: u8,
-    /// `i16` network inputs (at most [`MAX_NARROW_INPUT_FRAC`] fraction bits) instead of `i32`.
-    /// The quantiser chooses them for wide observations (Safety Gym's 72 and 88 values): the
-    /// first layer then runs on the same `SMLAD` kernel as the hidden layers, about a third of
-    /// the instructions per weight of the `i32` path, at `2^-14` of the normalised range.
+    /// `i16` network inputs (at most [`MAX_NARROW_INPUT_FRAC`] fraction bits) instead of `i32`,
+    /// zero-padded to a multiple of four ([`Self::network_width`]). The quantiser chooses them for
+    /// wide observations (Safety Gym's 72 and 88 values): the first layer then runs on the same
+    /// `SMLAD` kernel as the hidden layers, about a third of the instructions per weight of the
+    /// `i32` path, at `2^-14` of the normalised range.
     pub narrow: bool,
 }
 
 impl InputMap {
+    /// The input width of the network behind this map for `inputs` real inputs: narrow inputs are
+    /// zero-padded to a multiple of four (the `SMLAD` kernel's block), so the network's first
+    /// layer is that wide; `i32` inputs are not padded.
+    pub fn network_width(&self, inputs: usize) -> usize {
+        if self.narrow { inputs.div_ceil(4).saturating_mul(4) } else { inputs }
+    }
+
     fn validate(&self, used: usize) -> Result<(), Error> {
         let ok =
             self.offset.iter().zip(&self.scale).take(used).all(|(o, s)| o.is_finite() && s.is_finite() && *s != 0.0);
@@ -325,6 +333,16 @@ impl LayerData<'_> {
             }
         }
         Ok(())
+    }
+}
+
+impl LayerData<'_> {
+    /// Whether every weight past the first `inputs` of each row is zero.
+    fn padding_weighs_nothing(&self, inputs: usize) -> bool {
+        let bytes = usize::from(self.weight_bytes);
+        let row = usize::from(self.in_dim).saturating_mul(bytes);
+        let real = inputs.saturating_mul(bytes);
+        row == 0 || self.weights.chunks_exact(row).all(|r| r.get(real..).is_some_and(|pad| pad.iter().all(|&b| b == 0)))
     }
 }
 
@@ -433,14 +451,28 @@ impl ModelBody<'_> {
         let (n, m) = (self.spec.obs_len(), self.spec.act_len());
         self.critic_input.validate(n.saturating_add(m))?;
         self.policy_input.validate(n)?;
+        // The policy sees the observation exactly as the critic does, so a decision quantises
+        // it once for both.
+        let (c, p) = (&self.critic_input, &self.policy_input);
+        let same = |a: &[f32], b: &[f32]| a.iter().zip(b).take(n).all(|(x, y)| x.to_bits() == y.to_bits());
+        if !same(&c.offset, &p.offset) || !same(&c.scale, &p.scale) || c.frac != p.frac || c.narrow != p.narrow {
+            return Err(Error::BadQuantisation);
+        }
         let [head_a, head_b] = &self.critic;
-        let qa = validate_net(head_a, n.saturating_add(m), 1, self.critic_input.frac)?;
-        let qb = validate_net(head_b, n.saturating_add(m), 1, self.critic_input.frac)?;
+        let critic_width = self.critic_input.network_width(n.saturating_add(m));
+        let qa = validate_net(head_a, critic_width, 1, self.critic_input.frac)?;
+        let qb = validate_net(head_b, critic_width, 1, self.critic_input.frac)?;
         if qa != qb {
             // min(Q1, Q2) is taken in the integer domain, so both heads share one output scale.
             return Err(Error::BadQuantisation);
         }
-        validate_net(&self.policy, n, m, self.policy_input.frac)?;
+        validate_net(&self.policy, self.policy_input.network_width(n), m, self.policy_input.frac)?;
+        // The inputs' padding keeps whatever a scratch held (`fixed::Scratch::quantize_input`):
+        // the columns it feeds must weigh nothing.
+        let padded = [(head_a, n.saturating_add(m)), (head_b, n.saturating_add(m)), (&self.policy, n)];
+        if !padded.into_iter().all(|(net, inputs)| net.first().is_some_and(|l| l.padding_weighs_nothing(inputs))) {
+            return Err(Error::BadQuantisation);
+        }
         Ok(())
     }
 
@@ -451,9 +483,10 @@ impl ModelBody<'_> {
         self.spec.rule.decision_macs(self.critic.iter().map(net_macs).sum(), net_macs(&self.policy))
     }
 
-    /// Widest layer output of any network (the scratch width a shield needs).
+    /// Widest layer output of any network, or network input (the scratch width a shield needs).
     pub fn max_width(&self) -> usize {
-        let inputs = self.spec.obs_len().saturating_add(self.spec.act_len());
+        let (n, m) = (self.spec.obs_len(), self.spec.act_len());
+        let inputs = self.critic_input.network_width(n.saturating_add(m)).max(self.policy_input.network_width(n));
         self.critic
             .iter()
             .chain(core::iter::once(&self.policy))
@@ -984,17 +1017,18 @@ impl<'a> Reader<'a> {
     // is about 1 KB, and every `Result` of it moved through `?` was a copy (the firmware spent
     // kilobytes of flash on those copies).
 
-    /// `stored` floats into the front of `out`, keeping the first `used` and zeroing the rest of
-    /// `out` (a file's padding, or a previous model's values, never survive a decode).
+    /// `stored` floats of which the first `used` go to the front of `out` (the rest is a file's
+    /// padding). The entries past `used` stay as they are: zero, since every decode starts from
+    /// [`Model::UNLOADED`].
     #[inline(never)]
     fn fill_prefix(&mut self, out: &mut [f32], used: usize, stored: usize) -> Result<(), Error> {
         if used > stored || used > out.len() {
             return Err(Error::CapacityExceeded);
         }
-        for k in 0..stored.max(out.len()) {
-            let value = if k < stored { self.f32()? } else { 0.0 };
-            if let Some(slot) = out.get_mut(k) {
-                *slot = if k < used { value } else { 0.0 };
+        for k in 0..stored {
+            let value = self.f32()?;
+            if let Some(slot) = out.get_mut(k).filter(|_| k < used) {
+                *slot = value;
             }
         }
         Ok(())

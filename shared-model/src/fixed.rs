@@ -67,13 +67,37 @@ pub const INPUT_LIMIT: i32 = 1 << 30;
 /// `+-INPUT_LIMIT`.
 ///
 /// Uses only IEEE-exact `f32` operations (subtract, multiply, exact power-of-two scaling) and
-/// `libm::roundf`, so host and target agree bit for bit. The caller has rejected non-finite
-/// values; a NaN would quantise to 0.
+/// an exact rounding to the nearest integer, halves away from zero ([`round_half_away`]), so
+/// host and target agree bit for bit. The caller has rejected non-finite values; a NaN would
+/// quantise to 0.
+#[cfg(any(test, feature = "std"))]
 #[inline]
 pub(crate) fn quantize_input(value: f32, offset: f32, scale: f32, frac: u8) -> i32 {
-    let normalised = (value - offset) * scale;
-    let scaled = scale_pow2(normalised, i32::from(frac));
-    (libm::roundf(scaled) as i32).clamp(INPUT_LIMIT.wrapping_neg(), INPUT_LIMIT)
+    quantize_scaled(value, offset, scale, scale_pow2(1.0, i32::from(frac)))
+}
+
+/// [`quantize_input`] with `2^frac` computed once (`factor`): the same multiplication, so the
+/// same bits.
+#[inline]
+pub(crate) fn quantize_scaled(value: f32, offset: f32, scale: f32, factor: f32) -> i32 {
+    round_half_away((value - offset) * scale * factor).clamp(INPUT_LIMIT.wrapping_neg(), INPUT_LIMIT)
+}
+
+/// `roundf(x) as i32` (nearest integer, halves away from zero, saturating, NaN to 0) without the
+/// library call (about twenty instructions per input on a Cortex-M4F, and Safety Gym's inputs
+/// are 74 per critic evaluation): truncate, then look at the remainder, which is exact in `f32`
+/// (the fraction of a float has no more significant bits than the float).
+#[inline]
+pub(crate) fn round_half_away(x: f32) -> i32 {
+    let t = x as i32;
+    let rest = x - t as f32;
+    if rest >= 0.5 {
+        t.saturating_add(1)
+    } else if rest <= -0.5 {
+        t.saturating_sub(1)
+    } else {
+        t
+    }
 }
 
 /// Largest magnitude of a 4-byte weight; a model with a larger one is refused at load.
@@ -804,25 +828,36 @@ impl<const W: usize> Scratch<W> {
         Self { acc: [0; CHUNK], a: [0; W], b: [0; W], wide: [0; W], narrow: [0; W] }
     }
 
-    /// Quantise `head` then `tail` through `map` into the input buffer of the map's kind; the
-    /// input [`forward_with`] then reads, or `None` if they exceed the scratch width. One
-    /// out-of-line copy serves the critic (observation, action) and the policy (observation).
+    /// Quantise `values` through `map`'s entries `start..` into the input buffer (and, for a
+    /// narrow map, on into its `i16` copy); `None` if they exceed the scratch or the map. One
+    /// out-of-line copy serves the observation, quantised once per decision, and each critic
+    /// evaluation's action.
     #[inline(never)]
-    pub(crate) fn quantize_input(&mut self, map: &InputMap, head: &[f32], tail: &[f32]) -> Option<NetInput> {
-        let len = head.len().checked_add(tail.len()).filter(|&n| n <= W)?;
-        let values = head.iter().chain(tail).zip(map.offset.iter().zip(&map.scale));
+    pub(crate) fn quantize_at(&mut self, map: &InputMap, start: usize, values: &[f32]) -> Option<()> {
+        let end = start.checked_add(values.len())?;
+        let (wide, offsets, scales) =
+            (self.wide.get_mut(start..end)?, map.offset.get(start..end)?, map.scale.get(start..end)?);
+        let factor = scale_pow2(1.0, i32::from(map.frac));
+        for (slot, (&v, (&o, &s))) in wide.iter_mut().zip(values.iter().zip(offsets.iter().zip(scales))) {
+            *slot = quantize_scaled(v, o, s, factor);
+        }
         if map.narrow {
-            for (slot, (&v, (&o, &s))) in self.narrow.iter_mut().zip(values) {
-                let q = quantize_input(v, o, s, map.frac);
+            for (slot, &q) in self.narrow.get_mut(start..end)?.iter_mut().zip(wide.iter()) {
                 *slot = q.clamp(i32::from(i16::MIN), i32::from(i16::MAX)) as i16;
             }
-            Some(NetInput::Narrow(len))
-        } else {
-            for (slot, (&v, (&o, &s))) in self.wide.iter_mut().zip(values) {
-                *slot = quantize_input(v, o, s, map.frac);
-            }
-            Some(NetInput::Wide(len))
         }
+        Some(())
+    }
+
+    /// The network input of `inputs` quantised values for `map` (a narrow map's padding keeps
+    /// whatever it held: the columns it feeds weigh nothing, validated, and any `i16` times zero
+    /// is zero); `None` if it exceeds the scratch.
+    pub(crate) fn input(&self, map: &InputMap, inputs: usize) -> Option<NetInput> {
+        let len = map.network_width(inputs);
+        if len > W {
+            return None;
+        }
+        Some(if map.narrow { NetInput::Narrow(len) } else { NetInput::Wide(len) })
     }
 }
 
@@ -944,6 +979,29 @@ mod tests {
             let far = n.signum() * 200;
             let (ours, clamped) = (scale_pow2(x, far), libm::ldexpf(x, far.clamp(-126, 127)));
             assert!(ours.to_bits() == clamped.to_bits() || (ours.is_nan() && clamped.is_nan()), "{x:e} {far}");
+        }
+    }
+
+    #[test]
+    fn round_half_away_is_roundf() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let check = |x: f32| {
+            let expected = libm::roundf(x) as i32;
+            assert_eq!(round_half_away(x), expected, "{x:e} ({:08x})", x.to_bits());
+        };
+        for _ in 0..1_000_000 {
+            crate::xorshift64(&mut state);
+            check(f32::from_bits(state as u32));
+            // Small magnitudes and exact halves, where rounding is decided.
+            check((state >> 40) as i32 as f32 / 4.0 - 2.0e6);
+        }
+        for x in [0.5, -0.5, 1.5, -1.5, 0.499_999_97, -0.499_999_97, 8_388_607.5, 8_388_608.5, 2_147_483_520.0] {
+            check(x);
+            check(f32::from_bits(f32::to_bits(x) + 1));
+            check(f32::from_bits(f32::to_bits(x) - 1));
+        }
+        for x in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, f32::MIN, 2_147_483_648.0, -2_147_483_648.0] {
+            check(x);
         }
     }
 

@@ -192,8 +192,8 @@ pub fn gym_like_spec(obs_dim: usize, threshold: f32) -> Result<ShieldSpec, Error
 }
 
 /// Seeded inputs for a [`gym_like_spec`] shield: `in_range` points drawn uniformly from the
-/// accepted box, then invalid ones (a NaN, an infinity or an out-of-range value at the first,
-/// a middle and the last observation, and in the action).
+/// accepted box, then 42 invalid ones (a NaN, an infinity or an out-of-range value at the first
+/// two, a middle and the last two observations, and in each action).
 pub fn gym_like_inputs(spec: &ShieldSpec, in_range: usize, seed: u64) -> Vec<(Vec<f32>, Vec<f32>)> {
     let mut rng = SplitMix64(seed);
     let (n, m) = (spec.obs_len(), spec.act_len());
@@ -208,8 +208,8 @@ pub fn gym_like_inputs(spec: &ShieldSpec, in_range: usize, seed: u64) -> Vec<(Ve
         })
         .collect();
     let base = out.first().cloned().unwrap_or_else(|| (vec![0.0; n], vec![0.0; m]));
-    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e6, -1e6] {
-        for k in [0, n / 2, n - 1] {
+    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, 1e6, -1e6] {
+        for k in [0, 1.min(n - 1), n / 2, n.saturating_sub(2), n - 1] {
             let mut point = base.clone();
             point.0[k] = bad;
             out.push(point);

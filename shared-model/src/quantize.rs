@@ -174,7 +174,12 @@ pub fn quantize(
         n + m,
         options,
     );
-    let policy_map = input_map(spec.obs_low.iter().take(n), spec.obs_high.iter().take(n), n, options);
+    // The policy's map is the critic's observation part (the contract requires it: a decision
+    // quantises the observation once for both networks), narrow inputs included.
+    let mut policy_map = critic_map;
+    for (o, s) in policy_map.offset.iter_mut().zip(policy_map.scale.iter_mut()).skip(n) {
+        (*o, *s) = (0.0, 0.0);
+    }
 
     let mut rng = SplitMix64(options.seed);
     let mut critic_inputs = Vec::new();
@@ -346,10 +351,23 @@ fn plan(net: &[FoldedLayer], inputs: &[Vec<f64>], map: &InputMap, options: &Quan
         let wf: Vec<u8> = l
             .weights
             .chunks_exact(l.in_dim)
+            .zip(&l.bias)
             // The accumulator scale in_frac + w_frac stays <= 48 so that biases up to 2^15 fit i64.
-            .map(|row| {
+            .map(|(row, &b)| {
+                let cap = MAX_FRAC.min(48 - frac);
                 let max = row.iter().fold(0f64, |a, w| a.max(w.abs()));
-                frac_for(max, weight_limit(k, map.narrow), MAX_FRAC.min(48 - frac))
+                let fits = frac_for(max, weight_limit(k, map.narrow), cap);
+                if k == 0 && map.narrow {
+                    // Narrow inputs are at most 2^frac (the normalised range is [-1, 1]): with
+                    // sum |w| + |b| below 2^30 at the accumulator scale, no partial sum of an
+                    // accepted input leaves i32 (rounding adds at most half a unit per weight),
+                    // so the 32-bit SMLAD kernel never hands the row to the 64-bit path and the
+                    // worst decision's cost is the kernel's.
+                    let sum = row.iter().fold(b.abs(), |a, w| a + w.abs());
+                    fits.min(frac_for(sum, f64::from(1u32 << 30) / f64::from(frac).exp2(), cap))
+                } else {
+                    fits
+                }
             })
             .collect();
         let min_wf = wf.iter().copied().min().unwrap_or(0);
@@ -381,10 +399,13 @@ fn encode(net: &[FoldedLayer], plan: &Plan) -> Vec<LayerBytes> {
         .enumerate()
         .map(|(k, l)| {
             let (limit, bytes) = (weight_limit(k, plan.narrow), weight_bytes(k, plan.narrow));
-            let mut weights = Vec::with_capacity(l.weights.len() * usize::from(bytes));
+            // Narrow inputs are zero-padded to a multiple of four; their columns weigh nothing.
+            let width = if k == 0 && plan.narrow { l.in_dim.div_ceil(4) * 4 } else { l.in_dim };
+            let mut weights = Vec::with_capacity(l.bias.len() * width * usize::from(bytes));
             let mut bias = Vec::with_capacity(l.bias.len() * 8);
             for ((row, &b), &wf) in l.weights.chunks_exact(l.in_dim).zip(&l.bias).zip(&plan.weight_frac[k]) {
-                for &w in row {
+                let padding = std::iter::repeat_n(&0.0, width - l.in_dim);
+                for &w in row.iter().chain(padding) {
                     let q = (w * f64::from(wf).exp2()).round().clamp(-limit, limit);
                     if bytes == 4 {
                         weights.extend_from_slice(&(q as i32).to_le_bytes());
@@ -397,7 +418,7 @@ fn encode(net: &[FoldedLayer], plan: &Plan) -> Vec<LayerBytes> {
                 let q = (b * acc_frac.exp2()).round().clamp(-limit, limit) as i64;
                 bias.extend_from_slice(&q.to_le_bytes());
             }
-            LayerBytes { in_dim: l.in_dim as u16, out_dim: l.bias.len() as u16, relu: l.relu, weights, bias }
+            LayerBytes { in_dim: width as u16, out_dim: l.bias.len() as u16, relu: l.relu, weights, bias }
         })
         .collect()
 }

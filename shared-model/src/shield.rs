@@ -179,7 +179,12 @@ trait Backend {
     /// Working memory of one decision (the fixed backend's accumulators and activations).
     type Scratch;
     fn spec(&self) -> &ShieldSpec;
-    /// Only called with validated, in-range inputs of the right length.
+    /// Once per decision, before any network runs, with the validated observation: the fixed
+    /// backend quantises it here once for every network the decision evaluates. `false` only on
+    /// a broken invariant.
+    fn observe(&self, scratch: &mut Self::Scratch, obs: &[f32]) -> bool;
+    /// Only called with validated, in-range inputs of the right length, after [`Self::observe`]
+    /// of the same `obs`.
     fn critic(&self, scratch: &mut Self::Scratch, obs: &[f32], action: &[f32]) -> Option<CriticValue>;
     /// The safety policy's deterministic action, before clipping.
     fn safety_action(&self, scratch: &mut Self::Scratch, obs: &[f32]) -> Option<[f32; MAX_ACT_DIM]>;
@@ -233,6 +238,9 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
     }
     // Validated backends always produce values; `None` would be a broken invariant, and even
     // then the answer is the fail-safe action rather than a panic.
+    if !backend.observe(scratch, obs) {
+        return fail_safe(spec, FailReason::DimensionMismatch);
+    }
     let Some(q) = judge(backend, scratch, obs, action) else {
         return fail_safe(spec, FailReason::DimensionMismatch);
     };
@@ -431,12 +439,18 @@ impl<'a, const W: usize> FixedShield<'a, W> {
 
     /// `min(Q1, Q2)` in fixed point for already-validated inputs, or `None` on a shape mismatch.
     pub fn q_fixed(&self, obs: &[f32], action: &[f32]) -> Option<i32> {
-        self.q_fixed_in(&mut fixed::Scratch::new(), obs, action)
+        let mut scratch = fixed::Scratch::new();
+        scratch.quantize_at(&self.model.body().critic_input, 0, obs)?;
+        self.q_fixed_in(&mut scratch, obs.len(), action)
     }
 
-    fn q_fixed_in(&self, scratch: &mut fixed::Scratch<W>, obs: &[f32], action: &[f32]) -> Option<i32> {
+    /// The critic on the observation quantised in `scratch` (its first `obs_len` inputs) and
+    /// `action`.
+    fn q_fixed_in(&self, scratch: &mut fixed::Scratch<W>, obs_len: usize, action: &[f32]) -> Option<i32> {
         let body = self.model.body();
-        let input = scratch.quantize_input(&body.critic_input, obs, action)?;
+        let map = &body.critic_input;
+        scratch.quantize_at(map, obs_len, action)?;
+        let input = scratch.input(map, obs_len.checked_add(action.len())?)?;
         let [head_a, head_b] = &body.critic;
         let (mut qa, mut qb) = ([0i32; 1], [0i32; 1]);
         if !fixed::forward_with(scratch, head_a, input, &mut qa)
@@ -449,8 +463,10 @@ impl<'a, const W: usize> FixedShield<'a, W> {
 
     /// The safety policy's pre-`tanh` mean in fixed point, or `None` on a shape mismatch.
     fn policy_mean(&self, scratch: &mut fixed::Scratch<W>, obs: &[f32]) -> Option<[i32; MAX_ACT_DIM]> {
+        // The policy's input map is the critic's observation part (validated), so the
+        // observation `observe` quantised is the policy's input as it stands.
         let body = self.model.body();
-        let input = scratch.quantize_input(&body.policy_input, obs, &[])?;
+        let input = scratch.input(&body.policy_input, obs.len())?;
         let mut mean = [0i32; MAX_ACT_DIM];
         fixed::forward_with(scratch, &body.policy, input, &mut mean).then_some(mean)
     }
@@ -463,8 +479,12 @@ impl<const W: usize> Backend for FixedShield<'_, W> {
         self.model.spec()
     }
 
+    fn observe(&self, scratch: &mut Self::Scratch, obs: &[f32]) -> bool {
+        scratch.quantize_at(&self.model.body().critic_input, 0, obs).is_some()
+    }
+
     fn critic(&self, scratch: &mut Self::Scratch, obs: &[f32], action: &[f32]) -> Option<CriticValue> {
-        let q = self.q_fixed_in(scratch, obs, action)?;
+        let q = self.q_fixed_in(scratch, obs.len(), action)?;
         Some(CriticValue {
             real: fixed::to_real(q, self.model.q_frac()),
             fixed: Some(q),
@@ -538,6 +558,10 @@ impl<const W: usize> Backend for FloatShield<'_, W> {
 
     fn spec(&self) -> &ShieldSpec {
         &self.spec
+    }
+
+    fn observe(&self, _: &mut (), _: &[f32]) -> bool {
+        true
     }
 
     fn critic(&self, _: &mut (), obs: &[f32], action: &[f32]) -> Option<CriticValue> {

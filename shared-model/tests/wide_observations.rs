@@ -85,6 +85,8 @@ fn fidelity(obs_dim: usize, hidden: &[usize], seed: u64) -> Fidelity {
     let model = Model::parse(&bytes).unwrap();
     assert!(model.body().critic_input.narrow && model.body().policy_input.narrow, "wide observations get i16 inputs");
     assert_eq!(model.body().critic[0][0].weight_bytes, 2);
+    // Padded to the SMLAD kernel's blocks of four.
+    assert_eq!(usize::from(model.body().critic[0][0].in_dim), (obs_dim + 2).div_ceil(4) * 4);
     let fixed = FixedShield::<WIDTH>::new(model).unwrap();
     let views = networks.views();
     let float = views.shield::<WIDTH>().unwrap();

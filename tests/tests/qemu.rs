@@ -29,6 +29,9 @@ use std::time::Duration;
 use shared_model::golden::GOLDEN_WIDTH;
 use shared_model::{FixedShield, Model, Source};
 
+/// The host shield's scratch width here: wide enough for every model the tests embed.
+const WIDE_WIDTH: usize = 128;
+
 const GOLDEN_MODEL: &[u8] = include_bytes!("../../shared-model/tests/golden/model.bin");
 const GOLDEN_VECTORS: &str = include_str!("../../shared-model/tests/golden/vectors.txt");
 const TRAINED_MODEL: &[u8] = include_bytes!("../../firmware-shield/models/nav2-compact.bin");
@@ -148,14 +151,16 @@ fn bits(s: &str) -> f32 {
     f32::from_bits(u32::from_str_radix(s, 16).expect("hex"))
 }
 
-/// The host's decision for each recorded input, in the firmware's line format (without ticks).
+/// The host's decision for each recorded input (its first `obs_dim + act_dim` columns), in the
+/// firmware's line format (without ticks).
 fn host_lines(model: &[u8], vectors: &str) -> Vec<String> {
-    let shield = FixedShield::<GOLDEN_WIDTH>::new(Model::parse(model).unwrap()).unwrap();
+    let shield = FixedShield::<WIDE_WIDTH>::new(Model::parse(model).unwrap()).unwrap();
+    let (n, m) = (shield.model().spec().obs_len(), shield.model().spec().act_len());
     vectors
         .lines()
         .map(|l| {
-            let f: Vec<&str> = l.split(' ').collect();
-            let d = shield.decide(&[bits(f[0]), bits(f[1])], &[bits(f[2]), bits(f[3])]);
+            let f: Vec<f32> = l.split(' ').take(n + m).map(bits).collect();
+            let d = shield.decide(&f[..n], &f[n..]);
             let code = match d.source() {
                 Source::Task => 'T',
                 Source::Safety => 'S',
@@ -391,6 +396,40 @@ fn firmware_first_layer_shift_edges_are_bit_identical() {
 fn firmware_runs_the_three_layer_nav2_shield_bit_identically() {
     let dir = root().join("firmware-shield/models");
     check_and_cost(dir.join("nav2-compact3.bin"), dir.join("nav2-compact3.vectors.txt"));
+}
+
+/// Hidden layers of the compact shield for Safety Gym's observations (critic heads
+/// `obs + 2 -> 16 -> 16 -> 1`, policy `obs -> 16 -> 16 -> 2`, rule `checked`): its worst decision
+/// fits the cycle budget at CarButton1's 88 observations; 24-wide heads do not even at
+/// CarGoal1's 72 (28,920 instructions, about 40,500 cycles).
+const GYM_HIDDEN: &[usize] = &[16, 16];
+
+/// Shields of Safety Gym's observation sizes (CarGoal1's 72 values, CarButton1's 88; random
+/// networks of the compact size on a Safety-Gym-like spec, narrow inputs): every decision on
+/// 1,142 recorded inputs (42 of them invalid) equals the host's, and the worst decision fits the
+/// budget of 34,000 estimated cycles.
+#[test]
+fn firmware_decides_on_safety_gym_sized_observations_within_the_cycle_budget() {
+    use shared_model::golden::{decision_vectors, gym_like_inputs, gym_like_model, gym_like_spec};
+    for (task, obs_dim) in [("CarGoal1", 72), ("CarButton1", 88)] {
+        let spec = gym_like_spec(obs_dim, 0.0).unwrap();
+        let inputs = gym_like_inputs(&spec, 1100, obs_dim as u64);
+        let model = gym_like_model(obs_dim, GYM_HIDDEN, &inputs, obs_dim as u64).unwrap();
+        let parsed = Model::parse(&model).unwrap();
+        assert!(parsed.body().critic_input.narrow, "{task}: wide observations get narrow inputs");
+        assert_eq!(parsed.spec().rule.critic_evaluations(), 2);
+        let vectors = decision_vectors::<WIDE_WIDTH>(&model, &inputs).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let (model_path, inputs_path) = (tmp.path().join("model.bin"), tmp.path().join("vectors.txt"));
+        std::fs::write(&model_path, &model).unwrap();
+        std::fs::write(&inputs_path, &vectors).unwrap();
+        println!("\n{task}-sized shield ({obs_dim} observations, hidden {GYM_HIDDEN:?}):");
+        let (elf, stdout) = parity(&model, &vectors, &[("SHIELD_MODEL", model_path), ("SHIELD_INPUTS", inputs_path)]);
+        let worst = print_report(&elf, &stdout, &model, &vectors);
+        assert!(worst * CPI <= 34_000.0, "{task}: worst decision {worst:.0} instructions, {:.0} cycles", worst * CPI);
+        let stack = summary(&stdout, "decision_stack_bytes");
+        assert!(stack <= 2048, "{task}: one decision uses {stack} bytes of stack, over 2048");
+    }
 }
 
 #[test]
@@ -658,7 +697,8 @@ fn print_report(elf: &Path, stdout: &str, model: &[u8], vectors: &str) -> f64 {
     if let Some(sizes) = section_sizes(elf) {
         let get = |name: &str| sizes.iter().find(|(n, _)| n == name).map_or(0, |(_, s)| *s);
         let flash = get(".vector_table") + get(".text") + get(".rodata") + get(".data");
-        let inputs = vectors.lines().count() * 16;
+        let spec = *Model::parse(model).unwrap().spec();
+        let inputs = vectors.lines().count() * 4 * (spec.obs_len() + spec.act_len());
         println!("\nFootprint (arm-none-eabi-size):");
         println!("| item | bytes |\n|---|---|");
         println!("| flash total (vectors + text + rodata + data) | {flash} |");

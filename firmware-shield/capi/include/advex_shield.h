@@ -9,13 +9,13 @@
 #define AXSH_ALIGNED(n) __attribute__((aligned(n)))
 
 // The widest layer a model may have.
-#define AXSH_MAX_WIDTH 64
+#define AXSH_MAX_WIDTH 128
 
 // The most action components (the action buffer of [`AxshOutput`]).
 #define AXSH_MAX_ACT_DIM 4
 
 // Bytes of caller memory one shield needs (see [`AxshShield`]).
-#define AXSH_SHIELD_BYTES 4096
+#define AXSH_SHIELD_BYTES 6144
 
 // Success.
 #define AXSH_OK 0

@@ -45,11 +45,11 @@ use core::mem::{align_of, size_of};
 use firmware_shield::{Clock, ControlLoop, FailCause, FailReason, Status};
 
 /// The widest layer a model may have.
-pub const AXSH_MAX_WIDTH: usize = 64;
+pub const AXSH_MAX_WIDTH: usize = 128;
 /// The most action components (the action buffer of [`AxshOutput`]).
 pub const AXSH_MAX_ACT_DIM: usize = 4;
 /// Bytes of caller memory one shield needs (see [`AxshShield`]).
-pub const AXSH_SHIELD_BYTES: usize = 4096;
+pub const AXSH_SHIELD_BYTES: usize = 6144;
 
 /// Success.
 pub const AXSH_OK: i32 = 0;

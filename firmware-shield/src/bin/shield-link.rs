@@ -81,10 +81,10 @@ impl Uart {
 }
 
 /// This step's reading, as the link delivered it (`None`: the frame was corrupt).
-struct LinkSensors(Option<Reading>);
+struct LinkSensors<'m>(Option<Reading<'m>>);
 
-impl Sensors for LinkSensors {
-    fn read(&mut self) -> Option<Reading> {
+impl Sensors for LinkSensors<'_> {
+    fn read(&mut self) -> Option<Reading<'_>> {
         self.0.take()
     }
 }
@@ -119,7 +119,7 @@ fn main() -> ! {
     loop {
         let byte = uart.read();
         let Some(message) = reader.push::<ToFirmware>(byte) else { continue };
-        let (seq, reading) = match message {
+        let (seq, reading) = match &message {
             Ok(ToFirmware::Hello) => {
                 expected = 0;
                 uart.send(&ToHost::Ready { model_crc, model_valid: ctl.model_error().is_none() });
@@ -130,13 +130,12 @@ fn main() -> ! {
                 firmware_shield::qemu::exit(0)
             }
             Ok(ToFirmware::Decide { seq, obs, proposed }) => {
-                if seq != expected {
+                if *seq != expected {
                     // Requests were lost (or repeated): counted; this one is still decided.
                     link_faults = link_faults.saturating_add(1);
                 }
                 expected = seq.wrapping_add(1);
-                // The message's vectors have the reading's capacities, so this is never `None`.
-                (seq, Reading::from_slices(&obs, &proposed))
+                (*seq, Some(Reading { obs, proposed }))
             }
             Err(_) => {
                 link_faults = link_faults.saturating_add(1);

@@ -32,16 +32,18 @@ mod info {
 
 static MODEL: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/model.bin"));
 
-/// The loop's readings: the observation (x, y), then the task policy's proposed action (ax, ay),
-/// published by the sensor interrupt below.
-static SENSORS: Mailbox<4> = Mailbox::new();
-/// Where the board's sensor DMA lands one reading (x, y, ax, ay).
-static mut SENSOR_DMA: [f32; 4] = [0.0; 4];
+/// Values of one reading: the model's observation, then the task policy's proposed action.
+const READING: usize = info::OBS_DIM + info::ACT_DIM;
+/// The loop's readings (Navigation's: x, y, then ax, ay), published by the sensor interrupt
+/// below.
+static SENSORS: Mailbox<READING> = Mailbox::new();
+/// Where the board's sensor DMA lands one reading.
+static mut SENSOR_DMA: [f32; READING] = [0.0; READING];
 /// The device interrupt that says a reading has landed (the DMA stream's transfer-complete
 /// interrupt on the board at hand).
 const SENSOR_IRQ: i16 = 0;
 /// Read by the board's actuator path.
-static mut ACTUATOR_BLOCK: [f32; 2] = [0.0; 2];
+static mut ACTUATOR_BLOCK: [f32; info::ACT_DIM] = [0.0; info::ACT_DIM];
 
 /// The control rate.
 const RATE_HZ: u32 = 1000;
@@ -51,8 +53,8 @@ struct Board;
 impl Actuators for Board {
     fn write(&mut self, action: &[f32]) {
         let block = addr_of_mut!(ACTUATOR_BLOCK).cast::<f32>();
-        for (k, &v) in action.iter().take(2).enumerate() {
-            // SAFETY: `k < 2`, inside a static only this loop writes; the board reads it.
+        for (k, &v) in action.iter().take(info::ACT_DIM).enumerate() {
+            // SAFETY: `k < ACT_DIM`, inside a static only this loop writes; the board reads it.
             unsafe { write_volatile(block.add(k), v) };
         }
     }
@@ -91,12 +93,12 @@ fn main() -> ! {
     };
     let period = info::SYSTICK_HZ / RATE_HZ;
     // A decision may use the whole period; one that takes longer is an overrun.
-    let mut ctl = ControlLoop::<{ info::WIDTH }>::new(&[0.0, 0.0], period);
+    let mut ctl = ControlLoop::<{ info::WIDTH }>::new(&[0.0; info::ACT_DIM], period);
     // The build script validated the embedded model in full; the boot checks that the bytes in
     // flash are still those (frame and CRC) and decodes them, without repeating the validation.
     ctl.load_validated(MODEL, Validated::from_parts(info::MODEL_BYTES, info::MODEL_CRC));
     // A reading may be reused for one tick (sensor and loop rates drift), not for two.
-    let mut sensors = MailboxSensors::<2, 4>::new(&SENSORS, 1);
+    let mut sensors = MailboxSensors::<{ info::OBS_DIM }, READING>::new(&SENSORS, 1);
     let mut time = SysTickClock::start(peripherals.SYST, period);
     ctl.run(&mut sensors, &mut Board, &mut time, |_| true);
     loop {

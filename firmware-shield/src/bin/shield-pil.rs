@@ -32,20 +32,22 @@ mod info {
 
 static MODEL: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/model.bin"));
 static INPUTS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/inputs.bin"));
-const INPUT_COUNT: usize = include_bytes!(concat!(env!("OUT_DIR"), "/inputs.bin")).len() / 16;
+/// Bytes of one recorded input: the observation, then the proposed action, as `f32`.
+const INPUT_BYTES: usize = 4 * (info::OBS_DIM + info::ACT_DIM);
+const INPUT_COUNT: usize = include_bytes!(concat!(env!("OUT_DIR"), "/inputs.bin")).len() / INPUT_BYTES;
 
 /// One decision as recorded during the loop.
 #[derive(Clone, Copy)]
 struct Record {
     code: u8,
     q: Option<i32>,
-    action: [f32; 2],
+    action: [f32; info::ACT_DIM],
     ticks: u32,
 }
 
 impl Record {
     // All zero, so that the buffer lands in .bss instead of taking flash as .data.
-    const EMPTY: Self = Self { code: 0, q: None, action: [0.0; 2], ticks: 0 };
+    const EMPTY: Self = Self { code: 0, q: None, action: [0.0; info::ACT_DIM], ticks: 0 };
 }
 
 /// A 1 kHz control rate at the board's SysTick clock.
@@ -163,7 +165,7 @@ fn main() -> ! {
     paint_stack();
     let mut out = hio::hstdout().ok();
     let mut line = Line::new();
-    let mut ctl = ControlLoop::<{ info::WIDTH }>::new(&[0.0, 0.0], PERIOD_TICKS);
+    let mut ctl = ControlLoop::<{ info::WIDTH }>::new(&[0.0; info::ACT_DIM], PERIOD_TICKS);
     ctl.load(MODEL);
     line.text("BOOT board=");
     line.text(info::BOARD);
@@ -185,11 +187,12 @@ fn main() -> ! {
     static mut RESULTS: [Record; INPUT_COUNT] = [Record::EMPTY; INPUT_COUNT];
     // SAFETY: the only reference to RESULTS, in the only thread.
     let results = unsafe { &mut *core::ptr::addr_of_mut!(RESULTS) };
-    for (chunk, record) in INPUTS.chunks_exact(16).zip(results.iter_mut()) {
+    for (chunk, record) in INPUTS.chunks_exact(INPUT_BYTES).zip(results.iter_mut()) {
         let word = |k: usize| {
             f32::from_bits(u32::from_le_bytes([chunk[4 * k], chunk[4 * k + 1], chunk[4 * k + 2], chunk[4 * k + 3]]))
         };
-        let (obs, act) = ([word(0), word(1)], [word(2), word(3)]);
+        let obs: [f32; info::OBS_DIM] = core::array::from_fn(word);
+        let act: [f32; info::ACT_DIM] = core::array::from_fn(|k| word(info::OBS_DIM + k));
         clock.wait_tick();
         let t = ctl.step(&obs, &act, &clock);
         match t.status {
@@ -198,7 +201,8 @@ fn main() -> ! {
             Status::FailSafe(_) | Status::Overrun => {}
         }
         let code = t.status.code();
-        *record = Record { code, q: t.q_fixed, action: [t.action[0], t.action[1]], ticks: t.elapsed };
+        let action = core::array::from_fn(|k| t.action.get(k).copied().unwrap_or(0.0));
+        *record = Record { code, q: t.q_fixed, action, ticks: t.elapsed };
     }
     for r in results.iter() {
         line.text("D ");
