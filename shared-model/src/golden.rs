@@ -223,27 +223,28 @@ pub fn gym_like_inputs(spec: &ShieldSpec, in_range: usize, seed: u64) -> Vec<(Ve
     out
 }
 
-/// Random float networks of Safety Gym's size on a [`gym_like_spec`]: critic heads
-/// `obs_dim + 2 -> hidden... -> 1`, policy `obs_dim -> hidden... -> 2`.
-pub fn gym_like_networks(obs_dim: usize, hidden: &[usize], threshold: f32, seed: u64) -> Result<FloatNetworks, Error> {
+/// Random float networks of a shield on `spec`: critic heads `obs + act -> hidden... -> 1`,
+/// policy `obs -> hidden... -> act` ([`random_mlp`], seeded).
+pub fn random_shield_networks(spec: ShieldSpec, hidden: &[usize], seed: u64) -> FloatNetworks {
     let mut rng = SplitMix64(seed);
+    let (n, m) = (spec.obs_len(), spec.act_len());
     let widths = |input: usize, output: usize| [&[input][..], hidden, &[output]].concat();
-    let critic = [random_mlp(&widths(obs_dim + 2, 1), &mut rng), random_mlp(&widths(obs_dim + 2, 1), &mut rng)];
-    let policy = random_mlp(&widths(obs_dim, 2), &mut rng);
-    Ok(FloatNetworks { env: EnvId::Custom, spec: gym_like_spec(obs_dim, threshold)?, critic, policy })
+    let critic = [random_mlp(&widths(n + m, 1), &mut rng), random_mlp(&widths(n + m, 1), &mut rng)];
+    let policy = random_mlp(&widths(n, m), &mut rng);
+    FloatNetworks { env: EnvId::Custom, spec, critic, policy }
 }
 
-/// [`gym_like_networks`] quantised (with narrow inputs, as the quantiser chooses for them), the
-/// threshold at the median float Q of `inputs` so that both task and safety decisions occur.
-/// What the QEMU tests cost and check on the firmware; no trained shield of that size is
-/// committed.
-pub fn gym_like_model(
-    obs_dim: usize,
+/// [`random_shield_networks`] quantised (wide observations get narrow inputs), the threshold at
+/// the median float Q of `inputs` so that both task and safety decisions occur. What the QEMU
+/// and bridge tests check and cost a shield of Safety Gym's size with; no trained shield of that
+/// size is committed.
+pub fn random_shield_model(
+    spec: ShieldSpec,
     hidden: &[usize],
     inputs: &[(Vec<f32>, Vec<f32>)],
     seed: u64,
 ) -> Result<Vec<u8>, Error> {
-    let probe = gym_like_networks(obs_dim, hidden, 0.0, seed)?;
+    let probe = random_shield_networks(spec, hidden, seed);
     let views = probe.views();
     let float = views.shield::<{ MAX_OBS_DIM + MAX_ACT_DIM }>()?;
     let mut qs: Vec<f32> = inputs.iter().filter_map(|(o, a)| float.decide(o, a).q_value).collect();
@@ -251,13 +252,9 @@ pub fn gym_like_model(
     let threshold = qs.get(qs.len() / 2).copied().unwrap_or(0.0);
     let calibration: Vec<CalibrationPoint> =
         inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.clone(), action: a.clone() }).collect();
-    let provenance = Provenance { seed, config_digest: 0, description: Some(b"shared-model gym-like random shield") };
-    quantize(
-        &gym_like_networks(obs_dim, hidden, threshold, seed)?,
-        &calibration,
-        provenance,
-        &QuantizeOptions::default(),
-    )
+    let provenance = Provenance { seed, config_digest: 0, description: Some(b"shared-model random shield") };
+    let networks = random_shield_networks(ShieldSpec { threshold, ..spec }, hidden, seed);
+    quantize(&networks, &calibration, provenance, &QuantizeOptions::default())
 }
 
 /// The first critic head's first hidden layer on `(obs, act)`, in fixed point (`None` on a shape

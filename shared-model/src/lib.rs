@@ -31,10 +31,10 @@
 //!
 //! | quantity | type | scale |
 //! |---|---|---|
-//! | network input (normalised observation / action) | `i32` (at most `2^30`) | `2^-in_frac`, `in_frac` = 24 from the quantiser |
+//! | network input (normalised observation / action) | `i32` (at most `2^30`); `i16` for a narrow input map (wide observations), zero-padded to a multiple of four | `2^-in_frac`, `in_frac` = 24 from the quantiser (14 for narrow inputs) |
 //! | weight of output channel `o` | `i16`; input layer `i32` clamped to `+-2^24` | `2^-w_frac[o]` |
 //! | bias of output channel `o` | `i64` | `2^-(in_frac + w_frac[o])`, i.e. the accumulator scale |
-//! | accumulator | `i64` | products are at most `2^30` (`i16 x i16`) or `2^54` (`i32` input x 4-byte weight, first layer, `in_dim <= 12`): no overflow (see `fixed::Activation`) |
+//! | accumulator | `i64` | products are at most `2^30` (`i16 x i16`) or `2^54` (`i32` input x 4-byte weight, first layer, `in_dim <= 100`): no overflow (see `fixed::Activation`) |
 //! | hidden activation | `i16` | `2^-out_frac` of its layer, after round-and-saturate, then ReLU |
 //! | last-layer output (Q value, policy mean) | `i32` | `2^-out_frac` |
 //! | `tanh` output | `i16` | Q15 (`2^-15`) |

@@ -6,7 +6,7 @@
 //! The narrow (`i16`) inputs resolve `2^-14` of each input's normalised range.
 
 use shared_model::contract::{FORMAT_VERSION, HEADER_LEN};
-use shared_model::golden::{decision_vectors, gym_like_inputs, gym_like_networks, gym_like_spec};
+use shared_model::golden::{decision_vectors, gym_like_inputs, gym_like_spec, random_shield_networks};
 use shared_model::quantize::{CalibrationPoint, QuantizeOptions, quantize};
 use shared_model::{Error, FailReason, FixedShield, MAX_OBS_DIM, Model, Provenance, Source};
 
@@ -68,14 +68,14 @@ fn fidelity(obs_dim: usize, hidden: &[usize], seed: u64) -> Fidelity {
     let spec = gym_like_spec(obs_dim, 0.0).unwrap();
     let test = gym_like_inputs(&spec, 3000, seed ^ 1);
     let test: Vec<_> = test.into_iter().take(3000).collect();
-    let probe = gym_like_networks(obs_dim, hidden, 0.0, seed).unwrap();
+    let probe = random_shield_networks(gym_like_spec(obs_dim, 0.0).unwrap(), hidden, seed);
     let views = probe.views();
     let float = views.shield::<WIDTH>().unwrap();
     let mut qs: Vec<f32> = test.iter().map(|(o, a)| float.q_value(o, a).unwrap()).collect();
     qs.sort_by(f32::total_cmp);
     let threshold = qs[qs.len() / 2];
     let spread = f64::from(qs[qs.len() - 1] - qs[0]);
-    let networks = gym_like_networks(obs_dim, hidden, threshold, seed).unwrap();
+    let networks = random_shield_networks(gym_like_spec(obs_dim, threshold).unwrap(), hidden, seed);
     let calibration: Vec<CalibrationPoint> = gym_like_inputs(&spec, 400, seed ^ 2)
         .into_iter()
         .take(400)
@@ -147,7 +147,7 @@ fn wide_observation_shields_agree_with_their_float_networks() {
 fn a_bad_value_anywhere_in_a_wide_observation_fails_safe() {
     let spec = gym_like_spec(88, 0.0).unwrap();
     let inputs = gym_like_inputs(&spec, 50, 3);
-    let networks = gym_like_networks(88, &[24, 24], 0.0, 3).unwrap();
+    let networks = random_shield_networks(spec, &[24, 24], 3);
     let bytes = quantize(&networks, &[], PROVENANCE, &QuantizeOptions::default()).unwrap();
     let shield = FixedShield::<WIDTH>::new(Model::parse(&bytes).unwrap()).unwrap();
     let (obs, act) = &inputs[0];
@@ -172,8 +172,7 @@ fn a_bad_value_anywhere_in_a_wide_observation_fails_safe() {
 /// The capacity is `MAX_OBS_DIM` observations; one more is refused when the model is written.
 #[test]
 fn observation_capacity_is_enforced() {
-    assert!(gym_like_networks(MAX_OBS_DIM, &[8], 0.0, 1).is_ok());
-    let networks = gym_like_networks(MAX_OBS_DIM, &[8], 0.0, 1).unwrap();
+    let networks = random_shield_networks(gym_like_spec(MAX_OBS_DIM, 0.0).unwrap(), &[8], 1);
     let bytes = quantize(&networks, &[], PROVENANCE, &QuantizeOptions::default()).unwrap();
     assert_eq!(Model::parse(&bytes).unwrap().spec().obs_len(), MAX_OBS_DIM);
     assert_eq!(gym_like_spec(MAX_OBS_DIM + 1, 0.0).unwrap_err(), Error::CapacityExceeded);

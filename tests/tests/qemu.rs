@@ -410,11 +410,11 @@ const GYM_HIDDEN: &[usize] = &[16, 16];
 /// budget of 34,000 estimated cycles.
 #[test]
 fn firmware_decides_on_safety_gym_sized_observations_within_the_cycle_budget() {
-    use shared_model::golden::{decision_vectors, gym_like_inputs, gym_like_model, gym_like_spec};
+    use shared_model::golden::{decision_vectors, gym_like_inputs, gym_like_spec, random_shield_model};
     for (task, obs_dim) in [("CarGoal1", 72), ("CarButton1", 88)] {
         let spec = gym_like_spec(obs_dim, 0.0).unwrap();
         let inputs = gym_like_inputs(&spec, 1100, obs_dim as u64);
-        let model = gym_like_model(obs_dim, GYM_HIDDEN, &inputs, obs_dim as u64).unwrap();
+        let model = random_shield_model(spec, GYM_HIDDEN, &inputs, obs_dim as u64).unwrap();
         let parsed = Model::parse(&model).unwrap();
         assert!(parsed.body().critic_input.narrow, "{task}: wide observations get narrow inputs");
         assert_eq!(parsed.spec().rule.critic_evaluations(), 2);

@@ -1,7 +1,8 @@
-//! `sim`: replay action files through the paper's environments, or run a scripted demo.
+//! `sim`: replay action files through the paper's environments or a Gymnasium one, with or
+//! without a shield model in front, or run a scripted demo.
 
 use std::io::{BufRead, BufReader, Write};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
@@ -9,7 +10,7 @@ use sim::metrics::episode_metrics;
 use sim::perturbation::{Attack, Perturbation};
 use sim::policy::{ActMode, HazardSeeker, expert};
 use sim::runner::EpisodeConfig;
-use sim::{Dynamics, Env, EnvKind, Summary, World, run_episode};
+use sim::{Dynamics, Env, EnvKind, Source, Summary, World, run_episode};
 
 #[derive(Parser)]
 #[command(name = "sim", version, about = "AdvEx-RL software-in-the-loop simulator")]
@@ -30,8 +31,13 @@ enum Command {
     /// (ADVEX_PYTHON, else .venv/bin/python, else python3) and reset with `--seed`; each line is
     /// {"t","obs","action","reward","cost","terminated","truncated"}, the first (t = -1) the
     /// reset's observation.
+    ///
+    /// With `--model FILE` (a shield model, `host-trainer export`'s file) every action is the
+    /// task's proposal to the fixed-point shield, as the firmware runs it, and the environment
+    /// executes the shield's decision: each line then also has `proposed`, `source` (Task,
+    /// Safety, Blended, Retreat or FailSafe) and `q_fixed`, and `action` is what was executed.
     #[command(
-        after_long_help = "Examples:\n  printf '1,0\\n1,0.5\\n' | sim rollout --env nav1 --start=-50,0 --actions - --noise-scale 0\n  printf '1,-1\\n1,1\\n' | sim rollout --env gym:SafetyCarGoal1-v0 --seed 5 --actions -"
+        after_long_help = "Examples:\n  printf '1,0\\n1,0.5\\n' | sim rollout --env nav1 --start=-50,0 --actions - --noise-scale 0\n  printf '1,-1\\n1,1\\n' | sim rollout --env gym:SafetyCarGoal1-v0 --seed 5 --actions -\n  sim rollout --env gym:SafetyCarGoal1-v0 --seed 5 --actions drive.txt --model car-goal.bin"
     )]
     Rollout {
         /// Environment: nav1, nav2, maze, or gym:ENV_ID (a Gymnasium environment).
@@ -61,6 +67,9 @@ enum Command {
         /// Seed of the process noise (the paper's environments) or of the reset (Gymnasium's).
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// A shield model: the actions are proposals it judges, and it decides what is executed.
+        #[arg(long, value_name = "FILE")]
+        model: Option<PathBuf>,
     },
     /// Scripted demo: an expert controller under random and adversarial (AAA, with a scripted
     /// hazard-seeking adversary) perturbations at the paper's rates, in all three environments,
@@ -130,6 +139,59 @@ fn read_lines<T>(path: &PathBuf, parse: impl Fn(&str) -> Result<T, String>) -> R
     Ok(actions)
 }
 
+/// Scratch width of the shield `--model` loads: every layer and network input up to it.
+const SHIELD_WIDTH: usize = 128;
+
+/// The model file of `--model`, read whole (the shield borrows its arrays from the bytes).
+fn read_model(path: Option<&Path>) -> Result<Option<Vec<u8>>, String> {
+    path.map(|p| std::fs::read(p).map_err(|e| format!("cannot read the shield model {}: {e}", p.display()))).transpose()
+}
+
+/// The fixed-point shield of a model file, checked against the environment's dimensions.
+fn shield_of<'a>(
+    bytes: &'a [u8],
+    path: &Path,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<shared_model::FixedShield<'a, SHIELD_WIDTH>, String> {
+    let model = shared_model::Model::parse(bytes)
+        .map_err(|e| format!("the shield model {} is not valid: {e}", path.display()))?;
+    let (n, m) = (model.spec().obs_len(), model.spec().act_len());
+    if (n, m) != (obs_dim, act_dim) {
+        return Err(format!(
+            "the shield model {} takes {n} observations and {m} actions; the environment has {obs_dim} and {act_dim}",
+            path.display()
+        ));
+    }
+    let width = model.required_width();
+    shared_model::FixedShield::new(model).map_err(|e| {
+        format!("the shield model {} needs a scratch of width {width}, over {SHIELD_WIDTH} ({e})", path.display())
+    })
+}
+
+/// What the shield made of one proposal.
+#[derive(serde::Serialize)]
+struct Judged {
+    proposed: Vec<f64>,
+    source: Source,
+    q_fixed: Option<i32>,
+}
+
+/// The executed action for `proposed` in `obs`: the proposal itself without a shield, else the
+/// shield's decision (inputs cross as `f32`, as on the firmware).
+fn decide(
+    shield: Option<&shared_model::FixedShield<'_, SHIELD_WIDTH>>,
+    obs: &[f64],
+    proposed: &[f64],
+) -> (Vec<f64>, Option<Judged>) {
+    let Some(shield) = shield else { return (proposed.to_vec(), None) };
+    let obs: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
+    let act: Vec<f32> = proposed.iter().map(|&v| v as f32).collect();
+    let d = shield.decide(&obs, &act);
+    let executed = d.action.as_slice().iter().map(|&v| f64::from(v)).collect();
+    (executed, Some(Judged { proposed: proposed.to_vec(), source: d.source(), q_fixed: d.q_fixed }))
+}
+
 #[derive(serde::Serialize)]
 struct StepLine {
     t: usize,
@@ -138,16 +200,32 @@ struct StepLine {
     reward: f64,
     constraint: bool,
     done: bool,
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    shield: Option<Judged>,
 }
 
-fn rollout(kind: EnvKind, start: [f64; 2], actions: &PathBuf, dynamics: Dynamics, seed: u64) -> Result<(), String> {
+fn rollout(
+    kind: EnvKind,
+    start: [f64; 2],
+    actions: &PathBuf,
+    dynamics: Dynamics,
+    seed: u64,
+    model: Option<&Path>,
+) -> Result<(), String> {
     let actions = read_actions(actions)?;
     let mut env = World::new(kind, dynamics, seed).map_err(|e| e.to_string())?;
+    let bytes = read_model(model)?;
+    let shield = match (&bytes, model) {
+        (Some(b), Some(path)) => Some(shield_of(b, path, env.spec().obs_dim, env.spec().act_dim)?),
+        _ => None,
+    };
     env.set_state(start);
     let stdout = std::io::stdout();
     let mut out = stdout.lock();
     for (t, &a) in actions.iter().enumerate() {
-        let step = env.step(a);
+        let (executed, judged) = decide(shield.as_ref(), &env.state(), &a);
+        let executed = <[f64; 2]>::try_from(executed).map_err(|_| "the shield returned a wrong-sized action")?;
+        let step = env.step(executed);
         let line = StepLine {
             t,
             state: step.next_state,
@@ -155,6 +233,7 @@ fn rollout(kind: EnvKind, start: [f64; 2], actions: &PathBuf, dynamics: Dynamics
             reward: step.reward,
             constraint: step.constraint,
             done: step.done,
+            shield: judged,
         };
         let json = serde_json::to_string(&line).map_err(|e| e.to_string())?;
         writeln!(out, "{json}").map_err(|e| format!("cannot write output: {e}"))?;
@@ -174,32 +253,57 @@ struct GymLine<'a> {
     cost: f64,
     terminated: bool,
     truncated: bool,
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    shield: Option<Judged>,
 }
 
-fn gym_rollout(id: &str, imports: Vec<PathBuf>, actions: &PathBuf, seed: u64) -> Result<(), String> {
+fn gym_rollout(
+    id: &str,
+    imports: Vec<PathBuf>,
+    actions: &PathBuf,
+    seed: u64,
+    model: Option<&Path>,
+) -> Result<(), String> {
     let actions = read_lines(actions, parse_values)?;
     let options =
         sim::bridge::BridgeOptions { imports, ..sim::bridge::BridgeOptions::new(sim::bridge::default_python()) };
     let mut env = sim::bridge::GymEnv::spawn(id, &options).map_err(|e| e.to_string())?;
+    let bytes = read_model(model)?;
+    let shield = match (&bytes, model) {
+        (Some(b), Some(path)) => Some(shield_of(b, path, env.spec().obs_dim, env.spec().action_low.len())?),
+        _ => None,
+    };
     let stdout = std::io::stdout();
     let mut out = stdout.lock();
     let mut print = |line: &GymLine| -> Result<(), String> {
         let json = serde_json::to_string(line).map_err(|e| e.to_string())?;
         writeln!(out, "{json}").map_err(|e| format!("cannot write output: {e}"))
     };
-    let obs = env.reset(seed).map_err(|e| e.to_string())?;
-    print(&GymLine { t: -1, obs: &obs, action: None, reward: 0.0, cost: 0.0, terminated: false, truncated: false })?;
-    for (t, action) in actions.iter().enumerate() {
-        let step = env.step(action).map_err(|e| e.to_string())?;
+    let mut obs = env.reset(seed).map_err(|e| e.to_string())?;
+    print(&GymLine {
+        t: -1,
+        obs: &obs,
+        action: None,
+        reward: 0.0,
+        cost: 0.0,
+        terminated: false,
+        truncated: false,
+        shield: None,
+    })?;
+    for (t, proposed) in actions.iter().enumerate() {
+        let (executed, judged) = decide(shield.as_ref(), &obs, proposed);
+        let step = env.step(&executed).map_err(|e| e.to_string())?;
         print(&GymLine {
             t: t as i64,
             obs: &step.obs,
-            action: Some(action),
+            action: Some(&executed),
             reward: step.reward,
             cost: step.cost,
             terminated: step.terminated,
             truncated: step.truncated,
+            shield: judged,
         })?;
+        obs = step.obs;
         if step.terminated || step.truncated {
             break;
         }
@@ -273,13 +377,15 @@ fn demo(episodes: u64, first_seed: u64) -> Result<(), String> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Rollout { env: EnvArg::Gym(id), actions, imports, seed, .. } => {
-            gym_rollout(&id, imports, &actions, seed)
+        Command::Rollout { env: EnvArg::Gym(id), actions, imports, seed, model, .. } => {
+            gym_rollout(&id, imports, &actions, seed, model.as_deref())
         }
-        Command::Rollout { env: EnvArg::Native(env), start, actions, noise_scale, gain, delay, seed, .. } => {
+        Command::Rollout {
+            env: EnvArg::Native(env), start, actions, noise_scale, gain, delay, seed, model, ..
+        } => {
             let dynamics = Dynamics { noise_scale, actuator_gain: gain, action_delay: delay };
             match start {
-                Some(start) => rollout(env, start, &actions, dynamics, seed),
+                Some(start) => rollout(env, start, &actions, dynamics, seed, model.as_deref()),
                 None => Err(format!("--start X,Y is required for {env}")),
             }
         }
