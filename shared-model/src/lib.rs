@@ -55,9 +55,10 @@
 //!
 //! **Error bounds** (stated and checked by `tests/fidelity.rs` and [`tanh`]): the fixed-point
 //! `tanh` is within `6e-5` of `tanh` over all inputs. End to end on calibrated random networks
-//! (widths 32 to 512) the fixed-point Q value is within `1e-3` of the Q spread of the float value
-//! (measured `9.6e-5` to `4.6e-4`), the safety action within `3e-3 * max_action` (measured up to
-//! `1.6e-3`), and at least 99.9% of shield decisions agree with a threshold at the median Q.
+//! (widths 32 to 512, and Safety Gym's 72 and 88 observations through narrow inputs) the
+//! fixed-point Q value is within `1e-3` of the Q spread of the float value (measured `9.6e-5` to
+//! `4.6e-4`), the safety action within `3e-3 * max_action` (measured up to `1.6e-3`), and at least
+//! 99.9% of shield decisions agree with a threshold at the median Q.
 //! The limit is the `i16` hidden activations: `2^-15..2^-14` of each layer's largest value.
 //!
 //! ## Embed a model and decide

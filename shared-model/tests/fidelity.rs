@@ -4,7 +4,8 @@
 //!
 //! * per depth: a random Xavier network with `k` hidden layers of width 64 has
 //!   `max |y_fixed - y_float| <= 2e-4 * k * max |y_float|` over the test inputs;
-//! * end to end, for each shield shape: `max |Q_fixed - Q_float| <= 1e-3 * (spread of Q)`,
+//! * end to end, for each shield shape (Safety Gym's 72 and 88 observations, with narrow `i16`
+//!   inputs, among them): `max |Q_fixed - Q_float| <= 1e-3 * (spread of Q)`,
 //!   safety actions within `3e-3 * max_action`, and at least 99.9% of shield decisions agree
 //!   (the threshold is the median Q, the hardest place to put it).
 //!
@@ -60,24 +61,37 @@ fn evaluate<const W: usize>(critic_widths: &[usize], policy_widths: &[usize], se
     let mut rng = SplitMix64(seed);
     let critic = [random_mlp(critic_widths, &mut rng), random_mlp(critic_widths, &mut rng)];
     let policy = random_mlp(policy_widths, &mut rng);
-    let test = inputs(n, seed ^ 1);
-    let calib = inputs(400, seed ^ 2);
-    // First pass: find the median float Q, the threshold that makes decisions hardest.
     let probe = FloatNetworks { env: EnvId::Custom, spec: nav_like_spec(0.0), critic, policy };
+    let vectors = |points: Vec<([f32; 2], [f32; 2])>| -> Vec<(Vec<f32>, Vec<f32>)> {
+        points.iter().map(|(o, a)| (o.to_vec(), a.to_vec())).collect()
+    };
+    let networks_at = |threshold: f32| FloatNetworks { spec: nav_like_spec(threshold), ..probe.clone() };
+    measure::<W>(networks_at, &vectors(inputs(n, seed ^ 1)), &calibration(&inputs(400, seed ^ 2)))
+}
+
+/// The networks of `networks_at(T)` quantised with `T` at their median float Q on `test`, against
+/// their float selves on `test`.
+fn measure<const W: usize>(
+    networks_at: impl Fn(f32) -> FloatNetworks,
+    test: &[(Vec<f32>, Vec<f32>)],
+    calib: &[CalibrationPoint],
+) -> Report {
+    // First pass: find the median float Q, the threshold that makes decisions hardest.
+    let probe = networks_at(0.0);
     let views = probe.views();
     let float = views.shield::<W>().unwrap();
     let mut qs: Vec<f32> = test.iter().map(|(o, a)| float.q_value(o, a).unwrap()).collect();
     qs.sort_by(f32::total_cmp);
     let threshold = qs[qs.len() / 2];
     let spread = f64::from(qs[qs.len() - 1] - qs[0]);
-    let networks = FloatNetworks { spec: nav_like_spec(threshold), ..probe.clone() };
-    let bytes = quantize(&networks, &calibration(&calib), PROVENANCE, &QuantizeOptions::default()).unwrap();
+    let networks = networks_at(threshold);
+    let bytes = quantize(&networks, calib, PROVENANCE, &QuantizeOptions::default()).unwrap();
     let fixed = FixedShield::<W>::new(Model::parse(&bytes).unwrap()).unwrap();
     let views = networks.views();
     let float = views.shield::<W>().unwrap();
 
     let (mut q_max_err, mut action_max_err, mut agree) = (0f64, 0f64, 0usize);
-    for (o, a) in &test {
+    for (o, a) in test {
         let (df, dx) = (float.decide(o, a), fixed.decide(o, a));
         q_max_err = q_max_err.max(f64::from((df.q_value.unwrap() - dx.q_value.unwrap()).abs()));
         if df.source() == dx.source() {
@@ -85,9 +99,9 @@ fn evaluate<const W: usize>(critic_widths: &[usize], policy_widths: &[usize], se
         }
         // Compare the safety actions whatever the decision.
         let mean = float.policy_mean(o).unwrap();
-        let forced = fixed_safety_action(&fixed, o);
-        for (k, m) in mean.iter().take(2).enumerate() {
-            action_max_err = action_max_err.max(f64::from((m.tanh() - forced[k]).abs()));
+        let forced = fixed_safety_action(&fixed, o, a.len());
+        for (m, f) in mean.iter().zip(&forced) {
+            action_max_err = action_max_err.max(f64::from((m.tanh() - f).abs()));
         }
     }
     Report {
@@ -99,17 +113,16 @@ fn evaluate<const W: usize>(critic_widths: &[usize], policy_widths: &[usize], se
     }
 }
 
-/// The fixed shield's safety action at `o`, obtained by asking with a threshold that always fires:
-/// re-decide with the same model bytes is not possible, so use the rule's public effect instead:
-/// any decision whose source is Safety carries it; otherwise probe the policy through a
-/// "always fire" twin built from the same model body.
-fn fixed_safety_action<const W: usize>(fixed: &FixedShield<'_, W>, o: &[f32; 2]) -> [f32; 2] {
+/// The fixed shield's safety action at `o`: the same model with a threshold that always fires,
+/// under the paper's switch, which executes the safety action.
+fn fixed_safety_action<const W: usize>(fixed: &FixedShield<'_, W>, o: &[f32], act_dim: usize) -> Vec<f32> {
     let mut body = fixed.model().body().clone();
     body.spec.threshold = -1e30;
+    body.spec.rule = shared_model::ShieldRule::Switch;
     let always = FixedShield::<W>::new(Model::from_body(body).unwrap()).unwrap();
-    let d = always.decide(o, &[0.0, 0.0]);
+    let d = always.decide(o, &vec![0.0; act_dim]);
     assert_eq!(d.source(), Source::Safety);
-    [d.action.as_slice()[0], d.action.as_slice()[1]]
+    d.action.as_slice().to_vec()
 }
 
 #[test]
@@ -139,6 +152,26 @@ fn end_to_end_fidelity_for_each_shield_shape() {
     for (name, critic, policy) in shapes {
         let r = evaluate::<128>(&critic, &policy, 7, 4000);
         report_and_check(name, &r);
+    }
+}
+
+/// Shields of Safety Gym's observation sizes (72 and 88 values, narrow `i16` inputs), on
+/// Safety-Gym-like inputs (`shared_model::golden::gym_like_spec`).
+#[test]
+fn end_to_end_fidelity_for_wide_observations() {
+    use shared_model::golden::{gym_like_inputs, gym_like_spec, random_shield_networks};
+    for (obs_dim, hidden) in [(72, &[16, 16][..]), (88, &[16, 16][..]), (72, &[64, 64][..])] {
+        let seed = 11 + obs_dim as u64;
+        let spec = gym_like_spec(obs_dim, 0.0).unwrap();
+        let test: Vec<_> = gym_like_inputs(&spec, 3000, seed ^ 1).into_iter().take(3000).collect();
+        let calib: Vec<CalibrationPoint> = gym_like_inputs(&spec, 400, seed ^ 2)
+            .into_iter()
+            .take(400)
+            .map(|(obs, action)| CalibrationPoint { obs, action })
+            .collect();
+        let networks_at = |t: f32| random_shield_networks(gym_like_spec(obs_dim, t).unwrap(), hidden, seed);
+        let r = measure::<128>(networks_at, &test, &calib);
+        report_and_check(&format!("{obs_dim} observations, hidden {hidden:?}"), &r);
     }
 }
 

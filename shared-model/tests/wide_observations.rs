@@ -1,13 +1,11 @@
 //! Shields for wide observations (Safety Gym's 72 and 88 values), and the older files next to
 //! the format that stores only the declared dimensions.
 //!
-//! Tolerances as in `tests/fidelity.rs`: `max |Q_fixed - Q_float| <= 1e-3 * (spread of Q)`, safety
-//! actions within `3e-3 * max_action`, at least 99.9% of decisions agree at the median threshold.
-//! The narrow (`i16`) inputs resolve `2^-14` of each input's normalised range.
+//! How well they agree with their float networks is in `tests/fidelity.rs`.
 
 use shared_model::contract::{FORMAT_VERSION, HEADER_LEN};
 use shared_model::golden::{decision_vectors, gym_like_inputs, gym_like_spec, random_shield_networks};
-use shared_model::quantize::{CalibrationPoint, QuantizeOptions, quantize};
+use shared_model::quantize::{QuantizeOptions, quantize};
 use shared_model::{Error, FailReason, FixedShield, MAX_OBS_DIM, Model, Provenance, Source};
 
 const WIDTH: usize = 128;
@@ -57,87 +55,30 @@ fn older_files_decode_to_the_same_model_as_their_current_encoding() {
     }
 }
 
-struct Fidelity {
-    q_max_err: f64,
-    q_spread: f64,
-    action_max_err: f64,
-    agreement: f64,
-}
-
-fn fidelity(obs_dim: usize, hidden: &[usize], seed: u64) -> Fidelity {
-    let spec = gym_like_spec(obs_dim, 0.0).unwrap();
-    let test = gym_like_inputs(&spec, 3000, seed ^ 1);
-    let test: Vec<_> = test.into_iter().take(3000).collect();
-    let probe = random_shield_networks(gym_like_spec(obs_dim, 0.0).unwrap(), hidden, seed);
-    let views = probe.views();
-    let float = views.shield::<WIDTH>().unwrap();
-    let mut qs: Vec<f32> = test.iter().map(|(o, a)| float.q_value(o, a).unwrap()).collect();
-    qs.sort_by(f32::total_cmp);
-    let threshold = qs[qs.len() / 2];
-    let spread = f64::from(qs[qs.len() - 1] - qs[0]);
-    let networks = random_shield_networks(gym_like_spec(obs_dim, threshold).unwrap(), hidden, seed);
-    let calibration: Vec<CalibrationPoint> = gym_like_inputs(&spec, 400, seed ^ 2)
-        .into_iter()
-        .take(400)
-        .map(|(obs, action)| CalibrationPoint { obs, action })
-        .collect();
-    let bytes = quantize(&networks, &calibration, PROVENANCE, &QuantizeOptions::default()).unwrap();
-    let model = Model::parse(&bytes).unwrap();
-    assert!(model.body().critic_input.narrow && model.body().policy_input.narrow, "wide observations get i16 inputs");
-    assert_eq!(model.body().critic[0][0].weight_bytes, 2);
-    // Padded to the SMLAD kernel's blocks of four.
-    assert_eq!(usize::from(model.body().critic[0][0].in_dim), (obs_dim + 2).div_ceil(4) * 4);
-    let fixed = FixedShield::<WIDTH>::new(model).unwrap();
-    let views = networks.views();
-    let float = views.shield::<WIDTH>().unwrap();
-    let (mut q_max_err, mut action_max_err, mut agree) = (0f64, 0f64, 0usize);
-    for (o, a) in &test {
-        let (df, dx) = (float.decide(o, a), fixed.decide(o, a));
-        q_max_err = q_max_err.max(f64::from((df.q_value.unwrap() - dx.q_value.unwrap()).abs()));
-        if df.source() == dx.source() {
-            agree += 1;
-        }
-    }
-    for (o, _) in test.iter().take(500) {
-        let float_action: Vec<f32> = float.policy_mean(o).unwrap()[..2].iter().map(|m| m.tanh()).collect();
-        let fixed_action = fixed_safety_action(&bytes, o);
-        for (f, x) in float_action.iter().zip(&fixed_action) {
-            action_max_err = action_max_err.max(f64::from((f - x).abs()));
-        }
-    }
-    Fidelity { q_max_err, q_spread: spread, action_max_err, agreement: agree as f64 / test.len() as f64 }
-}
-
-/// The fixed-point safety action for `obs`: the same model with its threshold at the lowest Q, so
-/// that the shield always fires, under the paper's switch (which executes the safety action).
-fn fixed_safety_action(bytes: &[u8], obs: &[f32]) -> Vec<f32> {
-    let model = Model::parse(bytes).unwrap();
-    let mut body = model.body().clone();
-    body.spec.threshold = -1e30;
-    body.spec.rule = shared_model::ShieldRule::Switch;
-    let always = body.to_bytes().unwrap();
-    let shield = FixedShield::<WIDTH>::new(Model::parse(&always).unwrap()).unwrap();
-    let d = shield.decide(obs, &[0.0, 0.0]);
-    assert_eq!(d.source(), Source::Safety);
-    d.action.as_slice().to_vec()
-}
-
+/// Wide observations get narrow (`i16`) inputs, zero-padded to the `SMLAD` kernel's blocks of
+/// four, with `i16` first-layer weights; the policy's map is the critic's observation part.
+/// (Their agreement with the float networks is in `tests/fidelity.rs`.)
 #[test]
-fn wide_observation_shields_agree_with_their_float_networks() {
-    for (obs_dim, hidden) in [(72, &[24, 24][..]), (88, &[24, 24][..]), (72, &[64, 64][..])] {
-        let r = fidelity(obs_dim, hidden, 11 + obs_dim as u64);
-        println!(
-            "obs {obs_dim}, hidden {hidden:?}: Q error {:.2e} of spread {:.3} ({:.1e}), action error {:.2e}, \
-             decisions agree {:.2}%",
-            r.q_max_err,
-            r.q_spread,
-            r.q_max_err / r.q_spread,
-            r.action_max_err,
-            100.0 * r.agreement
-        );
-        assert!(r.q_max_err <= 1e-3 * r.q_spread, "obs {obs_dim}: Q error {} of spread {}", r.q_max_err, r.q_spread);
-        assert!(r.action_max_err <= 3e-3, "obs {obs_dim}: action error {}", r.action_max_err);
-        assert!(r.agreement >= 0.999, "obs {obs_dim}: {:.4} of decisions agree", r.agreement);
+fn wide_observations_get_narrow_padded_inputs() {
+    for obs_dim in [72, 88, 61] {
+        let networks = random_shield_networks(gym_like_spec(obs_dim, 0.0).unwrap(), &[16, 16], 5);
+        let bytes = quantize(&networks, &[], PROVENANCE, &QuantizeOptions::default()).unwrap();
+        let model = Model::parse(&bytes).unwrap();
+        let body = model.body();
+        assert!(body.critic_input.narrow && body.policy_input.narrow, "{obs_dim}: i16 inputs");
+        assert_eq!(usize::from(body.critic[0][0].in_dim), (obs_dim + 2).div_ceil(4) * 4);
+        assert_eq!(usize::from(body.policy[0].in_dim), obs_dim.div_ceil(4) * 4);
+        assert!(body.critic.iter().chain([&body.policy]).all(|net| net[0].weight_bytes == 2));
+        assert_eq!(body.policy_input.offset[..obs_dim], body.critic_input.offset[..obs_dim]);
+        // Padding that weighs something is refused.
+        let mut rows = body.critic[0][0].weights.to_vec();
+        let row = usize::from(body.critic[0][0].in_dim) * 2;
+        if row / 2 > obs_dim + 2 {
+            rows[row - 1] = 1;
+            let mut bad = body.clone();
+            bad.critic[0][0].weights = &rows;
+            assert_eq!(bad.to_bytes().unwrap_err(), Error::BadQuantisation, "{obs_dim}");
+        }
     }
 }
 
