@@ -24,8 +24,9 @@ pub(crate) struct Args {
     /// Hidden width of the compact critic heads.
     #[arg(long, default_value_t = 32)]
     compact_width: usize,
-    /// Hidden layers of each compact critic head (2 fits the 17,000-cycle decision budget on a
-    /// Cortex-M4; 3 is ~22,800 cycles).
+    /// Hidden layers of each compact critic head (2 x 32 fits the firmware's 34,000-cycle
+    /// decision budget on a Cortex-M4 with the default rule, at about 28,100 cycles; a third layer
+    /// adds 4,096 MACs to the worst decision).
     #[arg(long, default_value_t = 2)]
     compact_layers: usize,
     /// Hidden width of the compact safety policy (two hidden layers).

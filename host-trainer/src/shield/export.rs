@@ -67,9 +67,11 @@ pub struct ExportOptions {
     pub size: Size,
     /// Hidden width of the compact critic heads.
     pub compact_width: usize,
-    /// Hidden layers of each compact critic head. Two by default: a 2 x 32 head keeps a whole
-    /// Cortex-M4 decision under 17,000 cycles (3 x 32 needs about 22,800), at an agreement with the
-    /// paper-size float shield of 98.0-99.9% over the pipeline runs of docs/results.md.
+    /// Hidden layers of each compact critic head. Two by default: with 2 x 32 heads the worst
+    /// decision of the default rule takes about 28,100 Cortex-M4 cycles of the firmware's 34,000
+    /// (docs/firmware.md), and a third layer adds 4,096 MACs to it (both heads, both critic
+    /// evaluations), over [`Self::mac_budget`]; the agreement with the paper-size float shield is
+    /// 98.0-99.9% over the pipeline runs of docs/results.md.
     pub compact_layers: usize,
     /// Hidden width of the compact safety policy (two hidden layers).
     pub compact_policy_width: usize,
