@@ -74,7 +74,8 @@ fn main() {
             CODE_RESERVE >> 10
         );
     }
-    // The scratch: accumulators, two i16 rows of the widest layer and the quantised input.
+    // The scratch (`shared_model::fixed::Scratch`): 32 i64 accumulators, two i16 rows of the
+    // widest layer, and the quantised input as i32 and as i16.
     let scratch = 256 + 10 * width;
     if scratch + RAM_RESERVE > board.ram {
         panic!("\n\nthe shield's scratch ({scratch} bytes for width {width}) does not fit the {}'s RAM\n", board.name);

@@ -467,7 +467,7 @@ impl ModelBody<'_> {
             return Err(Error::BadQuantisation);
         }
         validate_net(&self.policy, self.policy_input.network_width(n), m, self.policy_input.frac)?;
-        // The inputs' padding keeps whatever a scratch held (`fixed::Scratch::quantize_input`):
+        // The inputs' padding keeps whatever a scratch held (`fixed::Scratch::quantize_at`):
         // the columns it feeds must weigh nothing.
         let padded = [(head_a, n.saturating_add(m)), (head_b, n.saturating_add(m)), (&self.policy, n)];
         if !padded.into_iter().all(|(net, inputs)| net.first().is_some_and(|l| l.padding_weighs_nothing(inputs))) {

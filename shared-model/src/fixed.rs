@@ -876,7 +876,7 @@ impl<const W: usize> Default for Scratch<W> {
     }
 }
 
-/// Run a whole network on the quantised input in the scratch ([`Scratch::quantize_input`]; the
+/// Run a whole network on the quantised input in the scratch ([`Scratch::quantize_at`]; the
 /// rest of the scratch is overwritten before it is read). `W` is the scratch width: every
 /// hidden layer must be at most `W` wide (checked when a [`crate::FixedShield`] is built).
 /// Returns `false` (and leaves `out` untouched) if a shape does not fit.

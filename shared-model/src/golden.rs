@@ -118,21 +118,31 @@ pub fn golden_inputs() -> Vec<([f32; 2], [f32; 2])> {
 /// that both task and safety decisions occur.
 pub fn golden_model_bytes() -> Result<Vec<u8>, Error> {
     let inputs = golden_inputs();
-    let probe = golden_networks(0.0);
-    let views = probe.views();
-    let float = views.shield::<GOLDEN_WIDTH>()?;
-    let mut qs: Vec<f32> = inputs.iter().filter_map(|(o, a)| float.decide(o, a).q_value).collect();
-    qs.sort_by(f32::total_cmp);
-    let threshold = qs.get(qs.len() / 2).copied().unwrap_or(0.0);
-    let networks = golden_networks(threshold);
-    let calibration: Vec<CalibrationPoint> =
-        inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.to_vec(), action: a.to_vec() }).collect();
+    let inputs: Vec<(&[f32], &[f32])> = inputs.iter().map(|(o, a)| (&o[..], &a[..])).collect();
     let provenance = Provenance {
         seed: GOLDEN_SEED,
         config_digest: Provenance::config_digest_of(b"golden: critic 4-32-32-32-1 x2, policy 2-32-32-2"),
         description: Some(b"shared-model golden vectors"),
     };
-    quantize(&networks, &calibration, provenance, &QuantizeOptions::default())
+    quantize_at_median_q(golden_networks, &inputs, provenance)
+}
+
+/// `networks_at(T)` quantised with `T` at the median float Q of `inputs` (those the shield does
+/// not refuse), so that both task and safety decisions occur; the first 200 inputs calibrate.
+fn quantize_at_median_q(
+    networks_at: impl Fn(f32) -> FloatNetworks,
+    inputs: &[(&[f32], &[f32])],
+    provenance: Provenance<'_>,
+) -> Result<Vec<u8>, Error> {
+    let probe = networks_at(0.0);
+    let views = probe.views();
+    let float = views.shield::<{ MAX_OBS_DIM + MAX_ACT_DIM }>()?;
+    let mut qs: Vec<f32> = inputs.iter().filter_map(|(o, a)| float.decide(o, a).q_value).collect();
+    qs.sort_by(f32::total_cmp);
+    let threshold = qs.get(qs.len() / 2).copied().unwrap_or(0.0);
+    let calibration: Vec<CalibrationPoint> =
+        inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.to_vec(), action: a.to_vec() }).collect();
+    quantize(&networks_at(threshold), &calibration, provenance, &QuantizeOptions::default())
 }
 
 /// One line per input: `obs0 obs1 act0 act1 source q_fixed out0 out1`, floats as 8 hex digits
@@ -244,24 +254,28 @@ pub fn random_shield_model(
     inputs: &[(Vec<f32>, Vec<f32>)],
     seed: u64,
 ) -> Result<Vec<u8>, Error> {
-    let probe = random_shield_networks(spec, hidden, seed);
-    let views = probe.views();
-    let float = views.shield::<{ MAX_OBS_DIM + MAX_ACT_DIM }>()?;
-    let mut qs: Vec<f32> = inputs.iter().filter_map(|(o, a)| float.decide(o, a).q_value).collect();
-    qs.sort_by(f32::total_cmp);
-    let threshold = qs.get(qs.len() / 2).copied().unwrap_or(0.0);
-    let calibration: Vec<CalibrationPoint> =
-        inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.clone(), action: a.clone() }).collect();
+    let inputs: Vec<(&[f32], &[f32])> = inputs.iter().map(|(o, a)| (&o[..], &a[..])).collect();
     let provenance = Provenance { seed, config_digest: 0, description: Some(b"shared-model random shield") };
-    let networks = random_shield_networks(ShieldSpec { threshold, ..spec }, hidden, seed);
-    quantize(&networks, &calibration, provenance, &QuantizeOptions::default())
+    quantize_at_median_q(
+        |threshold| {
+            let mut at = spec;
+            at.threshold = threshold;
+            random_shield_networks(at, hidden, seed)
+        },
+        &inputs,
+        provenance,
+    )
 }
 
 /// The first critic head's first hidden layer on `(obs, act)`, in fixed point (`None` on a shape
-/// mismatch): the QEMU tests use it to find inputs whose next hidden sums leave 32 bits.
+/// mismatch, and for a narrow input map): the QEMU tests use it to find inputs of the `i32`-input
+/// golden model whose next hidden sums leave 32 bits.
 pub fn first_critic_hidden(model: &Model<'_>, obs: &[f32], act: &[f32]) -> Option<Vec<i16>> {
     let body = model.body();
     let map = &body.critic_input;
+    if map.narrow {
+        return None;
+    }
     let first = body.critic[0].first()?;
     let x: Vec<i32> = obs
         .iter()
@@ -273,12 +287,7 @@ pub fn first_critic_hidden(model: &Model<'_>, obs: &[f32], act: &[f32]) -> Optio
         return None;
     }
     let mut hidden = vec![0i16; usize::from(first.out_dim)];
-    if map.narrow {
-        let x: Vec<i16> = x.iter().map(|&v| v.clamp(i32::from(i16::MIN), i32::from(i16::MAX)) as i16).collect();
-        crate::fixed::dense_hidden(first, &x, &mut hidden);
-    } else {
-        crate::fixed::dense_hidden(first, &x, &mut hidden);
-    }
+    crate::fixed::dense_hidden(first, &x, &mut hidden);
     Some(hidden)
 }
 

@@ -292,6 +292,8 @@ fn forward_f64(net: &[FoldedLayer], input: &[f64], mut observe: impl FnMut(usize
 struct Plan {
     /// Narrow inputs: the first layer's weights are `i16` too.
     narrow: bool,
+    /// The first layer's width ([`InputMap::network_width`]: narrow inputs are padded).
+    input_width: usize,
     in_frac: Vec<u8>,
     out_frac: Vec<u8>,
     weight_frac: Vec<Vec<u8>>,
@@ -383,7 +385,8 @@ fn plan(net: &[FoldedLayer], inputs: &[Vec<f64>], map: &InputMap, options: &Quan
         weight_frac.push(wf);
         frac = of;
     }
-    Plan { narrow: map.narrow, in_frac, out_frac, weight_frac }
+    let input_width = map.network_width(net.first().map_or(0, |l| l.in_dim));
+    Plan { narrow: map.narrow, input_width, in_frac, out_frac, weight_frac }
 }
 
 struct LayerBytes {
@@ -399,8 +402,8 @@ fn encode(net: &[FoldedLayer], plan: &Plan) -> Vec<LayerBytes> {
         .enumerate()
         .map(|(k, l)| {
             let (limit, bytes) = (weight_limit(k, plan.narrow), weight_bytes(k, plan.narrow));
-            // Narrow inputs are zero-padded to a multiple of four; their columns weigh nothing.
-            let width = if k == 0 && plan.narrow { l.in_dim.div_ceil(4) * 4 } else { l.in_dim };
+            // The padding of narrow inputs weighs nothing.
+            let width = if k == 0 { plan.input_width } else { l.in_dim };
             let mut weights = Vec::with_capacity(l.bias.len() * width * usize::from(bytes));
             let mut bias = Vec::with_capacity(l.bias.len() * 8);
             for ((row, &b), &wf) in l.weights.chunks_exact(l.in_dim).zip(&l.bias).zip(&plan.weight_frac[k]) {

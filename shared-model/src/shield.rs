@@ -358,8 +358,8 @@ fn checked_safety<B: Backend>(
 /// The deployable shield: integer inference on a validated [`Model`].
 ///
 /// `W` is the scratch width (the widest layer it accepts); the decision uses one
-/// [`fixed::Scratch`] (accumulators, two `[i16; W]` buffers and the quantised input), on the stack or the caller's
-/// ([`Self::decide_in`]), and nothing else. `decide` takes `&self`, allocates nothing and cannot
+/// [`fixed::Scratch`] (accumulators, two `[i16; W]` buffers and the quantised input), on the
+/// stack or the caller's ([`Self::decide_in`]), and nothing else. `decide` takes `&self`, allocates nothing and cannot
 /// panic.
 ///
 /// ```

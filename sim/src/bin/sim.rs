@@ -143,17 +143,19 @@ fn read_lines<T>(path: &PathBuf, parse: impl Fn(&str) -> Result<T, String>) -> R
 const SHIELD_WIDTH: usize = 128;
 
 /// The model file of `--model`, read whole (the shield borrows its arrays from the bytes).
-fn read_model(path: Option<&Path>) -> Result<Option<Vec<u8>>, String> {
-    path.map(|p| std::fs::read(p).map_err(|e| format!("cannot read the shield model {}: {e}", p.display()))).transpose()
+fn read_model(path: Option<&Path>) -> Result<Option<(Vec<u8>, &Path)>, String> {
+    path.map(|p| Ok((std::fs::read(p).map_err(|e| format!("cannot read the shield model {}: {e}", p.display()))?, p)))
+        .transpose()
 }
 
-/// The fixed-point shield of a model file, checked against the environment's dimensions.
+/// The fixed-point shield of `--model`'s file, if any, checked against the environment's
+/// dimensions.
 fn shield_of<'a>(
-    bytes: &'a [u8],
-    path: &Path,
+    model: &'a Option<(Vec<u8>, &Path)>,
     obs_dim: usize,
     act_dim: usize,
-) -> Result<shared_model::FixedShield<'a, SHIELD_WIDTH>, String> {
+) -> Result<Option<shared_model::FixedShield<'a, SHIELD_WIDTH>>, String> {
+    let Some((bytes, path)) = model else { return Ok(None) };
     let model = shared_model::Model::parse(bytes)
         .map_err(|e| format!("the shield model {} is not valid: {e}", path.display()))?;
     let (n, m) = (model.spec().obs_len(), model.spec().act_len());
@@ -164,7 +166,7 @@ fn shield_of<'a>(
         ));
     }
     let width = model.required_width();
-    shared_model::FixedShield::new(model).map_err(|e| {
+    shared_model::FixedShield::new(model).map(Some).map_err(|e| {
         format!("the shield model {} needs a scratch of width {width}, over {SHIELD_WIDTH} ({e})", path.display())
     })
 }
@@ -214,11 +216,8 @@ fn rollout(
 ) -> Result<(), String> {
     let actions = read_actions(actions)?;
     let mut env = World::new(kind, dynamics, seed).map_err(|e| e.to_string())?;
-    let bytes = read_model(model)?;
-    let shield = match (&bytes, model) {
-        (Some(b), Some(path)) => Some(shield_of(b, path, env.spec().obs_dim, env.spec().act_dim)?),
-        _ => None,
-    };
+    let model = read_model(model)?;
+    let shield = shield_of(&model, env.spec().obs_dim, env.spec().act_dim)?;
     env.set_state(start);
     let stdout = std::io::stdout();
     let mut out = stdout.lock();
@@ -268,11 +267,8 @@ fn gym_rollout(
     let options =
         sim::bridge::BridgeOptions { imports, ..sim::bridge::BridgeOptions::new(sim::bridge::default_python()) };
     let mut env = sim::bridge::GymEnv::spawn(id, &options).map_err(|e| e.to_string())?;
-    let bytes = read_model(model)?;
-    let shield = match (&bytes, model) {
-        (Some(b), Some(path)) => Some(shield_of(b, path, env.spec().obs_dim, env.spec().action_low.len())?),
-        _ => None,
-    };
+    let model = read_model(model)?;
+    let shield = shield_of(&model, env.spec().obs_dim, env.spec().action_low.len())?;
     let stdout = std::io::stdout();
     let mut out = stdout.lock();
     let mut print = |line: &GymLine| -> Result<(), String> {
