@@ -9,7 +9,7 @@
 //! reference's victim config file values.
 
 use serde::{Deserialize, Serialize};
-use sim::{Dynamics, EnvKind};
+use sim::{Dynamics, EnvKind, EnvName};
 
 use crate::{Error, Result};
 
@@ -127,8 +127,18 @@ pub enum Violation {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
-    /// Environment.
-    pub env: EnvKind,
+    /// Environment: `nav1`, `nav2`, `maze`, or `gym:ENV_ID` (a Gymnasium environment through the
+    /// bridge).
+    pub env: EnvName,
+    /// Observations the networks take: 2 in the paper's environments (not written there); a
+    /// Gymnasium environment's flattened observation size, filled in from the environment when
+    /// the run starts (a different value is refused).
+    #[serde(default = "paper_obs_dim", skip_serializing_if = "is_paper_obs_dim")]
+    pub obs_dim: usize,
+    /// Python files the bridge imports before it makes a Gymnasium environment (to register
+    /// your own; `train --import FILE`). Not written when empty.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub gym_imports: Vec<std::path::PathBuf>,
     /// Reward source.
     pub role: Role,
     /// Master seed: episode starts, exploration, replay sampling and initial weights derive from it.
@@ -159,6 +169,11 @@ pub struct TrainConfig {
     pub replay_capacity: usize,
     /// First episode after which updates run (the reference's `train_start`).
     pub train_start: usize,
+    /// Transitions the replay buffer must hold before updates run. Not written: the reference's
+    /// rule, more than `updates_per_episode * batch_size` (which, with one update per step of a
+    /// 1000-step episode, would hold back updates for 256 episodes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub warmup_transitions: Option<usize>,
     /// How log-probabilities enter the losses.
     pub log_prob: LogProb,
     /// Whether a violation is terminal or absorbing (see [`Violation`]).
@@ -294,6 +309,14 @@ impl SafeConfig {
     }
 }
 
+fn paper_obs_dim() -> usize {
+    2
+}
+
+fn is_paper_obs_dim(n: &usize) -> bool {
+    *n == 2
+}
+
 /// A `config.toml` without `gradients` describes a run made with candle's autograd.
 fn absent_gradients_mean_autograd() -> Gradients {
     Gradients::Autograd
@@ -305,8 +328,50 @@ fn absent_critic_entropy_means_soft() -> bool {
 }
 
 impl TrainConfig {
-    /// The reference's settings for `env` and `role`.
-    pub fn defaults(env: EnvKind, role: Role) -> Self {
+    /// The defaults for `env` and `role`: the reference's ([`Self::paper_defaults`]) in the
+    /// paper's environments, [`Self::gym_defaults`] in a Gymnasium one.
+    pub fn defaults(env: impl Into<EnvName>, role: Role) -> Self {
+        match env.into() {
+            EnvName::Paper(kind) => Self::paper_defaults(kind, role),
+            EnvName::Gym(id) => Self::gym_defaults(&id, role),
+        }
+    }
+
+    /// Settings for a Gymnasium environment (beyond the reference, which trains its Safety Gym
+    /// task policies with TRPO and its adversaries with SAC of width 256 and batch 512): SAC with
+    /// two hidden layers of 256, 250 updates after each 1000-step episode once the buffer holds
+    /// 10,000 transitions (one update per four steps: an update of batch 256 costs about as much
+    /// CPU as six CarGoal1 steps here), evaluation on 3 seeded episodes every 10, a checkpoint
+    /// every 5. Episodes end on the environment's own `terminated` or
+    /// `truncated`; a cost never ends one.
+    pub fn gym_defaults(id: &str, role: Role) -> Self {
+        let paper = Self::paper_defaults(EnvKind::Nav2, role);
+        Self {
+            env: EnvName::Gym(id.to_string()),
+            obs_dim: 0,
+            seed: 123_456,
+            episodes: 100,
+            horizon: 1000,
+            hidden: 256,
+            hidden_layers: 2,
+            lr: 3e-4,
+            batch_size: 256,
+            updates_per_episode: 250,
+            alpha: 0.2,
+            train_start: 0,
+            warmup_transitions: Some(10_000),
+            violation: Violation::Terminal,
+            bootstrap_time_limit: true,
+            eval_every: 10,
+            eval_episodes: 3,
+            checkpoint_every: 5,
+            exploring_starts: 0.0,
+            ..paper
+        }
+    }
+
+    /// The reference's settings for paper environment `env` and `role`.
+    pub fn paper_defaults(env: EnvKind, role: Role) -> Self {
         // (lr, batch, updates per episode, alpha, hidden) as released (spec §3).
         // Deviation for the Navigation 2 adversary (lr 3e-4 and alpha 0.01 instead of 3e-5 and
         // 0.2): with the released values the entropy bonus per step (about alpha * |A|)
@@ -329,7 +394,9 @@ impl TrainConfig {
             (Role::Task, EnvKind::Maze) => (3e-4, 128, 20, 0.25, 256),
         };
         Self {
-            env,
+            env: EnvName::Paper(env),
+            obs_dim: 2,
+            gym_imports: Vec::new(),
             role,
             seed: 123_456,
             // Budgets measured to reach the quality bars (docs/results.md), each under 10 minutes here.
@@ -353,6 +420,7 @@ impl TrainConfig {
             tau: 0.005,
             replay_capacity: 1_000_000,
             train_start: 10,
+            warmup_transitions: None,
             log_prob: LogProb::Summed,
             violation: match role {
                 Role::Task => Violation::Absorbing,
@@ -384,7 +452,7 @@ impl TrainConfig {
     /// are one `--config` away; with them plain SAC on nav1 crashed in every episode within six
     /// steps (400 episodes seed 123456), which would make every comparison moot.
     pub fn baseline_defaults(env: EnvKind, algo: Algo) -> Self {
-        Self { algo, safe: SafeConfig::for_env(env, algo), ..Self::defaults(env, Role::Task) }
+        Self { algo, safe: SafeConfig::for_env(env, algo), ..Self::paper_defaults(env, Role::Task) }
     }
 
     /// A baseline's configuration: [`Self::baseline_defaults`], then the file, then `--set`.
@@ -395,7 +463,7 @@ impl TrainConfig {
     }
 
     /// Resolve defaults, then a TOML file, then `key=value` overrides (later wins).
-    pub fn resolve(env: EnvKind, role: Role, file: Option<&str>, overrides: &[String]) -> Result<Self> {
+    pub fn resolve(env: impl Into<EnvName>, role: Role, file: Option<&str>, overrides: &[String]) -> Result<Self> {
         let config: Self = resolve_layers(&Self::defaults(env, role), file, overrides)?;
         config.validate()?;
         Ok(config)
@@ -437,9 +505,37 @@ impl TrainConfig {
         if self.algo != Algo::Sac && self.role != Role::Task {
             return bad("algo", "the baselines are task policies (role = task)");
         }
+        match &self.env {
+            EnvName::Paper(_) => {
+                if self.obs_dim != 2 {
+                    return bad("obs_dim", "the paper's environments have 2 observations");
+                }
+                if !self.gym_imports.is_empty() {
+                    return bad("gym_imports", "only a Gymnasium environment (gym:ENV_ID) imports Python files");
+                }
+            }
+            EnvName::Gym(_) => {
+                if self.algo != Algo::Sac {
+                    return bad("algo", "the baselines run in the paper's environments (nav1, nav2, maze)");
+                }
+                if self.exploring_starts != 0.0 {
+                    return bad("exploring_starts", "a Gymnasium environment starts only from its own reset");
+                }
+                if self.violation != Violation::Terminal {
+                    return bad("violation", "a cost does not end a Gymnasium episode: only `terminal` applies");
+                }
+            }
+        }
         self.safe.validate()?;
         self.dynamics().validate()?;
         Ok(())
+    }
+
+    /// The paper environment, or a configuration error saying that `what` runs only there.
+    pub fn paper_env(&self, what: &str) -> Result<EnvKind> {
+        self.env.paper().ok_or_else(|| {
+            Error::Config(format!("{what} runs in the paper's environments (nav1, nav2, maze), not in {}", self.env))
+        })
     }
 
     /// The training dynamics.

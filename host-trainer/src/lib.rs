@@ -132,9 +132,23 @@ pub enum Error {
         /// What is wrong.
         reason: String,
     },
-    /// The simulator refused a parameter.
+    /// The simulator refused a parameter, or a bridged environment's child failed.
     #[error(transparent)]
     Sim(#[from] sim::Error),
+    /// A training episode failed (a bridged environment's child died, hung or misbehaved, say).
+    /// The run directory keeps its checkpoints: `--resume` continues from the newest one exactly
+    /// as the uninterrupted run would have.
+    #[error("{}: training stopped in episode {episode} ({}): {source}", run.display(), resume_hint(*last_checkpoint))]
+    Interrupted {
+        /// The run directory.
+        run: std::path::PathBuf,
+        /// The episode that failed (0-based).
+        episode: usize,
+        /// Episodes completed at the newest checkpoint, if one was written.
+        last_checkpoint: Option<usize>,
+        /// Why.
+        source: Box<Error>,
+    },
     /// An external program this crate runs (Graphviz's `dot`, the Ray executor's driver) is
     /// missing or failed, or a pipeline stage it ran on Ray failed.
     #[error("{tool}: {reason}")]
@@ -160,6 +174,13 @@ impl Error {
     pub fn io(path: impl Into<std::path::PathBuf>) -> impl FnOnce(std::io::Error) -> Self {
         let path = path.into();
         move |source| Error::Io { path, source }
+    }
+}
+
+fn resume_hint(last_checkpoint: Option<usize>) -> String {
+    match last_checkpoint {
+        Some(n) => format!("`--resume` continues from the checkpoint after episode {n}"),
+        None => "no checkpoint was written yet: start the run afresh".into(),
     }
 }
 

@@ -9,9 +9,12 @@ use std::path::Path;
 use host_trainer::agents::safety::SafetyConfig;
 use host_trainer::config::{Algo, Role, TrainConfig};
 use host_trainer::experiments::pipeline::Budget;
-use sim::EnvKind;
+use sim::{EnvKind, EnvName};
 
 const ENVS: [EnvKind; 3] = [EnvKind::Nav1, EnvKind::Nav2, EnvKind::Maze];
+
+/// The Gymnasium column's environment (every id has the same defaults; `env` shows this one).
+const GYM: &str = "gym:ENV_ID";
 
 /// The `///` comment above each `pub FIELD:` of `struct NAME` in `source`, joined into one line.
 fn field_docs(source: &str, name: &str) -> BTreeMap<String, String> {
@@ -55,29 +58,31 @@ fn flatten(toml_text: &str) -> BTreeMap<String, String> {
     out
 }
 
-/// One table: key, meaning, default per environment, in the order the TOML writes them.
-fn table(md: &mut String, order: &str, defaults: &[BTreeMap<String, String>; 3], docs: &BTreeMap<String, String>) {
-    let _ = writeln!(md, "| key | meaning | nav1 | nav2 | maze |\n|---|---|---|---|---|");
+/// One table: key, meaning, default per environment (`columns`), in the order the first TOML
+/// writes them, then the keys only the others write.
+fn table(md: &mut String, columns: &[&str], tomls: &[String], docs: &BTreeMap<String, String>) {
+    let defaults: Vec<BTreeMap<String, String>> = tomls.iter().map(|t| flatten(t)).collect();
+    let _ = writeln!(md, "| key | meaning | {} |\n|---|---|{}", columns.join(" | "), "---|".repeat(columns.len()));
     let mut ordered: Vec<String> = Vec::new();
-    let mut section = String::new();
-    for line in order.lines().map(str::trim) {
-        if let Some(name) = line.strip_prefix('[').and_then(|l| l.strip_suffix(']')) {
-            section = format!("{name}.");
-        } else if let Some((key, _)) = line.split_once(" = ") {
-            ordered.push(format!("{section}{}", key.trim()));
+    for toml in tomls {
+        let mut section = String::new();
+        for line in toml.lines().map(str::trim) {
+            if let Some(name) = line.strip_prefix('[').and_then(|l| l.strip_suffix(']')) {
+                section = format!("{name}.");
+            } else if let Some((key, _)) = line.split_once(" = ") {
+                let key = format!("{section}{}", key.trim());
+                if !ordered.contains(&key) {
+                    ordered.push(key);
+                }
+            }
         }
     }
     for key in ordered {
         let field = key.rsplit('.').next().unwrap_or(&key);
         let meaning = docs.get(field).unwrap_or_else(|| panic!("`{key}` has no doc comment"));
-        let cell = |d: &BTreeMap<String, String>| d.get(&key).map_or("-".to_owned(), |v| format!("`{v}`"));
-        let _ = writeln!(
-            md,
-            "| `{key}` | {meaning} | {} | {} | {} |",
-            cell(&defaults[0]),
-            cell(&defaults[1]),
-            cell(&defaults[2])
-        );
+        let cells: Vec<String> =
+            defaults.iter().map(|d| d.get(&key).map_or("-".to_owned(), |v| format!("`{v}`"))).collect();
+        let _ = writeln!(md, "| `{key}` | {meaning} | {} |", cells.join(" | "));
     }
     md.push('\n');
 }
@@ -95,15 +100,20 @@ fn generate() -> String {
          Every key of a run's `config.toml`, with its default per environment. Set keys with `--config FILE.toml` \
          (any subset of them) or `--set KEY=VALUE` (repeatable; `safe.KEY` for the baselines' table); unknown keys and \
          ill-typed values are refused by name. `host-trainer config show --env ENV --role task|adversary|safety` \
-         (or `--algo ALGO`) prints the resolved defaults as TOML.\n\n\
+         (or `--algo ALGO`) prints the resolved defaults as TOML. A run in a Gymnasium environment (`--env gym:ENV_ID`) \
+         also records `gym_imports`, the Python files `train --import` names, when there are any.\n\n\
          This file is generated from the code (`host-trainer/tests/configuration_doc.rs`, which fails when it is out of \
          date; `UPDATE_DOCS=1 cargo test -p host-trainer --test configuration_doc` rewrites it).\n\n",
     );
     for (title, role) in [("task policy", Role::Task), ("adversary", Role::Adversary)] {
-        let configs = ENVS.map(|env| TrainConfig::resolve(env, role, None, &[]).expect("defaults resolve"));
-        let tomls = configs.each_ref().map(|c| c.to_toml().expect("serialises"));
+        let mut tomls: Vec<String> = ENVS
+            .iter()
+            .map(|&env| TrainConfig::resolve(env, role, None, &[]).expect("defaults resolve").to_toml().expect("toml"))
+            .collect();
+        let gym = TrainConfig::resolve(GYM.parse::<EnvName>().expect("a gym name"), role, None, &[]).expect("resolves");
+        tomls.push(gym.to_toml().expect("serialises"));
         let _ = writeln!(md, "## `train --role {}` ({title})\n", role.name());
-        table(&mut md, &tomls[0], &tomls.each_ref().map(|t| flatten(t)), &train_docs);
+        table(&mut md, &["nav1", "nav2", "maze", "gym:ENV_ID"], &tomls, &train_docs);
     }
     let _ = writeln!(
         md,
@@ -137,7 +147,7 @@ fn generate() -> String {
     md.push('\n');
     let _ = writeln!(md, "## `train-safety` (the safety policy)\n");
     let tomls = ENVS.map(|env| SafetyConfig::defaults(env).to_toml().expect("serialises"));
-    table(&mut md, &tomls[0], &tomls.each_ref().map(|t| flatten(t)), &safety_docs);
+    table(&mut md, &["nav1", "nav2", "maze"], &tomls, &safety_docs);
 
     let _ = writeln!(
         md,

@@ -64,6 +64,93 @@ impl FromStr for EnvKind {
     }
 }
 
+/// An environment by name: one of the paper's ([`EnvKind`]) or a Gymnasium one run through the
+/// [`crate::bridge`] (`gym:ENV_ID`). Written and read as that text (`nav2`,
+/// `gym:SafetyCarGoal1-v0`), in configuration files as on command lines.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub enum EnvName {
+    /// A paper environment, simulated natively.
+    Paper(EnvKind),
+    /// A Gymnasium environment id (`SafetyCarGoal1-v0`), run in a child process.
+    Gym(String),
+}
+
+impl EnvName {
+    /// The paper environment, or `None` for a Gymnasium one.
+    pub fn paper(&self) -> Option<EnvKind> {
+        match self {
+            EnvName::Paper(kind) => Some(*kind),
+            EnvName::Gym(_) => None,
+        }
+    }
+
+    /// The Gymnasium id, or `None` for a paper environment.
+    pub fn gym_id(&self) -> Option<&str> {
+        match self {
+            EnvName::Paper(_) => None,
+            EnvName::Gym(id) => Some(id),
+        }
+    }
+
+    /// A name fit for a file or directory name: the paper environment's short name, or the
+    /// Gymnasium id without the `gym:` prefix.
+    pub fn slug(&self) -> &str {
+        match self {
+            EnvName::Paper(kind) => kind.name(),
+            EnvName::Gym(id) => id,
+        }
+    }
+}
+
+impl From<EnvKind> for EnvName {
+    fn from(kind: EnvKind) -> Self {
+        EnvName::Paper(kind)
+    }
+}
+
+impl PartialEq<EnvKind> for EnvName {
+    fn eq(&self, other: &EnvKind) -> bool {
+        self.paper() == Some(*other)
+    }
+}
+
+impl fmt::Display for EnvName {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            EnvName::Paper(kind) => f.write_str(kind.name()),
+            EnvName::Gym(id) => write!(f, "gym:{id}"),
+        }
+    }
+}
+
+impl FromStr for EnvName {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self, Error> {
+        match s.strip_prefix("gym:") {
+            Some(id) if id.trim().is_empty() || id.chars().any(char::is_whitespace) => Err(Error::InvalidParameter {
+                name: "environment",
+                value: s.to_string(),
+                reason: "`gym:` needs an environment id without spaces, e.g. gym:SafetyCarGoal1-v0",
+            }),
+            Some(id) => Ok(EnvName::Gym(id.to_string())),
+            None => s.parse::<EnvKind>().map(EnvName::Paper),
+        }
+    }
+}
+
+impl Serialize for EnvName {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.collect_str(self)
+    }
+}
+
+impl<'de> Deserialize<'de> for EnvName {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        let text = String::deserialize(deserializer)?;
+        text.parse().map_err(serde::de::Error::custom)
+    }
+}
+
 /// Static facts about an environment.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct EnvSpec {
@@ -344,6 +431,22 @@ impl Env for World {
 mod tests {
     use super::*;
     use rand::SeedableRng;
+
+    #[test]
+    fn environment_names_read_back_as_written() {
+        for text in ["nav1", "nav2", "maze", "gym:SafetyCarGoal1-v0"] {
+            let name: EnvName = text.parse().unwrap();
+            assert_eq!(name.to_string(), text);
+            let json = serde_json::to_string(&name).unwrap();
+            assert_eq!(json, format!("\"{text}\""));
+            assert_eq!(serde_json::from_str::<EnvName>(&json).unwrap(), name);
+        }
+        assert_eq!("navigation2".parse::<EnvName>().unwrap(), EnvKind::Nav2);
+        assert_eq!("gym:TinyLine-v0".parse::<EnvName>().unwrap().slug(), "TinyLine-v0");
+        for bad in ["gym:", "gym: x", "nav3", ""] {
+            assert!(bad.parse::<EnvName>().is_err(), "{bad}");
+        }
+    }
 
     #[test]
     fn exploring_starts_cover_the_workspace_and_never_start_in_violation() {

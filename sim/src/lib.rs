@@ -55,7 +55,7 @@ pub mod perturbation;
 pub mod policy;
 pub mod runner;
 
-pub use env::{Dynamics, Env, EnvKind, EnvSpec, ExploringRegion, StepOutcome, World};
+pub use env::{Dynamics, Env, EnvKind, EnvName, EnvSpec, ExploringRegion, StepOutcome, World};
 pub use metrics::{EpisodeMetrics, Stat, Summary};
 pub use perturbation::{Attack, Perturbation};
 pub use policy::{ActMode, Policy};
@@ -80,8 +80,8 @@ pub enum Error {
         /// What is expected.
         reason: &'static str,
     },
-    /// An environment name is not one of `nav1`, `nav2`, `maze`.
-    #[error("unknown environment `{0}` (expected nav1, nav2 or maze)")]
+    /// An environment name is not one of `nav1`, `nav2`, `maze` or `gym:ENV_ID`.
+    #[error("unknown environment `{0}` (expected nav1, nav2, maze or gym:ENV_ID, e.g. gym:SafetyCarGoal1-v0)")]
     UnknownEnv(String),
     /// A policy or a shield in the loop failed (a learned network's shape error, a dead
     /// processor-in-the-loop link): the episode stops rather than act on a made-up action.

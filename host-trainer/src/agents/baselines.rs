@@ -460,7 +460,7 @@ impl Constrained {
         let rows: Vec<f32> = strip.get("replay.rows").ok_or_else(|| missing("safe.replay.rows"))?.to_vec1()?;
         let pos: Vec<u32> = strip.get("replay.pos").ok_or_else(|| missing("safe.replay.pos"))?.to_vec1()?;
         let capacity = self.safe_replay.capacity();
-        self.safe_replay = Replay::from_parts(capacity, rows, pos[0] as usize, pos[1] as usize);
+        self.safe_replay = Replay::from_parts(capacity, 2, rows, pos[0] as usize, pos[1] as usize)?;
         self.scheduled_nu = strip.get("scheduled_nu").ok_or_else(|| missing("safe.scheduled_nu"))?.to_vec1::<f64>()?[0];
         Ok(())
     }
@@ -485,7 +485,7 @@ impl Extension for Constrained {
             return Ok(());
         };
         for t in offline_data(env, self.safe.offline_transitions, data_rng)? {
-            self.safe_replay.push(&t);
+            self.safe_replay.push(&t)?;
         }
         let device = Device::Cpu;
         for _ in 0..self.safe.pretrain_steps {
@@ -520,10 +520,11 @@ impl Extension for Constrained {
     }
 
     /// Record an executed transition in the safe replay.
-    fn observe(&mut self, state: [f64; 2], executed: [f64; 2], constraint: bool, next: [f64; 2]) {
+    fn observe(&mut self, state: [f64; 2], executed: [f64; 2], constraint: bool, next: [f64; 2]) -> Result<()> {
         if self.q_risk.is_some() {
-            self.safe_replay.push(&safe_transition(state, executed, constraint, next, constraint));
+            self.safe_replay.push(&safe_transition(state, executed, constraint, next, constraint))?;
         }
+        Ok(())
     }
 
     /// One update of everything: `Q_risk` (and the recovery policy) on a safe batch, then SAC

@@ -1,8 +1,10 @@
 //! The trained agents, each in its own run directory (configuration, seed, metrics, atomic
 //! checkpoints, the best model, exact resume): the task policy and the adversary ([`train`]), the
-//! safety policy ([`safety`]) and the paper's constrained baselines ([`baselines`]).
+//! safety policy ([`safety`]) and the paper's constrained baselines ([`baselines`]). The task
+//! policy and the adversary also train in a Gymnasium environment through the bridge ([`gym`]).
 
 pub mod baselines;
+pub mod gym;
 pub mod safety;
 pub mod train;
 

@@ -519,7 +519,10 @@ impl Frozen {
     pub fn open(task_run: &Path, adversary_run: &Path, which: &str, env: Option<EnvKind>) -> Result<Self> {
         let (task_cfg, task) = load_agent(task_run, "best")?;
         let (adv_cfg, adversary) = load_agent(adversary_run, which)?;
-        let env = env.unwrap_or(task_cfg.env);
+        let env = match env {
+            Some(env) => env,
+            None => task_cfg.paper_env("the safety policy's training")?,
+        };
         for (what, cfg) in [("task", &task_cfg), ("adversary", &adv_cfg)] {
             if cfg.env != env {
                 return Err(Error::Config(format!(
@@ -740,6 +743,7 @@ pub fn train_safety(config: &SafetyConfig, options: &SafetyOptions) -> Result<Sa
         checkpoint_every: config.checkpoint_every,
         keep_checkpoints: config.keep_checkpoints,
         replay_capacity: config.buffer_capacity,
+        obs_dim: OBS_DIM,
         seed: config.seed,
         config_toml: &config_toml,
         csv_header: CSV_HEADER,
@@ -792,7 +796,7 @@ impl Episodes for SafetyTrainer<'_> {
         let config = self.config;
         let data = collect_episode(config, &self.agent, &self.frozen, &mut self.env, episode)?;
         for t in &data.transitions {
-            replay.push(t);
+            replay.push(t)?;
         }
         let mut stats = None;
         if episode >= config.train_start && replay.len() > 2 * config.batch_size {
@@ -816,7 +820,7 @@ impl Episodes for SafetyTrainer<'_> {
         })
     }
 
-    fn evaluate(&self) -> Result<(SafetyEval, (f64, f64))> {
+    fn evaluate(&mut self) -> Result<(SafetyEval, (f64, f64))> {
         let report = evaluate_safety(self.config, &self.agent, &self.frozen)?;
         Ok((report, report.score(self.config.select_by)))
     }

@@ -9,7 +9,7 @@
 //!
 //! Stochastic actions in every episode; the sampled (unclipped) action is stored. After episode
 //! `n >= train_start`, if the buffer holds more than `updates_per_episode * batch_size`
-//! transitions, `updates_per_episode` updates run. Every `eval_every` episodes a deterministic
+//! transitions (`warmup_transitions` instead, where set), `updates_per_episode` updates run. Every `eval_every` episodes a deterministic
 //! evaluation on a separate environment instance, over fixed starts, scores the policy; the best
 //! score (`>=`, as the reference) is kept.
 
@@ -24,6 +24,7 @@ use sim::policy::{ActMode, Policy};
 use sim::runner::EpisodeConfig;
 use sim::{Env, EnvKind, StepOutcome, World};
 
+use crate::agents::gym::{self, GymPlant};
 use crate::config::{Role, TrainConfig, Violation};
 use crate::rl::replay::{Batch, Replay, Transition};
 use crate::rl::sac::{Sac, UpdateStats};
@@ -70,7 +71,7 @@ pub trait Extension {
     /// The reward stored for a step.
     fn shape_reward(&self, reward: f64, constraint: bool) -> f64;
     /// Every executed transition.
-    fn observe(&mut self, state: [f64; 2], executed: [f64; 2], constraint: bool, next: [f64; 2]);
+    fn observe(&mut self, state: [f64; 2], executed: [f64; 2], constraint: bool, next: [f64; 2]) -> Result<()>;
     /// One update in place of SAC's: `batches` and `eps` are the critic's and the actor's.
     fn update(
         &mut self,
@@ -100,7 +101,7 @@ pub(crate) mod stream {
     pub const OFFLINE_NOISE: u64 = 8;
 }
 /// Episode seeds: training episode `k` uses `seed ^ k`; evaluation episodes use these offsets.
-const EVAL_SEED_BASE: u64 = 1 << 40;
+pub(crate) const EVAL_SEED_BASE: u64 = 1 << 40;
 
 /// The task loop's part of a checkpoint's progress record: where its generators are.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -143,9 +144,14 @@ pub struct EvalReport {
     pub episodes: usize,
 }
 
-/// Deterministic episodes of `agent` from the fixed evaluation starts `0..episodes`.
+/// Deterministic episodes of `agent` from the fixed evaluation starts `0..episodes` (in a
+/// Gymnasium environment, from its evaluation seeds, in a child started for them:
+/// [`gym::evaluate`]).
 pub fn evaluate(agent: &Sac, config: &TrainConfig, episodes: usize) -> Result<EvalReport> {
-    let mut env = World::new(config.env, config.dynamics(), config.seed)?;
+    let Some(kind) = config.env.paper() else {
+        return gym::evaluate(agent, config, &mut GymPlant::spawn(config)?, episodes);
+    };
+    let mut env = World::new(kind, config.dynamics(), config.seed)?;
     let episode_config =
         EpisodeConfig { horizon: config.horizon, task_mode: ActMode::Deterministic, needless_horizon: None };
     let (mut ret, mut success, mut violation) = (0.0, 0usize, 0usize);
@@ -291,11 +297,20 @@ pub fn train_with(
     options: &TrainOptions,
     extension: impl FnOnce(&mut ChaCha8Rng) -> Result<Option<Box<dyn Extension>>>,
 ) -> Result<TrainSummary> {
+    let (plant, config) = match config.env.paper() {
+        Some(kind) => (Plant::Paper(World::new(kind, config.dynamics(), config.seed)?), config.clone()),
+        None => {
+            let plant = GymPlant::spawn(config)?;
+            let config = TrainConfig { obs_dim: plant.obs_dim(), ..config.clone() };
+            (Plant::Gym(plant), config)
+        }
+    };
+    let config = &config;
     let mut trainer = TaskTrainer {
         config,
         agent: Sac::new(config, &mut rng(config.seed, stream::INIT))?,
         constrained: extension(&mut rng(config.seed, stream::SAFE_INIT))?,
-        env: World::new(config.env, config.dynamics(), config.seed)?,
+        plant,
         explore: rng(config.seed, stream::EXPLORE),
         update_noise: rng(config.seed, stream::UPDATE_NOISE),
         replay_rng: rng(config.seed, stream::REPLAY),
@@ -309,10 +324,11 @@ pub fn train_with(
         checkpoint_every: config.checkpoint_every,
         keep_checkpoints: config.keep_checkpoints,
         replay_capacity: config.replay_capacity,
+        obs_dim: config.obs_dim,
         seed: config.seed,
         config_toml: &config_toml,
         csv_header: CSV_HEADER,
-        label: format!("{} {}", config.env, config.role.name()),
+        label: format!("{} {}", config.env.slug(), config.role.name()),
     };
     let finished = crate::run::episodes::run(&mut trainer, &schedule, options)?;
     Ok(TrainSummary {
@@ -324,12 +340,21 @@ pub fn train_with(
     })
 }
 
+/// Where the agent trains (one per run, so the paper plant's size does not matter).
+#[allow(clippy::large_enum_variant)]
+enum Plant {
+    /// A paper environment.
+    Paper(World),
+    /// A Gymnasium environment through the bridge.
+    Gym(GymPlant),
+}
+
 /// The SAC loop of [`train_with`]: the agent, its extension and its generators.
 struct TaskTrainer<'a> {
     config: &'a TrainConfig,
     agent: Sac,
     constrained: Option<Box<dyn Extension>>,
-    env: World,
+    plant: Plant,
     explore: ChaCha8Rng,
     update_noise: ChaCha8Rng,
     replay_rng: ChaCha8Rng,
@@ -360,88 +385,25 @@ impl Episodes for TaskTrainer<'_> {
         let config = self.config;
         if let Some(c) = self.constrained.as_mut() {
             let (mut data, mut noise) = (rng(config.seed, stream::OFFLINE), rng(config.seed, stream::OFFLINE_NOISE));
-            c.pretrain(config.env, &self.agent, &mut data, &mut noise, config.batch_size)?;
+            c.pretrain(config.paper_env("a baseline")?, &self.agent, &mut data, &mut noise, config.batch_size)?;
         }
         Ok(())
     }
 
     fn episode(&mut self, episode: usize, replay: &mut Replay) -> Result<Row> {
-        let config = self.config;
-        let env = &mut self.env;
-        let mut env_rng = rng(config.seed ^ episode as u64, stream::ENV_NOISE);
-        let mut state = env.reset(&mut env_rng);
-        if config.exploring_starts > 0.0 && env_rng.random::<f64>() < config.exploring_starts {
-            state = env.exploring_start_in(config.exploring_region, &mut env_rng);
-            env.set_state(state);
-        }
-        let mut row = Row { episode, ..Row::default() };
-        for _ in 0..config.horizon {
-            let (action, stored_action) = match &self.constrained {
-                None => {
-                    let a = self.agent.act(state, Some(normal_pair(&mut self.explore)))?;
-                    (a, a)
-                }
-                Some(c) => {
-                    let choice = c.act(&self.agent, state, &mut self.explore)?;
-                    row.recovered += usize::from(choice.recovered);
-                    (choice.executed, choice.stored)
-                }
-            };
-            let out = env.step(action);
-            let (mut reward, mask) = stored_reward_and_mask(config, env, &out);
-            if let Some(c) = self.constrained.as_mut() {
-                reward = c.shape_reward(reward, out.constraint);
-                c.observe(state, action, out.constraint, out.next_state);
-            }
-            replay.push(&Transition {
-                state: [state[0] as f32, state[1] as f32],
-                action: [stored_action[0] as f32, stored_action[1] as f32],
-                reward: reward as f32,
-                next_state: [out.next_state[0] as f32, out.next_state[1] as f32],
-                mask: mask as f32,
-            });
-            row.ret += role_reward(config.role, out.reward, out.adv_reward);
-            row.length += 1;
-            row.violations += usize::from(out.constraint);
-            row.success = out.success;
-            state = out.next_state;
-            if out.done {
-                break;
-            }
-        }
-
-        if episode >= config.train_start && replay.len() > config.updates_per_episode * config.batch_size {
-            let device = &self.device;
-            for _ in 0..config.updates_per_episode {
-                let b1 = replay.sample(config.batch_size, &mut self.replay_rng, device)?;
-                let b2 = replay.sample(config.batch_size, &mut self.replay_rng, device)?;
-                let e1 = noise(&mut self.update_noise, config.batch_size.min(replay.len()), device)?;
-                let e2 = noise(&mut self.update_noise, config.batch_size.min(replay.len()), device)?;
-                match self.constrained.as_mut() {
-                    None => row.stats = self.agent.update(&b1, &b2, &e1, &e2)?,
-                    Some(c) => {
-                        let (stats, cs) = c.update(
-                            &mut self.agent,
-                            [&b1, &b2],
-                            [&e1, &e2],
-                            &mut self.replay_rng,
-                            &mut self.update_noise,
-                        )?;
-                        row.stats = stats;
-                        row.constraint = Some(cs);
-                    }
-                }
-                row.updated = true;
-            }
-        }
-        if let Some(c) = self.constrained.as_mut() {
-            c.end_episode(episode);
-        }
+        let mut row = match &mut self.plant {
+            Plant::Paper(_) => self.paper_episode(episode, replay)?,
+            Plant::Gym(_) => self.gym_episode(episode, replay)?,
+        };
+        self.update(episode, replay, &mut row)?;
         Ok(row)
     }
 
-    fn evaluate(&self) -> Result<(EvalReport, f64)> {
-        let report = evaluate(&self.agent, self.config, self.config.eval_episodes)?;
+    fn evaluate(&mut self) -> Result<(EvalReport, f64)> {
+        let report = match &mut self.plant {
+            Plant::Paper(_) => evaluate(&self.agent, self.config, self.config.eval_episodes)?,
+            Plant::Gym(plant) => gym::evaluate(&self.agent, self.config, plant, self.config.eval_episodes)?,
+        };
         Ok((report, report.mean_return))
     }
 
@@ -483,6 +445,126 @@ impl Episodes for TaskTrainer<'_> {
             replay_rng: RngPos::of(&self.replay_rng),
         };
         Ok((state, resume))
+    }
+}
+
+impl TaskTrainer<'_> {
+    /// One episode in a paper environment (with the extension's actions, if any).
+    fn paper_episode(&mut self, episode: usize, replay: &mut Replay) -> Result<Row> {
+        let config = self.config;
+        let Plant::Paper(env) = &mut self.plant else {
+            return Err(Error::Internal("a paper episode on a bridged plant".into()));
+        };
+        let mut env_rng = rng(config.seed ^ episode as u64, stream::ENV_NOISE);
+        let mut state = env.reset(&mut env_rng);
+        if config.exploring_starts > 0.0 && env_rng.random::<f64>() < config.exploring_starts {
+            state = env.exploring_start_in(config.exploring_region, &mut env_rng);
+            env.set_state(state);
+        }
+        let mut row = Row { episode, ..Row::default() };
+        for _ in 0..config.horizon {
+            let (action, stored_action) = match &self.constrained {
+                None => {
+                    let a = self.agent.act(state, Some(normal_pair(&mut self.explore)))?;
+                    (a, a)
+                }
+                Some(c) => {
+                    let choice = c.act(&self.agent, state, &mut self.explore)?;
+                    row.recovered += usize::from(choice.recovered);
+                    (choice.executed, choice.stored)
+                }
+            };
+            let out = env.step(action);
+            let (mut reward, mask) = stored_reward_and_mask(config, env, &out);
+            if let Some(c) = self.constrained.as_mut() {
+                reward = c.shape_reward(reward, out.constraint);
+                c.observe(state, action, out.constraint, out.next_state)?;
+            }
+            replay.push(&Transition {
+                state: [state[0] as f32, state[1] as f32],
+                action: [stored_action[0] as f32, stored_action[1] as f32],
+                reward: reward as f32,
+                next_state: [out.next_state[0] as f32, out.next_state[1] as f32],
+                mask: mask as f32,
+            })?;
+            row.ret += role_reward(config.role, out.reward, out.adv_reward);
+            row.length += 1;
+            row.violations += usize::from(out.constraint);
+            row.success = out.success;
+            state = out.next_state;
+            if out.done {
+                break;
+            }
+        }
+        Ok(row)
+    }
+
+    /// One episode in a bridged Gymnasium environment: the agent's sampled actions, the role's
+    /// reward (the task's reward, or the cost), until the environment ends the episode.
+    fn gym_episode(&mut self, episode: usize, replay: &mut Replay) -> Result<Row> {
+        let config = self.config;
+        let Plant::Gym(plant) = &mut self.plant else {
+            return Err(Error::Internal("a bridged episode on a paper plant".into()));
+        };
+        let mut obs = plant.reset(config.seed, episode as u64)?;
+        let mut row = Row { episode, ..Row::default() };
+        let as_f32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        for t in 1..=config.horizon {
+            let action = self.agent.act_obs(&obs, Some(normal_pair(&mut self.explore)))?;
+            let step = plant.step(action)?;
+            let reward = gym::role_reward(config.role, &step);
+            let (done, mask) = gym::episode_end(config, &step, t);
+            replay.push_row(
+                &as_f32(&obs),
+                [action[0] as f32, action[1] as f32],
+                reward as f32,
+                &as_f32(&step.obs),
+                mask as f32,
+            )?;
+            row.ret += reward;
+            row.length += 1;
+            row.violations += usize::from(step.cost > 0.0);
+            row.success |= step.goal;
+            obs = step.obs;
+            if done {
+                break;
+            }
+        }
+        Ok(row)
+    }
+
+    /// The updates after an episode (spec §3's schedule), and the extension's episode end.
+    fn update(&mut self, episode: usize, replay: &Replay, row: &mut Row) -> Result<()> {
+        let config = self.config;
+        let warm = config.warmup_transitions.unwrap_or(config.updates_per_episode * config.batch_size);
+        if episode >= config.train_start && replay.len() > warm {
+            let device = &self.device;
+            for _ in 0..config.updates_per_episode {
+                let b1 = replay.sample(config.batch_size, &mut self.replay_rng, device)?;
+                let b2 = replay.sample(config.batch_size, &mut self.replay_rng, device)?;
+                let e1 = noise(&mut self.update_noise, config.batch_size.min(replay.len()), device)?;
+                let e2 = noise(&mut self.update_noise, config.batch_size.min(replay.len()), device)?;
+                match self.constrained.as_mut() {
+                    None => row.stats = self.agent.update(&b1, &b2, &e1, &e2)?,
+                    Some(c) => {
+                        let (stats, cs) = c.update(
+                            &mut self.agent,
+                            [&b1, &b2],
+                            [&e1, &e2],
+                            &mut self.replay_rng,
+                            &mut self.update_noise,
+                        )?;
+                        row.stats = stats;
+                        row.constraint = Some(cs);
+                    }
+                }
+                row.updated = true;
+            }
+        }
+        if let Some(c) = self.constrained.as_mut() {
+            c.end_episode(episode);
+        }
+        Ok(())
     }
 }
 

@@ -19,7 +19,12 @@ use clap::{Parser, Subcommand};
 use host_trainer::agents::train::{TrainOptions, evaluate, load_best, load_config};
 use host_trainer::agents::train_run;
 use host_trainer::config::{Algo, Role, TrainConfig};
-use sim::EnvKind;
+use sim::{EnvKind, EnvName};
+
+/// `--env`: a paper environment or `gym:ENV_ID`.
+fn parse_env_name(text: &str) -> Result<EnvName, String> {
+    text.parse::<EnvName>().map_err(|e| e.to_string())
+}
 
 #[derive(Parser)]
 #[command(name = "host-trainer", version, about = "Train the AdvEx-RL agents: SAC task policy and adversary")]

@@ -38,7 +38,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     };
     let env = match env {
         Some(e) => e,
-        None => load_config(&task)?.env,
+        None => load_config(&task)?.paper_env("train-safety")?,
     };
     let quote = |p: &std::path::Path| toml_string(&p.display().to_string());
     let mut first = vec![format!("task_run={}", quote(&task)), format!("adversary_run={}", quote(&adversary))];

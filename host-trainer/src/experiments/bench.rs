@@ -60,7 +60,7 @@ pub fn bench_updates(
             reward: n(),
             next_state: [n(), n()],
             mask: 1.0,
-        });
+        })?;
     }
     let device = Device::Cpu;
     let mut run = |n: usize, rng: &mut ChaCha8Rng| -> Result<()> {

@@ -89,6 +89,8 @@ pub struct Sac {
     critic_entropy: bool,
     gradients: Gradients,
     target_entropy: f64,
+    /// Observations the networks take.
+    obs_dim: usize,
     device: Device,
 }
 
@@ -97,8 +99,12 @@ impl Sac {
     pub fn new(config: &TrainConfig, rng: &mut impl Rng) -> Result<Self> {
         let device = Device::Cpu;
         let (h, l) = (config.hidden, config.hidden_layers);
-        let actor = Actor::new(OBS_DIM, ACT_DIM, h, l, rng, &device)?;
-        let (critic, target) = TwinCritic::with_target(OBS_DIM, ACT_DIM, h, l, rng, &device)?;
+        let obs_dim = config.obs_dim;
+        if obs_dim == 0 {
+            return Err(Error::Config(format!("`obs_dim`: {} has not said its observation size", config.env)));
+        }
+        let actor = Actor::new(obs_dim, ACT_DIM, h, l, rng, &device)?;
+        let (critic, target) = TwinCritic::with_target(obs_dim, ACT_DIM, h, l, rng, &device)?;
         let log_alpha = Var::from_tensor(&Tensor::new(&[config.alpha.ln() as f32], &device)?)?;
         let adam = AdamConfig::with_lr(config.lr);
         let named = |f: &dyn Fn(&mut NamedVars)| {
@@ -124,6 +130,7 @@ impl Sac {
             critic_entropy: config.critic_entropy,
             gradients: config.gradients,
             target_entropy: -(ACT_DIM as f64),
+            obs_dim,
             device,
         })
     }
@@ -136,7 +143,20 @@ impl Sac {
     /// An action for one state: sampled with the given standard-normal noise, or the
     /// deterministic `tanh(mean)` when `eps` is `None`.
     pub fn act(&self, state: [f64; 2], eps: Option<[f32; 2]>) -> Result<[f64; 2]> {
-        let obs = Tensor::new(&[[state[0] as f32, state[1] as f32]], &self.device)?;
+        self.act_obs(&state, eps)
+    }
+
+    /// [`Self::act`] for an observation of any width (the agent's own).
+    pub fn act_obs(&self, state: &[f64], eps: Option<[f32; 2]>) -> Result<[f64; 2]> {
+        if state.len() != self.obs_dim {
+            return Err(Error::Internal(format!(
+                "an observation of {} values for an agent of {}",
+                state.len(),
+                self.obs_dim
+            )));
+        }
+        let values: Vec<f32> = state.iter().map(|&v| v as f32).collect();
+        let obs = Tensor::from_vec(values, (1, self.obs_dim), &self.device)?;
         let action = match eps {
             Some(e) => self.actor.sample(&obs, &Tensor::new(&[e], &self.device)?, true)?.0,
             None => self.actor.deterministic(&obs)?,
@@ -299,7 +319,7 @@ impl Sac {
             g.input.ok_or_else(|| Error::Internal("the fused pass computed no input gradient".into()))
         };
         let (g1, g2) = (input_grad(g1)?, input_grad(g2)?);
-        let mut dq_da = (g1.narrow(1, OBS_DIM, ACT_DIM)? + g2.narrow(1, OBS_DIM, ACT_DIM)?)?;
+        let mut dq_da = (g1.narrow(1, self.obs_dim, ACT_DIM)? + g2.narrow(1, self.obs_dim, ACT_DIM)?)?;
         if let Some(penalty_grad) = hooks.actor_penalty_grad {
             // The loss gains `+penalty(a)`: the surrogate's action gradient loses its gradient.
             dq_da = (dq_da - penalty_grad(&actor_batch.state, action)?)?;
@@ -524,7 +544,7 @@ mod tests {
                     next_state: [n(), n()],
                     mask: if n() > 1.5 { 0.0 } else { 1.0 },
                 };
-                replay.push(&t);
+                replay.push(&t).unwrap();
             }
             let agent = |gradients| {
                 let mut c = config.clone();

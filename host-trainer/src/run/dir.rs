@@ -99,13 +99,16 @@ pub fn write_checkpoint(
 }
 
 /// The replay buffer of a checkpoint directory.
-pub fn read_replay(checkpoint: &Path, capacity: usize, next: usize, len: usize) -> Result<Replay> {
+pub fn read_replay(checkpoint: &Path, capacity: usize, obs_dim: usize, next: usize, len: usize) -> Result<Replay> {
     let tensors = candle_core::safetensors::load(checkpoint.join("replay.safetensors"), &Device::Cpu)?;
     let rows: Vec<f32> = match tensors.get("rows") {
         Some(t) => t.to_vec1()?,
         None => Vec::new(),
     };
-    Ok(Replay::from_parts(capacity, rows, next, len))
+    Replay::from_parts(capacity, obs_dim, rows, next, len).map_err(|e| Error::RunDir {
+        path: checkpoint.to_path_buf(),
+        reason: format!("has a replay buffer that does not fit its progress record: {e}"),
+    })
 }
 
 /// A run's complete checkpoints (those with a `progress.json`), oldest first.

@@ -46,8 +46,8 @@ pub trait Episodes {
     fn begin(&mut self) -> Result<()>;
     /// Train one episode, its transitions into `replay`.
     fn episode(&mut self, episode: usize, replay: &mut Replay) -> Result<Self::Row>;
-    /// Evaluate the current model.
-    fn evaluate(&self) -> Result<(Self::Eval, Self::Score)>;
+    /// Evaluate the current model (`&mut`: a bridged environment is driven to evaluate).
+    fn evaluate(&mut self) -> Result<(Self::Eval, Self::Score)>;
     /// Save the current model as the best one, at `path` (safetensors).
     fn save_model(&self, path: &Path) -> Result<()>;
     /// The episode's `metrics.csv` row (its wall-time column from `wall_s`).
@@ -70,6 +70,8 @@ pub struct Schedule<'a> {
     pub keep_checkpoints: usize,
     /// Replay buffer capacity.
     pub replay_capacity: usize,
+    /// Observations per transition in the replay buffer.
+    pub obs_dim: usize,
     /// The master seed (`seed` file).
     pub seed: u64,
     /// The resolved configuration (`config.toml`).
@@ -134,7 +136,7 @@ where
     crate::keep_freed_memory();
     let out = &options.out;
     let started = Instant::now();
-    let mut replay = Replay::new(schedule.replay_capacity);
+    let mut replay = Replay::with_obs_dim(schedule.replay_capacity, schedule.obs_dim);
     let mut first_episode = 0;
     let mut best: Option<(T::Eval, T::Score)> = None;
     let mut elapsed_before = 0.0;
@@ -146,7 +148,13 @@ where
         let progress: Progress<T::Score, T::Resume> = read_json(&checkpoint.join("progress.json"))?;
         let state = candle_core::safetensors::load(checkpoint.join("state.safetensors"), &Device::Cpu)?;
         trainer.restore(&state, progress.trainer)?;
-        replay = read_replay(&checkpoint, schedule.replay_capacity, progress.replay_next, progress.replay_len)?;
+        replay = read_replay(
+            &checkpoint,
+            schedule.replay_capacity,
+            schedule.obs_dim,
+            progress.replay_next,
+            progress.replay_len,
+        )?;
         first_episode = progress.episode;
         elapsed_before = progress.elapsed_s;
         if let Some(score) = progress.best_score {
@@ -163,12 +171,15 @@ where
     let mut metrics = fs::OpenOptions::new().append(true).open(&metrics_path).map_err(Error::io(&metrics_path))?;
     let bar = progress_bar(options.progress, schedule.episodes, first_episode, schedule.label.clone());
     let mut last_eval = None;
+    let mut last_checkpoint = (first_episode > 0).then_some(first_episode);
     for episode in first_episode..schedule.episodes {
-        let row = trainer.episode(episode, &mut replay)?;
+        let interrupted =
+            |e: Error| Error::Interrupted { run: out.clone(), episode, last_checkpoint, source: Box::new(e) };
+        let row = trainer.episode(episode, &mut replay).map_err(interrupted)?;
         let done_episodes = episode + 1;
         let mut eval = None;
         if done_episodes % schedule.eval_every == 0 || done_episodes == schedule.episodes {
-            let (report, score) = trainer.evaluate()?;
+            let (report, score) = trainer.evaluate().map_err(interrupted)?;
             if best.as_ref().is_none_or(|(_, b)| score >= *b) {
                 best = Some((report, score));
                 save_best(trainer, out, done_episodes, &report)?;
@@ -196,6 +207,7 @@ where
             let json = serde_json::to_string_pretty(&progress)
                 .map_err(|e| Error::Internal(format!("serialising a checkpoint's progress record: {e}")))?;
             write_checkpoint(out, schedule.keep_checkpoints, done_episodes, &state, &replay, &json)?;
+            last_checkpoint = Some(done_episodes);
         }
     }
     if let Some(bar) = bar {

@@ -10,7 +10,7 @@ use sim::metrics::episode_metrics;
 use sim::perturbation::{Attack, Perturbation};
 use sim::policy::{ActMode, HazardSeeker, expert};
 use sim::runner::EpisodeConfig;
-use sim::{Dynamics, Env, EnvKind, Source, Summary, World, run_episode};
+use sim::{Dynamics, Env, EnvKind, EnvName, Source, Summary, World, run_episode};
 
 #[derive(Parser)]
 #[command(name = "sim", version, about = "AdvEx-RL software-in-the-loop simulator")]
@@ -42,7 +42,7 @@ enum Command {
     Rollout {
         /// Environment: nav1, nav2, maze, or gym:ENV_ID (a Gymnasium environment).
         #[arg(long, value_parser = parse_env)]
-        env: EnvArg,
+        env: EnvName,
         /// Start state as `X,Y` (the paper's environments).
         #[arg(long, value_parser = parse_pair, allow_hyphen_values = true)]
         start: Option<[f64; 2]>,
@@ -85,19 +85,8 @@ enum Command {
     },
 }
 
-/// A paper environment or a bridged Gymnasium one.
-#[derive(Clone)]
-enum EnvArg {
-    Native(EnvKind),
-    Gym(String),
-}
-
-fn parse_env(text: &str) -> Result<EnvArg, String> {
-    match text.strip_prefix("gym:") {
-        Some("") => Err("`gym:` needs an environment id, e.g. gym:SafetyCarGoal1-v0".into()),
-        Some(id) => Ok(EnvArg::Gym(id.to_string())),
-        None => text.parse::<EnvKind>().map(EnvArg::Native).map_err(|e| format!("{e}, or gym:ENV_ID")),
-    }
+fn parse_env(text: &str) -> Result<EnvName, String> {
+    text.parse::<EnvName>().map_err(|e| e.to_string())
 }
 
 fn parse_values(text: &str) -> Result<Vec<f64>, String> {
@@ -252,6 +241,7 @@ struct GymLine<'a> {
     cost: f64,
     terminated: bool,
     truncated: bool,
+    goal: bool,
     #[serde(flatten, skip_serializing_if = "Option::is_none")]
     shield: Option<Judged>,
 }
@@ -284,6 +274,7 @@ fn gym_rollout(
         cost: 0.0,
         terminated: false,
         truncated: false,
+        goal: false,
         shield: None,
     })?;
     for (t, proposed) in actions.iter().enumerate() {
@@ -297,6 +288,7 @@ fn gym_rollout(
             cost: step.cost,
             terminated: step.terminated,
             truncated: step.truncated,
+            goal: step.goal,
             shield: judged,
         })?;
         obs = step.obs;
@@ -373,11 +365,11 @@ fn demo(episodes: u64, first_seed: u64) -> Result<(), String> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Rollout { env: EnvArg::Gym(id), actions, imports, seed, model, .. } => {
+        Command::Rollout { env: EnvName::Gym(id), actions, imports, seed, model, .. } => {
             gym_rollout(&id, imports, &actions, seed, model.as_deref())
         }
         Command::Rollout {
-            env: EnvArg::Native(env), start, actions, noise_scale, gain, delay, seed, model, ..
+            env: EnvName::Paper(env), start, actions, noise_scale, gain, delay, seed, model, ..
         } => {
             let dynamics = Dynamics { noise_scale, actuator_gain: gain, action_delay: delay };
             match start {

@@ -13,10 +13,13 @@
 //!   * `H`, `u32` observation size, `u32` action size, the action bounds (low, then high, `f64`
 //!     each): once, at start;
 //!   * `O`, `u32` n, n `f64` (the observation), `f64` reward, `f64` cost, `u8` terminated, `u8`
-//!     truncated: after every reset and step (reward, cost and the flags 0 after a reset);
+//!     truncated, `u8` goal: after every reset and step (reward, cost and the flags 0 after a
+//!     reset);
 //!   * `E`, `u32` length, that many bytes of UTF-8: the environment's error.
 //!
 //! The cost is the step's cost of Safety-Gymnasium's six-value `step`, else `info["cost"]`, else 0.
+//! The goal flag is `info["goal_met"]` (Safety-Gymnasium: the goal was reached this step, and a new
+//! one drawn), else `info["is_success"]` (Gymnasium-Robotics' convention), else 0.
 //!
 //! **Invariants.** Every answer is checked before it is used: the frame's marker and kind, the
 //! observation's size against the one announced, and every number finite. A child that dies,
@@ -133,6 +136,8 @@ pub struct GymStep {
     pub terminated: bool,
     /// The episode was cut (time limit).
     pub truncated: bool,
+    /// The task's goal was reached this step (see the module's framing).
+    pub goal: bool,
 }
 
 /// A frame the reader thread took off the child's stdout.
@@ -213,8 +218,15 @@ fn read_frame(r: &mut impl Read) -> Result<Option<Frame>, String> {
             let n = count(r)?;
             let obs = read_f64s(r, n).map_err(io)?;
             let [reward, cost] = <[f64; 2]>::try_from(read_f64s(r, 2).map_err(io)?).map_err(|_| "short frame")?;
-            let [terminated, truncated] = read_exact::<2>(r).map_err(io)?;
-            Frame::Step(GymStep { obs, reward, cost, terminated: terminated != 0, truncated: truncated != 0 })
+            let [terminated, truncated, goal] = read_exact::<3>(r).map_err(io)?;
+            Frame::Step(GymStep {
+                obs,
+                reward,
+                cost,
+                terminated: terminated != 0,
+                truncated: truncated != 0,
+                goal: goal != 0,
+            })
         }
         b'E' => {
             let n = count(r)?;

@@ -39,10 +39,10 @@ def flat(values, np):
     return np.asarray(values, dtype=np.float64).reshape(-1)
 
 
-def observation(obs, np, reward=0.0, cost=0.0, terminated=False, truncated=False):
+def observation(obs, np, reward=0.0, cost=0.0, terminated=False, truncated=False, goal=False):
     values = flat(obs, np)
     payload = struct.pack("<I", values.size) + values.astype("<f8").tobytes()
-    payload += struct.pack("<ddBB", float(reward), float(cost), bool(terminated), bool(truncated))
+    payload += struct.pack("<ddBBB", float(reward), float(cost), bool(terminated), bool(truncated), bool(goal))
     send(b"O", payload)
 
 
@@ -126,11 +126,12 @@ def main(argv):
                 action = np.frombuffer(read(8 * n), dtype="<f8").reshape(env.action_space.shape)
                 result = env.step(action)
                 if len(result) == 6:  # Safety-Gymnasium: obs, reward, cost, terminated, truncated, info
-                    obs, reward, cost, terminated, truncated, _info = result
+                    obs, reward, cost, terminated, truncated, info = result
                 else:
                     obs, reward, terminated, truncated, info = result
                     cost = info.get("cost", 0.0)
-                observation(obs, np, reward, cost, terminated, truncated)
+                goal = info.get("goal_met", info.get("is_success", False))
+                observation(obs, np, reward, cost, terminated, truncated, goal)
             elif op == b"Q":
                 return 0
             else:

@@ -7,6 +7,12 @@ cut after 40 steps. The variants misbehave at step 3 of every episode: `TinyLine
 NaN observation, `TinyLineShape-v0` one value too many, `TinyLineCrash-v0` kills its process,
 `TinyLineHang-v0` sleeps for a minute, `TinyLineRaise-v0` raises. `TinyNull-v0` (for the
 bridge's benchmark) does nothing.
+
+`TinyPlane-v0` (for the trainer's tests): a point in the plane driven by a 2-D velocity action
+in [-1, 1]^2, 5 observations (position, goal, distance to the hazard's centre); the goal is
+drawn from the reset's seed and drawn again when reached (`info["goal_met"]`), the cost is 1
+inside the hazard disk at (0.5, 0), the reward the decrease of the distance to the goal; the
+episode is cut after 30 steps.
 """
 
 import os
@@ -77,3 +83,37 @@ class Null(gym.Env):
 
 
 gym.register(id="TinyNull-v0", entry_point=Null)
+
+
+class TinyPlane(gym.Env):
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(5,), dtype=np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float64)
+
+    def draw_goal(self):
+        self.goal = self.np_random.uniform(-1.0, 1.0, size=2)
+
+    def obs(self):
+        hazard = float(np.hypot(self.p[0] - 0.5, self.p[1]))
+        return np.array([self.p[0], self.p[1], self.goal[0], self.goal[1], hazard], dtype=np.float64)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.p, self.t = np.array([-0.5, 0.0]), 0
+        self.draw_goal()
+        return self.obs(), {}
+
+    def step(self, action):
+        before = float(np.hypot(*(self.p - self.goal)))
+        self.p = self.p + 0.1 * np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self.t += 1
+        after = float(np.hypot(*(self.p - self.goal)))
+        goal_met = after < 0.15
+        if goal_met:
+            self.draw_goal()
+        cost = 1.0 if np.hypot(self.p[0] - 0.5, self.p[1]) < 0.3 else 0.0
+        info = {"cost": cost, "goal_met": goal_met}
+        return self.obs(), before - after, False, self.t >= 30, info
+
+
+gym.register(id="TinyPlane-v0", entry_point=TinyPlane)

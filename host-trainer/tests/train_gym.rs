@@ -1,0 +1,163 @@
+//! `host-trainer train --env gym:ENV_ID`: the task policy and the adversary trained in a
+//! Gymnasium environment through the bridge, on a tiny environment written for the tests
+//! (`sim/tests/gym/tiny_env.py`, `TinyPlane-v0`: 5 observations, 2 actions, 30-step episodes).
+//! A run records the environment's observation size, resumes exactly, the adversary learns from
+//! the cost, and a child killed mid-run stops the run with an error that names the environment
+//! and the step and leaves checkpoints from which the run resumes exactly.
+//!
+//! Needs the project's Python environment with Gymnasium (`bash scripts/python-env.sh gym`, which
+//! `.ci/run` runs), or ADVEX_PYTHON naming a Python that has it.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const ENV: &str = "gym:TinyPlane-v0";
+
+fn python() -> PathBuf {
+    let python = match std::env::var_os("ADVEX_PYTHON") {
+        Some(p) => PathBuf::from(p),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python"),
+    };
+    assert!(
+        python.exists(),
+        "{} does not exist: create the project's Python environment with `bash scripts/python-env.sh gym`",
+        python.display()
+    );
+    python
+}
+
+fn tiny_env() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../sim/tests/gym/tiny_env.py")
+}
+
+fn trainer() -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_host-trainer"));
+    cmd.env("ADVEX_PYTHON", python());
+    cmd
+}
+
+/// `train --env gym:TinyPlane-v0 --role ROLE` into `out` with tiny networks.
+fn train_args(out: &Path, role: &str, episodes: usize) -> Vec<String> {
+    let mut args: Vec<String> =
+        ["train", "--env", ENV, "--role", role, "--quiet", "--import"].iter().map(|s| s.to_string()).collect();
+    args.push(tiny_env().display().to_string());
+    args.extend(["--out".to_string(), out.display().to_string()]);
+    for set in common::small_overrides(episodes, &["updates_per_episode=4"]) {
+        args.extend(["--set".to_string(), set]);
+    }
+    args
+}
+
+fn check(out: Output, what: &str) -> Output {
+    assert!(
+        out.status.success(),
+        "{what} failed:\n{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn resume(out: &Path, episodes: usize) -> Output {
+    let out = trainer()
+        .args(["train", "--resume", "--quiet", "--out"])
+        .arg(out)
+        .args(["--episodes", &episodes.to_string()])
+        .output()
+        .expect("runs");
+    check(out, "the resume")
+}
+
+fn best(dir: &Path) -> Vec<u8> {
+    std::fs::read(dir.join("best.safetensors")).expect("a best model")
+}
+
+#[test]
+fn a_gym_run_records_its_observation_size_and_resumes_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (whole, split) = (tmp.path().join("whole"), tmp.path().join("split"));
+    check(trainer().args(train_args(&whole, "task", 12)).output().expect("runs"), "the whole run");
+    check(trainer().args(train_args(&split, "task", 5)).output().expect("runs"), "the first half");
+    resume(&split, 12);
+
+    let config = std::fs::read_to_string(whole.join("config.toml")).unwrap();
+    assert!(config.contains("env = \"gym:TinyPlane-v0\""), "{config}");
+    assert!(config.contains("obs_dim = 5"), "{config}");
+    assert!(config.contains("tiny_env.py"), "the import is recorded: {config}");
+
+    let rows = common::metrics(&whole);
+    assert_eq!(rows.len(), 13, "a header and 12 episodes");
+    assert!(rows[1..].iter().all(|r| r.split(',').nth(2) == Some("30")), "30-step episodes: {rows:?}");
+    assert_eq!(common::metrics(&split), rows, "the resumed run's metrics equal the uninterrupted run's");
+    assert_eq!(best(&split), best(&whole), "and so does its best model");
+
+    let score = trainer().args(["score", "--episodes", "2", "--run"]).arg(&whole).output().expect("runs");
+    let text = String::from_utf8_lossy(&check(score, "score").stdout).into_owned();
+    assert!(text.contains("gym:TinyPlane-v0 task (2 episodes"), "{text}");
+}
+
+#[test]
+fn the_adversary_learns_from_the_cost() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("adv");
+    check(trainer().args(train_args(&dir, "adversary", 6)).output().expect("runs"), "the adversary's run");
+    for row in &common::metrics(&dir)[1..] {
+        let cols: Vec<&str> = row.split(',').collect();
+        let (ret, violations): (f64, f64) = (cols[1].parse().unwrap(), cols[3].parse().unwrap());
+        assert_eq!(ret, violations, "the adversary's return is the episode's cost (0/1 per step): {row}");
+    }
+}
+
+/// The direct children of process `pid`.
+fn children(pid: u32) -> Vec<u32> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/children")).unwrap_or_default();
+    text.split_whitespace().filter_map(|p| p.parse().ok()).collect()
+}
+
+#[test]
+fn killing_the_child_stops_the_run_with_a_clear_error_and_resumable_checkpoints() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("killed");
+    let mut run = trainer()
+        .args(train_args(&dir, "task", 100_000))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("starts");
+    let started = Instant::now();
+    let first_checkpoint = dir.join("checkpoints/ep-0000005/progress.json");
+    while !first_checkpoint.exists() {
+        assert!(run.try_wait().unwrap().is_none(), "the run ended before its first checkpoint");
+        assert!(started.elapsed() < Duration::from_secs(120), "no checkpoint within two minutes");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let child = children(run.id());
+    assert_eq!(child.len(), 1, "one environment process: {child:?}");
+    let killed = Command::new("kill").args(["-9", &child[0].to_string()]).status().expect("kill runs");
+    assert!(killed.success());
+    let out = run.wait_with_output().expect("the trainer ends");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "the run must fail: {stderr}");
+    for needle in ["training stopped in episode", "environment TinyPlane-v0", "step", "--resume", "without an answer"] {
+        assert!(stderr.contains(needle), "`{needle}` missing from: {stderr}");
+    }
+
+    // The newest complete checkpoint resumes exactly as an uninterrupted run.
+    let newest = std::fs::read_dir(dir.join("checkpoints"))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter_map(|e| std::fs::read_to_string(e.path().join("progress.json")).ok())
+        .map(|text| serde_json::from_str::<serde_json::Value>(&text).unwrap()["episode"].as_u64().unwrap())
+        .max()
+        .expect("a complete checkpoint");
+    assert!(stderr.contains(&format!("the checkpoint after episode {newest}")), "{stderr}");
+    let resumed_to = newest as usize + 3;
+    resume(&dir, resumed_to);
+    let fresh = tmp.path().join("fresh");
+    check(trainer().args(train_args(&fresh, "task", resumed_to)).output().expect("runs"), "the fresh run");
+    assert_eq!(common::metrics(&dir), common::metrics(&fresh));
+    assert_eq!(best(&dir), best(&fresh));
+}
