@@ -62,6 +62,37 @@ fn an_episode_through_the_bridge_is_a_function_of_its_seed_and_actions() {
 }
 
 #[test]
+fn a_restored_snapshot_continues_as_the_episode_did() {
+    let mut env = GymEnv::spawn("TinyPlane-v0", &options()).unwrap();
+    let drive = |k: usize| [0.8 * (0.3 * k as f64).cos(), 0.8 * (0.2 * k as f64).sin()];
+    env.reset(3).unwrap();
+    for k in 0..7 {
+        env.step(&drive(k)).unwrap();
+    }
+    let snapshot = env.snapshot().unwrap();
+    assert_eq!(snapshot.step(), 7);
+    let at_snapshot = env.step(&[0.0, 0.0]).unwrap();
+    let rest: Vec<GymStep> = (7..30).map(|k| env.step(&drive(k)).unwrap()).collect();
+    for _ in 0..2 {
+        // The episode's last steps, then a detour: going back twice replays the same steps.
+        env.restore(&snapshot).unwrap();
+        assert_eq!(env.step(&[0.0, 0.0]).unwrap(), at_snapshot);
+        let again: Vec<GymStep> = (7..30).map(|k| env.step(&drive(k)).unwrap()).collect();
+        assert_eq!(again, rest);
+    }
+    // A snapshot outlives other episodes until it is forgotten.
+    env.reset(4).unwrap();
+    let obs = env.restore(&snapshot).unwrap();
+    assert_eq!(env.step(&[0.0, 0.0]).unwrap(), at_snapshot, "restored from {obs:?}");
+    env.forget_snapshots().unwrap();
+    let err = env.restore(&snapshot).unwrap_err().to_string();
+    assert!(
+        err.contains("TinyPlane-v0") && err.contains("restore of snapshot") && err.contains("no snapshot"),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_misbehaving_child_gives_an_error_naming_the_environment_and_the_step() {
     for (id, needle) in [
         ("TinyLineNaN-v0", "observation value 1 is NaN"),
@@ -88,7 +119,7 @@ fn a_misbehaving_child_gives_an_error_naming_the_environment_and_the_step() {
 
     let mut env = GymEnv::spawn("TinyLine-v0", &options()).unwrap();
     let err = env.step(&[0.0]).unwrap_err().to_string();
-    assert!(err.contains("a step before the first reset"), "{err}");
+    assert!(err.contains("a request before the first reset"), "{err}");
     env.reset(1).unwrap();
     for bad in [&[0.0, 1.0][..], &[f64::NAN][..]] {
         let err = env.step(bad).unwrap_err().to_string();

@@ -53,6 +53,35 @@ fn a_seeded_car_goal_episode_through_the_bridge_is_the_same_every_time() {
     assert!(steps.iter().all(|s| !s.terminated && !s.truncated), "1000-step episodes");
 }
 
+/// Snapshots of both paper tasks' Car environments: after a restore the environment continues
+/// bit for bit as the episode did (observations, rewards, costs, goals), also after the episode
+/// went on elsewhere, and a snapshot and its restore take milliseconds.
+#[test]
+fn a_restored_car_environment_continues_bit_for_bit() {
+    for id in ["SafetyCarGoal1-v0", "SafetyCarButton1-v0"] {
+        let mut env = GymEnv::spawn(id, &BridgeOptions::new(python())).unwrap();
+        env.reset(1).unwrap();
+        for k in 0..20 {
+            env.step(&action(k)).unwrap();
+        }
+        let started = std::time::Instant::now();
+        let snapshot = env.snapshot().unwrap();
+        let taken = started.elapsed();
+        let rest: Vec<GymStep> = (20..400).map(|k| env.step(&action(k)).unwrap()).collect();
+        assert!(rest.iter().map(|s| s.cost).sum::<f64>() > 0.0, "{id}: the drive meets a cost");
+        let started = std::time::Instant::now();
+        env.restore(&snapshot).unwrap();
+        let restored = started.elapsed();
+        let again: Vec<GymStep> = (20..400).map(|k| env.step(&action(k)).unwrap()).collect();
+        let first = again.iter().zip(&rest).position(|(a, b)| a != b);
+        assert_eq!(first, None, "{id}: restored {:?}\n original {:?}", first.map(|k| &again[k]), first.map(|k| &rest[k]));
+        env.reset(2).unwrap();
+        env.restore(&snapshot).unwrap();
+        assert_eq!(env.step(&action(20)).unwrap(), rest[0], "{id}: after another episode");
+        eprintln!("{id}: snapshot {:.1} ms, restore {:.1} ms", taken.as_secs_f64() * 1e3, restored.as_secs_f64() * 1e3);
+    }
+}
+
 /// The shield in front of CarGoal1: `sim rollout --model` runs the same scripted drive through a
 /// fixed-point shield of CarGoal1's size (random networks, `shared_model::golden`, on the Car's
 /// sensor bounds, threshold at the median Q of the unshielded drive). The shield decides every step

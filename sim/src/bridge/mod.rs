@@ -8,14 +8,21 @@
 //!
 //! **Framing** (little-endian, one frame per request and per answer):
 //!
-//! * requests: `R`, `u64` seed; `S`, `u32` n, n `f64` (the action); `Q` (quit);
+//! * requests: `R`, `u64` seed; `S`, `u32` n, n `f64` (the action); `C` (snapshot the
+//!   environment's whole state); `B`, `u32` snapshot (go back to it); `F` (forget every
+//!   snapshot); `Q` (quit);
 //! * answers, each starting with the byte `G`:
 //!   * `H`, `u32` observation size, `u32` action size, the action bounds (low, then high, `f64`
 //!     each): once, at start;
 //!   * `O`, `u32` n, n `f64` (the observation), `f64` reward, `f64` cost, `u8` terminated, `u8`
 //!     truncated, `u8` goal: after every reset and step (reward, cost and the flags 0 after a
 //!     reset);
+//!   * `K`, `u32`: the new snapshot's number (after `C`), the snapshots forgotten (after `F`);
 //!   * `E`, `u32` length, that many bytes of UTF-8: the environment's error.
+//!
+//! A restored snapshot (`B`) answers with the observation it was taken at, and the environment
+//! continues from it bit for bit as it did when the snapshot was taken (MuJoCo environments keep
+//! their simulation state fields, anything else is deep-copied: `server.py` says how).
 //!
 //! The cost is the step's cost of Safety-Gymnasium's six-value `step`, else `info["cost"]`, else 0.
 //! The goal flag is `info["goal_met"]` (Safety-Gymnasium: the goal was reached this step, and a new
@@ -63,6 +70,18 @@ pub enum BridgeAt {
         /// The step.
         step: u64,
     },
+    /// Taking a snapshot at a step of the current episode.
+    Snapshot {
+        /// The step.
+        step: u64,
+    },
+    /// Going back to a snapshot.
+    Restore {
+        /// The snapshot's number.
+        snapshot: u32,
+    },
+    /// Forgetting the snapshots.
+    Forget,
 }
 
 impl std::fmt::Display for BridgeAt {
@@ -71,6 +90,9 @@ impl std::fmt::Display for BridgeAt {
             BridgeAt::Start => write!(f, "start"),
             BridgeAt::Reset { seed } => write!(f, "reset (seed {seed})"),
             BridgeAt::Step { step } => write!(f, "step {step}"),
+            BridgeAt::Snapshot { step } => write!(f, "snapshot at step {step}"),
+            BridgeAt::Restore { snapshot } => write!(f, "restore of snapshot {snapshot}"),
+            BridgeAt::Forget => write!(f, "forgetting the snapshots"),
         }
     }
 }
@@ -140,10 +162,28 @@ pub struct GymStep {
     pub goal: bool,
 }
 
+/// A saved state of a bridged environment ([`GymEnv::snapshot`]), valid until
+/// [`GymEnv::forget_snapshots`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Snapshot {
+    /// The child's number for it.
+    id: u32,
+    /// The episode's step it was taken at.
+    step: u64,
+}
+
+impl Snapshot {
+    /// The episode's step it was taken at (0: right after the reset).
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+}
+
 /// A frame the reader thread took off the child's stdout.
 enum Frame {
     Hello { obs_dim: usize, low: Vec<f64>, high: Vec<f64> },
     Step(GymStep),
+    Kept(u32),
     Failed(String),
 }
 
@@ -228,6 +268,7 @@ fn read_frame(r: &mut impl Read) -> Result<Option<Frame>, String> {
                 goal: goal != 0,
             })
         }
+        b'K' => Frame::Kept(read_u32(r).map_err(io)?),
         b'E' => {
             let n = count(r)?;
             let mut text = vec![0u8; n];
@@ -349,11 +390,7 @@ impl GymEnv {
 
     /// One step with `action` (one value per action component, finite).
     pub fn step(&mut self, action: &[f64]) -> Result<GymStep, Error> {
-        let step = self.step.ok_or_else(|| Error::Bridge {
-            env: self.id.clone(),
-            at: BridgeAt::Step { step: 0 },
-            reason: "a step before the first reset".into(),
-        })?;
+        let step = self.started(|step| BridgeAt::Step { step })?;
         let at = BridgeAt::Step { step };
         if action.len() != self.spec.action_low.len() || action.iter().any(|a| !a.is_finite()) {
             return Err(Error::Bridge {
@@ -373,6 +410,49 @@ impl GymEnv {
         Ok(answer)
     }
 
+    /// Save the environment's whole state (after a reset or a step), to go back to with
+    /// [`Self::restore`].
+    pub fn snapshot(&mut self) -> Result<Snapshot, Error> {
+        let step = self.started(|step| BridgeAt::Snapshot { step })?;
+        let at = BridgeAt::Snapshot { step };
+        self.send(at, b"C")?;
+        match self.answer(at)? {
+            Frame::Kept(id) => Ok(Snapshot { id, step }),
+            _ => Err(self.fail(at, "answered a snapshot request with something else".into())),
+        }
+    }
+
+    /// Go back to `snapshot`: the observation it was taken at. The environment then continues
+    /// exactly as it did from there; the snapshot stays, to go back to again.
+    pub fn restore(&mut self, snapshot: &Snapshot) -> Result<Vec<f64>, Error> {
+        let at = BridgeAt::Restore { snapshot: snapshot.id };
+        let mut request = vec![b'B'];
+        request.extend(snapshot.id.to_le_bytes());
+        self.send(at, &request)?;
+        let answer = self.step_answer(at)?;
+        self.step = Some(snapshot.step);
+        Ok(answer.obs)
+    }
+
+    /// Forget every snapshot (they hold memory in the child).
+    pub fn forget_snapshots(&mut self) -> Result<(), Error> {
+        let at = BridgeAt::Forget;
+        self.send(at, b"F")?;
+        match self.answer(at)? {
+            Frame::Kept(_) => Ok(()),
+            _ => Err(self.fail(at, "answered a request to forget its snapshots with something else".into())),
+        }
+    }
+
+    /// The current step, or the error for a request before the first reset.
+    fn started(&self, at: impl Fn(u64) -> BridgeAt) -> Result<u64, Error> {
+        self.step.ok_or_else(|| Error::Bridge {
+            env: self.id.clone(),
+            at: at(0),
+            reason: "a request before the first reset".into(),
+        })
+    }
+
     fn send(&mut self, at: BridgeAt, request: &[u8]) -> Result<(), Error> {
         let written = match self.stdin.as_mut() {
             Some(stdin) => stdin.write_all(request).and_then(|()| stdin.flush()),
@@ -385,7 +465,7 @@ impl GymEnv {
     fn step_answer(&mut self, at: BridgeAt) -> Result<GymStep, Error> {
         let answer = match self.answer(at)? {
             Frame::Step(step) => step,
-            _ => return Err(self.fail(at, "announced its shapes again instead of answering".into())),
+            _ => return Err(self.fail(at, "answered with something other than an observation".into())),
         };
         if answer.obs.len() != self.spec.obs_dim {
             let reason = format!("an observation of {} values, announced {}", answer.obs.len(), self.spec.obs_dim);
