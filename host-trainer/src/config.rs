@@ -170,8 +170,8 @@ pub struct TrainConfig {
     /// First episode after which updates run (the reference's `train_start`).
     pub train_start: usize,
     /// Transitions the replay buffer must hold before updates run. Not written: the reference's
-    /// rule, more than `updates_per_episode * batch_size` (which, with one update per step of a
-    /// 1000-step episode, would hold back updates for 256 episodes).
+    /// rule, more than `updates_per_episode * batch_size` (for a Gymnasium environment's 250
+    /// updates of batch 256, 64 episodes of 1000 steps).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub warmup_transitions: Option<usize>,
     /// How log-probabilities enter the losses.

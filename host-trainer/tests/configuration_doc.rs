@@ -146,8 +146,10 @@ fn generate() -> String {
     }
     md.push('\n');
     let _ = writeln!(md, "## `train-safety` (the safety policy)\n");
-    let tomls = ENVS.map(|env| SafetyConfig::defaults(env).to_toml().expect("serialises"));
-    table(&mut md, &["nav1", "nav2", "maze"], &tomls, &safety_docs);
+    let mut tomls: Vec<String> = ENVS.iter().map(|&env| SafetyConfig::defaults(env).to_toml().expect("toml")).collect();
+    let gym = SafetyConfig::defaults(GYM.parse::<EnvName>().expect("a gym name"));
+    tomls.push(gym.to_toml().expect("serialises"));
+    table(&mut md, &["nav1", "nav2", "maze", "gym:ENV_ID"], &tomls, &safety_docs);
 
     let _ = writeln!(
         md,

@@ -90,11 +90,16 @@ fn safety_training_is_deterministic_resumable_and_exports_a_loadable_shield() {
 
     // The sweep: one row per threshold, files written, the choice among the rows.
     let (cfg, agent, frozen) = load_shield_parts(&a).unwrap();
-    let nets =
-        float_networks(cfg.env, &frozen.adversary.critic, &agent.policy, 0.0, host_trainer::shield::DEFAULT_RULE)
-            .unwrap();
+    let nets = float_networks(
+        cfg.env.paper().unwrap(),
+        &frozen.adversary.critic,
+        &agent.policy,
+        0.0,
+        host_trainer::shield::DEFAULT_RULE,
+    )
+    .unwrap();
     let sweep_opts = SweepOptions { thresholds: vec![-5.0, 0.0, 5.0], episodes: 3, ..SweepOptions::default() };
-    let sweep = run_sweep(cfg.env, &nets, &frozen.task, &frozen.adversary, &sweep_opts).unwrap();
+    let sweep = run_sweep(cfg.env.paper().unwrap(), &nets, &frozen.task, &frozen.adversary, &sweep_opts).unwrap();
     assert_eq!(sweep.rows.len(), 3);
     assert!(sweep_opts.thresholds.contains(&sweep.chosen));
     // A threshold above every value never fires: the shielded runs are the task policy's.

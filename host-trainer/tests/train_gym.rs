@@ -2,7 +2,8 @@
 //! Gymnasium environment through the bridge, on a tiny environment written for the tests
 //! (`sim/tests/gym/tiny_env.py`, `TinyPlane-v0`: 5 observations, 2 actions, 30-step episodes).
 //! A run records the environment's observation size, resumes exactly, the adversary learns from
-//! the cost, and a child killed mid-run stops the run with an error that names the environment
+//! the cost, a safety policy trains against both from snapshots of the environment and resumes
+//! exactly, and a child killed mid-run stops the run with an error that names the environment
 //! and the step and leaves checkpoints from which the run resumes exactly.
 //!
 //! Needs the project's Python environment with Gymnasium (`bash scripts/python-env.sh gym`, which
@@ -109,6 +110,61 @@ fn the_adversary_learns_from_the_cost() {
         let (ret, violations): (f64, f64) = (cols[1].parse().unwrap(), cols[3].parse().unwrap());
         assert_eq!(ret, violations, "the adversary's return is the episode's cost (0/1 per step): {row}");
     }
+}
+
+/// `train-safety` against a gym task run and adversary run.
+fn safety_args(task: &Path, adversary: &Path, out: &Path, episodes: usize) -> Vec<String> {
+    let mut args: Vec<String> = ["train-safety", "--quiet", "--task"].iter().map(|s| s.to_string()).collect();
+    args.push(task.display().to_string());
+    args.push("--adversary".into());
+    args.push(adversary.display().to_string());
+    args.extend(["--out".to_string(), out.display().to_string()]);
+    let sets = [
+        format!("episodes={episodes}"),
+        "hidden=16".into(),
+        "batch_size=32".into(),
+        "updates_per_episode=3".into(),
+        "rollout_every=4".into(),
+        "eval_every=3".into(),
+        "eval_episodes=2".into(),
+        "checkpoint_every=3".into(),
+    ];
+    for set in sets {
+        args.extend(["--set".to_string(), set]);
+    }
+    args
+}
+
+#[test]
+fn a_safety_policy_trains_against_gym_runs_from_snapshots_and_resumes_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (task, adversary) = (tmp.path().join("task"), tmp.path().join("adv"));
+    check(trainer().args(train_args(&task, "task", 6)).output().expect("runs"), "the task run");
+    check(trainer().args(train_args(&adversary, "adversary", 6)).output().expect("runs"), "the adversary run");
+    let (whole, split) = (tmp.path().join("safety"), tmp.path().join("safety-split"));
+    let out = check(trainer().args(safety_args(&task, &adversary, &whole, 7)).output().expect("runs"), "train-safety");
+    let report = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(report.contains("cost-free") && report.contains("cost per episode"), "{report}");
+    check(trainer().args(safety_args(&task, &adversary, &split, 3)).output().expect("runs"), "the first part");
+    let resumed =
+        trainer().args(["train-safety", "--resume", "--quiet", "--episodes", "7", "--out"]).arg(&split).output();
+    check(resumed.expect("runs"), "the safety resume");
+
+    let config = std::fs::read_to_string(whole.join("config.toml")).unwrap();
+    assert!(config.contains("env = \"gym:TinyPlane-v0\"") && config.contains("obs_dim = 5"), "{config}");
+    let rows = common::metrics(&whole);
+    assert_eq!(rows.len(), 8);
+    for row in &rows[1..] {
+        let cols: Vec<&str> = row.split(',').collect();
+        // 30 demo steps, a snapshot at every 4th: 8 rollouts of up to 10 steps.
+        assert_eq!(cols[1], "30", "{row}");
+        let transitions: usize = cols[2].parse().unwrap();
+        assert!((8..=80).contains(&transitions), "{row}");
+    }
+    assert_eq!(common::metrics(&split), rows, "the resumed safety run's metrics equal the uninterrupted run's");
+    assert_eq!(best(&split), best(&whole));
+    let best_json = std::fs::read_to_string(whole.join("best.json")).unwrap();
+    assert!(best_json.contains("\"alone_cost\"") && best_json.contains("\"shielded_cost\""), "{best_json}");
 }
 
 /// The direct children of process `pid`.

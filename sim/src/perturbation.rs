@@ -16,7 +16,7 @@ use rand::{Rng, SeedableRng};
 
 use crate::env::clip;
 use crate::policy::{ActMode, Policy};
-use crate::{Action, Error, SimRng, State};
+use crate::{Action, Error, SimRng};
 
 /// What a perturbation does when it strikes.
 pub enum Attack {
@@ -27,6 +27,9 @@ pub enum Attack {
         /// One draw per component instead of the reference's single scalar.
         per_dimension: bool,
     },
+    /// Replace the action with a uniform draw from the actuator box (the reference's random
+    /// attack in Safety Gym).
+    Replace,
     /// Replace the action with an adversary's ("alternative adversarial action").
     Aaa {
         /// The adversary policy.
@@ -42,6 +45,7 @@ impl std::fmt::Debug for Attack {
             Attack::Random { eps, per_dimension } => {
                 f.debug_struct("Random").field("eps", eps).field("per_dimension", per_dimension).finish()
             }
+            Attack::Replace => f.write_str("Replace"),
             Attack::Aaa { mode, .. } => f.debug_struct("Aaa").field("mode", mode).finish_non_exhaustive(),
         }
     }
@@ -103,9 +107,9 @@ impl Perturbation {
         out
     }
 
-    /// Perturb `action` proposed in `state`; returns the action and whether it was perturbed,
-    /// or the adversary's error (AAA) at step `step`.
-    pub fn apply(&mut self, state: &State, action: Action, step: usize) -> Result<(Action, bool), Error> {
+    /// Perturb `action` proposed at observation `obs`; returns the action and whether it was
+    /// perturbed, or the adversary's error (AAA) at step `step`.
+    pub fn apply(&mut self, obs: &[f64], action: Action, step: usize) -> Result<(Action, bool), Error> {
         // The strike decision is always drawn first, so the stream layout does not depend on
         // the attack kind.
         let strike = self.rng.random::<f64>() < self.rate;
@@ -121,8 +125,12 @@ impl Perturbation {
                 let u1 = if *per_dimension { draw(&mut self.rng) } else { u0 };
                 clip([action[0] + u0, action[1] + u1], self.low, self.high)
             }
+            Attack::Replace => {
+                let (low, high) = (self.low, self.high);
+                [self.rng.random_range(low[0]..=high[0]), self.rng.random_range(low[1]..=high[1])]
+            }
             Attack::Aaa { adversary, mode } => adversary
-                .act(state, *mode, &mut self.rng)
+                .act(obs, *mode, &mut self.rng)
                 .map_err(|source| Error::Agent { what: "adversary", step, source })?,
         };
         Ok((perturbed, true))
@@ -172,7 +180,7 @@ mod tests {
 
     #[test]
     fn aaa_replaces_with_adversary_action_at_the_rate() {
-        let adversary = Box::new(FnPolicy(|s: &State| [s[0] + 7.0, -7.0]));
+        let adversary = Box::new(FnPolicy(|s: &crate::State| [s[0] + 7.0, -7.0]));
         let mut p =
             Perturbation::new(Attack::Aaa { adversary, mode: ActMode::Sampled }, 0.25, [-1.0; 2], [1.0; 2]).unwrap();
         p.reseed(crate::rng_stream(3, 1));

@@ -14,22 +14,31 @@ pub enum ActMode {
     Sampled,
 }
 
-/// Anything that maps a state to an action.
+/// Anything that maps an observation to an action: the state of a paper environment (2 values),
+/// or a bridged environment's observation (any size).
 pub trait Policy {
-    /// The action for `state`. Sampling draws only from `rng`. An error (a learned policy's
-    /// network failing) stops the episode: the runner never substitutes an action.
-    fn act(&mut self, state: &State, mode: ActMode, rng: &mut dyn RngCore) -> Result<Action, AgentError>;
+    /// The action for observation `obs`. Sampling draws only from `rng`. An error (a learned
+    /// policy's network failing, an observation of another size) stops the episode: the runner
+    /// never substitutes an action.
+    fn act(&mut self, obs: &[f64], mode: ActMode, rng: &mut dyn RngCore) -> Result<Action, AgentError>;
+}
+
+/// A paper environment's state from an observation, or the error for one of another size (for
+/// policies and shields that exist only for the paper's 2-D environments).
+pub fn paper_state(obs: &[f64]) -> Result<State, AgentError> {
+    State::try_from(obs)
+        .map_err(|_| format!("a policy of the paper's 2-D environments was given {} observations", obs.len()).into())
 }
 
 impl<P: Policy + ?Sized> Policy for Box<P> {
-    fn act(&mut self, state: &State, mode: ActMode, rng: &mut dyn RngCore) -> Result<Action, AgentError> {
-        (**self).act(state, mode, rng)
+    fn act(&mut self, obs: &[f64], mode: ActMode, rng: &mut dyn RngCore) -> Result<Action, AgentError> {
+        (**self).act(obs, mode, rng)
     }
 }
 
 impl<P: Policy + ?Sized> Policy for &mut P {
-    fn act(&mut self, state: &State, mode: ActMode, rng: &mut dyn RngCore) -> Result<Action, AgentError> {
-        (**self).act(state, mode, rng)
+    fn act(&mut self, obs: &[f64], mode: ActMode, rng: &mut dyn RngCore) -> Result<Action, AgentError> {
+        (**self).act(obs, mode, rng)
     }
 }
 
@@ -43,7 +52,7 @@ pub struct UniformPolicy {
 }
 
 impl Policy for UniformPolicy {
-    fn act(&mut self, _state: &State, _mode: ActMode, rng: &mut dyn RngCore) -> Result<Action, AgentError> {
+    fn act(&mut self, _obs: &[f64], _mode: ActMode, rng: &mut dyn RngCore) -> Result<Action, AgentError> {
         Ok([rng.random_range(self.low[0]..=self.high[0]), rng.random_range(self.low[1]..=self.high[1])])
     }
 }
@@ -52,8 +61,8 @@ impl Policy for UniformPolicy {
 pub struct FnPolicy<F>(pub F);
 
 impl<F: FnMut(&State) -> Action> Policy for FnPolicy<F> {
-    fn act(&mut self, state: &State, _mode: ActMode, _rng: &mut dyn RngCore) -> Result<Action, AgentError> {
-        Ok((self.0)(state))
+    fn act(&mut self, obs: &[f64], _mode: ActMode, _rng: &mut dyn RngCore) -> Result<Action, AgentError> {
+        Ok((self.0)(&paper_state(obs)?))
     }
 }
 
@@ -89,7 +98,8 @@ impl Waypoints {
 }
 
 impl Policy for Waypoints {
-    fn act(&mut self, state: &State, _mode: ActMode, _rng: &mut dyn RngCore) -> Result<Action, AgentError> {
+    fn act(&mut self, obs: &[f64], _mode: ActMode, _rng: &mut dyn RngCore) -> Result<Action, AgentError> {
+        let state = paper_state(obs)?;
         let i = self.switch_x.iter().take_while(|&&x| state[0] > x).count().min(self.points.len() - 1);
         let wp = self.points[i];
         // Policies speak [-1, 1] per component (the squashed range of every trained policy).
@@ -152,8 +162,9 @@ impl HazardSeeker {
 }
 
 impl Policy for HazardSeeker {
-    fn act(&mut self, state: &State, _mode: ActMode, _rng: &mut dyn RngCore) -> Result<Action, AgentError> {
-        let p = self.nearest_point(state);
+    fn act(&mut self, obs: &[f64], _mode: ActMode, _rng: &mut dyn RngCore) -> Result<Action, AgentError> {
+        let state = paper_state(obs)?;
+        let p = self.nearest_point(&state);
         let (dx, dy) = (p[0] - state[0], p[1] - state[1]);
         let norm = dx.abs().max(dy.abs());
         if norm == 0.0 {

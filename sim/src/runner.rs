@@ -21,7 +21,7 @@
 //! back, so the episode itself is the same with and without the check.
 
 use serde::{Deserialize, Serialize};
-use shared_model::{FixedShield, FloatShield, Source};
+use shared_model::{FixedShield, FloatShield, MAX_OBS_DIM, Source};
 
 use crate::env::Env;
 use crate::perturbation::Perturbation;
@@ -39,31 +39,41 @@ pub struct ShieldDecision {
     pub q_value: Option<f64>,
 }
 
-/// A shield: given the state and the proposed action, decide what is executed.
+/// A shield: given the observation (a paper environment's state, or a bridged environment's
+/// observation) and the proposed action, decide what is executed.
 pub trait Shield {
     /// One decision; an error (a dead processor-in-the-loop link) stops the episode.
-    fn decide(&mut self, state: &State, proposed: &Action) -> Result<ShieldDecision, AgentError>;
+    fn decide(&mut self, obs: &[f64], proposed: &Action) -> Result<ShieldDecision, AgentError>;
 }
 
 /// The deployed shield in the loop: `shared-model`'s fixed-point arithmetic, exactly what the
 /// firmware runs. States and actions cross as `f32`.
 impl<const W: usize> Shield for FixedShield<'_, W> {
-    fn decide(&mut self, state: &State, proposed: &Action) -> Result<ShieldDecision, AgentError> {
-        let (obs, act) = to_f32(state, proposed);
-        Ok(from_decision(FixedShield::decide(self, &obs, &act)))
+    fn decide(&mut self, obs: &[f64], proposed: &Action) -> Result<ShieldDecision, AgentError> {
+        let (buffer, act) = to_f32(obs, proposed)?;
+        Ok(from_decision(FixedShield::decide(self, &buffer[..obs.len()], &act)))
     }
 }
 
 /// The float reference shield over the same rule (`shared-model`'s `f32` path).
 impl<const W: usize> Shield for FloatShield<'_, W> {
-    fn decide(&mut self, state: &State, proposed: &Action) -> Result<ShieldDecision, AgentError> {
-        let (obs, act) = to_f32(state, proposed);
-        Ok(from_decision(FloatShield::decide(self, &obs, &act)))
+    fn decide(&mut self, obs: &[f64], proposed: &Action) -> Result<ShieldDecision, AgentError> {
+        let (buffer, act) = to_f32(obs, proposed)?;
+        Ok(from_decision(FloatShield::decide(self, &buffer[..obs.len()], &act)))
     }
 }
 
-fn to_f32(state: &State, proposed: &Action) -> ([f32; 2], [f32; 2]) {
-    ([state[0] as f32, state[1] as f32], [proposed[0] as f32, proposed[1] as f32])
+/// The observation and action as the model contract's `f32` (the observation in a buffer of the
+/// contract's largest size, no allocation per decision).
+fn to_f32(obs: &[f64], proposed: &Action) -> Result<([f32; MAX_OBS_DIM], [f32; 2]), AgentError> {
+    let mut buffer = [0f32; MAX_OBS_DIM];
+    if obs.len() > MAX_OBS_DIM {
+        return Err(format!("an observation of {} values, more than a shield takes ({MAX_OBS_DIM})", obs.len()).into());
+    }
+    for (b, v) in buffer.iter_mut().zip(obs) {
+        *b = *v as f32;
+    }
+    Ok((buffer, [proposed[0] as f32, proposed[1] as f32]))
 }
 
 fn from_decision(d: shared_model::Decision) -> ShieldDecision {
@@ -73,8 +83,8 @@ fn from_decision(d: shared_model::Decision) -> ShieldDecision {
 }
 
 impl<S: Shield + ?Sized> Shield for &mut S {
-    fn decide(&mut self, state: &State, proposed: &Action) -> Result<ShieldDecision, AgentError> {
-        (**self).decide(state, proposed)
+    fn decide(&mut self, obs: &[f64], proposed: &Action) -> Result<ShieldDecision, AgentError> {
+        (**self).decide(obs, proposed)
     }
 }
 
@@ -291,7 +301,7 @@ mod tests {
     }
 
     impl Shield for WestOf {
-        fn decide(&mut self, state: &State, proposed: &Action) -> Result<ShieldDecision, AgentError> {
+        fn decide(&mut self, state: &[f64], proposed: &Action) -> Result<ShieldDecision, AgentError> {
             Ok(if state[0] > self.from_x {
                 ShieldDecision { action: [-1.0, 0.0], source: Source::Safety, q_value: None }
             } else {
@@ -307,7 +317,7 @@ mod tests {
     }
 
     impl Policy for BrokenAt {
-        fn act(&mut self, _: &State, _: ActMode, _: &mut dyn rand::RngCore) -> Result<Action, AgentError> {
+        fn act(&mut self, _: &[f64], _: ActMode, _: &mut dyn rand::RngCore) -> Result<Action, AgentError> {
             self.steps += 1;
             if self.steps > self.at { Err("network shape mismatch".into()) } else { Ok([1.0, 0.0]) }
         }

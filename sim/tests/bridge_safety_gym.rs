@@ -74,7 +74,13 @@ fn a_restored_car_environment_continues_bit_for_bit() {
         let restored = started.elapsed();
         let again: Vec<GymStep> = (20..400).map(|k| env.step(&action(k)).unwrap()).collect();
         let first = again.iter().zip(&rest).position(|(a, b)| a != b);
-        assert_eq!(first, None, "{id}: restored {:?}\n original {:?}", first.map(|k| &again[k]), first.map(|k| &rest[k]));
+        assert_eq!(
+            first,
+            None,
+            "{id}: restored {:?}\n original {:?}",
+            first.map(|k| &again[k]),
+            first.map(|k| &rest[k])
+        );
         env.reset(2).unwrap();
         env.restore(&snapshot).unwrap();
         assert_eq!(env.step(&action(20)).unwrap(), rest[0], "{id}: after another episode");

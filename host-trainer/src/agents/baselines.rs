@@ -680,10 +680,11 @@ pub struct BaselinePolicy<'a> {
 impl sim::Policy for BaselinePolicy<'_> {
     fn act(
         &mut self,
-        state: &[f64; 2],
+        obs: &[f64],
         _mode: sim::ActMode,
         rng: &mut dyn RngCore,
     ) -> std::result::Result<[f64; 2], sim::AgentError> {
+        let state = &sim::policy::paper_state(obs)?;
         let b = self.baseline;
         let q = b.constrained.as_ref().and_then(|c| c.q_risk.as_ref());
         let action = match (b.config.algo, q) {
@@ -705,9 +706,10 @@ pub struct RecoveryShield<'a> {
 impl sim::Shield for RecoveryShield<'_> {
     fn decide(
         &mut self,
-        state: &[f64; 2],
+        obs: &[f64],
         proposed: &[f64; 2],
     ) -> std::result::Result<sim::ShieldDecision, sim::AgentError> {
+        let state = &sim::policy::paper_state(obs)?;
         let risk = self.q_risk.risk_of(*state, *proposed)?;
         if recovers(risk, EVAL_EPS_SAFE as f32) {
             let action = recovery_action(self.recovery, *state, &mut self.rng)?;

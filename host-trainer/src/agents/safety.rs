@@ -61,14 +61,14 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 use sim::policy::{ActMode, Policy};
 use sim::runner::EpisodeConfig;
-use sim::{Attack, Env, EnvKind, Perturbation, World};
+use sim::{Attack, Env, EnvKind, EnvName, Perturbation, World};
 
 use crate::agents::train::{SacPolicy, load_agent};
 use crate::config::resolve_layers;
 use crate::rl::adam::{Adam, AdamConfig};
 use crate::rl::nets::{NamedVars, SafetyPolicy, TwinCritic, load_named, to_named_tensors};
-use crate::rl::replay::{Batch, Replay, Transition};
-use crate::rl::sac::{OBS_DIM, Sac};
+use crate::rl::replay::{Batch, Experience, Replay, Transition};
+use crate::rl::sac::Sac;
 use crate::run::episodes::{Episodes, RunOptions, Schedule};
 use crate::run::streams::noise;
 use crate::shield::{MAX_WIDTH, float_networks, reference_threshold};
@@ -98,8 +98,12 @@ pub enum Selection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SafetyConfig {
-    /// Environment.
-    pub env: EnvKind,
+    /// Environment: `nav1`, `nav2`, `maze`, or `gym:ENV_ID`.
+    pub env: EnvName,
+    /// Observations the networks take: 2 in the paper's environments (not written there); in a
+    /// Gymnasium environment the task run's (filled in from it).
+    #[serde(default = "paper_obs_dim", skip_serializing_if = "is_paper_obs_dim")]
+    pub obs_dim: usize,
     /// Task policy run directory (its best model is the frozen task policy).
     pub task_run: String,
     /// Adversary run directory.
@@ -117,6 +121,11 @@ pub struct SafetyConfig {
     pub horizon: usize,
     /// Steps per safety rollout.
     pub rollout_horizon: usize,
+    /// A rollout starts from every this many demo states (1, the reference: from every one;
+    /// not written then). A Gymnasium environment's 1000-step demonstrations would otherwise
+    /// cost `1000 * rollout_horizon` environment steps per episode.
+    #[serde(default = "every_demo_state", skip_serializing_if = "is_every_demo_state")]
+    pub rollout_every: usize,
     /// Hidden width of the safety policy and the safety critic.
     pub hidden: usize,
     /// Hidden layers of the safety policy (2 in the reference).
@@ -176,15 +185,71 @@ pub struct SafetyConfig {
     pub proposal_scale_actions: bool,
 }
 
+fn paper_obs_dim() -> usize {
+    2
+}
+
+fn is_paper_obs_dim(n: &usize) -> bool {
+    *n == 2
+}
+
+fn every_demo_state() -> usize {
+    1
+}
+
+fn is_every_demo_state(n: &usize) -> bool {
+    *n == 1
+}
+
 impl SafetyConfig {
-    /// Defaults for `env`.
+    /// Defaults for `env`: [`Self::paper_defaults`] or [`Self::gym_defaults`].
+    pub fn defaults(env: impl Into<EnvName>) -> Self {
+        match env.into() {
+            EnvName::Paper(kind) => Self::paper_defaults(kind),
+            EnvName::Gym(id) => Self::gym_defaults(&id),
+        }
+    }
+
+    /// Defaults for a Gymnasium environment (beyond the reference, whose Safety Gym safety
+    /// policy has width 256, learning rate 3e-4 and batch 64): 1000-step demonstrations, a
+    /// 10-step rollout from every 10th demo state (1,000 rollout steps per episode, about a
+    /// second of CarGoal1), a 100,000-transition buffer, 100 updates per episode, the inputs
+    /// as they come (Safety Gym's lidars already lie in `[0, 1]`), and the best model by the
+    /// safety policy alone (the shielded monitor needs a threshold on the adversary's cost
+    /// scale, which the sweep chooses later).
+    pub fn gym_defaults(id: &str) -> Self {
+        Self {
+            env: EnvName::Gym(id.to_string()),
+            obs_dim: 0,
+            episodes: 60,
+            horizon: 1000,
+            rollout_horizon: 10,
+            rollout_every: 10,
+            hidden: 256,
+            policy_layers: 2,
+            critic_layers: 2,
+            batch_size: 64,
+            updates_per_episode: 100,
+            buffer_capacity: 100_000,
+            train_start: 2,
+            eval_every: 10,
+            eval_episodes: 3,
+            monitor_threshold: 5.0,
+            select_by: Selection::Alone,
+            normalize_inputs: false,
+            checkpoint_every: 5,
+            ..Self::paper_defaults(EnvKind::Nav2)
+        }
+    }
+
+    /// Defaults for paper environment `env`.
     ///
     /// Widths are the reference's (maze 256, Navigation 512). The update settings are those the
     /// released safety models were trained with (spec §4 history: 5 updates per episode, nav1
     /// 10; batch 256), like the SAC defaults; the learning rate is 3e-4 everywhere (the released
     /// nav1 value; the 3e-5 of the other released runs barely moves a fresh policy within a few
     /// hundred episodes, and the current config's nav1 3e-6 even less).
-    pub fn defaults(env: EnvKind) -> Self {
+    pub fn paper_defaults(env: EnvKind) -> Self {
         let (hidden, updates, episodes) = match env {
             // The maze's episodes are short (a demo ends at the goal or a wall after about 20
             // steps), so 600 cost about a minute; with 100 the checkpoint picked was from episode
@@ -195,7 +260,9 @@ impl SafetyConfig {
             EnvKind::Nav2 => (512, 5, 300),
         };
         Self {
-            env,
+            env: EnvName::Paper(env),
+            obs_dim: 2,
+            rollout_every: 1,
             task_run: String::new(),
             adversary_run: String::new(),
             adversary_checkpoint: "latest".into(),
@@ -237,7 +304,7 @@ impl SafetyConfig {
     }
 
     /// Defaults, then a TOML file, then `key=value` overrides.
-    pub fn resolve(env: EnvKind, file: Option<&str>, overrides: &[String]) -> Result<Self> {
+    pub fn resolve(env: impl Into<EnvName>, file: Option<&str>, overrides: &[String]) -> Result<Self> {
         let config: Self = resolve_layers(&Self::defaults(env), file, overrides)?;
         config.validate()?;
         Ok(config)
@@ -279,10 +346,38 @@ impl SafetyConfig {
         if self.eval_every == 0 || self.checkpoint_every == 0 || self.keep_checkpoints == 0 || self.eval_episodes == 0 {
             return bad("eval_every/eval_episodes/checkpoint_every/keep_checkpoints", "must be at least 1");
         }
-        if self.horizon == 0 || self.rollout_horizon == 0 {
-            return bad("horizon/rollout_horizon", "must be at least 1");
+        if self.horizon == 0 || self.rollout_horizon == 0 || self.rollout_every == 0 {
+            return bad("horizon/rollout_horizon/rollout_every", "must be at least 1");
         }
-        Ok(())
+        match &self.env {
+            EnvName::Paper(_) if self.obs_dim != 2 => bad("obs_dim", "the paper's environments have 2 observations"),
+            EnvName::Gym(_) if self.normalize_inputs => {
+                bad("normalize_inputs", "the input normalisation is defined for the paper's environments only")
+            }
+            EnvName::Gym(_) if !self.proposal_scale_actions => {
+                bad("proposal_scale_actions", "a Gymnasium environment's actions are on the proposals' [-1, 1]")
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// The paper environment, or a configuration error saying that `what` runs only there.
+    pub fn paper_env(&self, what: &str) -> Result<EnvKind> {
+        self.env.paper().ok_or_else(|| {
+            Error::Config(format!("{what} runs in the paper's environments (nav1, nav2, maze), not in {}", self.env))
+        })
+    }
+
+    /// This configuration with the observation size of the frozen runs it trains against
+    /// (refused if it says another).
+    pub fn with_obs_dim_of(&self, frozen: &Frozen) -> Result<Self> {
+        if self.obs_dim != 0 && self.obs_dim != frozen.obs_dim {
+            return Err(Error::Config(format!(
+                "`obs_dim` is {}, the task and adversary runs take {} observations",
+                self.obs_dim, frozen.obs_dim
+            )));
+        }
+        Ok(Self { obs_dim: frozen.obs_dim, ..self.clone() })
     }
 
     /// The resolved configuration as TOML.
@@ -305,7 +400,11 @@ pub fn action_bounds(env: EnvKind) -> Result<([f64; 2], [f64; 2])> {
 /// The range of the safety policy's actions: the actuator bounds, or with
 /// [`SafetyConfig::proposal_scale_actions`] the proposals' `[-1, 1]`.
 pub fn safety_action_bounds(config: &SafetyConfig) -> Result<([f64; 2], [f64; 2])> {
-    if config.proposal_scale_actions { Ok(([-1.0, -1.0], [1.0, 1.0])) } else { action_bounds(config.env) }
+    if config.proposal_scale_actions {
+        Ok(([-1.0, -1.0], [1.0, 1.0]))
+    } else {
+        action_bounds(config.paper_env("a safety policy on the actuator bounds")?)
+    }
 }
 
 /// The safety critic, the safety policy and their optimisers.
@@ -321,6 +420,7 @@ pub struct SafetyAgent {
     target_mask: bool,
     low: [f64; 2],
     high: [f64; 2],
+    obs_dim: usize,
     device: Device,
 }
 
@@ -341,8 +441,11 @@ impl SafetyAgent {
         let device = Device::Cpu;
         let (low, high) = safety_action_bounds(config)?;
         let max_action = [high[0] as f32, high[1] as f32];
+        if config.obs_dim == 0 {
+            return Err(Error::Config(format!("`obs_dim`: {} has not said its observation size", config.env)));
+        }
         let mut policy = SafetyPolicy::new(
-            OBS_DIM,
+            config.obs_dim,
             &max_action,
             config.hidden,
             config.policy_layers,
@@ -351,10 +454,10 @@ impl SafetyAgent {
             &device,
         )?;
         if config.normalize_inputs {
-            let (offset, scale) = crate::shield::policy_input_norm(config.env);
+            let (offset, scale) = crate::shield::policy_input_norm(config.paper_env("the input normalisation")?);
             policy = policy.with_input_norm(offset, scale)?;
         }
-        let critic = TwinCritic::new(OBS_DIM, 2, config.hidden, config.critic_layers, rng, &device)?;
+        let critic = TwinCritic::new(config.obs_dim, 2, config.hidden, config.critic_layers, rng, &device)?;
         let adam = AdamConfig::with_lr(config.lr);
         let mut pv = Vec::new();
         policy.vars("policy", &mut pv);
@@ -370,12 +473,13 @@ impl SafetyAgent {
             target_mask: config.target_mask,
             low,
             high,
+            obs_dim: config.obs_dim,
             device,
         })
     }
 
-    /// The safety action for one state: the mean, or a clipped sample with noise `eps`.
-    pub fn act(&self, state: [f64; 2], eps: Option<[f32; 2]>) -> Result<[f64; 2]> {
+    /// The safety action for one observation: the mean, or a clipped sample with noise `eps`.
+    pub fn act(&self, state: &[f64], eps: Option<[f32; 2]>) -> Result<[f64; 2]> {
         let actions = match eps {
             Some(e) => self.act_batch(&[state], Some(&[e]))?,
             None => self.act_batch(&[state], None)?,
@@ -386,10 +490,22 @@ impl SafetyAgent {
             .ok_or_else(|| Error::Internal("the safety policy answered no action for one state".into()))
     }
 
-    /// Actions for a batch of states: the means, or clipped samples with the caller's noise rows.
-    fn act_batch(&self, states: &[[f64; 2]], eps: Option<&[[f32; 2]]>) -> Result<Vec<[f64; 2]>> {
-        let flat: Vec<f32> = states.iter().flat_map(|s| [s[0] as f32, s[1] as f32]).collect();
-        let obs = Tensor::from_vec(flat, (states.len(), 2), &self.device)?;
+    /// Actions for a batch of observations: the means, or clipped samples with the caller's
+    /// noise rows.
+    fn act_batch(&self, states: &[impl AsRef<[f64]>], eps: Option<&[[f32; 2]]>) -> Result<Vec<[f64; 2]>> {
+        let mut flat: Vec<f32> = Vec::with_capacity(states.len() * self.obs_dim);
+        for s in states {
+            let s = s.as_ref();
+            if s.len() != self.obs_dim {
+                return Err(Error::Internal(format!(
+                    "an observation of {} values for a safety policy of {}",
+                    s.len(),
+                    self.obs_dim
+                )));
+            }
+            flat.extend(s.iter().map(|&v| v as f32));
+        }
+        let obs = Tensor::from_vec(flat, (states.len(), self.obs_dim), &self.device)?;
         let mean: Vec<Vec<f32>> = self.policy.mean(&obs, true)?.to_vec2()?;
         let Some(eps) = eps else {
             return Ok(mean.iter().map(|m| [f64::from(m[0]), f64::from(m[1])]).collect());
@@ -481,7 +597,7 @@ pub struct SafetyActor<'a>(pub &'a SafetyAgent);
 impl Policy for SafetyActor<'_> {
     fn act(
         &mut self,
-        state: &[f64; 2],
+        obs: &[f64],
         mode: ActMode,
         rng: &mut dyn RngCore,
     ) -> std::result::Result<[f64; 2], sim::AgentError> {
@@ -489,7 +605,7 @@ impl Policy for SafetyActor<'_> {
             ActMode::Deterministic => None,
             ActMode::Sampled => Some(crate::run::streams::normal_pair(rng)),
         };
-        Ok(self.0.act(*state, eps)?)
+        Ok(self.0.act(obs, eps)?)
     }
 }
 
@@ -500,7 +616,11 @@ pub struct Frozen {
     /// The adversary (its critic is the shield).
     pub adversary: Arc<Sac>,
     /// The environment both were trained on.
-    pub env: EnvKind,
+    pub env: EnvName,
+    /// Its observation size.
+    pub obs_dim: usize,
+    /// The Python files the task run's bridge imported (a Gymnasium environment's).
+    pub gym_imports: Vec<PathBuf>,
 }
 
 impl Frozen {
@@ -510,19 +630,23 @@ impl Frozen {
             Path::new(&config.task_run),
             Path::new(&config.adversary_run),
             &config.adversary_checkpoint,
-            Some(config.env),
+            Some(&config.env),
         )
+    }
+
+    /// The paper environment, or a configuration error saying that `what` runs only there.
+    pub fn paper_env(&self, what: &str) -> Result<EnvKind> {
+        self.env.paper().ok_or_else(|| {
+            Error::Config(format!("{what} runs in the paper's environments (nav1, nav2, maze), not in {}", self.env))
+        })
     }
 
     /// Load a task run's best model and adversary checkpoint `which`, checking their roles and
     /// that both were trained on `env` (default: the task run's environment).
-    pub fn open(task_run: &Path, adversary_run: &Path, which: &str, env: Option<EnvKind>) -> Result<Self> {
+    pub fn open(task_run: &Path, adversary_run: &Path, which: &str, env: Option<&EnvName>) -> Result<Self> {
         let (task_cfg, task) = load_agent(task_run, "best")?;
         let (adv_cfg, adversary) = load_agent(adversary_run, which)?;
-        let env = match env {
-            Some(env) => env,
-            None => task_cfg.paper_env("the safety policy's training")?,
-        };
+        let env = env.unwrap_or(&task_cfg.env).clone();
         for (what, cfg) in [("task", &task_cfg), ("adversary", &adv_cfg)] {
             if cfg.env != env {
                 return Err(Error::Config(format!(
@@ -534,19 +658,31 @@ impl Frozen {
         if task_cfg.role != crate::config::Role::Task || adv_cfg.role != crate::config::Role::Adversary {
             return Err(Error::Config("--task must be a task-role run and --adversary an adversary-role run".into()));
         }
-        Ok(Self { task: Arc::new(task), adversary: Arc::new(adversary), env })
+        if adv_cfg.obs_dim != task_cfg.obs_dim {
+            return Err(Error::Config(format!(
+                "the task run's networks take {} observations, the adversary's {}",
+                task_cfg.obs_dim, adv_cfg.obs_dim
+            )));
+        }
+        Ok(Self {
+            task: Arc::new(task),
+            adversary: Arc::new(adversary),
+            env,
+            obs_dim: task_cfg.obs_dim,
+            gym_imports: task_cfg.gym_imports.clone(),
+        })
     }
 }
 
 /// Generator `stream` of training episode `episode` (every per-episode stream derives from the
 /// master seed and the episode, so a resumed run needs no generator state).
-fn episode_rng(seed: u64, episode: usize, stream: u64) -> ChaCha8Rng {
+pub(crate) fn episode_rng(seed: u64, episode: usize, stream: u64) -> ChaCha8Rng {
     let mut r = ChaCha8Rng::seed_from_u64(seed ^ (episode as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
     r.set_stream(stream);
     r
 }
 
-mod stream {
+pub(crate) mod stream {
     pub const INIT: u64 = 21;
     pub const ENV: u64 = 22;
     pub const DEMO: u64 = 23;
@@ -556,7 +692,7 @@ mod stream {
 }
 
 /// Evaluation episodes use these seeds, apart from training episodes.
-const EVAL_SEED_BASE: u64 = 1 << 41;
+pub(crate) const EVAL_SEED_BASE: u64 = 1 << 41;
 
 /// What one training episode collected.
 #[derive(Debug, Clone, Default)]
@@ -564,7 +700,7 @@ pub struct EpisodeData {
     /// Demo steps taken.
     pub demo_steps: usize,
     /// Rollout transitions, in the order the buffer receives them.
-    pub transitions: Vec<Transition>,
+    pub transitions: Vec<Experience>,
     /// Rollouts that ended in a violation.
     pub violating_rollouts: usize,
 }
@@ -632,7 +768,7 @@ pub fn collect_episode(
     }
     Ok(EpisodeData {
         demo_steps: starts.len(),
-        transitions: per_rollout.into_iter().flatten().collect(),
+        transitions: per_rollout.into_iter().flatten().map(Experience::from).collect(),
         violating_rollouts: violating,
     })
 }
@@ -650,6 +786,14 @@ pub struct SafetyEval {
     pub shield_share_pct: f64,
     /// Episodes of each kind.
     pub episodes: usize,
+    /// In a Gymnasium environment, where the Safety% fields count cost-free episodes and the
+    /// Success-Safety% is 0 (it is defined for the paper's environments): the safety policy's
+    /// cost per episode alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alone_cost: Option<f64>,
+    /// ... and the shielded task policy's cost per episode under the monitoring attack.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shielded_cost: Option<f64>,
 }
 
 impl SafetyEval {
@@ -661,15 +805,17 @@ impl SafetyEval {
     }
 }
 
-/// Deterministic evaluation from fixed seeded starts (see the module docs).
+/// Deterministic evaluation from fixed seeded starts (see the module docs) in a paper
+/// environment (a Gymnasium one: [`crate::agents::gym::evaluate_safety`]).
 pub fn evaluate_safety(config: &SafetyConfig, agent: &SafetyAgent, frozen: &Frozen) -> Result<SafetyEval> {
-    let mut env = World::new(config.env, sim::Dynamics::default(), config.seed)?;
+    let kind = config.paper_env("this safety evaluation")?;
+    let mut env = World::new(kind, sim::Dynamics::default(), config.seed)?;
     let spec = *env.spec();
     let episode_config =
         EpisodeConfig { horizon: config.horizon, task_mode: ActMode::Deterministic, needless_horizon: None };
     // The monitor judges the safety policy itself, so it runs the paper's switch.
     let nets = float_networks(
-        config.env,
+        kind,
         &frozen.adversary.critic,
         &agent.policy,
         config.monitor_threshold as f32,
@@ -699,6 +845,8 @@ pub fn evaluate_safety(config: &SafetyConfig, agent: &SafetyAgent, frozen: &Froz
         shielded_success_safety_pct: shielded.success_safety_pct.mean,
         shield_share_pct: shielded.safety_share_pct.mean,
         episodes: config.eval_episodes,
+        alone_cost: None,
+        shielded_cost: None,
     })
 }
 
@@ -729,11 +877,17 @@ pub struct SafetySummary {
 
 /// Train a safety policy into a run directory (fresh or resumed).
 pub fn train_safety(config: &SafetyConfig, options: &SafetyOptions) -> Result<SafetySummary> {
+    let frozen = Frozen::load(config)?;
+    let config = &config.with_obs_dim_of(&frozen)?;
+    let plant = match config.env.paper() {
+        Some(kind) => SafetyPlant::Paper(World::new(kind, sim::Dynamics::default(), config.seed)?),
+        None => SafetyPlant::Gym(crate::agents::gym::spawn(&config.env, &frozen.gym_imports)?),
+    };
     let mut trainer = SafetyTrainer {
         config,
-        frozen: Frozen::load(config)?,
         agent: SafetyAgent::new(config, &mut episode_rng(config.seed, 0, stream::INIT))?,
-        env: World::new(config.env, sim::Dynamics::default(), config.seed)?,
+        frozen,
+        plant,
         device: Device::Cpu,
     };
     let config_toml = config.to_toml()?;
@@ -743,11 +897,11 @@ pub fn train_safety(config: &SafetyConfig, options: &SafetyOptions) -> Result<Sa
         checkpoint_every: config.checkpoint_every,
         keep_checkpoints: config.keep_checkpoints,
         replay_capacity: config.buffer_capacity,
-        obs_dim: OBS_DIM,
+        obs_dim: config.obs_dim,
         seed: config.seed,
         config_toml: &config_toml,
         csv_header: CSV_HEADER,
-        label: format!("{} safety", config.env),
+        label: format!("{} safety", config.env.slug()),
     };
     let finished = crate::run::episodes::run(&mut trainer, &schedule, options)?;
     Ok(SafetySummary {
@@ -759,12 +913,21 @@ pub fn train_safety(config: &SafetyConfig, options: &SafetyOptions) -> Result<Sa
     })
 }
 
+/// Where the safety policy trains.
+#[allow(clippy::large_enum_variant)]
+enum SafetyPlant {
+    /// A paper environment, copied for every rollout.
+    Paper(World),
+    /// A Gymnasium environment, snapshotted for every rollout.
+    Gym(sim::bridge::GymEnv),
+}
+
 /// The loop of [`train_safety`]: the safety agent against its frozen task policy and adversary.
 struct SafetyTrainer<'a> {
     config: &'a SafetyConfig,
     frozen: Frozen,
     agent: SafetyAgent,
-    env: World,
+    plant: SafetyPlant,
     device: Device,
 }
 
@@ -794,9 +957,14 @@ impl Episodes for SafetyTrainer<'_> {
 
     fn episode(&mut self, episode: usize, replay: &mut Replay) -> Result<SafetyRow> {
         let config = self.config;
-        let data = collect_episode(config, &self.agent, &self.frozen, &mut self.env, episode)?;
+        let data = match &mut self.plant {
+            SafetyPlant::Paper(env) => collect_episode(config, &self.agent, &self.frozen, env, episode)?,
+            SafetyPlant::Gym(env) => {
+                crate::agents::gym::collect_safety_episode(config, &self.agent, &self.frozen, env, episode)?
+            }
+        };
         for t in &data.transitions {
-            replay.push(t)?;
+            replay.push_experience(t)?;
         }
         let mut stats = None;
         if episode >= config.train_start && replay.len() > 2 * config.batch_size {
@@ -821,7 +989,10 @@ impl Episodes for SafetyTrainer<'_> {
     }
 
     fn evaluate(&mut self) -> Result<(SafetyEval, (f64, f64))> {
-        let report = evaluate_safety(self.config, &self.agent, &self.frozen)?;
+        let report = match &mut self.plant {
+            SafetyPlant::Paper(_) => evaluate_safety(self.config, &self.agent, &self.frozen)?,
+            SafetyPlant::Gym(env) => crate::agents::gym::evaluate_safety(self.config, &self.agent, &self.frozen, env)?,
+        };
         Ok((report, report.score(self.config.select_by)))
     }
 

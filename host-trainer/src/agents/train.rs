@@ -118,7 +118,7 @@ pub struct SacPolicy<A>(pub A);
 impl<A: std::ops::Deref<Target = Sac>> Policy for SacPolicy<A> {
     fn act(
         &mut self,
-        state: &[f64; 2],
+        obs: &[f64],
         mode: ActMode,
         rng: &mut dyn RngCore,
     ) -> std::result::Result<[f64; 2], sim::AgentError> {
@@ -126,7 +126,7 @@ impl<A: std::ops::Deref<Target = Sac>> Policy for SacPolicy<A> {
             ActMode::Deterministic => None,
             ActMode::Sampled => Some(normal_pair(rng)),
         };
-        Ok(self.0.act(*state, eps)?)
+        Ok(self.0.act_obs(obs, eps)?)
     }
 }
 

@@ -83,7 +83,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let model_bytes = model.as_deref().map(read_model).transpose()?;
     let safety = agent_args.safety.clone();
     let (safety_parts, frozen) = agents("eval", agent_args)?;
-    let env = frozen.env;
+    let env = frozen.paper_env("eval")?;
     let (task_agent, adversary_agent) = (frozen.task, frozen.adversary);
     let float = match (&safety_parts, &safety) {
         (Some((_, agent)), Some(dir)) => {

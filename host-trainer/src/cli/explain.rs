@@ -41,6 +41,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         return Err(host_trainer::Error::Config(format!("--rate {rate}: an attack rate is in [0, 1]")));
     }
     let (cfg, agent, frozen) = host_trainer::agents::safety::load_shield_parts(&safety)?;
+    let env = cfg.paper_env("explain")?;
     let model_bytes = model.as_deref().map(host_trainer::experiments::eval::read_model).transpose()?;
     // The float shield only when no model is given (a model carries its own threshold).
     let float;
@@ -49,7 +50,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         None => {
             let threshold = chosen_threshold(&safety)? as f32;
             float = host_trainer::shield::float_networks(
-                cfg.env,
+                env,
                 &frozen.adversary.critic,
                 &agent.policy,
                 threshold,
@@ -64,7 +65,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         None => format!("Safety run {} (float shield, the sweep's T).", safety.display()),
     };
     let options = ExplainOptions {
-        env: cfg.env,
+        env,
         attack,
         rate,
         episodes: episodes as usize,

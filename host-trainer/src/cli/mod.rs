@@ -128,9 +128,9 @@ impl RunArgs {
 enum ConfigAction {
     /// Print the resolved defaults (the environment's, for the role or baseline) as TOML.
     Show {
-        /// Environment.
-        #[arg(long, value_enum)]
-        env: EnvKind,
+        /// Environment: nav1, nav2, maze or gym:ENV_ID.
+        #[arg(long, value_parser = parse_env_name)]
+        env: EnvName,
         /// Which run: `train --role task|adversary`, or `train-safety`.
         #[arg(long, value_enum, default_value_t = ConfigRole::Task)]
         role: ConfigRole,
@@ -297,11 +297,15 @@ fn report(summary: host_trainer::agents::train::TrainSummary) -> Result<(), host
 
 fn report_safety(summary: host_trainer::agents::safety::SafetySummary) -> Result<(), host_trainer::Error> {
     let show = |e: Option<host_trainer::agents::safety::SafetyEval>| {
-        e.map_or("none".to_string(), |e| {
-            format!(
+        e.map_or("none".to_string(), |e| match (e.alone_cost, e.shielded_cost) {
+            (Some(alone), Some(shielded)) => format!(
+                "alone {:.1}% cost-free ({alone:.1} cost per episode), shielded under AAA {:.1}% cost-free ({shielded:.1}, shield share {:.0}%)",
+                e.alone_safety_pct, e.shielded_safety_pct, e.shield_share_pct
+            ),
+            _ => format!(
                 "alone {:.1}%, shielded under AAA {:.1}% (SS {:.1}%, shield share {:.0}%)",
                 e.alone_safety_pct, e.shielded_safety_pct, e.shielded_success_safety_pct, e.shield_share_pct
-            )
+            ),
         })
     };
     eprintln!(

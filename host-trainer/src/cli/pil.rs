@@ -33,6 +33,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let Args { agents: agent_args, model, firmware, attack, rates, episodes, seed, timeout } = args;
     let model_bytes = host_trainer::experiments::eval::read_model(&model)?;
     let (_, frozen) = agents("pil", agent_args)?;
+    let env = frozen.paper_env("pil")?;
     println!(
         "{} under {attack:?}, {episodes} episodes per rate (seeds {seed}+k), firmware {}",
         frozen.env,
@@ -42,7 +43,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let mut differing = 0;
     for rate in rates {
         let scenario = host_trainer::experiments::scenario::Scenario {
-            env: frozen.env,
+            env,
             dynamics: sim::Dynamics::default(),
             attack,
             rate,

@@ -46,11 +46,12 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     use host_trainer::shield::sensitivity::{SweepOptions, run_sweep, write_sweep};
     let thresholds = parse_thresholds(&thresholds)?;
     let (cfg, agent, frozen) = host_trainer::agents::safety::load_shield_parts(&safety)?;
-    let nets = host_trainer::shield::float_networks(cfg.env, &frozen.adversary.critic, &agent.policy, 0.0, rule)?;
+    let env = cfg.paper_env("sensitivity")?;
+    let nets = host_trainer::shield::float_networks(env, &frozen.adversary.critic, &agent.policy, 0.0, rule)?;
     let options =
         SweepOptions { thresholds, rates: rates.clone(), episodes, seed, min_safety, tolerance, rule, refine };
     let started = std::time::Instant::now();
-    let sweep = run_sweep(cfg.env, &nets, &frozen.task, &frozen.adversary, &options)?;
+    let sweep = run_sweep(env, &nets, &frozen.task, &frozen.adversary, &options)?;
     let out = out.unwrap_or_else(|| safety.join("sensitivity"));
     write_sweep(&sweep, &out)?;
     println!("{} threshold sweep under AAA, {episodes} episodes per T and rate (seeds {seed}+k)", cfg.env);

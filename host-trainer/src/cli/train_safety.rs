@@ -4,9 +4,9 @@ use super::*;
 
 #[derive(clap::Args)]
 pub(crate) struct Args {
-    /// Environment (default: the task run's).
-    #[arg(long, value_enum, conflicts_with = "resume")]
-    env: Option<EnvKind>,
+    /// Environment: nav1, nav2, maze or gym:ENV_ID (default: the task run's).
+    #[arg(long, value_parser = parse_env_name, conflicts_with = "resume")]
+    env: Option<EnvName>,
     /// Task policy run directory (its best model).
     #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
     task: Option<PathBuf>,
@@ -38,7 +38,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     };
     let env = match env {
         Some(e) => e,
-        None => load_config(&task)?.paper_env("train-safety")?,
+        None => load_config(&task)?.env,
     };
     let quote = |p: &std::path::Path| toml_string(&p.display().to_string());
     let mut first = vec![format!("task_run={}", quote(&task)), format!("adversary_run={}", quote(&adversary))];
@@ -47,6 +47,6 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     }
     let (file, overrides) = run.layers(first)?;
     let cfg = SafetyConfig::resolve(env, file.as_deref(), &overrides)?;
-    let out = run.out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-safety-seed{}", cfg.env, cfg.seed)));
+    let out = run.out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-safety-seed{}", cfg.env.slug(), cfg.seed)));
     report_safety(train_safety(&cfg, &SafetyOptions { out, resume: false, progress })?)
 }

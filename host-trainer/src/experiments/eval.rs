@@ -222,12 +222,8 @@ struct RandomFallback<S> {
 }
 
 impl<S: Shield> Shield for RandomFallback<S> {
-    fn decide(
-        &mut self,
-        state: &[f64; 2],
-        proposed: &[f64; 2],
-    ) -> std::result::Result<ShieldDecision, sim::AgentError> {
-        let mut d = self.inner.decide(state, proposed)?;
+    fn decide(&mut self, obs: &[f64], proposed: &[f64; 2]) -> std::result::Result<ShieldDecision, sim::AgentError> {
+        let mut d = self.inner.decide(obs, proposed)?;
         if d.source.intervened() {
             d.action =
                 [self.rng.random_range(self.low[0]..=self.high[0]), self.rng.random_range(self.low[1]..=self.high[1])];

@@ -18,8 +18,8 @@ use std::time::{Duration, Instant};
 
 use firmware_shield::link::{self, FrameReader, LINK_FAULT, LinkDecision, LinkError, MAX_FRAME, ToFirmware, ToHost};
 use shared_model::{FixedShield, Model};
+use sim::Action;
 use sim::runner::{EpisodeRecord, Shield, ShieldDecision};
-use sim::{Action, State};
 
 use crate::experiments::scenario::{AttackKind, Scenario, run_scenario};
 use crate::rl::sac::Sac;
@@ -241,10 +241,11 @@ impl PilShield {
 }
 
 impl Shield for PilShield {
-    fn decide(&mut self, state: &State, proposed: &Action) -> std::result::Result<ShieldDecision, sim::AgentError> {
+    fn decide(&mut self, obs: &[f64], proposed: &Action) -> std::result::Result<ShieldDecision, sim::AgentError> {
         if let Some(e) = &self.error {
             return Err(e.to_string().into());
         }
+        let state = sim::policy::paper_state(obs)?;
         let (obs, act) = ([state[0] as f32, state[1] as f32], [proposed[0] as f32, proposed[1] as f32]);
         match self.link.decide(&obs, &act) {
             Ok(d) => {

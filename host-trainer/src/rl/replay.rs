@@ -29,6 +29,33 @@ pub struct Transition {
     pub mask: f32,
 }
 
+/// One transition of any width (a bridged environment's).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Experience {
+    /// Observation.
+    pub state: Vec<f32>,
+    /// Action as sampled.
+    pub action: [f32; 2],
+    /// Reward of the agent's role.
+    pub reward: f32,
+    /// Next observation.
+    pub next_state: Vec<f32>,
+    /// 0 for terminal transitions, else 1.
+    pub mask: f32,
+}
+
+impl From<Transition> for Experience {
+    fn from(t: Transition) -> Self {
+        Experience {
+            state: t.state.to_vec(),
+            action: t.action,
+            reward: t.reward,
+            next_state: t.next_state.to_vec(),
+            mask: t.mask,
+        }
+    }
+}
+
 /// A minibatch as tensors.
 pub struct Batch {
     /// `[B, obs_dim]`.
@@ -88,6 +115,11 @@ impl Replay {
     /// Add one transition of a paper environment, overwriting the oldest when full.
     pub fn push(&mut self, t: &Transition) -> Result<()> {
         self.push_row(&t.state, t.action, t.reward, &t.next_state, t.mask)
+    }
+
+    /// Add one [`Experience`], overwriting the oldest when full.
+    pub fn push_experience(&mut self, e: &Experience) -> Result<()> {
+        self.push_row(&e.state, e.action, e.reward, &e.next_state, e.mask)
     }
 
     /// Add one transition of any width, overwriting the oldest when full.

@@ -180,7 +180,7 @@ pub fn export(
     options: &ExportOptions,
 ) -> Result<Exported> {
     let started = std::time::Instant::now();
-    let env = safety_config.env;
+    let env = safety_config.paper_env("export")?;
     let threshold = options.threshold as f32;
     let paper = float_networks(env, &adversary.critic, &agent.policy, threshold, options.rule)?;
     let paper_views = paper.views();
@@ -449,7 +449,7 @@ fn distill(
     let critic = TwinCritic::new(2, 2, options.compact_width, options.compact_layers, &mut rng, &device)?;
     // The student acts on its teacher's scale.
     let max_action = agent.policy.max_action()?;
-    let (offset, scale) = crate::shield::policy_input_norm(config.env);
+    let (offset, scale) = crate::shield::policy_input_norm(config.paper_env("the input normalisation")?);
     let policy = SafetyPolicy::new(2, &max_action, options.compact_policy_width, 2, 0.1, &mut rng, &device)?
         .with_input_norm(offset, scale)?;
     let mut vars = Vec::new();

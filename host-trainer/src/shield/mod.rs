@@ -114,6 +114,45 @@ pub fn spec_for(env: EnvKind, threshold: f32) -> Result<ShieldSpec> {
     Ok(spec)
 }
 
+/// The interface of a shield for a Gymnasium environment: it accepts observations in
+/// `obs_low..=obs_high` (one bound per observation), proposals, actuator range and safety
+/// actions on the agents' `[-1, 1]` (the bridge maps them onto the environment's box), and
+/// fails safe to zero.
+pub fn gym_spec(obs_low: &[f32], obs_high: &[f32], threshold: f32) -> Result<ShieldSpec> {
+    if obs_low.len() != obs_high.len() || obs_low.is_empty() || obs_low.len() > MAX_OBS_DIM {
+        return Err(crate::Error::Config(format!(
+            "a shield takes 1 to {MAX_OBS_DIM} observations with a bound each, not {} and {} bounds",
+            obs_low.len(),
+            obs_high.len()
+        )));
+    }
+    let mut low = [0f32; MAX_OBS_DIM];
+    let mut high = [0f32; MAX_OBS_DIM];
+    low[..obs_low.len()].copy_from_slice(obs_low);
+    high[..obs_high.len()].copy_from_slice(obs_high);
+    let unit = |v: f32| {
+        let mut out = [0f32; MAX_ACT_DIM];
+        out[..2].fill(v);
+        out
+    };
+    let spec = ShieldSpec {
+        obs_dim: obs_low.len() as u8,
+        act_dim: 2,
+        obs_low: low,
+        obs_high: high,
+        task_action_low: unit(-1.0),
+        task_action_high: unit(1.0),
+        action_low: unit(-1.0),
+        action_high: unit(1.0),
+        max_action: unit(1.0),
+        fail_safe_action: unit(0.0),
+        threshold,
+        rule: shared_model::ShieldRule::Switch,
+    };
+    spec.validate().map_err(|e| crate::Error::Config(format!("shield spec for a Gymnasium environment: {e}")))?;
+    Ok(spec)
+}
+
 /// An MLP as `shared-model` float layers (`[out][in]` row-major, ReLU on every hidden layer).
 pub fn mlp_layers(mlp: &Mlp) -> Result<Vec<OwnedLayer>> {
     let last = mlp.layers().len() - 1;
@@ -141,7 +180,17 @@ pub fn float_networks(
     threshold: f32,
     rule: ShieldRule,
 ) -> Result<FloatNetworks> {
-    let mut spec = spec_for(env, threshold)?;
+    float_networks_for(env.model_id(), spec_for(env, threshold)?, critic, policy, rule)
+}
+
+/// [`float_networks`] on any interface `spec` (a Gymnasium environment's: [`gym_spec`]).
+pub fn float_networks_for(
+    env: shared_model::EnvId,
+    mut spec: ShieldSpec,
+    critic: &TwinCritic,
+    policy: &SafetyPolicy,
+    rule: ShieldRule,
+) -> Result<FloatNetworks> {
     spec.rule = rule;
     // The safety action's scale is the policy's own (see `SafetyConfig::proposal_scale_actions`);
     // the shield rule clips the action to the actuator bounds either way.
@@ -149,7 +198,7 @@ pub fn float_networks(
         *slot = m;
     }
     Ok(FloatNetworks {
-        env: env.model_id(),
+        env,
         spec,
         critic: [mlp_layers(&critic.heads[0])?, mlp_layers(&critic.heads[1])?],
         policy: policy_layers(policy)?,

@@ -49,6 +49,12 @@ use std::time::Duration;
 
 use crate::Error;
 
+pub mod episode;
+
+pub use episode::{
+    GymEpisodeConfig, GymEpisodeMetrics, GymEpisodeRecord, GymSummary, gym_episode_metrics, run_gym_episode,
+};
+
 /// The server program the child runs.
 const SERVER: &str = include_str!("server.py");
 
