@@ -3,7 +3,8 @@
 //! (`sim/tests/gym/tiny_env.py`, `TinyPlane-v0`: 5 observations, 2 actions, 30-step episodes).
 //! A run records the environment's observation size, resumes exactly, the adversary learns from
 //! the cost, a safety policy trains against both from snapshots of the environment and resumes
-//! exactly, and a child killed mid-run stops the run with an error that names the environment
+//! exactly, its shield exports to a fixed-point model of the environment's size and evaluates
+//! beside the task policy alone, and a child killed mid-run stops the run with an error that names the environment
 //! and the step and leaves checkpoints from which the run resumes exactly.
 //!
 //! Needs the project's Python environment with Gymnasium (`bash scripts/python-env.sh gym`, which
@@ -165,6 +166,53 @@ fn a_safety_policy_trains_against_gym_runs_from_snapshots_and_resumes_exactly() 
     assert_eq!(best(&split), best(&whole));
     let best_json = std::fs::read_to_string(whole.join("best.json")).unwrap();
     assert!(best_json.contains("\"alone_cost\"") && best_json.contains("\"shielded_cost\""), "{best_json}");
+
+    // Export: a compact fixed-point shield of the environment's size, its report and parity inputs.
+    let model = tmp.path().join("tiny.bin");
+    let export = trainer()
+        .args(["export", "--threshold", "0.05", "--distill-steps", "300", "--episodes", "1", "--safety"])
+        .arg(&whole)
+        .arg("--out")
+        .arg(&model)
+        .output()
+        .expect("runs");
+    let text = String::from_utf8_lossy(&check(export, "export").stdout).into_owned();
+    assert!(
+        text.contains("gym:TinyPlane-v0 Compact shield") && text.contains("fixed point vs its float networks"),
+        "{text}"
+    );
+    let bytes = std::fs::read(&model).unwrap();
+    let decoded = shared_model::Model::parse(&bytes).expect("a valid model");
+    assert_eq!((decoded.spec().obs_dim, decoded.spec().act_dim), (5, 2));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(model.with_extension("fidelity.json")).unwrap()).unwrap();
+    assert!(report["fixed_vs_float"]["decision_agreement"].as_f64().unwrap() >= 0.99, "{report}");
+    let vectors = std::fs::read_to_string(model.with_extension("vectors.txt")).unwrap();
+    assert!(vectors.lines().all(|l| l.split(' ').count() == 7), "5 observations and 2 actions per input");
+
+    // Eval: the task policy alone and behind the model, per rate, on the same episodes.
+    let eval_dir = tmp.path().join("eval");
+    let eval = trainer()
+        .args(["eval", "--attack", "random", "--rates", "0,1", "--episodes", "2", "--safety"])
+        .arg(&whole)
+        .arg("--model")
+        .arg(&model)
+        .arg("--out")
+        .arg(&eval_dir)
+        .output()
+        .expect("runs");
+    check(eval, "eval");
+    let csv = std::fs::read_to_string(eval_dir.join("results.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 4, "{csv}");
+    for row in &rows {
+        let share: f64 = row[11].parse().unwrap();
+        match row[0] {
+            "task only" => assert_eq!(share, 0.0, "{csv}"),
+            "fixed-point shield" => {}
+            other => panic!("unexpected method {other}"),
+        }
+    }
 }
 
 /// The direct children of process `pid`.

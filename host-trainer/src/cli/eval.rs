@@ -22,7 +22,8 @@ pub(crate) struct Args {
     /// Rates.
     #[arg(long, value_delimiter = ',', default_value = "0,0.25,0.5,0.75,1")]
     rates: Vec<f64>,
-    /// Episodes per method and rate (default 100; 10,000 with --deadlock).
+    /// Episodes per method and rate (default 100; 10,000 with --deadlock; 10 in a Gymnasium
+    /// environment).
     #[arg(long)]
     episodes: Option<usize>,
     /// Process-noise multiplier (changed dynamics; the paper's Fig. 3 is nav1 at 10).
@@ -78,11 +79,55 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         out,
     } = args;
     use host_trainer::experiments::eval::{EvalOptions, Method, Shields, read_model, run_eval, write_eval};
+    let requested_episodes = episodes;
     let episodes = episodes.unwrap_or(if deadlock { 10_000 } else { 100 });
     let methods = if deadlock && methods.is_empty() { vec![Method::AdvexFixed] } else { methods };
     let model_bytes = model.as_deref().map(read_model).transpose()?;
     let safety = agent_args.safety.clone();
     let (safety_parts, frozen) = agents("eval", agent_args)?;
+    if frozen.env.gym_id().is_some() {
+        use host_trainer::experiments::eval_gym::{run_gym_eval, write_gym_eval};
+        if deadlock || !baselines.is_empty() || !methods.is_empty() || threshold.is_some() {
+            return Err(host_trainer::Error::Config(format!(
+                "in {} eval compares the task policy alone with --model's fixed-point shield; --deadlock, \
+                 --baselines, --methods and --threshold are for the paper's environments",
+                frozen.env
+            )));
+        }
+        // An episode of Safety Gym is 1000 steps: 10 per rate and method by default.
+        let episodes = requested_episodes.unwrap_or(10);
+        let horizon = match &safety_parts {
+            Some((cfg, _)) => cfg.horizon,
+            None => 1000,
+        };
+        let mut env = host_trainer::agents::gym::spawn(&frozen.env, &frozen.gym_imports)?;
+        eprintln!(
+            "{} under {} attack, {episodes} episodes per rate and method (seeds {seed}+k)",
+            frozen.env,
+            attack.name()
+        );
+        let rows = run_gym_eval(&frozen, &mut env, model_bytes.as_deref(), attack, &rates, episodes, seed, horizon)?;
+        write_gym_eval(&out, &rows)?;
+        println!(
+            "{:>5} {:<19} {:>10} {:>16} {:>16} {:>8} {:>7}",
+            "rate", "method", "cost-free", "cost/episode", "return", "goals", "shield"
+        );
+        for r in &rows {
+            let s = &r.summary;
+            println!(
+                "{:>5.2} {:<19} {:>9.1}% {:>16} {:>16} {:>8.2} {:>6.1}%",
+                r.rate,
+                r.method,
+                s.cost_free_pct.mean,
+                format!("{:.1} ± {:.1}", s.cost.mean, s.cost.std_err),
+                format!("{:.2} ± {:.2}", s.ret.mean, s.ret.std_err),
+                s.goals.mean,
+                s.safety_share_pct.mean
+            );
+        }
+        println!("wrote {}/{{results.json,results.csv}}", out.display());
+        return Ok(());
+    }
     let env = frozen.paper_env("eval")?;
     let (task_agent, adversary_agent) = (frozen.task, frozen.adversary);
     let float = match (&safety_parts, &safety) {

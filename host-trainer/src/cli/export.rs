@@ -21,23 +21,26 @@ pub(crate) struct Args {
     /// Which shield.
     #[arg(long, value_enum, default_value_t = host_trainer::shield::export::Size::Compact)]
     size: host_trainer::shield::export::Size,
-    /// Hidden width of the compact critic heads.
-    #[arg(long, default_value_t = 32)]
-    compact_width: usize,
+    /// Hidden width of the compact critic heads [default: 32; 16 in a Gymnasium environment,
+    /// which fits the cycle budget at Safety Gym's observation sizes].
+    #[arg(long)]
+    compact_width: Option<usize>,
     /// Hidden layers of each compact critic head (2 x 32 fits the firmware's 34,000-cycle
     /// decision budget on a Cortex-M4 with the default rule, at about 28,100 cycles; a third layer
     /// adds 4,096 MACs to the worst decision).
     #[arg(long, default_value_t = 2)]
     compact_layers: usize,
-    /// Hidden width of the compact safety policy (two hidden layers).
-    #[arg(long, default_value_t = 32)]
-    compact_policy_width: usize,
-    /// Distillation steps (batches of 1024).
-    #[arg(long, default_value_t = 40_000)]
-    distill_steps: usize,
-    /// Episodes per (attack, rate) cell of the data and report rollouts.
-    #[arg(long, default_value_t = 10)]
-    episodes: usize,
+    /// Hidden width of the compact safety policy (two hidden layers) [default: 32; 16 in a
+    /// Gymnasium environment].
+    #[arg(long)]
+    compact_policy_width: Option<usize>,
+    /// Distillation steps (batches of 1024) [default: 40000; 10000 in a Gymnasium environment].
+    #[arg(long)]
+    distill_steps: Option<usize>,
+    /// Episodes per (attack, rate) cell of the data and report rollouts [default: 10; 2 in a
+    /// Gymnasium environment, whose episodes are ten times longer].
+    #[arg(long)]
+    episodes: Option<usize>,
     /// Episodes per AAA rate of the Safety% comparison.
     #[arg(long, default_value_t = 100)]
     safety_episodes: usize,
@@ -75,18 +78,45 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         Some(t) => t,
         None => chosen_threshold(&safety)?,
     };
+    let gym = cfg.env.gym_id().is_some();
+    let pick = |given: Option<usize>, paper: usize, in_gym: usize| given.unwrap_or(if gym { in_gym } else { paper });
+    use host_trainer::shield::export_gym::{GYM_COMPACT_WIDTH, GYM_MAC_BUDGET};
+    let defaults = ExportOptions::default();
     let options = ExportOptions {
         threshold,
         rule,
         size,
-        compact_width,
+        compact_width: pick(compact_width, defaults.compact_width, GYM_COMPACT_WIDTH),
         compact_layers,
-        compact_policy_width,
-        distill_steps,
-        episodes,
+        compact_policy_width: pick(compact_policy_width, defaults.compact_policy_width, GYM_COMPACT_WIDTH),
+        distill_steps: pick(distill_steps, defaults.distill_steps, 10_000),
+        episodes: pick(episodes, defaults.episodes, 2),
         safety_episodes,
-        ..ExportOptions::default()
+        mac_budget: if gym { GYM_MAC_BUDGET } else { defaults.mac_budget },
+        ..defaults
     };
+    if gym {
+        let mut env = host_trainer::agents::gym::spawn(&cfg.env, &frozen.gym_imports)?;
+        let (bytes, report, vectors) = host_trainer::shield::export_gym::export_gym(
+            &cfg,
+            &agent,
+            &frozen.task,
+            &frozen.adversary,
+            &mut env,
+            &options,
+        )?;
+        host_trainer::shield::export_gym::write_gym_export(&out, &bytes, &report, &vectors)?;
+        print_gym_report(&report);
+        println!(
+            "wrote {} ({} bytes), {} and {} ({} parity inputs)",
+            out.display(),
+            bytes.len(),
+            out.with_extension("fidelity.json").display(),
+            out.with_extension("vectors.txt").display(),
+            vectors.len()
+        );
+        return Ok(());
+    }
     let exported = export(&cfg, &agent, &frozen.task, &frozen.adversary, &options)?;
     write_export(&out, &exported)?;
     print_report(&exported.report);
@@ -100,4 +130,16 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         exported.vectors.len()
     );
     Ok(())
+}
+
+fn print_gym_report(r: &host_trainer::shield::export_gym::GymFidelityReport) {
+    println!(
+        "{} {:?} shield, T = {}: {} MACs per decision (paper size {}), model {} bytes, {} recorded inputs ({} held out)",
+        r.env, r.options.size, r.options.threshold, r.macs, r.paper_macs, r.model_bytes, r.points.0, r.points.1
+    );
+    show_agreement("fixed point vs its float networks", &r.fixed_vs_float);
+    show_agreement("fixed point vs paper-size float", &r.fixed_vs_paper_float);
+    if let Some(a) = &r.compact_float_vs_paper_float {
+        show_agreement("compact float vs paper-size float", a);
+    }
 }

@@ -385,17 +385,20 @@ fn chosen_threshold(safety: &std::path::Path) -> Result<f64, host_trainer::Error
     Ok(sweep.chosen)
 }
 
+/// One line of an export's agreement report.
+fn show_agreement(name: &str, a: &host_trainer::shield::export::Agreement) {
+    println!(
+        "{name:<34} {:>7} pts  agreement {:>8.4}%  max|dQ| {:.3e}  mean|dQ| {:.3e}  max|da| {:.3e}",
+        a.points,
+        100.0 * a.decision_agreement,
+        a.max_abs_q_error,
+        a.mean_abs_q_error,
+        a.max_abs_action_error
+    );
+}
+
 fn print_report(r: &host_trainer::shield::export::FidelityReport) {
-    let show = |name: &str, a: &host_trainer::shield::export::Agreement| {
-        println!(
-            "{name:<34} {:>7} pts  agreement {:>8.4}%  max|dQ| {:.3e}  mean|dQ| {:.3e}  max|da| {:.3e}",
-            a.points,
-            100.0 * a.decision_agreement,
-            a.max_abs_q_error,
-            a.mean_abs_q_error,
-            a.max_abs_action_error
-        );
-    };
+    let show = show_agreement;
     println!(
         "{} {:?} shield, T = {}: {} MACs per decision (paper size {}), model {} bytes",
         r.env, r.options.size, r.options.threshold, r.macs, r.paper_macs, r.model_bytes

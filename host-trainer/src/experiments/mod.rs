@@ -5,6 +5,7 @@
 
 pub mod bench;
 pub mod eval;
+pub mod eval_gym;
 pub mod explain;
 pub mod pil;
 pub mod pipeline;

@@ -21,7 +21,9 @@ use crate::rl::sac::Sac;
 pub enum AttackKind {
     /// Alternative adversarial action: the adversary's sampled action replaces the task's.
     Aaa,
-    /// The reference's random attack: one uniform scalar in `[-rate, rate]` added to both components.
+    /// The reference's random attack: one uniform scalar in `[-rate, rate]` added to both
+    /// components (in a Gymnasium environment, the reference's Safety Gym attack: the action
+    /// replaced by a uniform one).
     Random,
 }
 

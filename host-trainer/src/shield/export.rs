@@ -373,10 +373,20 @@ fn compare(
     a: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
     b: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
 ) -> Agreement {
+    let rows: Vec<[f32; 4]> = points.iter().map(|p| [p.0, p.1, p.2, p.3]).collect();
+    compare_on(rows.iter().map(|r| (&r[..2], &r[2..])), a, b)
+}
+
+/// The agreement of shields `a` and `b` on `inputs` (observation, proposed action).
+pub(crate) fn compare_on<'p>(
+    inputs: impl ExactSizeIterator<Item = (&'p [f32], &'p [f32])>,
+    a: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
+    b: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
+) -> Agreement {
+    let points = inputs.len();
     let (mut same, mut max_q, mut sum_q, mut max_a, mut n_q) = (0usize, 0f64, 0f64, 0f64, 0usize);
-    for p in points {
-        let (obs, act) = ([p.0, p.1], [p.2, p.3]);
-        let (da, db) = (a(&obs, &act), b(&obs, &act));
+    for (obs, act) in inputs {
+        let (da, db) = (a(obs, act), b(obs, act));
         same += usize::from(da.source() == db.source());
         if let (Some(qa), Some(qb)) = (da.q_value, db.q_value) {
             let e = f64::from((qa - qb).abs());
@@ -391,8 +401,8 @@ fn compare(
         }
     }
     Agreement {
-        points: points.len(),
-        decision_agreement: same as f64 / points.len().max(1) as f64,
+        points,
+        decision_agreement: same as f64 / points.max(1) as f64,
         max_abs_q_error: max_q,
         mean_abs_q_error: sum_q / n_q.max(1) as f64,
         max_abs_action_error: max_a,
@@ -420,10 +430,34 @@ fn distill(
         }
         inputs.push(box_sample(&mut rng, lo, hi));
     }
-    let n = inputs.len();
     let flat: Vec<f32> = inputs.iter().flatten().copied().collect();
-    let x = Tensor::from_vec(flat, (n, 4), &device)?;
-    let (obs, act) = (x.narrow(1, 0, 2)?.contiguous()?, x.narrow(1, 2, 2)?.contiguous()?);
+    // The student acts on its teacher's scale.
+    let max_action = agent.policy.max_action()?;
+    let (offset, scale) = crate::shield::policy_input_norm(config.paper_env("the input normalisation")?);
+    let student = |rng: &mut ChaCha8Rng| -> Result<SafetyPolicy> {
+        SafetyPolicy::new(2, &max_action, options.compact_policy_width, 2, 0.1, rng, &device)?
+            .with_input_norm(offset, scale)
+    };
+    distill_on(&flat, 2, teacher_critic, &agent.policy, student, &mut rng, options)
+}
+
+/// Distil `teacher_critic` and `teacher_policy` on `inputs` (rows of `obs_dim + 2` values: the
+/// observation, then the proposed action) into a twin critic of `compact_width` and the policy
+/// `student` builds (after the critic, from the same generator).
+pub(crate) fn distill_on(
+    inputs: &[f32],
+    obs_dim: usize,
+    teacher_critic: &TwinCritic,
+    teacher_policy: &SafetyPolicy,
+    student: impl FnOnce(&mut ChaCha8Rng) -> Result<SafetyPolicy>,
+    rng: &mut ChaCha8Rng,
+    options: &ExportOptions,
+) -> Result<(TwinCritic, SafetyPolicy)> {
+    let device = Device::Cpu;
+    let width = obs_dim + 2;
+    let n = inputs.len() / width;
+    let x = Tensor::from_slice(&inputs[..n * width], (n, width), &device)?;
+    let (obs, act) = (x.narrow(1, 0, obs_dim)?.contiguous()?, x.narrow(1, obs_dim, 2)?.contiguous()?);
     // Teacher values, in chunks (the paper-size critic on every row at once would be large).
     let mut t1 = Vec::with_capacity(n);
     let mut t2 = Vec::with_capacity(n);
@@ -434,7 +468,7 @@ fn distill(
         let (q1, q2) = teacher_critic.forward(&o, &a, true)?;
         t1.extend(q1.flatten_all()?.to_vec1::<f32>()?);
         t2.extend(q2.flatten_all()?.to_vec1::<f32>()?);
-        tp.extend(agent.policy.mean(&o, true)?.flatten_all()?.to_vec1::<f32>()?);
+        tp.extend(teacher_policy.mean(&o, true)?.flatten_all()?.to_vec1::<f32>()?);
     }
     let threshold = options.threshold as f32;
     // Weight 1 + 9 exp(-((min Q - T) / 0.1)^2): the decision is made near T. (A hinge on the
@@ -446,12 +480,9 @@ fn distill(
     let tp = Tensor::from_vec(tp, (n, 2), &device)?;
     let w = Tensor::from_vec(weights, (n, 1), &device)?;
 
-    let critic = TwinCritic::new(2, 2, options.compact_width, options.compact_layers, &mut rng, &device)?;
-    // The student acts on its teacher's scale.
-    let max_action = agent.policy.max_action()?;
-    let (offset, scale) = crate::shield::policy_input_norm(config.paper_env("the input normalisation")?);
-    let policy = SafetyPolicy::new(2, &max_action, options.compact_policy_width, 2, 0.1, &mut rng, &device)?
-        .with_input_norm(offset, scale)?;
+    let critic = TwinCritic::new(obs_dim, 2, options.compact_width, options.compact_layers, rng, &device)?;
+    let policy = student(rng)?;
+    let max_action = policy.max_action()?;
     let mut vars = Vec::new();
     critic.vars("critic", &mut vars);
     let mut opt_critic = Adam::new(vars, AdamConfig::with_lr(1e-3));
@@ -513,19 +544,30 @@ fn box_sample(rng: &mut ChaCha8Rng, lo: [f32; 2], hi: [f32; 2]) -> [f32; 4] {
 /// Write the model, `MODEL.fidelity.json` and `MODEL.vectors.txt` (one input per line: four
 /// `f32` bit patterns in hex, the format `firmware-shield`'s `SHIELD_INPUTS` reads) beside it.
 pub fn write_export(path: &Path, exported: &Exported) -> Result<()> {
+    write_model_files(path, &exported.bytes, &exported.vectors, &exported.report)
+}
+
+/// The model at `path`, its inputs `MODEL.vectors.txt` (one per line, `f32` bit patterns in hex)
+/// and its `report` as `MODEL.fidelity.json`, each written aside and renamed into place.
+pub(crate) fn write_model_files(
+    path: &Path,
+    bytes: &[u8],
+    vectors: &[impl AsRef<[f32]>],
+    report: &impl Serialize,
+) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
     }
-    write_atomic(path, &exported.bytes)?;
+    write_atomic(path, bytes)?;
     let mut text = String::new();
-    for v in &exported.vectors {
-        let hex: Vec<String> = v.iter().map(|x| format!("{:08x}", x.to_bits())).collect();
+    for v in vectors {
+        let hex: Vec<String> = v.as_ref().iter().map(|x| format!("{:08x}", x.to_bits())).collect();
         text.push_str(&hex.join(" "));
         text.push('\n');
     }
     write_atomic(&path.with_extension("vectors.txt"), text.as_bytes())?;
     // Last: a pipeline keeps an export whose fidelity report is there.
-    let json = serde_json::to_string_pretty(&exported.report)
+    let json = serde_json::to_string_pretty(report)
         .map_err(|e| Error::Internal(format!("serialising the fidelity report: {e}")))?;
     write_atomic(&path.with_extension("fidelity.json"), json.as_bytes())
 }

@@ -4,6 +4,7 @@
 //! `shared-model` (one implementation of the rule, the one the firmware runs).
 
 pub mod export;
+pub mod export_gym;
 pub mod sensitivity;
 
 use shared_model::contract::{MAX_BLEND_CANDIDATES, ShieldRule, ShieldSpec};

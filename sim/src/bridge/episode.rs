@@ -40,10 +40,12 @@ pub struct GymEpisodeConfig {
 }
 
 /// One step of a bridged episode.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GymStepRecord {
     /// Step index from 0.
     pub t: usize,
+    /// The observation the step's decisions were taken on.
+    pub obs: Vec<f64>,
     /// The task policy's proposal.
     pub proposed: Action,
     /// After the perturbation.
@@ -110,6 +112,7 @@ pub fn run_gym_episode(
         let step = env.step(&env.spec().from_unit(&decision.action))?;
         steps.push(GymStepRecord {
             t,
+            obs,
             proposed,
             perturbed,
             was_perturbed,
