@@ -380,7 +380,12 @@ fn chosen_threshold(safety: &std::path::Path) -> Result<f64, host_trainer::Error
             safety.display()
         ))
     })?;
-    let sweep: host_trainer::shield::sensitivity::Sweep = serde_json::from_str(&text)
+    // A paper environment's sweep or a Gymnasium environment's: both record `chosen`.
+    #[derive(serde::Deserialize)]
+    struct Chosen {
+        chosen: f64,
+    }
+    let sweep: Chosen = serde_json::from_str(&text)
         .map_err(|e| host_trainer::Error::Parse { path: path.to_path_buf(), reason: e.to_string() })?;
     Ok(sweep.chosen)
 }

@@ -7,22 +7,24 @@ pub(crate) struct Args {
     /// Safety run directory (its config names the task and adversary runs).
     #[arg(long)]
     safety: PathBuf,
-    /// Thresholds: a list `0.2,0.5,0.8` or a range `START:END:STEP` (default 0:1.9:0.1;
-    /// negative values as they are, e.g. `--thresholds -1:1.9:0.1`).
-    #[arg(long, default_value = "0:1.9:0.1", allow_hyphen_values = true)]
-    thresholds: String,
+    /// Thresholds: a list `0.2,0.5,0.8` or a range `START:END:STEP` (default 0:1.9:0.1; in a
+    /// Gymnasium environment, whose adversary critic counts discounted costs,
+    /// 0.5,1,2,3,5,8,12,20; negative values as they are, e.g. `--thresholds -1:1.9:0.1`).
+    #[arg(long, allow_hyphen_values = true)]
+    thresholds: Option<String>,
     /// AAA attack rates (the reference sweeps at 0.5 only; rate 0 measures the task).
     #[arg(long, value_delimiter = ',', default_value = "0,0.25,0.5,0.75,1")]
     rates: Vec<f64>,
-    /// Episodes per threshold.
-    #[arg(long, default_value_t = 50)]
-    episodes: usize,
+    /// Episodes per threshold (default 50; 3 in a Gymnasium environment).
+    #[arg(long)]
+    episodes: Option<usize>,
     /// Safety% under attack an eligible T keeps at every attacked rate (the choice: among
     /// those, the T whose unperturbed agent reaches the goal most often, then the largest).
     #[arg(long, default_value_t = 95.0)]
     min_safety: f64,
     /// When no T meets --min-safety: the eligible ones are within this many points of the
-    /// best Safety%.
+    /// best Safety% (in a Gymnasium environment: within this cost per episode of the best
+    /// threshold's worst attacked rate, always).
     #[arg(long, default_value_t = 1.0)]
     tolerance: f64,
     /// Thresholds added between the chosen T and the next larger one when the chosen T
@@ -44,8 +46,48 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let Args { safety, thresholds, rates, episodes, min_safety, tolerance, refine, seed, out, rule: RuleArg { rule } } =
         args;
     use host_trainer::shield::sensitivity::{SweepOptions, run_sweep, write_sweep};
-    let thresholds = parse_thresholds(&thresholds)?;
     let (cfg, agent, frozen) = host_trainer::agents::safety::load_shield_parts(&safety)?;
+    if cfg.env.gym_id().is_some() {
+        let thresholds = parse_thresholds(thresholds.as_deref().unwrap_or("0.5,1,2,3,5,8,12,20"))?;
+        let episodes = episodes.unwrap_or(3);
+        let mut env = host_trainer::agents::gym::spawn(&cfg.env, &frozen.gym_imports)?;
+        use host_trainer::shield::sensitivity_gym::{run_gym_sweep, write_gym_sweep};
+        let started = std::time::Instant::now();
+        let sweep =
+            run_gym_sweep(&cfg, &agent, &frozen, &mut env, &thresholds, &rates, episodes, seed, tolerance, rule)?;
+        let out = out.unwrap_or_else(|| safety.join("sensitivity"));
+        write_gym_sweep(&sweep, &out)?;
+        println!("{} threshold sweep under AAA, {episodes} episodes per T and rate (seeds {seed}+k)", cfg.env);
+        let mut header = format!("{:>6}", "T");
+        for r in &rates {
+            header.push_str(&format!(" | rate {r:<4} cost/ep  goals shield%"));
+        }
+        println!("{header}");
+        let cells = |summaries: &[sim::bridge::GymSummary], shield: bool| {
+            summaries
+                .iter()
+                .map(|s| {
+                    let share =
+                        if shield { format!("{:>7.1}", s.safety_share_pct.mean) } else { format!("{:>7}", "-") };
+                    format!(" | {:>17.1} {:>6.2} {share}", s.cost.mean, s.goals.mean)
+                })
+                .collect::<String>()
+        };
+        for row in &sweep.rows {
+            let mark = if row.threshold == sweep.chosen { "  <- chosen" } else { "" };
+            println!("{:>6.2}{}{mark}", row.threshold, cells(&row.shielded, true));
+        }
+        println!("{:>6}{}", "alone", cells(&sweep.task_only, false));
+        println!(
+            "chosen T = {:.2}; wrote {} ({:.1} s)",
+            sweep.chosen,
+            out.join("sensitivity.{csv,json}").display(),
+            started.elapsed().as_secs_f64()
+        );
+        return Ok(());
+    }
+    let thresholds = parse_thresholds(thresholds.as_deref().unwrap_or("0:1.9:0.1"))?;
+    let episodes = episodes.unwrap_or(50);
     let env = cfg.paper_env("sensitivity")?;
     let nets = host_trainer::shield::float_networks(env, &frozen.adversary.critic, &agent.policy, 0.0, rule)?;
     let options =

@@ -6,6 +6,7 @@
 pub mod export;
 pub mod export_gym;
 pub mod sensitivity;
+pub mod sensitivity_gym;
 
 use shared_model::contract::{MAX_BLEND_CANDIDATES, ShieldRule, ShieldSpec};
 use shared_model::quantize::{FloatNetworks, OwnedLayer};
