@@ -3,7 +3,7 @@
 //! (`sim/tests/gym/tiny_env.py`, `TinyPlane-v0`: 5 observations, 2 actions, 30-step episodes).
 //! A run records the environment's observation size, resumes exactly, the adversary learns from
 //! the cost, a safety policy trains against both from snapshots of the environment and resumes
-//! exactly, its shield exports to a fixed-point model of the environment's size and evaluates
+//! exactly, the threshold sweep chooses T, its shield exports to a fixed-point model of the environment's size and evaluates
 //! beside the task policy alone, and a child killed mid-run stops the run with an error that names the environment
 //! and the step and leaves checkpoints from which the run resumes exactly.
 //!
@@ -167,10 +167,23 @@ fn a_safety_policy_trains_against_gym_runs_from_snapshots_and_resumes_exactly() 
     let best_json = std::fs::read_to_string(whole.join("best.json")).unwrap();
     assert!(best_json.contains("\"alone_cost\"") && best_json.contains("\"shielded_cost\""), "{best_json}");
 
+    // The threshold sweep under AAA, then the export at the chosen threshold.
+    let sweep = trainer()
+        .args(["sensitivity", "--thresholds", "0.02,0.2", "--rates", "0,1", "--episodes", "1", "--safety"])
+        .arg(&whole)
+        .output()
+        .expect("runs");
+    let text = String::from_utf8_lossy(&check(sweep, "sensitivity").stdout).into_owned();
+    assert!(text.contains("<- chosen") && text.contains("cost/ep"), "{text}");
+    let sweep: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(whole.join("sensitivity/sensitivity.json")).unwrap()).unwrap();
+    let chosen = sweep["chosen"].as_f64().unwrap();
+    assert!(chosen == 0.02 || chosen == 0.2, "{sweep}");
+
     // Export: a compact fixed-point shield of the environment's size, its report and parity inputs.
     let model = tmp.path().join("tiny.bin");
     let export = trainer()
-        .args(["export", "--threshold", "0.05", "--distill-steps", "300", "--episodes", "1", "--safety"])
+        .args(["export", "--distill-steps", "300", "--episodes", "1", "--safety"])
         .arg(&whole)
         .arg("--out")
         .arg(&model)

@@ -162,13 +162,7 @@ pub fn evaluate(agent: &Sac, config: &TrainConfig, plant: &mut GymPlant, episode
         success += usize::from(goal);
         violation += usize::from(cost);
     }
-    let n = episodes.max(1) as f64;
-    Ok(EvalReport {
-        mean_return: ret / n,
-        success_rate: success as f64 / n,
-        violation_rate: violation as f64 / n,
-        episodes,
-    })
+    Ok(EvalReport::of_totals(ret, success, violation, episodes))
 }
 
 /// Steps 1 and 2 of a safety-policy training episode in a Gymnasium environment (see the module

@@ -178,13 +178,21 @@ pub fn evaluate(agent: &Sac, config: &TrainConfig, episodes: usize) -> Result<Ev
         success += usize::from(record.steps.last().is_some_and(|s| s.success));
         violation += usize::from(record.violation_step().is_some());
     }
-    let n = episodes.max(1) as f64;
-    Ok(EvalReport {
-        mean_return: ret / n,
-        success_rate: success as f64 / n,
-        violation_rate: violation as f64 / n,
-        episodes,
-    })
+    Ok(EvalReport::of_totals(ret, success, violation, episodes))
+}
+
+impl EvalReport {
+    /// The report of `episodes` episodes from their summed return, goal-reaching episodes and
+    /// violating episodes.
+    pub fn of_totals(ret: f64, success: usize, violation: usize, episodes: usize) -> Self {
+        let n = episodes.max(1) as f64;
+        EvalReport {
+            mean_return: ret / n,
+            success_rate: success as f64 / n,
+            violation_rate: violation as f64 / n,
+            episodes,
+        }
+    }
 }
 
 fn role_reward(role: Role, reward: f64, adv_reward: f64) -> f64 {

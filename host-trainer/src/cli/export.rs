@@ -107,28 +107,13 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         )?;
         host_trainer::shield::export_gym::write_gym_export(&out, &bytes, &report, &vectors)?;
         print_gym_report(&report);
-        println!(
-            "wrote {} ({} bytes), {} and {} ({} parity inputs)",
-            out.display(),
-            bytes.len(),
-            out.with_extension("fidelity.json").display(),
-            out.with_extension("vectors.txt").display(),
-            vectors.len()
-        );
+        print_written(&out, bytes.len(), vectors.len());
         return Ok(());
     }
     let exported = export(&cfg, &agent, &frozen.task, &frozen.adversary, &options)?;
     write_export(&out, &exported)?;
     print_report(&exported.report);
-    let bytes = &exported.bytes;
-    println!(
-        "wrote {} ({} bytes), {} and {} ({} parity inputs)",
-        out.display(),
-        bytes.len(),
-        out.with_extension("fidelity.json").display(),
-        out.with_extension("vectors.txt").display(),
-        exported.vectors.len()
-    );
+    print_written(&out, exported.bytes.len(), exported.vectors.len());
     Ok(())
 }
 
@@ -142,4 +127,13 @@ fn print_gym_report(r: &host_trainer::shield::export_gym::GymFidelityReport) {
     if let Some(a) = &r.compact_float_vs_paper_float {
         show_agreement("compact float vs paper-size float", a);
     }
+}
+
+fn print_written(out: &std::path::Path, bytes: usize, vectors: usize) {
+    println!(
+        "wrote {} ({bytes} bytes), {} and {} ({vectors} parity inputs)",
+        out.display(),
+        out.with_extension("fidelity.json").display(),
+        out.with_extension("vectors.txt").display(),
+    );
 }
