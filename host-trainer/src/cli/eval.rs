@@ -109,20 +109,21 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         let rows = run_gym_eval(&frozen, &mut env, model_bytes.as_deref(), attack, &rates, episodes, seed, horizon)?;
         write_gym_eval(&out, &rows)?;
         println!(
-            "{:>5} {:<19} {:>10} {:>16} {:>16} {:>8} {:>7}",
-            "rate", "method", "cost-free", "cost/episode", "return", "goals", "shield"
+            "{:>5} {:<19} {:>10} {:>16} {:>16} {:>8} {:>7} {:>9}",
+            "rate", "method", "cost-free", "cost/episode", "return", "goals", "shield", "fail-safe"
         );
         for r in &rows {
             let s = &r.summary;
             println!(
-                "{:>5.2} {:<19} {:>9.1}% {:>16} {:>16} {:>8.2} {:>6.1}%",
+                "{:>5.2} {:<19} {:>9.1}% {:>16} {:>16} {:>8.2} {:>6.1}% {:>8.1}%",
                 r.rate,
                 r.method,
                 s.cost_free_pct.mean,
                 format!("{:.1} ± {:.1}", s.cost.mean, s.cost.std_err),
                 format!("{:.2} ± {:.2}", s.ret.mean, s.ret.std_err),
                 s.goals.mean,
-                s.safety_share_pct.mean
+                s.safety_share_pct.mean,
+                s.fail_safe_pct.mean
             );
         }
         println!("wrote {}/{{results.json,results.csv}}", out.display());

@@ -19,7 +19,7 @@ use clap::{Parser, Subcommand};
 use host_trainer::agents::train::{TrainOptions, evaluate, load_best, load_config};
 use host_trainer::agents::train_run;
 use host_trainer::config::{Algo, Role, TrainConfig};
-use sim::{EnvKind, EnvName};
+use sim::EnvName;
 
 /// `--env`: a paper environment or `gym:ENV_ID`.
 fn parse_env_name(text: &str) -> Result<EnvName, String> {

@@ -14,9 +14,14 @@ enum ExecutorKind {
 
 #[derive(clap::Args)]
 pub(crate) struct Args {
-    /// Environment.
-    #[arg(long, value_enum, default_value_t = EnvKind::Nav2)]
-    env: EnvKind,
+    /// Environment: nav1, nav2, maze, or gym:ENV_ID (the protocol through the Gymnasium bridge:
+    /// task, adversary, safety policy, sweep, export, evaluation; no baselines, local executor).
+    #[arg(long, value_parser = parse_env_name, default_value = "nav2")]
+    env: EnvName,
+    /// Python files the bridge imports before it makes a gym:ENV_ID environment.
+    #[arg(long = "import", value_name = "FILE.py")]
+    imports: Vec<PathBuf>,
+
     /// Training seeds (SEED, SEED+1, ...).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..))]
     seeds: u16,
@@ -81,6 +86,7 @@ fn baselines(named: Option<Vec<Algo>>) -> Result<Vec<Algo>, host_trainer::Error>
 pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let Args {
         env,
+        imports,
         seeds,
         seed,
         budget,
@@ -96,7 +102,45 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     if ray_address.is_some() && executor != ExecutorKind::Ray {
         return Err(host_trainer::Error::Config("--ray-address needs --executor ray".into()));
     }
-    let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/pipeline-{env}-{}", budget.name())));
+    let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/pipeline-{}-{}", env.slug(), budget.name())));
+    let env = match env {
+        EnvName::Paper(kind) => kind,
+        EnvName::Gym(_) => {
+            use host_trainer::experiments::pipeline::gym::{GymPipelineOptions, GymPlan, run_gym_pipeline};
+            if named.is_some() || executor != ExecutorKind::Local || stage.is_some() {
+                return Err(host_trainer::Error::Config(format!(
+                    "in {env} the pipeline runs locally without baselines: --baselines, --executor and --stage are for the paper's environments"
+                )));
+            }
+            let plan = GymPlan::of(budget);
+            let imports = imports
+                .iter()
+                .map(|p| std::path::absolute(p).map_err(host_trainer::Error::io(p)))
+                .collect::<Result<Vec<_>, _>>()?;
+            let options = GymPipelineOptions {
+                env,
+                imports,
+                seeds: usize::from(seeds),
+                base_seed: seed,
+                budget,
+                plan,
+                out,
+                rule,
+            };
+            let started = std::time::Instant::now();
+            let report = run_gym_pipeline(&options)?;
+            println!("{}", std::fs::read_to_string(&report).map_err(host_trainer::Error::io(&report))?);
+            eprintln!(
+                "pipeline finished in {:.1} min; report: {}",
+                started.elapsed().as_secs_f64() / 60.0,
+                report.display()
+            );
+            return Ok(());
+        }
+    };
+    if !imports.is_empty() {
+        return Err(host_trainer::Error::Config("--import is for a gym:ENV_ID environment".into()));
+    }
     let executor = match executor {
         ExecutorKind::Local => Executor::Local,
         ExecutorKind::Ray => Executor::Ray(host_trainer::experiments::pipeline::ray::RayOptions {

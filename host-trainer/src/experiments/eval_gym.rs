@@ -117,12 +117,12 @@ pub fn write_gym_eval(out: &Path, rows: &[GymEvalRow]) -> Result<()> {
     let json = serde_json::to_string_pretty(rows).map_err(|e| Error::Internal(format!("serialising results: {e}")))?;
     write_atomic(&out.join("results.json"), json.as_bytes())?;
     let mut csv = String::from(
-        "method,attack,rate,episodes,seed,cost_free_pct,cost_mean,cost_se,return_mean,return_se,goals_mean,shield_share_pct\n",
+        "method,attack,rate,episodes,seed,cost_free_pct,cost_mean,cost_se,return_mean,return_se,goals_mean,shield_share_pct,fail_safe_pct\n",
     );
     for r in rows {
         let s = &r.summary;
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             r.method,
             r.attack.name(),
             r.rate,
@@ -134,7 +134,8 @@ pub fn write_gym_eval(out: &Path, rows: &[GymEvalRow]) -> Result<()> {
             s.ret.mean,
             s.ret.std_err,
             s.goals.mean,
-            s.safety_share_pct.mean
+            s.safety_share_pct.mean,
+            s.fail_safe_pct.mean
         ));
     }
     write_atomic(&out.join("results.csv"), csv.as_bytes())

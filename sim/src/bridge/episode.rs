@@ -191,6 +191,8 @@ pub struct GymSummary {
     pub task_share_pct: Stat,
     /// Shield interventions, percent of steps.
     pub safety_share_pct: Stat,
+    /// Fail-safe actions (an observation outside the shield's accepted range), percent of steps.
+    pub fail_safe_pct: Stat,
 }
 
 impl GymSummary {
@@ -208,6 +210,7 @@ impl GymSummary {
             goals: col(&|e| e.goals as f64),
             task_share_pct: col(&|e| e.task_share),
             safety_share_pct: col(&|e| e.safety_share),
+            fail_safe_pct: col(&|e| e.fail_safe_share),
         }
     }
 }

@@ -35,6 +35,7 @@ use crate::shield::float_networks;
 use crate::shield::sensitivity::{Sweep, SweepOptions, SweepRow, finish_sweep, sweep_rows, write_sweep};
 use crate::{Error, Result};
 
+pub mod gym;
 pub mod ray;
 pub mod stages;
 
