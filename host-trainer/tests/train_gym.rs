@@ -4,7 +4,7 @@
 //! A run records the environment's observation size, resumes exactly, the adversary learns from
 //! the cost, a safety policy trains against both from snapshots of the environment and resumes
 //! exactly, the threshold sweep chooses T, its shield exports to a fixed-point model of the environment's size and evaluates
-//! beside the task policy alone, and a child killed mid-run stops the run with an error that names the environment
+//! beside the task policy alone, `pipeline` runs all of it and keeps what is done, and a child killed mid-run stops the run with an error that names the environment
 //! and the step and leaves checkpoints from which the run resumes exactly.
 //!
 //! Needs the project's Python environment with Gymnasium (`bash scripts/python-env.sh gym`, which
@@ -226,6 +226,42 @@ fn a_safety_policy_trains_against_gym_runs_from_snapshots_and_resumes_exactly() 
             other => panic!("unexpected method {other}"),
         }
     }
+}
+
+#[test]
+fn the_gym_pipeline_runs_every_stage_and_keeps_what_is_done() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("pipeline");
+    let run = || {
+        let output = trainer()
+            .args(["pipeline", "--env", ENV, "--budget", "smoke", "--seeds", "1", "--import"])
+            .arg(tiny_env())
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .expect("runs");
+        check(output, "the pipeline");
+        std::fs::read_to_string(out.join("report.md")).expect("a report")
+    };
+    let first = run();
+    for needle in
+        ["# gym:TinyPlane-v0 (smoke budget)", "## Seed 123456", "| 0 | task only |", "fixed-point shield", "random:"]
+    {
+        assert!(first.contains(needle), "`{needle}` missing from:\n{first}");
+    }
+    let seed = out.join("seed-123456");
+    for file in ["task/best.json", "adversary/best.json", "safety/best.json", "safety/sensitivity/sensitivity.json"] {
+        assert!(seed.join(file).exists(), "{file}");
+    }
+    assert!(seed.join("TinyPlane-v0-compact.bin").exists() && seed.join("eval-aaa/results.csv").exists());
+    // A second run keeps every stage: the same tables (the provenance line differs in its time).
+    let model = std::fs::read(seed.join("TinyPlane-v0-compact.bin")).unwrap();
+    let second = run();
+    let tables = |r: &str| {
+        r.lines().filter(|l| l.starts_with('|') || l.starts_with("T = ")).map(String::from).collect::<Vec<_>>()
+    };
+    assert_eq!(tables(&second), tables(&first));
+    assert_eq!(std::fs::read(seed.join("TinyPlane-v0-compact.bin")).unwrap(), model);
 }
 
 /// The direct children of process `pid`.

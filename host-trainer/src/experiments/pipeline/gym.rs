@@ -25,7 +25,7 @@ use crate::agents::{gym, train_run};
 use crate::config::{Role, TrainConfig};
 use crate::experiments::eval_gym::{GymEvalRow, run_gym_eval, write_gym_eval};
 use crate::experiments::scenario::AttackKind;
-use crate::run::dir::{latest_checkpoint, read_json, write_atomic};
+use crate::run::dir::{latest_checkpoint, read_json};
 use crate::shield::export::{ExportOptions, Size};
 use crate::shield::export_gym::{GYM_COMPACT_WIDTH, GYM_MAC_BUDGET, GymFidelityReport, export_gym, write_gym_export};
 use crate::shield::sensitivity_gym::{GymSweep, run_gym_sweep, write_gym_sweep};
@@ -301,12 +301,7 @@ pub fn run_gym_pipeline(options: &GymPipelineOptions) -> Result<PathBuf> {
     });
     let outcomes = outcomes.into_iter().collect::<Result<Vec<_>>>()?;
     let report = render_gym_report(options, &outcomes, started.elapsed().as_secs_f64());
-    let path = options.out.join("report.md");
-    write_atomic(&path, report.as_bytes())?;
-    let json = serde_json::to_string_pretty(&outcomes)
-        .map_err(|e| Error::Internal(format!("serialising the pipeline record: {e}")))?;
-    write_atomic(&options.out.join("pipeline.json"), json.as_bytes())?;
-    Ok(path)
+    super::write_report(&options.out, &report, &outcomes)
 }
 
 fn render_gym_report(options: &GymPipelineOptions, outcomes: &[GymSeedOutcome], wall_s: f64) -> String {

@@ -774,11 +774,16 @@ pub fn run_pipeline(options: &PipelineOptions) -> Result<PathBuf> {
     };
     write_seed_plots(options, &outcomes)?;
     let report = render_report(options, &outcomes, started.elapsed().as_secs_f64());
-    let path = options.out.join("report.md");
+    write_report(&options.out, &report, &outcomes)
+}
+
+/// `OUT/report.md` and the record behind it, `OUT/pipeline.json`; the report's path.
+pub(crate) fn write_report(out: &Path, report: &str, record: &impl Serialize) -> Result<PathBuf> {
+    let path = out.join("report.md");
     write_atomic(&path, report.as_bytes())?;
-    let json = serde_json::to_string_pretty(&outcomes)
+    let json = serde_json::to_string_pretty(record)
         .map_err(|e| Error::Internal(format!("serialising the pipeline record: {e}")))?;
-    write_atomic(&options.out.join("pipeline.json"), json.as_bytes())?;
+    write_atomic(&out.join("pipeline.json"), json.as_bytes())?;
     Ok(path)
 }
 
