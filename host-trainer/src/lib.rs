@@ -9,7 +9,10 @@
 //! `eval` runs the paper's perturbation sweeps, `explain` draws the paper's safety-CAPS graphs, and
 //! `pipeline` chains everything into a report.
 //! The paper's six constrained baselines (Recovery RL's) train on the same SAC core and loop
-//! (`train --algo`) and are evaluated in the same sweeps (`eval --baselines`).
+//! (`train --algo`) and are evaluated in the same sweeps (`eval --baselines`). The same protocol,
+//! without the baselines, runs in any Gymnasium environment through `sim`'s bridge
+//! (`--env gym:ENV_ID`: [`agents::gym`], [`shield::sensitivity_gym`], [`shield::export_gym`],
+//! [`experiments::eval_gym`], [`experiments::pipeline::gym`]).
 //!
 //! The modules, by job:
 //!
@@ -23,7 +26,8 @@
 //!   model, progress and checkpoints ([`run::episodes`]).
 //! * [`agents`]: what is trained, each an episode on that skeleton: the task policy and the
 //!   adversary ([`agents::train`]), the safety policy ([`agents::safety`]), the paper's six
-//!   constrained baselines ([`agents::baselines`], hooks into the task loop).
+//!   constrained baselines ([`agents::baselines`], hooks into the task loop), and what the
+//!   trainers do differently in a bridged Gymnasium environment ([`agents::gym`]).
 //! * [`shield`]: candle networks to `shared-model` float networks and each environment's shield
 //!   interface; the threshold sweep ([`shield::sensitivity`]); distillation, quantisation and the
 //!   fidelity report ([`shield::export`]).

@@ -19,17 +19,20 @@
 //!   needless-intervention share.
 //! * [`deadlock`]: cycle counting over an episode record with `shared-model`'s detector.
 //! * [`bridge`]: any Gymnasium environment (Safety-Gymnasium's among them) in a child Python
-//!   process, over a checked binary framing on its stdin/stdout.
+//!   process, over a checked binary framing on its stdin/stdout, with snapshots of its whole
+//!   state; its episode loop and Safety Gym's metrics (cost per episode, cost-free episodes).
 //!
 //! ## Invariants
 //!
 //! * Every random draw comes from a seeded ChaCha stream; an episode is a pure function of its
 //!   seed, its policies and its configuration.
 //! * States and actions are `f64` (the reference environments are float64). All three paper
-//!   environments are 2-D, so states and actions are `[f64; 2]`: fast, `Copy`, no allocation
-//!   per step. A higher-dimensional plant would widen these types. Bridged environments
-//!   ([`bridge`]) have observations and actions of any size, as `Vec<f64>`, and are driven
-//!   through their own [`bridge::GymEnv`], not [`Env`].
+//!   environments are 2-D, so their states and actions are `[f64; 2]`: fast, `Copy`, no
+//!   allocation per step. Bridged environments ([`bridge`]) have observations of any size, as
+//!   `Vec<f64>`, and are driven through their own [`bridge::GymEnv`] and episode loop
+//!   ([`bridge::run_gym_episode`]), not [`Env`]; [`Policy`] and [`Shield`] take observations as
+//!   slices, so the same policies, perturbations and shields serve both loops (two-action
+//!   environments only).
 //!
 //! ## Deliberate reproductions of reference oddities (defaults; see each module)
 //!
