@@ -6,7 +6,7 @@
 //! policy behind the paper-size float shield under AAA and under the random attack (Safety Gym's:
 //! the action replaced by a uniform one) at rates 0 to 1. The compact networks regress the
 //! paper-size ones on the recorded inputs and on the same observations with uniform actions
-//! ([`super::export::distill_on`], shared with the paper environments). The shield accepts the
+//! (`export::distill_on`, shared with the paper environments). The shield accepts the
 //! observations the data span: each value's recorded range, widened by a tenth of it (lidar-like
 //! values in `[0, 1]` are kept there), so an observation outside it fails safe.
 //!
