@@ -533,9 +533,7 @@ impl TrainConfig {
 
     /// The paper environment, or a configuration error saying that `what` runs only there.
     pub fn paper_env(&self, what: &str) -> Result<EnvKind> {
-        self.env.paper().ok_or_else(|| {
-            Error::Config(format!("{what} runs in the paper's environments (nav1, nav2, maze), not in {}", self.env))
-        })
+        paper_env(&self.env, what)
     }
 
     /// The training dynamics.
@@ -552,6 +550,13 @@ impl TrainConfig {
     pub fn digest(&self) -> Result<u64> {
         Ok(shared_model::Provenance::config_digest_of(self.to_toml()?.as_bytes()))
     }
+}
+
+/// `env`'s paper environment, or a configuration error saying that `what` runs only in those.
+pub fn paper_env(env: &EnvName, what: &str) -> Result<EnvKind> {
+    env.paper().ok_or_else(|| {
+        Error::Config(format!("{what} runs in the paper's environments (nav1, nav2, maze), not in {env}"))
+    })
 }
 
 /// Layer a TOML file and then `key=value` overrides over `defaults` (any flat configuration

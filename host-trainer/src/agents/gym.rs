@@ -47,7 +47,7 @@ use crate::config::{Role, TrainConfig};
 use crate::rl::replay::Experience;
 use crate::rl::sac::Sac;
 use crate::run::streams::rng;
-use crate::shield::{MAX_WIDTH, float_networks_for, gym_spec, paper_rule};
+use crate::shield::{MAX_WIDTH, float_networks_for, open_gym_spec, paper_rule};
 use crate::{Error, Result};
 
 /// Start `env`'s child, importing `imports` first.
@@ -236,9 +236,7 @@ pub fn evaluate_safety(
     env: &mut GymEnv,
 ) -> Result<SafetyEval> {
     let episode_config = GymEpisodeConfig { horizon: config.horizon, task_mode: ActMode::Deterministic };
-    // The monitor accepts any observation: it judges the policy, not the observation bounds.
-    let (low, high) = (vec![-1e9f32; config.obs_dim], vec![1e9f32; config.obs_dim]);
-    let spec = gym_spec(&low, &high, config.monitor_threshold as f32)?;
+    let spec = open_gym_spec(config.obs_dim, config.monitor_threshold as f32)?;
     let nets =
         float_networks_for(shared_model::EnvId::Custom, spec, &frozen.adversary.critic, &agent.policy, paper_rule())?;
     let views = nets.views();

@@ -363,9 +363,7 @@ impl SafetyConfig {
 
     /// The paper environment, or a configuration error saying that `what` runs only there.
     pub fn paper_env(&self, what: &str) -> Result<EnvKind> {
-        self.env.paper().ok_or_else(|| {
-            Error::Config(format!("{what} runs in the paper's environments (nav1, nav2, maze), not in {}", self.env))
-        })
+        crate::config::paper_env(&self.env, what)
     }
 
     /// This configuration with the observation size of the frozen runs it trains against
@@ -636,9 +634,7 @@ impl Frozen {
 
     /// The paper environment, or a configuration error saying that `what` runs only there.
     pub fn paper_env(&self, what: &str) -> Result<EnvKind> {
-        self.env.paper().ok_or_else(|| {
-            Error::Config(format!("{what} runs in the paper's environments (nav1, nav2, maze), not in {}", self.env))
-        })
+        crate::config::paper_env(&self.env, what)
     }
 
     /// Load a task run's best model and adversary checkpoint `which`, checking their roles and

@@ -27,7 +27,7 @@ use sim::bridge::{GymEnv, GymEpisodeConfig, run_gym_episode};
 use sim::{ActMode, Attack, EnvName, Perturbation};
 
 use super::export::{Agreement, ExportOptions, Size, distill_on};
-use super::{MAX_WIDTH, float_networks_for, gym_spec};
+use super::{MAX_WIDTH, float_networks_for, gym_spec, open_gym_spec};
 use crate::agents::gym::episode_seed;
 use crate::agents::safety::{SafetyAgent, SafetyConfig};
 use crate::agents::train::SacPolicy;
@@ -89,8 +89,7 @@ pub fn export_gym(
     let started = std::time::Instant::now();
     let threshold = options.threshold as f32;
     let obs_dim = config.obs_dim;
-    let wide = |v: f32| vec![v; obs_dim];
-    let open_spec = gym_spec(&wide(-1e9), &wide(1e9), threshold)?;
+    let open_spec = open_gym_spec(obs_dim, threshold)?;
     let paper = float_networks_for(EnvId::Custom, open_spec, &adversary.critic, &agent.policy, options.rule)?;
     let paper_views = paper.views();
     let paper_shield = paper_views.shield::<MAX_WIDTH>().map_err(model_err)?;

@@ -155,6 +155,12 @@ pub fn gym_spec(obs_low: &[f32], obs_high: &[f32], threshold: f32) -> Result<Shi
     Ok(spec)
 }
 
+/// [`gym_spec`] accepting any observation of `obs_dim` values: for float shields that judge
+/// policies (training monitors, sweeps, the export's recording), not observation bounds.
+pub fn open_gym_spec(obs_dim: usize, threshold: f32) -> Result<ShieldSpec> {
+    gym_spec(&vec![-1e9; obs_dim], &vec![1e9; obs_dim], threshold)
+}
+
 /// An MLP as `shared-model` float layers (`[out][in]` row-major, ReLU on every hidden layer).
 pub fn mlp_layers(mlp: &Mlp) -> Result<Vec<OwnedLayer>> {
     let last = mlp.layers().len() - 1;

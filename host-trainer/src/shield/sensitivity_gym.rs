@@ -14,7 +14,7 @@ use shared_model::EnvId;
 use sim::bridge::{GymEnv, GymEpisodeConfig, GymSummary, gym_episode_metrics, run_gym_episode};
 use sim::{ActMode, Attack, EnvName, Perturbation};
 
-use super::{MAX_WIDTH, float_networks_for, gym_spec};
+use super::{MAX_WIDTH, float_networks_for, open_gym_spec};
 use crate::agents::gym::episode_seed;
 use crate::agents::safety::{Frozen, SafetyAgent, SafetyConfig};
 use crate::agents::train::SacPolicy;
@@ -69,12 +69,11 @@ pub fn run_gym_sweep(
         return Err(Error::Config("the sweep needs at least one threshold, one rate and one episode".into()));
     }
     let episode_config = GymEpisodeConfig { horizon: config.horizon, task_mode: ActMode::Deterministic };
-    let (low, high) = (vec![-1e9f32; config.obs_dim], vec![1e9f32; config.obs_dim]);
     let mut run = |threshold: Option<f64>, rate: f64| -> Result<GymSummary> {
         let nets = match threshold {
             Some(t) => Some(float_networks_for(
                 EnvId::Custom,
-                gym_spec(&low, &high, t as f32)?,
+                open_gym_spec(config.obs_dim, t as f32)?,
                 &frozen.adversary.critic,
                 &agent.policy,
                 rule,

@@ -120,42 +120,54 @@ pub struct GymSeedOutcome {
     pub wall_s: f64,
 }
 
-/// Train `config` into `dir`: kept when complete, resumed when a checkpoint is there, else fresh.
-fn train_stage(config: &TrainConfig, dir: &Path) -> Result<()> {
+/// What a training stage in `dir` must do: nothing (its newest checkpoint is after `episodes`),
+/// resume from that checkpoint, or start afresh (whatever is there without a checkpoint is
+/// removed).
+enum StageRun {
+    Done,
+    Resume,
+    Fresh,
+}
+
+fn stage_run(dir: &Path, episodes: usize) -> Result<StageRun> {
     if let Some(checkpoint) = latest_checkpoint(dir)? {
         let done: serde_json::Value = read_json(&checkpoint.join("progress.json"))?;
-        if done["episode"].as_u64() == Some(config.episodes as u64) {
-            return Ok(());
-        }
-        let mut resumed = load_config(dir)?;
-        resumed.episodes = config.episodes;
-        train_run(&resumed, &TrainOptions { out: dir.to_path_buf(), resume: true, progress: false })?;
-        return Ok(());
+        return Ok(if done["episode"].as_u64() == Some(episodes as u64) { StageRun::Done } else { StageRun::Resume });
     }
     if dir.exists() {
         std::fs::remove_dir_all(dir).map_err(Error::io(dir))?;
     }
-    train_run(config, &TrainOptions { out: dir.to_path_buf(), resume: false, progress: false })?;
+    Ok(StageRun::Fresh)
+}
+
+/// Train `config` into `dir`: kept when complete, resumed when a checkpoint is there, else fresh.
+fn train_stage(config: &TrainConfig, dir: &Path) -> Result<()> {
+    let options = |resume| TrainOptions { out: dir.to_path_buf(), resume, progress: false };
+    match stage_run(dir, config.episodes)? {
+        StageRun::Done => {}
+        StageRun::Resume => {
+            train_run(&TrainConfig { episodes: config.episodes, ..load_config(dir)? }, &options(true))?;
+        }
+        StageRun::Fresh => {
+            train_run(config, &options(false))?;
+        }
+    }
     Ok(())
 }
 
 /// The safety stage, kept, resumed or fresh like [`train_stage`].
 fn safety_stage(config: &SafetyConfig, dir: &Path) -> Result<()> {
     let options = |resume| SafetyOptions { out: dir.to_path_buf(), resume, progress: false };
-    if let Some(checkpoint) = latest_checkpoint(dir)? {
-        let done: serde_json::Value = read_json(&checkpoint.join("progress.json"))?;
-        if done["episode"].as_u64() == Some(config.episodes as u64) {
-            return Ok(());
+    match stage_run(dir, config.episodes)? {
+        StageRun::Done => {}
+        StageRun::Resume => {
+            let resumed = crate::agents::safety::load_safety_config(dir)?;
+            train_safety(&SafetyConfig { episodes: config.episodes, ..resumed }, &options(true))?;
         }
-        let mut resumed = crate::agents::safety::load_safety_config(dir)?;
-        resumed.episodes = config.episodes;
-        train_safety(&resumed, &options(true))?;
-        return Ok(());
+        StageRun::Fresh => {
+            train_safety(config, &options(false))?;
+        }
     }
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(Error::io(dir))?;
-    }
-    train_safety(config, &options(false))?;
     Ok(())
 }
 
