@@ -281,8 +281,13 @@ fn killing_the_child_stops_the_run_with_a_clear_error_and_resumable_checkpoints(
         .spawn()
         .expect("starts");
     let started = Instant::now();
-    let first_checkpoint = dir.join("checkpoints/ep-0000005/progress.json");
-    while !first_checkpoint.exists() {
+    // Any complete checkpoint: tiny episodes are fast, so older ones may already be rotated away.
+    let checkpointed = || {
+        std::fs::read_dir(dir.join("checkpoints"))
+            .map(|d| d.filter_map(|e| e.ok()).any(|e| e.path().join("progress.json").exists()))
+            .unwrap_or(false)
+    };
+    while !checkpointed() {
         assert!(run.try_wait().unwrap().is_none(), "the run ended before its first checkpoint");
         assert!(started.elapsed() < Duration::from_secs(120), "no checkpoint within two minutes");
         std::thread::sleep(Duration::from_millis(50));
