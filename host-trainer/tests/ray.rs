@@ -178,8 +178,8 @@ fn the_ray_executor_writes_what_the_local_one_does_through_a_dead_worker_and_a_f
     assert_eq!(result["stages"].as_array().unwrap().len(), 26);
     std::fs::remove_dir_all(&out).unwrap();
 
-    // The worker running seed 7's task policy dies once its first checkpoint is written.
-    let kill = format!("seed-7/task {}", out.join("seed-7/task/checkpoints/ep-0000004/progress.json").display());
+    // The worker running seed 7's task policy dies once a complete checkpoint is on disk.
+    let kill = format!("seed-7/task {}", out.join("seed-7/task/checkpoints/ep-*/progress.json").display());
     succeeded(&pipeline(&out, &on_ray, &[("ADVEX_RAY_KILL_WORKER", &kill)]));
     assert_same(&local, &out, "ray with a dead worker");
     let result = driver_result(&out);

@@ -9,7 +9,9 @@ to the graph's result file. It uses Ray's public API only.
 
 Fault injection, for testing the retries: with ADVEX_RAY_KILL_WORKER="STAGE_ID PATH" in the
 driver's environment, the worker running STAGE_ID kills itself (SIGKILL) on its first attempt as
-soon as PATH (relative to the stage's working directory) exists.
+soon as a file matches PATH (a glob, relative to the stage's working directory), or when the
+stage process ends with a match: a fast stage may write and rotate its checkpoints between two
+looks, and the kill must happen all the same.
 
 Retries: a task whose worker dies (or whose stage process is killed by a signal) is run again,
 up to max_retries times; the stage resumes from its run directory's checkpoints. A stage that
@@ -18,6 +20,7 @@ and reports the stage, its exit status and the end of its log. Finished stages s
 """
 
 import ctypes
+import glob
 import json
 import os
 import signal
@@ -94,11 +97,13 @@ def run_stage(stage, tracker, *_needs):
         )
         kill_when = stage.get("kill_worker_when")
         if kill_when is not None and attempt == 1:
-            path = os.path.join(stage["cwd"], kill_when)
+            pattern = os.path.join(stage["cwd"], kill_when)
             while child.poll() is None:
-                if os.path.exists(path):
+                if glob.glob(pattern):
                     os.kill(os.getpid(), signal.SIGKILL)
                 time.sleep(0.005)
+            if glob.glob(pattern):
+                os.kill(os.getpid(), signal.SIGKILL)
         status = child.wait()
     seconds = time.time() - started
     if status < 0:
