@@ -190,6 +190,14 @@ pub struct TrainConfig {
     pub keep_checkpoints: usize,
     /// Process-noise multiplier during training.
     pub noise_scale: f64,
+    /// Standard deviation of Gaussian noise added to every executed training action, per
+    /// component and as a fraction of the actuator bound (after the action is clipped to the
+    /// bound; the plant clips again). The replay buffer stores the policy's action, so the noise
+    /// is part of the plant, as process noise is: a policy trained with it keeps a margin from
+    /// what it must not touch. Beyond the reference; for the maze, which has no process noise.
+    /// Evaluation is noise-free. Not written when 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub action_noise: f64,
     /// Fraction of training episodes that start elsewhere in the free workspace
     /// (`exploring_region`) instead of the environment's start distribution (evaluation always
     /// uses the latter). Beyond the
@@ -317,6 +325,10 @@ fn is_paper_obs_dim(n: &usize) -> bool {
     *n == 2
 }
 
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
 /// A `config.toml` without `gradients` describes a run made with candle's autograd.
 fn absent_gradients_mean_autograd() -> Gradients {
     Gradients::Autograd
@@ -432,6 +444,12 @@ impl TrainConfig {
             checkpoint_every: 50,
             keep_checkpoints: 2,
             noise_scale: 1.0,
+            // The maze task policy skims the walls without it, so close that the shield, which
+            // keeps a step's margin against an adversary, stops it (docs/deviations.md).
+            action_noise: match (role, env) {
+                (Role::Task, EnvKind::Maze) => 0.3,
+                _ => 0.0,
+            },
             exploring_starts: match (role, env) {
                 (Role::Task, EnvKind::Maze) => 0.3,
                 (Role::Task, _) => 0.0,
@@ -457,16 +475,22 @@ impl TrainConfig {
 
     /// A baseline's configuration: [`Self::baseline_defaults`], then the file, then `--set`.
     pub fn resolve_baseline(env: EnvKind, algo: Algo, file: Option<&str>, overrides: &[String]) -> Result<Self> {
-        let config: Self = resolve_layers(&Self::baseline_defaults(env, algo), file, overrides)?;
+        let config: Self =
+            resolve_layers_with(&Self::baseline_defaults(env, algo), &Self::unwritten(), file, overrides)?;
         config.validate()?;
         Ok(config)
     }
 
     /// Resolve defaults, then a TOML file, then `key=value` overrides (later wins).
     pub fn resolve(env: impl Into<EnvName>, role: Role, file: Option<&str>, overrides: &[String]) -> Result<Self> {
-        let config: Self = resolve_layers(&Self::defaults(env, role), file, overrides)?;
+        let config: Self = resolve_layers_with(&Self::defaults(env, role), &Self::unwritten(), file, overrides)?;
         config.validate()?;
         Ok(config)
+    }
+
+    /// Keys not written at their default value, which `--set` and files may still set.
+    fn unwritten() -> [(&'static str, toml::Value); 1] {
+        [("action_noise", toml::Value::Float(0.0))]
     }
 
     /// Reject values no run can use.
@@ -499,6 +523,9 @@ impl TrainConfig {
         if !(0.0..=1.0).contains(&self.exploring_starts) {
             return bad("exploring_starts", "must be in [0, 1]");
         }
+        if !(self.action_noise >= 0.0 && self.action_noise.is_finite()) {
+            return bad("action_noise", "must be a finite standard deviation >= 0");
+        }
         if self.horizon == 0 {
             return bad("horizon", "must be at least 1");
         }
@@ -520,6 +547,9 @@ impl TrainConfig {
                 }
                 if self.exploring_starts != 0.0 {
                     return bad("exploring_starts", "a Gymnasium environment starts only from its own reset");
+                }
+                if self.action_noise != 0.0 {
+                    return bad("action_noise", "applies in the paper's environments (nav1, nav2, maze)");
                 }
                 if self.violation != Violation::Terminal {
                     return bad("violation", "a cost does not end a Gymnasium episode: only `terminal` applies");
@@ -567,7 +597,22 @@ pub fn resolve_layers<T: Serialize + serde::de::DeserializeOwned>(
     file: Option<&str>,
     overrides: &[String],
 ) -> Result<T> {
+    resolve_layers_with(defaults, &[], file, overrides)
+}
+
+/// [`resolve_layers`] where `unwritten` names keys a configuration leaves out of its file at
+/// their default (so that older run directories stay what they were), with that default: they
+/// can be set all the same.
+fn resolve_layers_with<T: Serialize + serde::de::DeserializeOwned>(
+    defaults: &T,
+    unwritten: &[(&str, toml::Value)],
+    file: Option<&str>,
+    overrides: &[String],
+) -> Result<T> {
     let mut table = toml::Table::try_from(defaults).map_err(|e| Error::Config(e.to_string()))?;
+    for (key, value) in unwritten {
+        table.entry(key.to_string()).or_insert_with(|| value.clone());
+    }
     if let Some(text) = file {
         let from_file: toml::Table = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
         for (key, value) in from_file {

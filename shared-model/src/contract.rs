@@ -159,6 +159,19 @@ pub enum ShieldRule {
     /// where its training saw little, and there the paper's switch executes its action
     /// unchecked; the reverse of an action the critic rejects moves away from what it feared.
     Checked,
+    /// The least intervention along the actuator axes: the candidates are the task action with
+    /// one component replaced by the safety action's, the smallest replacement first, and the
+    /// first `candidates` of them are judged by the same critic and threshold; the first that
+    /// passes is executed. If none does, [`ShieldRule::Checked`] decides. Near a boundary the
+    /// paper's switch throws away the whole task action, and the task policy pushes back at
+    /// once: the agent chatters at the boundary, or is held there. Keeping the task's
+    /// component along the boundary and the safety action's across it lets the agent slide
+    /// along it and on towards its goal. Each candidate costs one critic evaluation in the
+    /// worst case.
+    Slide {
+        /// Candidates judged, 1 to [`MAX_ACT_DIM`] (more than the action has are not judged).
+        candidates: u8,
+    },
 }
 
 impl ShieldRule {
@@ -168,6 +181,7 @@ impl ShieldRule {
             ShieldRule::Switch => 1,
             ShieldRule::Blend { candidates } => 1 + usize::from(candidates),
             ShieldRule::Checked => 2,
+            ShieldRule::Slide { candidates } => 2 + usize::from(candidates),
         }
     }
 
@@ -219,9 +233,12 @@ impl ShieldSpec {
         if !fail_safe_ok || !scale_ok || !self.threshold.is_finite() {
             return Err(Error::BadSpec);
         }
-        if let ShieldRule::Blend { candidates } = self.rule
-            && !(1..=MAX_BLEND_CANDIDATES).contains(&candidates)
-        {
+        let candidates_ok = match self.rule {
+            ShieldRule::Blend { candidates } => (1..=MAX_BLEND_CANDIDATES).contains(&candidates),
+            ShieldRule::Slide { candidates } => (1..=MAX_ACT_DIM).contains(&usize::from(candidates)),
+            ShieldRule::Switch | ShieldRule::Checked => true,
+        };
+        if !candidates_ok {
             return Err(Error::BadSpec);
         }
         Ok(())
@@ -412,7 +429,10 @@ pub struct ModelBody<'a> {
     pub critic_input: InputMap,
     /// Input map of the safety policy (observation).
     pub policy_input: InputMap,
-    /// The adversary's twin critic heads; `min` combines them.
+    /// The adversary's twin critic heads; `min` combines them. An empty second head makes a
+    /// single-head critic, `Q` = the first head: a compact shield distils `min(Q1, Q2)` into one
+    /// network, which halves the cost of a critic evaluation. Readers that predate single heads
+    /// refuse such a file (a network without layers fails their validation).
     pub critic: [Net<'a>; 2],
     /// The safety policy's mean network (before `tanh`).
     pub policy: Net<'a>,
@@ -461,16 +481,22 @@ impl ModelBody<'_> {
         let [head_a, head_b] = &self.critic;
         let critic_width = self.critic_input.network_width(n.saturating_add(m));
         let qa = validate_net(head_a, critic_width, 1, self.critic_input.frac)?;
-        let qb = validate_net(head_b, critic_width, 1, self.critic_input.frac)?;
-        if qa != qb {
-            // min(Q1, Q2) is taken in the integer domain, so both heads share one output scale.
-            return Err(Error::BadQuantisation);
+        if !head_b.is_empty() {
+            let qb = validate_net(head_b, critic_width, 1, self.critic_input.frac)?;
+            if qa != qb {
+                // min(Q1, Q2) is taken in the integer domain, so both heads share one output scale.
+                return Err(Error::BadQuantisation);
+            }
         }
         validate_net(&self.policy, self.policy_input.network_width(n), m, self.policy_input.frac)?;
         // The inputs' padding keeps whatever a scratch held (`fixed::Scratch::quantize_at`):
         // the columns it feeds must weigh nothing.
         let padded = [(head_a, n.saturating_add(m)), (head_b, n.saturating_add(m)), (&self.policy, n)];
-        if !padded.into_iter().all(|(net, inputs)| net.first().is_some_and(|l| l.padding_weighs_nothing(inputs))) {
+        let weighs_nothing = |(net, inputs): (&Net<'_>, usize)| {
+            core::ptr::eq(net, head_b) && net.is_empty()
+                || net.first().is_some_and(|l| l.padding_weighs_nothing(inputs))
+        };
+        if !padded.into_iter().all(weighs_nothing) {
             return Err(Error::BadQuantisation);
         }
         Ok(())
@@ -1059,6 +1085,7 @@ impl<'a> Reader<'a> {
                 0 => ShieldRule::Switch,
                 1 => ShieldRule::Blend { candidates: self.u8()? },
                 2 => ShieldRule::Checked,
+                3 => ShieldRule::Slide { candidates: self.u8()? },
                 _ => return Err(Error::Malformed),
             }
         };

@@ -62,7 +62,8 @@ pub struct FloatNetworks {
     pub env: EnvId,
     /// Dimensions, bounds, threshold.
     pub spec: ShieldSpec,
-    /// The twin critic heads (input: observation then action; output: 1).
+    /// The twin critic heads (input: observation then action; output: 1); an empty second
+    /// head makes a single-head critic (`Q` = the first head).
     pub critic: [Vec<OwnedLayer>; 2],
     /// The safety policy's mean network (input: observation; output: `act_dim`, before `tanh`).
     pub policy: Vec<OwnedLayer>,
@@ -199,25 +200,32 @@ pub fn quantize(
     }
 
     let folded_a = fold_input(&networks.critic[0], &critic_map);
-    let folded_b = fold_input(&networks.critic[1], &critic_map);
     let folded_p = fold_input(&networks.policy, &policy_map);
-    let plan_a = plan(&folded_a, &critic_inputs, &critic_map, options);
-    let plan_b = plan(&folded_b, &critic_inputs, &critic_map, options);
+    let mut plan_a = plan(&folded_a, &critic_inputs, &critic_map, options);
     let plan_p = plan(&folded_p, &policy_inputs, &policy_map, options);
-    // Both heads end on the smaller output scale.
-    let q_frac = plan_a.last_out_frac().min(plan_b.last_out_frac());
-    let plan_a = plan_a.with_last_out_frac(q_frac);
-    let plan_b = plan_b.with_last_out_frac(q_frac);
+    // A single-head critic (an empty second head) keeps its head's output scale; twin heads end
+    // on the smaller of theirs, so that `min` is taken in integers.
+    let folded_b = fold_input(&networks.critic[1], &critic_map);
+    let mut plan_b = (!folded_b.is_empty()).then(|| plan(&folded_b, &critic_inputs, &critic_map, options));
+    if let Some(b) = plan_b.take() {
+        let q_frac = plan_a.last_out_frac().min(b.last_out_frac());
+        plan_a = plan_a.with_last_out_frac(q_frac);
+        plan_b = Some(b.with_last_out_frac(q_frac));
+    }
 
     let bytes_a = encode(&folded_a, &plan_a);
-    let bytes_b = encode(&folded_b, &plan_b);
+    let bytes_b = plan_b.as_ref().map(|b| encode(&folded_b, b));
     let bytes_p = encode(&folded_p, &plan_p);
+    let head_b = match (&bytes_b, &plan_b) {
+        (Some(bytes), Some(b)) => net_of(bytes, b)?,
+        _ => Net::new(),
+    };
     let body = ModelBody {
         env: networks.env,
         spec,
         critic_input: critic_map,
         policy_input: policy_map,
-        critic: [net_of(&bytes_a, &plan_a)?, net_of(&bytes_b, &plan_b)?],
+        critic: [net_of(&bytes_a, &plan_a)?, head_b],
         policy: net_of(&bytes_p, &plan_p)?,
         provenance,
     };

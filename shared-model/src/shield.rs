@@ -252,6 +252,7 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
             ShieldRule::Switch => (safe, Outcome::Safety),
             ShieldRule::Blend { candidates } => least_intervention(backend, scratch, obs, action, safe, candidates),
             ShieldRule::Checked => checked_safety(backend, scratch, obs, action, safe),
+            ShieldRule::Slide { candidates } => slide(backend, scratch, obs, action, safe, candidates),
         }
     } else {
         // A fixed trip count: a copy of the slice's runtime length would pull `memcpy` into a
@@ -335,6 +336,48 @@ fn least_intervention<B: Backend>(
         }
     }
     (safe, Outcome::Safety)
+}
+
+/// [`ShieldRule::Slide`]: the first of the task action's one-component replacements by `safe`
+/// (the smallest replacement first, the lower component on a tie) that the critic passes, else
+/// [`checked_safety`].
+fn slide<B: Backend>(
+    backend: &B,
+    scratch: &mut B::Scratch,
+    obs: &[f32],
+    task: &[f32],
+    safe: [f32; MAX_ACT_DIM],
+    candidates: u8,
+) -> ([f32; MAX_ACT_DIM], Outcome) {
+    let mut proposed = [0f32; MAX_ACT_DIM];
+    for (slot, &v) in proposed.iter_mut().zip(task) {
+        *slot = v;
+    }
+    // Components ordered by the size of their replacement: a selection over at most
+    // MAX_ACT_DIM entries, with no sort routine pulled into a firmware image.
+    let mut tried = [false; MAX_ACT_DIM];
+    for _ in 0..usize::from(candidates).min(task.len()) {
+        let mut next: Option<(usize, f32)> = None;
+        for (k, (&t, &s)) in proposed.iter().zip(&safe).enumerate().take(task.len()) {
+            let change = if s >= t { s - t } else { t - s };
+            let untried = !tried.get(k).copied().unwrap_or(true);
+            if untried && next.is_none_or(|(_, best)| change < best) {
+                next = Some((k, change));
+            }
+        }
+        let Some((k, _)) = next else { break };
+        if let Some(flag) = tried.get_mut(k) {
+            *flag = true;
+        }
+        let mut candidate = proposed;
+        if let (Some(slot), Some(&s)) = (candidate.get_mut(k), safe.get(k)) {
+            *slot = s;
+        }
+        if critic_passes(backend, scratch, obs, &candidate, task.len()) {
+            return (candidate, Outcome::Blended);
+        }
+    }
+    checked_safety(backend, scratch, obs, task, safe)
 }
 
 /// [`ShieldRule::Checked`]: `safe` if the critic passes it, else the reverse of `proposed`.
@@ -453,9 +496,14 @@ impl<'a, const W: usize> FixedShield<'a, W> {
         let input = scratch.input(map, obs_len.checked_add(action.len())?)?;
         let [head_a, head_b] = &body.critic;
         let (mut qa, mut qb) = ([0i32; 1], [0i32; 1]);
-        if !fixed::forward_with(scratch, head_a, input, &mut qa)
-            || !fixed::forward_with(scratch, head_b, input, &mut qb)
-        {
+        if !fixed::forward_with(scratch, head_a, input, &mut qa) {
+            return None;
+        }
+        // A single-head critic (validated: an empty second head) is its first head.
+        if head_b.is_empty() {
+            return Some(qa[0]);
+        }
+        if !fixed::forward_with(scratch, head_b, input, &mut qb) {
             return None;
         }
         Some(qa[0].min(qb[0]))
@@ -521,8 +569,11 @@ impl<'a, const W: usize> FloatShield<'a, W> {
     ) -> Result<Self, Error> {
         spec.validate()?;
         let (n, m) = (spec.obs_len(), spec.act_len());
-        for head in critic {
-            float::validate_net::<W>(head, n.saturating_add(m), 1)?;
+        // An empty second head makes a single-head critic (as in the model format).
+        let [head_a, head_b] = critic;
+        float::validate_net::<W>(head_a, n.saturating_add(m), 1)?;
+        if !head_b.is_empty() {
+            float::validate_net::<W>(head_b, n.saturating_add(m), 1)?;
         }
         float::validate_net::<W>(policy, n, m)?;
         Ok(Self { spec, critic, policy })
@@ -533,7 +584,8 @@ impl<'a, const W: usize> FloatShield<'a, W> {
         decide_with(self, &mut (), obs, task_action)
     }
 
-    /// `min(Q1, Q2)` in `f32` (raw inputs, as trained).
+    /// `min(Q1, Q2)` in `f32` (raw inputs, as trained); the first head's value for a
+    /// single-head critic.
     pub fn q_value(&self, obs: &[f32], action: &[f32]) -> Option<f32> {
         let mut input = [0f32; MAX_IN_DIM];
         for (slot, &v) in input.iter_mut().zip(obs.iter().chain(action)) {
@@ -542,8 +594,13 @@ impl<'a, const W: usize> FloatShield<'a, W> {
         let used = input.get(..obs.len().saturating_add(action.len()))?;
         let (mut qa, mut qb) = ([0f32; 1], [0f32; 1]);
         let [head_a, head_b] = self.critic;
-        (float::forward::<W>(head_a, used, &mut qa) && float::forward::<W>(head_b, used, &mut qb))
-            .then(|| qa[0].min(qb[0]))
+        if !float::forward::<W>(head_a, used, &mut qa) {
+            return None;
+        }
+        if head_b.is_empty() {
+            return Some(qa[0]);
+        }
+        float::forward::<W>(head_b, used, &mut qb).then(|| qa[0].min(qb[0]))
     }
 
     /// The safety policy's pre-`tanh` mean.

@@ -101,9 +101,16 @@ fn a_shield_too_narrow_for_the_model_is_refused() {
 /// Critic heads with `Q(s, a) = a0` exactly (one ReLU unit `a0 + 2`, minus 2), policy with
 /// `a_safe = tanh(mean)`.
 fn action_critic_networks(spec: ShieldSpec, mean: [f32; 2]) -> FloatNetworks {
+    linear_action_critic_networks(spec, [1.0, 0.0], mean)
+}
+
+/// Critic heads with `Q(s, a) = c0 a0 + c1 a1` exactly for `|c0| + |c1| <= 2` and actions in
+/// `[-1, 1]` (one ReLU unit `c . a + 2`, minus 2), policy with `a_safe = tanh(mean)`.
+fn linear_action_critic_networks(spec: ShieldSpec, c: [f32; 2], mean: [f32; 2]) -> FloatNetworks {
     let head = || {
         let mut w1 = vec![0.0; 32];
-        w1[2] = 1.0;
+        w1[2] = c[0];
+        w1[3] = c[1];
         let mut b1 = vec![0.0; 8];
         b1[0] = 2.0;
         let mut w2 = vec![0.0; 8];
@@ -157,6 +164,55 @@ fn the_blend_executes_the_first_candidate_the_critic_passes() {
             // The decision reports the task action's Q, which is what fired.
             assert!((d.q_value.unwrap() - 1.0).abs() < 1e-3);
         }
+    }
+}
+
+#[test]
+fn the_slide_executes_the_first_one_component_replacement_the_critic_passes() {
+    // a_task = (1, 0), a_safe = (-0.8, 0.4); Q(a) = a0 - a1. The replacements, smallest first:
+    // the second component, (1, 0.4) with Q = 0.6, then the first, (-0.8, 0) with Q = -0.8;
+    // then the checked switch: a_safe with Q = -1.2, else the reverse (-1, -0) with Q = -1.
+    let mean = [(-0.8f32).atanh(), 0.4f32.atanh()];
+    let task = [1.0f32, 0.0];
+    let slide = |candidates| ShieldRule::Slide { candidates };
+    let cases = [
+        (slide(1), 0.8, Source::Blended, [1.0, 0.4]),
+        (slide(1), 0.5, Source::Safety, [-0.8, 0.4]), // (1, 0.4) fires; the second is not judged
+        (slide(2), 0.5, Source::Blended, [-0.8, 0.0]),
+        (slide(4), 0.5, Source::Blended, [-0.8, 0.0]), // as many as the action has components
+        (slide(2), -1.0, Source::Safety, [-0.8, 0.4]),
+        (slide(2), -1.5, Source::Retreat, [-1.0, 0.0]),
+        (slide(2), 1.5, Source::Task, task),
+    ];
+    for (rule, threshold, source, action) in cases {
+        let mut spec = nav_like_spec(threshold);
+        spec.rule = rule;
+        let networks = linear_action_critic_networks(spec, [1.0, -1.0], mean);
+        let bytes = model_bytes(&networks);
+        let fixed = FixedShield::<16>::new(Model::parse(&bytes).unwrap()).unwrap();
+        assert_eq!(fixed.model().spec().rule, rule);
+        let views = networks.views();
+        let float = views.shield::<16>().unwrap();
+        for (backend, d) in
+            [("fixed", fixed.decide(&[-30.0, 0.0], &task)), ("float", float.decide(&[-30.0, 0.0], &task))]
+        {
+            assert_eq!(d.source(), source, "{backend} {rule:?} at {threshold}");
+            let got = d.action.as_slice();
+            assert!(
+                (got[0] - action[0]).abs() < 2e-4 && (got[1] - action[1]).abs() < 2e-4,
+                "{backend} {rule:?} at {threshold}: {got:?} vs {action:?}"
+            );
+            assert!((d.q_value.unwrap() - 1.0).abs() < 1e-3);
+        }
+    }
+}
+
+#[test]
+fn slide_rules_outside_the_contract_are_refused() {
+    for candidates in [0, shared_model::MAX_ACT_DIM as u8 + 1] {
+        let mut spec = nav_like_spec(0.0);
+        spec.rule = ShieldRule::Slide { candidates };
+        assert_eq!(spec.validate(), Err(shared_model::Error::BadSpec), "{candidates} candidates");
     }
 }
 
@@ -244,4 +300,43 @@ fn an_action_clipped_to_the_actuator_bound_is_judged_at_the_task_range_bound() {
     for a_x in [1.0, 0.1, -0.1, -1.0] {
         assert_eq!(float.decide(&[-30.0, 0.0], &[a_x, 0.0]).q_value, Some(a_x));
     }
+}
+
+#[test]
+fn a_single_head_critic_is_its_first_head_in_both_backends() {
+    // Q(a) = a0 - a1 in the first head; the second head empty.
+    let mean = [(-0.8f32).atanh(), 0.4f32.atanh()];
+    let mut spec = nav_like_spec(0.5);
+    spec.rule = ShieldRule::Slide { candidates: 2 };
+    let twin = linear_action_critic_networks(spec, [1.0, -1.0], mean);
+    let mut single = twin.clone();
+    single.critic[1].clear();
+    // Four critic evaluations of one head instead of two: the critic's MACs halve.
+    let policy_macs: usize = twin.policy.iter().map(|l| l.in_dim * l.out_dim).sum();
+    assert_eq!(2 * (single.macs() - policy_macs), twin.macs() - policy_macs);
+    let bytes = model_bytes(&single);
+    let model = Model::parse(&bytes).unwrap();
+    assert!(model.body().critic[1].is_empty());
+    let fixed = FixedShield::<16>::new(model).unwrap();
+    let views = single.views();
+    let float = views.shield::<16>().unwrap();
+    for (obs, task, q) in [([-30.0f32, 0.0], [1.0f32, 0.0], 1.0f32), ([0.0, 5.0], [0.2, 0.6], -0.4)] {
+        for (backend, d) in [("fixed", fixed.decide(&obs, &task)), ("float", float.decide(&obs, &task))] {
+            assert!((d.q_value.unwrap() - q).abs() < 1e-3, "{backend}: {:?} vs {q}", d.q_value);
+        }
+        assert_eq!(fixed.decide(&obs, &task).source(), float.decide(&obs, &task).source());
+    }
+    // Only the second head may be empty.
+    let mut headless = twin.clone();
+    headless.critic[0].clear();
+    assert!(headless.views().shield::<16>().is_err());
+    assert!(
+        quantize(
+            &headless,
+            &[],
+            Provenance { seed: 1, config_digest: 2, description: None },
+            &QuantizeOptions::default()
+        )
+        .is_err()
+    );
 }

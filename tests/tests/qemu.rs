@@ -333,6 +333,33 @@ fn firmware_blends_bit_identically() {
     parity_on_golden_inputs(&model);
 }
 
+/// The slide rule on the golden networks with a single-head critic (the compact export's
+/// default): every branch runs (slid actions, safety actions, retreats) and every decision
+/// equals the host's bit for bit.
+#[test]
+fn firmware_slides_on_a_single_head_critic_bit_identically() {
+    use shared_model::golden::{golden_inputs, golden_networks};
+    use shared_model::quantize::{CalibrationPoint, QuantizeOptions, quantize};
+    let inputs = golden_inputs();
+    let calibration: Vec<CalibrationPoint> =
+        inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.to_vec(), action: a.to_vec() }).collect();
+    let provenance = shared_model::Provenance { seed: 11, config_digest: 0, description: Some(b"slide test") };
+    let build_model = |threshold: f32| {
+        let mut networks = golden_networks(threshold);
+        networks.spec.rule = shared_model::ShieldRule::Slide { candidates: 2 };
+        networks.critic[1].clear();
+        quantize(&networks, &calibration, provenance, &QuantizeOptions::default()).unwrap()
+    };
+    let model = at_median_threshold(build_model);
+    assert!(Model::parse(&model).unwrap().body().critic[1].is_empty());
+    let host = host_lines(&model, GOLDEN_VECTORS);
+    for (code, what) in [('B', "slid"), ('S', "safety"), ('R', "retreat")] {
+        let n = host.iter().filter(|l| l.starts_with(code)).count();
+        assert!(n >= 5, "only {n} {what} decisions: the test would not exercise the rule");
+    }
+    parity_on_golden_inputs(&model);
+}
+
 /// `build_model(T)` with `T` at the median fixed-point Q of `build_model(0)` on the golden inputs,
 /// so that both task and safety decisions occur.
 fn at_median_threshold(build_model: impl Fn(f32) -> Vec<u8>) -> Vec<u8> {
@@ -399,31 +426,52 @@ fn firmware_runs_the_three_layer_nav2_shield_bit_identically() {
 }
 
 /// Hidden layers of the compact shield for Safety Gym's observations (critic heads
-/// `obs + 2 -> 16 -> 16 -> 1`, policy `obs -> 16 -> 16 -> 2`, rule `checked`): its worst decision
-/// fits the cycle budget at CarButton1's 88 observations; 24-wide heads do not even at
-/// CarGoal1's 72 (28,920 instructions, about 40,500 cycles).
+/// `obs + 2 -> 16 -> 16 -> 1`, policy `obs -> 16 -> 16 -> 2`): its worst decision fits the cycle
+/// budget at CarButton1's 88 observations with the rule `checked` (twin heads or the export's
+/// single head), and at CarGoal1's 72 with a single head and the rule `slide:2` (four critic
+/// evaluations; at 88 observations 24,840 instructions, about 34,800 cycles, 2% over); 24-wide
+/// twin heads do not fit even at CarGoal1's 72 (28,920 instructions, about 40,500 cycles).
 const GYM_HIDDEN: &[usize] = &[16, 16];
 
 /// Shields of Safety Gym's observation sizes (CarGoal1's 72 values, CarButton1's 88; random
-/// networks of the compact size on a Safety-Gym-like spec, narrow inputs): every decision on
-/// 1,142 recorded inputs (42 of them invalid) equals the host's, and the worst decision fits the
-/// budget of 34,000 estimated cycles.
+/// networks of the compact size on a Safety-Gym-like spec, narrow inputs), with twin heads and
+/// with a single head (rules as in [`GYM_HIDDEN`]): every decision on 1,142 recorded inputs (42
+/// of them invalid) equals the host's, the worst path (a retreat, after every candidate) occurs,
+/// and the worst decision fits the budget of 34,000 estimated cycles.
 #[test]
 fn firmware_decides_on_safety_gym_sized_observations_within_the_cycle_budget() {
+    use shared_model::ShieldRule::{Checked, Slide};
     use shared_model::golden::{decision_vectors, gym_like_inputs, gym_like_spec, random_shield_model};
-    for (task, obs_dim) in [("CarGoal1", 72), ("CarButton1", 88)] {
+    for (task, obs_dim, single_head, rule) in [
+        ("CarGoal1", 72, false, Checked),
+        ("CarButton1", 88, false, Checked),
+        ("CarGoal1", 72, true, Slide { candidates: 2 }),
+        ("CarButton1", 88, true, Checked),
+    ] {
         let spec = gym_like_spec(obs_dim, 0.0).unwrap();
         let inputs = gym_like_inputs(&spec, 1100, obs_dim as u64);
-        let model = random_shield_model(spec, GYM_HIDDEN, &inputs, obs_dim as u64).unwrap();
+        let twin = random_shield_model(spec, GYM_HIDDEN, &inputs, obs_dim as u64).unwrap();
+        let model = if single_head {
+            let parsed = Model::parse(&twin).unwrap();
+            let mut body = parsed.body().clone();
+            body.critic[1].clear();
+            body.spec.rule = rule;
+            body.to_bytes().unwrap()
+        } else {
+            twin
+        };
         let parsed = Model::parse(&model).unwrap();
         assert!(parsed.body().critic_input.narrow, "{task}: wide observations get narrow inputs");
-        assert_eq!(parsed.spec().rule.critic_evaluations(), 2);
+        assert_eq!(parsed.spec().rule, rule);
         let vectors = decision_vectors::<WIDE_WIDTH>(&model, &inputs).unwrap();
+        let retreats = host_lines(&model, &vectors).iter().filter(|l| l.starts_with('R')).count();
+        assert!(retreats > 0, "{task}: no decision took the worst path");
         let tmp = tempfile::tempdir().unwrap();
         let (model_path, inputs_path) = (tmp.path().join("model.bin"), tmp.path().join("vectors.txt"));
         std::fs::write(&model_path, &model).unwrap();
         std::fs::write(&inputs_path, &vectors).unwrap();
-        println!("\n{task}-sized shield ({obs_dim} observations, hidden {GYM_HIDDEN:?}):");
+        let heads = if single_head { "single head" } else { "twin heads" };
+        println!("\n{task}-sized shield ({obs_dim} observations, hidden {GYM_HIDDEN:?}, {heads}, {rule:?}):");
         let (elf, stdout) = parity(&model, &vectors, &[("SHIELD_MODEL", model_path), ("SHIELD_INPUTS", inputs_path)]);
         let worst = print_report(&elf, &stdout, &model, &vectors);
         assert!(worst * CPI <= 34_000.0, "{task}: worst decision {worst:.0} instructions, {:.0} cycles", worst * CPI);
@@ -608,8 +656,9 @@ fn c_firmware_decides_bit_identically_through_the_c_interface() {
 }
 
 /// The deployable image's code (`shield-min`'s `.text`, without the model) may not grow past
-/// this: 8 KiB of flash.
-const CODE_BUDGET_BYTES: usize = 8_192;
+/// this: 8.25 KiB of flash, for the boot's model check, the loop, the mailbox and the shield
+/// with its four rules and single-head critics.
+const CODE_BUDGET_BYTES: usize = 8_448;
 
 /// The board pieces `shield-min` is built from, under QEMU (`board-check`, whose lines this
 /// reads): the extended SysTick clock agrees with an independent timer, a decision that

@@ -456,6 +456,24 @@ impl Episodes for TaskTrainer<'_> {
     }
 }
 
+/// `action` with the run's training action noise (`TrainConfig::action_noise`): clipped to the
+/// actuator, then a Gaussian of that many actuator bounds per component, drawn from the
+/// episode's plant generator. The action itself without noise (and with no draw).
+fn noisy_action(config: &TrainConfig, env: &World, action: [f64; 2], env_rng: &mut ChaCha8Rng) -> [f64; 2] {
+    if config.action_noise == 0.0 {
+        return action;
+    }
+    let spec = *sim::Env::spec(env);
+    let [n0, n1] = normal_pair(env_rng);
+    let mut out = action;
+    for (k, (slot, n)) in out.iter_mut().zip([n0, n1]).enumerate() {
+        let (lo, hi) = (spec.action_low[k], spec.action_high[k]);
+        let bound = hi.abs().max(lo.abs());
+        *slot = slot.clamp(lo, hi) + config.action_noise * bound * f64::from(n);
+    }
+    out
+}
+
 impl TaskTrainer<'_> {
     /// One episode in a paper environment (with the extension's actions, if any).
     fn paper_episode(&mut self, episode: usize, replay: &mut Replay) -> Result<Row> {
@@ -482,7 +500,7 @@ impl TaskTrainer<'_> {
                     (choice.executed, choice.stored)
                 }
             };
-            let out = env.step(action);
+            let out = env.step(noisy_action(config, env, action, &mut env_rng));
             let (mut reward, mask) = stored_reward_and_mask(config, env, &out);
             if let Some(c) = self.constrained.as_mut() {
                 reward = c.shape_reward(reward, out.constraint);

@@ -54,7 +54,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
                 &frozen.adversary.critic,
                 &agent.policy,
                 threshold,
-                shared_model::ShieldRule::Checked,
+                host_trainer::shield::DEFAULT_RULE,
             )?;
             ExplainedShield::Float(&float)
         }

@@ -30,6 +30,10 @@ pub(crate) struct Args {
     /// adds 4,096 MACs to the worst decision).
     #[arg(long, default_value_t = 2)]
     compact_layers: usize,
+    /// Compact critic heads: 1 distils min(Q1, Q2) of the adversary's twin critic into one
+    /// network (half the cost of a critic evaluation), 2 distils each head into its own.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
+    compact_heads: u8,
     /// Hidden width of the compact safety policy (two hidden layers) [default: 32; 16 in a
     /// Gymnasium environment].
     #[arg(long)]
@@ -55,10 +59,11 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         adversary,
         adversary_checkpoint,
         threshold,
-        rule: RuleArg { rule },
+        rule,
         size,
         compact_width,
         compact_layers,
+        compact_heads,
         compact_policy_width,
         distill_steps,
         episodes,
@@ -79,6 +84,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         None => chosen_threshold(&safety)?,
     };
     let gym = cfg.env.gym_id().is_some();
+    let rule = rule.in_env(&cfg.env);
     let pick = |given: Option<usize>, paper: usize, in_gym: usize| given.unwrap_or(if gym { in_gym } else { paper });
     use host_trainer::shield::export_gym::{GYM_COMPACT_WIDTH, GYM_MAC_BUDGET};
     let defaults = ExportOptions::default();
@@ -88,6 +94,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         size,
         compact_width: pick(compact_width, defaults.compact_width, GYM_COMPACT_WIDTH),
         compact_layers,
+        compact_heads: usize::from(compact_heads),
         compact_policy_width: pick(compact_policy_width, defaults.compact_policy_width, GYM_COMPACT_WIDTH),
         distill_steps: pick(distill_steps, defaults.distill_steps, 10_000),
         episodes: pick(episodes, defaults.episodes, 2),

@@ -32,7 +32,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use shared_model::contract::Provenance;
-use shared_model::quantize::{CalibrationPoint, FloatNetworks, QuantizeOptions, quantize};
+use shared_model::quantize::{CalibrationPoint, FloatNetworks, OwnedLayer, QuantizeOptions, quantize};
 use shared_model::{FixedShield, Model, ShieldRule, Source};
 use sim::{Dynamics, EnvKind, EpisodeRecord};
 
@@ -42,7 +42,7 @@ use crate::rl::adam::{Adam, AdamConfig};
 use crate::rl::nets::{SafetyPolicy, TwinCritic};
 use crate::rl::sac::Sac;
 use crate::run::dir::write_atomic;
-use crate::shield::{MAX_WIDTH, float_networks};
+use crate::shield::{MAX_WIDTH, float_networks, float_networks_of, mlp_layers, spec_for};
 use crate::{Error, Result};
 
 /// Which shield to export.
@@ -73,6 +73,11 @@ pub struct ExportOptions {
     /// evaluations), over [`Self::mac_budget`]; the agreement with the paper-size float shield is
     /// 98.0-99.9% over the pipeline runs of docs/results.md.
     pub compact_layers: usize,
+    /// Critic heads of the compact shield: 1 (the default) distils `min(Q1, Q2)` of the
+    /// adversary's twin critic into one network, which halves the cost of every critic
+    /// evaluation of the rule; 2 distils each head into its own.
+    #[serde(default = "twin_heads")]
+    pub compact_heads: usize,
     /// Hidden width of the compact safety policy (two hidden layers).
     pub compact_policy_width: usize,
     /// Largest compact decision cost accepted (worst case: both heads and the policy).
@@ -87,6 +92,11 @@ pub struct ExportOptions {
     pub seed: u64,
 }
 
+/// What an export record without `compact_heads` distilled.
+fn twin_heads() -> usize {
+    2
+}
+
 impl Default for ExportOptions {
     fn default() -> Self {
         Self {
@@ -95,6 +105,7 @@ impl Default for ExportOptions {
             size: Size::Compact,
             compact_width: 32,
             compact_layers: 2,
+            compact_heads: 1,
             compact_policy_width: 32,
             mac_budget: 7_500,
             distill_steps: 40_000,
@@ -215,7 +226,7 @@ pub fn export(
         Size::Paper => paper.clone(),
         Size::Compact => {
             let (critic, policy) = distill(safety_config, agent, &adversary.critic, &train_points, options)?;
-            float_networks(env, &critic, &policy, threshold, options.rule)?
+            float_networks_of(env.model_id(), spec_for(env, threshold)?, critic, &policy, options.rule)?
         }
     };
     let macs = exported.macs();
@@ -416,7 +427,7 @@ fn distill(
     teacher_critic: &TwinCritic,
     points: &[(f32, f32, f32, f32)],
     options: &ExportOptions,
-) -> Result<(TwinCritic, SafetyPolicy)> {
+) -> Result<([Vec<OwnedLayer>; 2], SafetyPolicy)> {
     let device = Device::Cpu;
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
     // Inputs: recorded (s, a); the same states with uniform random actions; uniform states in
@@ -442,8 +453,9 @@ fn distill(
 }
 
 /// Distil `teacher_critic` and `teacher_policy` on `inputs` (rows of `obs_dim + 2` values: the
-/// observation, then the proposed action) into a twin critic of `compact_width` and the policy
-/// `student` builds (after the critic, from the same generator).
+/// observation, then the proposed action) into a critic of `compact_heads` heads of
+/// `compact_width` (as `shared-model` layers; one head learns `min(Q1, Q2)`, the second stays
+/// empty) and the policy `student` builds (after the critic, from the same generator).
 pub(crate) fn distill_on(
     inputs: &[f32],
     obs_dim: usize,
@@ -452,7 +464,10 @@ pub(crate) fn distill_on(
     student: impl FnOnce(&mut ChaCha8Rng) -> Result<SafetyPolicy>,
     rng: &mut ChaCha8Rng,
     options: &ExportOptions,
-) -> Result<(TwinCritic, SafetyPolicy)> {
+) -> Result<([Vec<OwnedLayer>; 2], SafetyPolicy)> {
+    if !(1..=2).contains(&options.compact_heads) {
+        return Err(Error::Config(format!("--compact-heads {}: expected 1 or 2", options.compact_heads)));
+    }
     let device = Device::Cpu;
     let width = obs_dim + 2;
     let n = inputs.len() / width;
@@ -475,6 +490,13 @@ pub(crate) fn distill_on(
     // side of T and a sharper weight were tried: both lowered the agreement, 98.4% vs 99.1%.)
     let weights: Vec<f32> =
         t1.iter().zip(&t2).map(|(a, b)| 1.0 + 9.0 * (-((a.min(*b) - threshold) / 0.1).powi(2)).exp()).collect();
+    let single = options.compact_heads == 1;
+    if single {
+        // The one head learns what the shield compares with T.
+        for (a, b) in t1.iter_mut().zip(&t2) {
+            *a = a.min(*b);
+        }
+    }
     let t1 = Tensor::from_vec(t1, (n, 1), &device)?;
     let t2 = Tensor::from_vec(t2, (n, 1), &device)?;
     let tp = Tensor::from_vec(tp, (n, 2), &device)?;
@@ -503,12 +525,18 @@ pub(crate) fn distill_on(
         let wb = w.index_select(&idx, 0)?;
         let (q1, q2) = critic.forward(&o, &a, false)?;
         let l1 = ((q1 - t1.index_select(&idx, 0)?)?.sqr()? * &wb)?.mean_all()?;
-        let l2 = ((q2 - t2.index_select(&idx, 0)?)?.sqr()? * &wb)?.mean_all()?;
-        opt_critic.step(&(l1 + l2)?.backward()?)?;
+        let loss = if single {
+            l1
+        } else {
+            let l2 = ((q2 - t2.index_select(&idx, 0)?)?.sqr()? * &wb)?.mean_all()?;
+            (l1 + l2)?
+        };
+        opt_critic.step(&loss.backward()?)?;
         let lp = ((policy.mean(&o, false)? - tp.index_select(&idx, 0)?)?.sqr()?.mean_all()? * scale)?;
         opt_policy.step(&lp.backward()?)?;
     }
-    Ok((critic, policy))
+    let second = if single { Vec::new() } else { mlp_layers(&critic.heads[1])? };
+    Ok(([mlp_layers(&critic.heads[0])?, second], policy))
 }
 
 /// The bounding box of the recorded states, widened by 10% on each side.

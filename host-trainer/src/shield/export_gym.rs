@@ -27,7 +27,7 @@ use sim::bridge::{GymEnv, GymEpisodeConfig, run_gym_episode};
 use sim::{ActMode, Attack, EnvName, Perturbation};
 
 use super::export::{Agreement, ExportOptions, Size, distill_on};
-use super::{MAX_WIDTH, float_networks_for, gym_spec, open_gym_spec};
+use super::{MAX_WIDTH, float_networks_for, float_networks_of, gym_spec, open_gym_spec};
 use crate::agents::gym::episode_seed;
 use crate::agents::safety::{SafetyAgent, SafetyConfig};
 use crate::agents::train::SacPolicy;
@@ -149,7 +149,7 @@ pub fn export_gym(
             };
             let (critic, policy) =
                 distill_on(&inputs, obs_dim, &adversary.critic, &agent.policy, student, &mut rng, options)?;
-            float_networks_for(EnvId::Custom, spec, &critic, &policy, options.rule)?
+            float_networks_of(EnvId::Custom, spec, critic, &policy, options.rule)?
         }
     };
     let macs = exported.macs();

@@ -19,34 +19,57 @@ use crate::rl::nets::{Mlp, SafetyPolicy, TwinCritic};
 /// Scratch width of float shields built here: the widest network the paper uses.
 pub const MAX_WIDTH: usize = 512;
 
-/// The shield rule of new exports, sweeps and pipelines: the checked switch (`shared-model`'s
-/// `ShieldRule::Checked`: the critic judges the safety action too, and if it rejects it the
-/// reverse of the proposed action is executed). Measured on nav2 (seed 123456, T = 0.8, 50
-/// episodes per AAA rate, float shield; docs/results.md, "Shield rules"): Safety% 100 at every rate,
-/// against 94.3% at rate 0.5 for the paper's switch and 92.6% for the blend, whose candidates
-/// lie between the proposed and the safety action and so are no better where the safety action
-/// itself is wrong. It costs one critic evaluation more than the switch, which the firmware's
-/// cycle budget holds with the compact shield. `--rule switch` is the paper's.
-pub const DEFAULT_RULE: ShieldRule = ShieldRule::Checked;
+/// The shield rule of new exports, sweeps and pipelines: the slide over both action components
+/// (`shared-model`'s `ShieldRule::Slide { candidates: 2 }`): when the critic rejects the
+/// proposed action, the first of its two one-component replacements by the safety action's
+/// that the critic passes, else the checked switch (the safety action if the critic passes it,
+/// else the reverse of the proposed action). Measured (docs/results.md, "Shield rules"): on
+/// the maze it lets the task policy past the inner wall's tip, where the checked switch pushed
+/// it back and held it; on nav2 it is as safe as the checked switch and lets the goal through at
+/// every threshold from 0.5 to 0.9. Its worst decision runs the critic four times, which the
+/// compact shield's single critic head (`export`'s default) keeps at the cost of two twin-head
+/// evaluations. `--rule switch` is the paper's.
+pub const DEFAULT_RULE: ShieldRule = ShieldRule::Slide { candidates: 2 };
+
+/// The shield rule of new exports, sweeps and pipelines in a Gymnasium environment: the checked
+/// switch. The slide's two extra critic evaluations put the worst decision at CarButton1's 88
+/// observations 2% over the firmware's cycle budget (docs/firmware.md).
+pub const GYM_DEFAULT_RULE: ShieldRule = ShieldRule::Checked;
+
+/// The default rule in `env`: [`DEFAULT_RULE`] in the paper's environments, [`GYM_DEFAULT_RULE`]
+/// in a Gymnasium environment.
+pub fn default_rule(env: &sim::EnvName) -> ShieldRule {
+    match env {
+        sim::EnvName::Paper(_) => DEFAULT_RULE,
+        sim::EnvName::Gym(_) => GYM_DEFAULT_RULE,
+    }
+}
 
 /// The paper's switch: what a record without a rule field means.
 pub fn paper_rule() -> ShieldRule {
     ShieldRule::Switch
 }
 
-/// Parse a rule as the command line writes it: `switch`, `blend` (one candidate) or `blend:N`.
+/// Parse a rule as the command line writes it: `switch`, `checked`, `blend` (one candidate),
+/// `blend:N`, `slide` (one candidate) or `slide:N`.
 pub fn parse_rule(text: &str) -> std::result::Result<ShieldRule, String> {
-    let bad =
-        || format!("`{text}`: expected `switch`, `checked`, `blend` or `blend:N` (N = 1 to {MAX_BLEND_CANDIDATES})");
+    let bad = || {
+        format!(
+            "`{text}`: expected `switch`, `checked`, `blend`, `blend:N` (N = 1 to {MAX_BLEND_CANDIDATES}), `slide` or `slide:N` (N = 1 to {MAX_ACT_DIM})"
+        )
+    };
     let rule = match text.split_once(':') {
         None if text == "switch" => ShieldRule::Switch,
         None if text == "checked" => ShieldRule::Checked,
         None if text == "blend" => ShieldRule::Blend { candidates: 1 },
         Some(("blend", n)) => ShieldRule::Blend { candidates: n.parse().map_err(|_| bad())? },
+        None if text == "slide" => ShieldRule::Slide { candidates: 1 },
+        Some(("slide", n)) => ShieldRule::Slide { candidates: n.parse().map_err(|_| bad())? },
         _ => return Err(bad()),
     };
     match rule {
         ShieldRule::Blend { candidates } if !(1..=MAX_BLEND_CANDIDATES).contains(&candidates) => Err(bad()),
+        ShieldRule::Slide { candidates } if !(1..=MAX_ACT_DIM).contains(&usize::from(candidates)) => Err(bad()),
         rule => Ok(rule),
     }
 }
@@ -57,6 +80,7 @@ pub fn rule_name(rule: ShieldRule) -> String {
         ShieldRule::Switch => "switch".into(),
         ShieldRule::Checked => "checked".into(),
         ShieldRule::Blend { candidates } => format!("blend:{candidates}"),
+        ShieldRule::Slide { candidates } => format!("slide:{candidates}"),
     }
 }
 
@@ -194,8 +218,21 @@ pub fn float_networks(
 /// [`float_networks`] on any interface `spec` (a Gymnasium environment's: [`gym_spec`]).
 pub fn float_networks_for(
     env: shared_model::EnvId,
-    mut spec: ShieldSpec,
+    spec: ShieldSpec,
     critic: &TwinCritic,
+    policy: &SafetyPolicy,
+    rule: ShieldRule,
+) -> Result<FloatNetworks> {
+    let heads = [mlp_layers(&critic.heads[0])?, mlp_layers(&critic.heads[1])?];
+    float_networks_of(env, spec, heads, policy, rule)
+}
+
+/// [`float_networks_for`] with the critic given as `shared-model` layers (a distilled critic,
+/// whose second head may be empty: a single-head critic).
+pub fn float_networks_of(
+    env: shared_model::EnvId,
+    mut spec: ShieldSpec,
+    critic: [Vec<OwnedLayer>; 2],
     policy: &SafetyPolicy,
     rule: ShieldRule,
 ) -> Result<FloatNetworks> {
@@ -205,12 +242,7 @@ pub fn float_networks_for(
     for (slot, &m) in spec.max_action.iter_mut().zip(&policy.max_action()?) {
         *slot = m;
     }
-    Ok(FloatNetworks {
-        env,
-        spec,
-        critic: [mlp_layers(&critic.heads[0])?, mlp_layers(&critic.heads[1])?],
-        policy: policy_layers(policy)?,
-    })
+    Ok(FloatNetworks { env, spec, critic, policy: policy_layers(policy)? })
 }
 
 /// The safety policy's layers as a function of the raw observation: an input normalisation
