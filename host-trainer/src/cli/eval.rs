@@ -12,9 +12,9 @@ pub(crate) struct Args {
     /// Float-shield threshold without --model (default: the sweep's choice).
     #[arg(long, allow_negative_numbers = true)]
     threshold: Option<f64>,
-    /// Float-shield rule without --model (`slide:2`, the default, `checked`, `switch`, `blend`,
-    /// `blend:N`, `slide` or `slide:N`; with --model, the model's own rule).
-    #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "slide:2")]
+    /// Float-shield rule without --model (`checked`, the default, `switch`, `blend`, `blend:N`,
+    /// `slide` or `slide:N`; with --model, the model's own rule).
+    #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
     rule: shared_model::ShieldRule,
     /// Perturbation.
     #[arg(long, value_enum, default_value_t = host_trainer::experiments::scenario::AttackKind::Aaa)]

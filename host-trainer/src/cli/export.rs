@@ -30,9 +30,10 @@ pub(crate) struct Args {
     /// adds 4,096 MACs to the worst decision).
     #[arg(long, default_value_t = 2)]
     compact_layers: usize,
-    /// Compact critic heads: 1 distils min(Q1, Q2) of the adversary's twin critic into one
-    /// network (half the cost of a critic evaluation), 2 distils each head into its own.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
+    /// Compact critic heads: 2 distils each head of the adversary's twin critic into its own, 1
+    /// distils min(Q1, Q2) into one network (half the cost of a critic evaluation, which the
+    /// `slide` rules' extra evaluations need to fit the cycle budget).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u8).range(1..=2))]
     compact_heads: u8,
     /// Hidden width of the compact safety policy (two hidden layers) [default: 32; 16 in a
     /// Gymnasium environment].
@@ -59,7 +60,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         adversary,
         adversary_checkpoint,
         threshold,
-        rule,
+        rule: RuleArg { rule },
         size,
         compact_width,
         compact_layers,
@@ -84,7 +85,6 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         None => chosen_threshold(&safety)?,
     };
     let gym = cfg.env.gym_id().is_some();
-    let rule = rule.in_env(&cfg.env);
     let pick = |given: Option<usize>, paper: usize, in_gym: usize| given.unwrap_or(if gym { in_gym } else { paper });
     use host_trainer::shield::export_gym::{GYM_COMPACT_WIDTH, GYM_MAC_BUDGET};
     let defaults = ExportOptions::default();

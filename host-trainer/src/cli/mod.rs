@@ -58,23 +58,16 @@ struct AgentArgs {
 /// The shield rule option `pipeline`, `sensitivity` and `export` share.
 #[derive(clap::Args)]
 struct RuleArg {
-    /// What the shield executes when it fires: `slide:2` (the default in nav1, nav2 and the
-    /// maze: the first of the proposed action's two one-component replacements by the safety
-    /// action's that the critic passes, else as `checked`), `checked` (the default in a
-    /// Gymnasium environment: the safety action if the critic passes it too, else the reverse of
-    /// the proposed action), `switch` (the paper's: the safety action), `blend` or `blend:N`
-    /// (the first of N actions between the proposed and the safety action, nearest the proposed,
-    /// that the critic passes), `slide` or `slide:N`. Each critic evaluation costs about 5,300
-    /// Cortex-M4 cycles on the compact shield.
-    #[arg(long, value_parser = host_trainer::shield::parse_rule)]
-    rule: Option<shared_model::ShieldRule>,
-}
-
-impl RuleArg {
-    /// The rule given, or the default in `env`.
-    fn in_env(&self, env: &sim::EnvName) -> shared_model::ShieldRule {
-        self.rule.unwrap_or_else(|| host_trainer::shield::default_rule(env))
-    }
+    /// What the shield executes when it fires: `checked` (default: the safety action if the
+    /// critic passes it too, else the reverse of the proposed action), `switch` (the paper's:
+    /// the safety action), `blend` or `blend:N` (the first of N actions between the proposed
+    /// and the safety action, nearest the proposed, that the critic passes), `slide` or
+    /// `slide:N` (the first of N one-component replacements of the proposed action by the
+    /// safety action's, smallest first, that the critic passes, else as `checked`). Each extra
+    /// critic evaluation costs about 10,700 Cortex-M4 cycles on the compact shield (about 5,300
+    /// with `export --compact-heads 1`).
+    #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
+    rule: shared_model::ShieldRule,
 }
 
 /// The run-directory options `train` and `train-safety` share.

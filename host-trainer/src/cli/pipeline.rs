@@ -93,7 +93,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         out,
         baselines: named,
         gradients,
-        rule,
+        rule: RuleArg { rule },
         executor,
         ray_address,
         ray_cpus_per_stage,
@@ -103,7 +103,6 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         return Err(host_trainer::Error::Config("--ray-address needs --executor ray".into()));
     }
     let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/pipeline-{}-{}", env.slug(), budget.name())));
-    let rule = rule.in_env(&env);
     let env = match env {
         EnvName::Paper(kind) => kind,
         EnvName::Gym(_) => {

@@ -43,10 +43,10 @@ pub(crate) struct Args {
 }
 
 pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
-    let Args { safety, thresholds, rates, episodes, min_safety, tolerance, refine, seed, out, rule } = args;
+    let Args { safety, thresholds, rates, episodes, min_safety, tolerance, refine, seed, out, rule: RuleArg { rule } } =
+        args;
     use host_trainer::shield::sensitivity::{SweepOptions, run_sweep, write_sweep};
     let (cfg, agent, frozen) = host_trainer::agents::safety::load_shield_parts(&safety)?;
-    let rule = rule.in_env(&cfg.env);
     if cfg.env.gym_id().is_some() {
         let thresholds = parse_thresholds(thresholds.as_deref().unwrap_or("0.5,1,2,3,5,8,12,20"))?;
         let episodes = episodes.unwrap_or(3);

@@ -73,9 +73,9 @@ pub struct ExportOptions {
     /// evaluations), over [`Self::mac_budget`]; the agreement with the paper-size float shield is
     /// 98.0-99.9% over the pipeline runs of docs/results.md.
     pub compact_layers: usize,
-    /// Critic heads of the compact shield: 1 (the default) distils `min(Q1, Q2)` of the
-    /// adversary's twin critic into one network, which halves the cost of every critic
-    /// evaluation of the rule; 2 distils each head into its own.
+    /// Critic heads of the compact shield: 2 (the default) distils each head of the adversary's
+    /// twin critic into its own; 1 distils `min(Q1, Q2)` into one network, which halves the cost
+    /// of every critic evaluation of the rule (what the `slide` rule's extra evaluations need).
     #[serde(default = "twin_heads")]
     pub compact_heads: usize,
     /// Hidden width of the compact safety policy (two hidden layers).
@@ -105,7 +105,7 @@ impl Default for ExportOptions {
             size: Size::Compact,
             compact_width: 32,
             compact_layers: 2,
-            compact_heads: 1,
+            compact_heads: 2,
             compact_policy_width: 32,
             mac_budget: 7_500,
             distill_steps: 40_000,

@@ -19,31 +19,19 @@ use crate::rl::nets::{Mlp, SafetyPolicy, TwinCritic};
 /// Scratch width of float shields built here: the widest network the paper uses.
 pub const MAX_WIDTH: usize = 512;
 
-/// The shield rule of new exports, sweeps and pipelines: the slide over both action components
-/// (`shared-model`'s `ShieldRule::Slide { candidates: 2 }`): when the critic rejects the
-/// proposed action, the first of its two one-component replacements by the safety action's
-/// that the critic passes, else the checked switch (the safety action if the critic passes it,
-/// else the reverse of the proposed action). Measured (docs/results.md, "Shield rules"): on
-/// the maze it lets the task policy past the inner wall's tip, where the checked switch pushed
-/// it back and held it; on nav2 it is as safe as the checked switch and lets the goal through at
-/// every threshold from 0.5 to 0.9. Its worst decision runs the critic four times, which the
-/// compact shield's single critic head (`export`'s default) keeps at the cost of two twin-head
-/// evaluations. `--rule switch` is the paper's.
-pub const DEFAULT_RULE: ShieldRule = ShieldRule::Slide { candidates: 2 };
-
-/// The shield rule of new exports, sweeps and pipelines in a Gymnasium environment: the checked
-/// switch. The slide's two extra critic evaluations put the worst decision at CarButton1's 88
-/// observations 2% over the firmware's cycle budget (docs/firmware.md).
-pub const GYM_DEFAULT_RULE: ShieldRule = ShieldRule::Checked;
-
-/// The default rule in `env`: [`DEFAULT_RULE`] in the paper's environments, [`GYM_DEFAULT_RULE`]
-/// in a Gymnasium environment.
-pub fn default_rule(env: &sim::EnvName) -> ShieldRule {
-    match env {
-        sim::EnvName::Paper(_) => DEFAULT_RULE,
-        sim::EnvName::Gym(_) => GYM_DEFAULT_RULE,
-    }
-}
+/// The shield rule of new exports, sweeps and pipelines: the checked switch (`shared-model`'s
+/// `ShieldRule::Checked`: the critic judges the safety action too, and if it rejects it the
+/// reverse of the proposed action is executed). Measured on nav2 (seed 123456, T = 0.8, 50
+/// episodes per AAA rate, float shield; docs/results.md, "Shield rules"): Safety% 100 at every rate,
+/// against 94.3% at rate 0.5 for the paper's switch and 92.6% for the blend, whose candidates
+/// lie between the proposed and the safety action and so are no better where the safety action
+/// itself is wrong. On the maze the slide (`slide:2`) lets a task policy that passes the inner
+/// wall's tip close go on where this rule holds it, but it keeps a component of an adversarial
+/// proposal and is less safe under AAA (docs/results.md): a task policy that keeps a margin
+/// (the maze's is trained with action noise) needs no slide. It costs one critic evaluation
+/// more than the switch, which the firmware's cycle budget holds with the compact shield.
+/// `--rule switch` is the paper's.
+pub const DEFAULT_RULE: ShieldRule = ShieldRule::Checked;
 
 /// The paper's switch: what a record without a rule field means.
 pub fn paper_rule() -> ShieldRule {
