@@ -98,12 +98,6 @@ fn a_shield_too_narrow_for_the_model_is_refused() {
     assert!(FixedShield::<8>::new(model).is_ok());
 }
 
-/// Critic heads with `Q(s, a) = a0` exactly (one ReLU unit `a0 + 2`, minus 2), policy with
-/// `a_safe = tanh(mean)`.
-fn action_critic_networks(spec: ShieldSpec, mean: [f32; 2]) -> FloatNetworks {
-    linear_action_critic_networks(spec, [1.0, 0.0], mean)
-}
-
 /// Critic heads with `Q(s, a) = c0 a0 + c1 a1` exactly for `|c0| + |c1| <= 2` and actions in
 /// `[-1, 1]` (one ReLU unit `c . a + 2`, minus 2), policy with `a_safe = tanh(mean)`.
 fn linear_action_critic_networks(spec: ShieldSpec, c: [f32; 2], mean: [f32; 2]) -> FloatNetworks {
@@ -143,28 +137,7 @@ fn the_blend_executes_the_first_candidate_the_critic_passes() {
         (ShieldRule::Blend { candidates: 3 }, -0.5, Source::Safety, [-0.8, 0.4]), // -0.35 fires too
         (ShieldRule::Blend { candidates: 3 }, 1.5, Source::Task, task),         // the task action passes
     ];
-    for (rule, threshold, source, action) in cases {
-        let mut spec = nav_like_spec(threshold);
-        spec.rule = rule;
-        let networks = action_critic_networks(spec, mean);
-        let bytes = model_bytes(&networks);
-        let fixed = FixedShield::<16>::new(Model::parse(&bytes).unwrap()).unwrap();
-        assert_eq!(fixed.model().spec().rule, rule);
-        let views = networks.views();
-        let float = views.shield::<16>().unwrap();
-        for (backend, d) in
-            [("fixed", fixed.decide(&[-30.0, 0.0], &task)), ("float", float.decide(&[-30.0, 0.0], &task))]
-        {
-            assert_eq!(d.source(), source, "{backend} {rule:?} at {threshold}");
-            let got = d.action.as_slice();
-            assert!(
-                (got[0] - action[0]).abs() < 2e-4 && (got[1] - action[1]).abs() < 2e-4,
-                "{backend} {rule:?} at {threshold}: {got:?} vs {action:?}"
-            );
-            // The decision reports the task action's Q, which is what fired.
-            assert!((d.q_value.unwrap() - 1.0).abs() < 1e-3);
-        }
-    }
+    check_rule_cases([1.0, 0.0], mean, task, &cases);
 }
 
 #[test]
@@ -184,27 +157,7 @@ fn the_slide_executes_the_first_one_component_replacement_the_critic_passes() {
         (slide(2), -1.5, Source::Retreat, [-1.0, 0.0]),
         (slide(2), 1.5, Source::Task, task),
     ];
-    for (rule, threshold, source, action) in cases {
-        let mut spec = nav_like_spec(threshold);
-        spec.rule = rule;
-        let networks = linear_action_critic_networks(spec, [1.0, -1.0], mean);
-        let bytes = model_bytes(&networks);
-        let fixed = FixedShield::<16>::new(Model::parse(&bytes).unwrap()).unwrap();
-        assert_eq!(fixed.model().spec().rule, rule);
-        let views = networks.views();
-        let float = views.shield::<16>().unwrap();
-        for (backend, d) in
-            [("fixed", fixed.decide(&[-30.0, 0.0], &task)), ("float", float.decide(&[-30.0, 0.0], &task))]
-        {
-            assert_eq!(d.source(), source, "{backend} {rule:?} at {threshold}");
-            let got = d.action.as_slice();
-            assert!(
-                (got[0] - action[0]).abs() < 2e-4 && (got[1] - action[1]).abs() < 2e-4,
-                "{backend} {rule:?} at {threshold}: {got:?} vs {action:?}"
-            );
-            assert!((d.q_value.unwrap() - 1.0).abs() < 1e-3);
-        }
-    }
+    check_rule_cases([1.0, -1.0], mean, task, &cases);
 }
 
 #[test]
@@ -339,4 +292,32 @@ fn a_single_head_critic_is_its_first_head_in_both_backends() {
         )
         .is_err()
     );
+}
+
+/// Each case `(rule, threshold, source, action)` on `Q(a) = c . a` and `a_safe = tanh(mean)`, with
+/// the proposed action `task`: both backends execute `action` from `source`, and report the
+/// proposed action's Q, which is 1.
+fn check_rule_cases(c: [f32; 2], mean: [f32; 2], task: [f32; 2], cases: &[(ShieldRule, f32, Source, [f32; 2])]) {
+    for &(rule, threshold, source, action) in cases {
+        let mut spec = nav_like_spec(threshold);
+        spec.rule = rule;
+        let networks = linear_action_critic_networks(spec, c, mean);
+        let bytes = model_bytes(&networks);
+        let fixed = FixedShield::<16>::new(Model::parse(&bytes).unwrap()).unwrap();
+        assert_eq!(fixed.model().spec().rule, rule);
+        let views = networks.views();
+        let float = views.shield::<16>().unwrap();
+        for (backend, d) in
+            [("fixed", fixed.decide(&[-30.0, 0.0], &task)), ("float", float.decide(&[-30.0, 0.0], &task))]
+        {
+            assert_eq!(d.source(), source, "{backend} {rule:?} at {threshold}");
+            let got = d.action.as_slice();
+            assert!(
+                (got[0] - action[0]).abs() < 2e-4 && (got[1] - action[1]).abs() < 2e-4,
+                "{backend} {rule:?} at {threshold}: {got:?} vs {action:?}"
+            );
+            // The decision reports the task action's Q, which is what fired.
+            assert!((d.q_value.unwrap() - 1.0).abs() < 1e-3);
+        }
+    }
 }

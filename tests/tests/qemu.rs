@@ -310,47 +310,51 @@ fn firmware_falls_back_to_64_bit_sums_bit_identically() {
     parity_on_golden_inputs(&model);
 }
 
+/// The golden networks changed by `edit`, quantised on the first 200 golden inputs, at the median
+/// threshold ([`at_median_threshold`]).
+fn edited_golden_model(
+    edit: impl Fn(&mut shared_model::quantize::FloatNetworks),
+    description: &'static [u8],
+) -> Vec<u8> {
+    use shared_model::golden::{golden_inputs, golden_networks};
+    use shared_model::quantize::{CalibrationPoint, QuantizeOptions, quantize};
+    let calibration: Vec<CalibrationPoint> = golden_inputs()
+        .iter()
+        .take(200)
+        .map(|(o, a)| CalibrationPoint { obs: o.to_vec(), action: a.to_vec() })
+        .collect();
+    let provenance = shared_model::Provenance { seed: 9, config_digest: 0, description: Some(description) };
+    at_median_threshold(|threshold: f32| {
+        let mut networks = golden_networks(threshold);
+        edit(&mut networks);
+        quantize(&networks, &calibration, provenance, &QuantizeOptions::default()).unwrap()
+    })
+}
+
 /// The blend rule on the golden networks (three candidates, so every branch of the rule runs:
 /// blends passed at each weight and safety actions after all candidates failed): every decision,
 /// blended actions included, equals the host's bit for bit.
 #[test]
 fn firmware_blends_bit_identically() {
-    use shared_model::golden::{golden_inputs, golden_networks};
-    use shared_model::quantize::{CalibrationPoint, QuantizeOptions, quantize};
-    let inputs = golden_inputs();
-    let calibration: Vec<CalibrationPoint> =
-        inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.to_vec(), action: a.to_vec() }).collect();
-    let provenance = shared_model::Provenance { seed: 9, config_digest: 0, description: Some(b"blend test") };
-    let build_model = |threshold: f32| {
-        let mut networks = golden_networks(threshold);
-        networks.spec.rule = shared_model::ShieldRule::Blend { candidates: 3 };
-        quantize(&networks, &calibration, provenance, &QuantizeOptions::default()).unwrap()
-    };
-    let model = at_median_threshold(build_model);
+    let model = edited_golden_model(|n| n.spec.rule = shared_model::ShieldRule::Blend { candidates: 3 }, b"blend test");
     let host = host_lines(&model, GOLDEN_VECTORS);
     let blended = host.iter().filter(|l| l.starts_with('B')).count();
     assert!(blended >= 20, "only {blended} blended decisions: the test would not exercise the rule");
     parity_on_golden_inputs(&model);
 }
 
-/// The slide rule on the golden networks with a single-head critic (the compact export's
-/// default): every branch runs (slid actions, safety actions, retreats) and every decision
-/// equals the host's bit for bit.
+/// The slide rule on the golden networks with a single-head critic (what `export --rule slide:2
+/// --compact-heads 1` writes): every branch runs (slid actions, safety actions, retreats) and
+/// every decision equals the host's bit for bit.
 #[test]
 fn firmware_slides_on_a_single_head_critic_bit_identically() {
-    use shared_model::golden::{golden_inputs, golden_networks};
-    use shared_model::quantize::{CalibrationPoint, QuantizeOptions, quantize};
-    let inputs = golden_inputs();
-    let calibration: Vec<CalibrationPoint> =
-        inputs.iter().take(200).map(|(o, a)| CalibrationPoint { obs: o.to_vec(), action: a.to_vec() }).collect();
-    let provenance = shared_model::Provenance { seed: 11, config_digest: 0, description: Some(b"slide test") };
-    let build_model = |threshold: f32| {
-        let mut networks = golden_networks(threshold);
-        networks.spec.rule = shared_model::ShieldRule::Slide { candidates: 2 };
-        networks.critic[1].clear();
-        quantize(&networks, &calibration, provenance, &QuantizeOptions::default()).unwrap()
-    };
-    let model = at_median_threshold(build_model);
+    let model = edited_golden_model(
+        |n| {
+            n.spec.rule = shared_model::ShieldRule::Slide { candidates: 2 };
+            n.critic[1].clear();
+        },
+        b"slide test",
+    );
     assert!(Model::parse(&model).unwrap().body().critic[1].is_empty());
     let host = host_lines(&model, GOLDEN_VECTORS);
     for (code, what) in [('B', "slid"), ('S', "safety"), ('R', "retreat")] {
