@@ -20,7 +20,10 @@
 //!   says: the paper's switch executes the safety policy's deterministic action; the checked
 //!   rule has the critic judge that action too and executes the reverse of the proposed action
 //!   if it fails; the blend rule executes the action nearest the task's, between it and the
-//!   safety action, that the critic passes. Invalid inputs produce the model's fail-safe action.
+//!   safety action, that the critic passes; the slide rule the first of the task action's
+//!   one-component replacements by the safety action's that the critic passes, else the checked
+//!   rule's. A critic with an empty second head is a single head (`Q` = the first). Invalid
+//!   inputs produce the model's fail-safe action.
 //! * **The deadlock window** ([`deadlock`]), a fixed-capacity detector usable on the firmware.
 //! * With the `std` feature only: the quantiser ([`quantize`]) that turns float networks into a
 //!   model file, and the golden-vector generator ([`golden`]).
