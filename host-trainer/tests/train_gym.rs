@@ -299,9 +299,11 @@ fn killing_the_child_stops_the_run_with_a_clear_error_and_resumable_checkpoints(
     let out = run.wait_with_output().expect("the trainer ends");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "the run must fail: {stderr}");
-    for needle in ["training stopped in episode", "environment TinyPlane-v0", "step", "--resume", "without an answer"] {
+    for needle in ["training stopped in episode", "environment TinyPlane-v0", "--resume", "without an answer"] {
         assert!(stderr.contains(needle), "`{needle}` missing from: {stderr}");
     }
+    // The kill lands in a step or, between episodes, in a reset: the error names which.
+    assert!(stderr.contains(", step ") || stderr.contains(", reset (seed "), "no step or reset named: {stderr}");
 
     // The newest complete checkpoint resumes exactly as an uninterrupted run.
     let newest = std::fs::read_dir(dir.join("checkpoints"))
