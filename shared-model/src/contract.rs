@@ -491,12 +491,9 @@ impl ModelBody<'_> {
         validate_net(&self.policy, self.policy_input.network_width(n), m, self.policy_input.frac)?;
         // The inputs' padding keeps whatever a scratch held (`fixed::Scratch::quantize_at`):
         // the columns it feeds must weigh nothing.
+        // (Only a single-head critic's second head can be empty here: the others were validated.)
         let padded = [(head_a, n.saturating_add(m)), (head_b, n.saturating_add(m)), (&self.policy, n)];
-        let weighs_nothing = |(net, inputs): (&Net<'_>, usize)| {
-            core::ptr::eq(net, head_b) && net.is_empty()
-                || net.first().is_some_and(|l| l.padding_weighs_nothing(inputs))
-        };
-        if !padded.into_iter().all(weighs_nothing) {
+        if !padded.into_iter().all(|(net, inputs)| net.first().is_none_or(|l| l.padding_weighs_nothing(inputs))) {
             return Err(Error::BadQuantisation);
         }
         Ok(())

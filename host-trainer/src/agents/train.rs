@@ -463,7 +463,7 @@ fn noisy_action(config: &TrainConfig, env: &World, action: [f64; 2], env_rng: &m
     if config.action_noise == 0.0 {
         return action;
     }
-    let spec = *sim::Env::spec(env);
+    let spec = sim::Env::spec(env);
     let [n0, n1] = normal_pair(env_rng);
     let mut out = action;
     for (k, (slot, n)) in out.iter_mut().zip([n0, n1]).enumerate() {

@@ -523,11 +523,14 @@ pub(crate) fn distill_on(
         let idx = Tensor::from_vec(idx, batch, &device)?;
         let (o, a) = (obs.index_select(&idx, 0)?, act.index_select(&idx, 0)?);
         let wb = w.index_select(&idx, 0)?;
-        let (q1, q2) = critic.forward(&o, &a, false)?;
+        // A single head's twin is built (the generator's draws stay those of a twin) but never run.
+        let x = Tensor::cat(&[&o, &a], 1)?;
+        let q1 = critic.heads[0].forward(&x, false)?;
         let l1 = ((q1 - t1.index_select(&idx, 0)?)?.sqr()? * &wb)?.mean_all()?;
         let loss = if single {
             l1
         } else {
+            let q2 = critic.heads[1].forward(&x, false)?;
             let l2 = ((q2 - t2.index_select(&idx, 0)?)?.sqr()? * &wb)?.mean_all()?;
             (l1 + l2)?
         };
