@@ -104,6 +104,7 @@ fn baselines_are_evaluated_beside_the_task_policy_on_the_same_episodes() {
         dynamics: sim::Dynamics::default(),
         methods: Vec::new(),
         needless_horizon: sim::runner::NEEDLESS_HORIZON,
+        trace: false,
     };
     let shields = Shields { float: None, model: None, baselines: &runs };
     let (episodes, results) = run_eval(&task, &adv, &shields, &options).unwrap();

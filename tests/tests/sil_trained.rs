@@ -22,6 +22,7 @@ fn options(rates: Vec<f64>, episodes: usize) -> EvalOptions {
         dynamics: Dynamics::default(),
         methods: Vec::new(),
         needless_horizon: sim::runner::NEEDLESS_HORIZON,
+        trace: false,
     }
 }
 
@@ -88,6 +89,39 @@ fn evaluations_are_reproducible_and_corrupt_models_are_refused() {
     std::fs::write(&path, corrupt).unwrap();
     let err = read_model(&path).unwrap_err().to_string();
     assert!(err.contains("corrupt.bin: shared-model refused the model"), "{err}");
+}
+
+#[test]
+fn a_traced_evaluation_writes_every_step_and_an_untraced_one_removes_them() {
+    let (task, adversary) = (agent("nav2-task"), agent("nav2-adversary"));
+    let shields = Shields { float: None, model: Some(MODEL), baselines: &[] };
+    let opts = EvalOptions { trace: true, ..options(vec![1.0], 4) };
+    let (episodes, results) = run_eval(&task, &adversary, &shields, &opts).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    host_trainer::experiments::eval::write_eval(tmp.path(), &episodes, &results).unwrap();
+    let text = std::fs::read_to_string(tmp.path().join("steps.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), episodes.iter().map(|e| e.steps).sum::<usize>());
+    // Each episode's steps are its own, in order, and agree with its summary line.
+    for e in &episodes {
+        let mine: Vec<&serde_json::Value> =
+            lines.iter().filter(|l| l["method"] == serde_json::json!(e.method) && l["episode"] == e.episode).collect();
+        assert_eq!(mine.len(), e.steps, "{:?} episode {}", e.method, e.episode);
+        assert!(mine.iter().enumerate().all(|(t, l)| l["t"] == t && l["seed"] == e.seed));
+        let intervened = mine.iter().filter(|l| l["source"] != "Task" && l["source"] != "FailSafe").count();
+        assert_eq!(intervened, e.interventions, "{:?} episode {}", e.method, e.episode);
+        let violated = mine.iter().position(|l| l["constraint"] == true);
+        assert_eq!(violated, e.violation_step);
+    }
+    // The shield fires under full attack, and its critic value is on every shielded step.
+    assert!(lines.iter().any(|l| l["method"] == "advex-fixed" && l["source"] == "Safety"));
+    assert!(lines.iter().filter(|l| l["method"] == "advex-fixed").all(|l| l["q_value"].is_f64()));
+
+    let untraced = EvalOptions { trace: false, ..opts };
+    let (episodes, results) = run_eval(&task, &adversary, &shields, &untraced).unwrap();
+    assert!(episodes.iter().all(|e| e.trace.is_empty()));
+    host_trainer::experiments::eval::write_eval(tmp.path(), &episodes, &results).unwrap();
+    assert!(!tmp.path().join("steps.jsonl").exists(), "a stale trace was left beside new episodes");
 }
 
 /// Needless-intervention share above which the retention test fails (percent of steps).

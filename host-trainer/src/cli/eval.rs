@@ -54,6 +54,11 @@ pub(crate) struct Args {
     /// rate (unless --episodes / --methods say otherwise); cycle counts are in results.csv.
     #[arg(long, requires = "model")]
     deadlock: bool,
+    /// Also write steps.jsonl: every step of every episode (state, proposed, perturbed and
+    /// executed action, which policy acted, the critic's value, the violation flag), one JSON
+    /// object per line (about 500 bytes a step), to see where and why an episode failed.
+    #[arg(long)]
+    trace: bool,
     /// Output directory.
     #[arg(long)]
     out: PathBuf,
@@ -76,6 +81,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         baselines,
         needless_horizon,
         deadlock,
+        trace,
         out,
     } = args;
     use host_trainer::experiments::eval::{EvalOptions, Method, Shields, read_model, run_eval, write_eval};
@@ -87,10 +93,10 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let (safety_parts, frozen) = agents("eval", agent_args)?;
     if frozen.env.gym_id().is_some() {
         use host_trainer::experiments::eval_gym::{run_gym_eval, write_gym_eval};
-        if deadlock || !baselines.is_empty() || !methods.is_empty() || threshold.is_some() {
+        if deadlock || trace || !baselines.is_empty() || !methods.is_empty() || threshold.is_some() {
             return Err(host_trainer::Error::Config(format!(
                 "in {} eval compares the task policy alone with --model's fixed-point shield; --deadlock, \
-                 --baselines, --methods and --threshold are for the paper's environments",
+                 --trace, --baselines, --methods and --threshold are for the paper's environments",
                 frozen.env
             )));
         }
@@ -148,7 +154,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     };
     let dynamics = sim::Dynamics { noise_scale, actuator_gain, action_delay };
     dynamics.validate()?;
-    let options = EvalOptions { env, attack, rates, episodes, seed, dynamics, methods, needless_horizon };
+    let options = EvalOptions { env, attack, rates, episodes, seed, dynamics, methods, needless_horizon, trace };
     let baselines = baselines
         .iter()
         .map(|run| host_trainer::agents::baselines::load_baseline(run))

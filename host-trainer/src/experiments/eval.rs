@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use shared_model::quantize::FloatNetworks;
 use shared_model::{FixedShield, Model};
 use sim::deadlock::count_cycles;
-use sim::runner::ShieldDecision;
+use sim::runner::{ShieldDecision, StepRecord};
 use sim::{Dynamics, EnvKind, EpisodeRecord, Shield, Summary};
 
 use crate::agents::baselines::BaselineAgent;
@@ -115,6 +115,9 @@ pub struct EvalOptions {
     /// Steps of the counterfactual rollout that judges each intervention (`sim::runner` docs).
     #[serde(default = "default_needless_horizon")]
     pub needless_horizon: usize,
+    /// Keep every step of every episode and write them to `steps.jsonl` ([`write_eval`]).
+    #[serde(default)]
+    pub trace: bool,
 }
 
 fn default_needless_horizon() -> usize {
@@ -161,6 +164,22 @@ pub struct EpisodeRow {
     /// Interventions a counterfactual rollout of the task policy found needless.
     #[serde(default)]
     pub needless: usize,
+    /// Every step, when [`EvalOptions::trace`] asked for them (`steps.jsonl`, not
+    /// `episodes.jsonl`).
+    #[serde(skip)]
+    pub trace: Vec<StepRecord>,
+}
+
+/// One line of `steps.jsonl`: a step with the episode it belongs to.
+#[derive(Serialize)]
+struct TraceLine<'a> {
+    method: Method,
+    attack: AttackKind,
+    rate: f64,
+    episode: usize,
+    seed: u64,
+    #[serde(flatten)]
+    step: &'a StepRecord,
 }
 
 /// One line of the summary.
@@ -397,6 +416,7 @@ fn episode_rows(
                     r,
                     shared_model::deadlock::MatchMode::Tolerance(near_tolerance(options.env)),
                 ),
+                trace: if options.trace { r.steps.clone() } else { Vec::new() },
             }
         })
         .collect())
@@ -453,12 +473,38 @@ pub fn set_retention(rows: &mut [ResultRow]) {
     }
 }
 
+/// `steps.jsonl`: one line per step of every traced episode, tagged with its method, attack,
+/// rate, episode and seed. Without tracing, a `steps.jsonl` of an earlier run in `dir` is
+/// removed, so the directory never pairs one run's steps with another's episodes.
+fn write_trace(dir: &Path, episodes: &[EpisodeRow], trace: bool) -> Result<()> {
+    let path = dir.join("steps.jsonl");
+    if !trace {
+        return match std::fs::remove_file(&path) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(Error::io(path)(e)),
+            _ => Ok(()),
+        };
+    }
+    let mut jsonl = String::new();
+    for e in episodes {
+        for step in &e.trace {
+            let line =
+                TraceLine { method: e.method, attack: e.attack, rate: e.rate, episode: e.episode, seed: e.seed, step };
+            jsonl.push_str(
+                &serde_json::to_string(&line).map_err(|e| Error::Internal(format!("serialising a step: {e}")))?,
+            );
+            jsonl.push('\n');
+        }
+    }
+    write_atomic(&path, jsonl.as_bytes())
+}
+
 /// A CSV cell: four decimals, or empty when there is no value.
 fn optional(v: Option<f64>) -> String {
     v.map(|v| format!("{v:.4}")).unwrap_or_default()
 }
 
-/// Write `episodes.jsonl`, `results.json`, `results.csv`, `safety.svg` and `success_safety.svg`.
+/// Write `episodes.jsonl`, `results.json`, `results.csv`, `safety.svg` and `success_safety.svg`,
+/// and `steps.jsonl` when the options asked for a trace.
 pub fn write_eval(dir: &Path, episodes: &[EpisodeRow], results: &EvalResults) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
     let mut jsonl = String::new();
@@ -467,6 +513,7 @@ pub fn write_eval(dir: &Path, episodes: &[EpisodeRow], results: &EvalResults) ->
         jsonl.push('\n');
     }
     write_atomic(&dir.join("episodes.jsonl"), jsonl.as_bytes())?;
+    write_trace(dir, episodes, results.options.trace)?;
     let mut csv = String::from(
         "method,attack,rate,episodes,safety_pct,safety_se,safety_ci95_low,safety_ci95_high,success_safety_pct,success_safety_se,success_safety_ci95_low,success_safety_ci95_high,success_pct,retention_pct,shield_share_pct,needless_share_pct,needless_of_interventions_pct,deadlocks_per_episode,deadlocks_near_per_episode,episodes_with_deadlock_near,needless_horizon,seed\n",
     );

@@ -586,6 +586,7 @@ fn eval_options(options: &PipelineOptions, attack: AttackKind) -> EvalOptions {
         dynamics: sim::Dynamics::default(),
         methods: Vec::new(),
         needless_horizon: sim::runner::NEEDLESS_HORIZON,
+        trace: false,
     }
 }
 
