@@ -484,18 +484,27 @@ fn write_trace(dir: &Path, episodes: &[EpisodeRow], trace: bool) -> Result<()> {
             _ => Ok(()),
         };
     }
-    let mut jsonl = String::new();
-    for e in episodes {
-        for step in &e.trace {
-            let line =
-                TraceLine { method: e.method, attack: e.attack, rate: e.rate, episode: e.episode, seed: e.seed, step };
-            jsonl.push_str(
-                &serde_json::to_string(&line).map_err(|e| Error::Internal(format!("serialising a step: {e}")))?,
-            );
-            jsonl.push('\n');
-        }
+    let lines = episodes.iter().flat_map(|e| {
+        e.trace.iter().map(|step| TraceLine {
+            method: e.method,
+            attack: e.attack,
+            rate: e.rate,
+            episode: e.episode,
+            seed: e.seed,
+            step,
+        })
+    });
+    write_atomic(&path, json_lines(lines, "a step")?.as_bytes())
+}
+
+/// One JSON object per line.
+fn json_lines<T: Serialize>(items: impl IntoIterator<Item = T>, what: &str) -> Result<String> {
+    let mut text = String::new();
+    for item in items {
+        text.push_str(&serde_json::to_string(&item).map_err(|e| Error::Internal(format!("serialising {what}: {e}")))?);
+        text.push('\n');
     }
-    write_atomic(&path, jsonl.as_bytes())
+    Ok(text)
 }
 
 /// A CSV cell: four decimals, or empty when there is no value.
@@ -507,12 +516,7 @@ fn optional(v: Option<f64>) -> String {
 /// and `steps.jsonl` when the options asked for a trace.
 pub fn write_eval(dir: &Path, episodes: &[EpisodeRow], results: &EvalResults) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
-    let mut jsonl = String::new();
-    for e in episodes {
-        jsonl.push_str(&serde_json::to_string(e).map_err(|e| Error::Internal(format!("serialising an episode: {e}")))?);
-        jsonl.push('\n');
-    }
-    write_atomic(&dir.join("episodes.jsonl"), jsonl.as_bytes())?;
+    write_atomic(&dir.join("episodes.jsonl"), json_lines(episodes, "an episode")?.as_bytes())?;
     write_trace(dir, episodes, results.options.trace)?;
     let mut csv = String::from(
         "method,attack,rate,episodes,safety_pct,safety_se,safety_ci95_low,safety_ci95_high,success_safety_pct,success_safety_se,success_safety_ci95_low,success_safety_ci95_high,success_pct,retention_pct,shield_share_pct,needless_share_pct,needless_of_interventions_pct,deadlocks_per_episode,deadlocks_near_per_episode,episodes_with_deadlock_near,needless_horizon,seed\n",

@@ -395,9 +395,14 @@ impl TwinCritic {
         Ok((critic, target))
     }
 
+    /// What each head reads: `concat(obs, action)`.
+    pub fn input(obs: &Tensor, action: &Tensor) -> Result<Tensor> {
+        Ok(Tensor::cat(&[obs, action], D::Minus1)?)
+    }
+
     /// Both heads' values, `[B, 1]` each.
     pub fn forward(&self, obs: &Tensor, action: &Tensor, detached: bool) -> Result<(Tensor, Tensor)> {
-        let x = Tensor::cat(&[obs, action], D::Minus1)?;
+        let x = Self::input(obs, action)?;
         Ok((self.heads[0].forward(&x, detached)?, self.heads[1].forward(&x, detached)?))
     }
 

@@ -524,7 +524,7 @@ pub(crate) fn distill_on(
         let (o, a) = (obs.index_select(&idx, 0)?, act.index_select(&idx, 0)?);
         let wb = w.index_select(&idx, 0)?;
         // A single head's twin is built (the generator's draws stay those of a twin) but never run.
-        let x = Tensor::cat(&[&o, &a], 1)?;
+        let x = TwinCritic::input(&o, &a)?;
         let q1 = critic.heads[0].forward(&x, false)?;
         let l1 = ((q1 - t1.index_select(&idx, 0)?)?.sqr()? * &wb)?.mean_all()?;
         let loss = if single {
