@@ -23,6 +23,10 @@ fn python() -> PathBuf {
 struct Cluster {
     ray: PathBuf,
     address: String,
+    /// The cluster's own token file (`RAY_AUTH_TOKEN_PATH` of everything that talks to it):
+    /// `ray start` in token mode does not create one, and a machine need not have
+    /// `~/.ray/auth_token`.
+    token: String,
 }
 
 impl Cluster {
@@ -35,6 +39,10 @@ impl Cluster {
         );
         let ray = python.with_file_name("ray");
         let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        std::fs::create_dir_all(temp).unwrap();
+        let token = temp.join("auth_token");
+        std::fs::write(&token, random_token()).unwrap();
+        let token = token.to_str().expect("a UTF-8 temp path").to_owned();
         let out = Command::new(&ray)
             .args(["start", "--head", "--node-ip-address", "127.0.0.1", "--port", &port.to_string()])
             .args(["--num-cpus", "2", "--include-dashboard", "false", "--disable-usage-stats"])
@@ -42,16 +50,30 @@ impl Cluster {
             .arg(temp)
             // The cluster listens on every interface: only holders of the token may use it.
             .env("RAY_AUTH_MODE", "token")
+            .env("RAY_AUTH_TOKEN_PATH", &token)
             .output()
             .expect("ray start runs");
         assert!(out.status.success(), "ray start failed:\n{}", String::from_utf8_lossy(&out.stderr));
-        Cluster { ray, address: format!("127.0.0.1:{port}") }
+        Cluster { ray, address: format!("127.0.0.1:{port}"), token }
     }
+
+    /// The environment of a pipeline run on this cluster.
+    fn env(&self) -> (&'static str, &str) {
+        ("RAY_AUTH_TOKEN_PATH", &self.token)
+    }
+}
+
+/// 256 random bits in hex, the form of the tokens `ray get-auth-token --generate` writes.
+fn random_token() -> String {
+    use std::io::Read;
+    let mut bytes = [0u8; 32];
+    std::fs::File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut bytes)).expect("/dev/urandom reads");
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 impl Drop for Cluster {
     fn drop(&mut self) {
-        let _ = Command::new(&self.ray).args(["stop", "--force"]).output();
+        let _ = Command::new(&self.ray).args(["stop", "--force"]).env("RAY_AUTH_TOKEN_PATH", &self.token).output();
     }
 }
 
@@ -171,7 +193,7 @@ fn the_ray_executor_writes_what_the_local_one_does_through_a_dead_worker_and_a_f
 
     let cluster = Cluster::start(&tmp.path().join("ray"));
     let on_ray = ["--executor", "ray", "--ray-address", cluster.address.as_str()];
-    let stderr = succeeded(&pipeline(&out, &on_ray, &[]));
+    let stderr = succeeded(&pipeline(&out, &on_ray, &[cluster.env()]));
     assert!(stderr.contains("ray: 26/26 stages done"), "no progress of the graph:\n{stderr}");
     assert_same(&local, &out, "ray");
     let result = driver_result(&out);
@@ -180,7 +202,7 @@ fn the_ray_executor_writes_what_the_local_one_does_through_a_dead_worker_and_a_f
 
     // The worker running seed 7's task policy dies once a complete checkpoint is on disk.
     let kill = format!("seed-7/task {}", out.join("seed-7/task/checkpoints/ep-*/progress.json").display());
-    succeeded(&pipeline(&out, &on_ray, &[("ADVEX_RAY_KILL_WORKER", &kill)]));
+    succeeded(&pipeline(&out, &on_ray, &[cluster.env(), ("ADVEX_RAY_KILL_WORKER", &kill)]));
     assert_same(&local, &out, "ray with a dead worker");
     let result = driver_result(&out);
     let task = result["stages"].as_array().unwrap().iter().find(|s| s["id"] == "seed-7/task").unwrap();
@@ -193,7 +215,7 @@ fn the_ray_executor_writes_what_the_local_one_does_through_a_dead_worker_and_a_f
     std::fs::create_dir_all(out.join("seed-7/safety")).unwrap();
     let blocker = out.join("seed-7/safety/sensitivity");
     std::fs::write(&blocker, "not a directory").unwrap();
-    let failed = pipeline(&out, &on_ray, &[]);
+    let failed = pipeline(&out, &on_ray, &[cluster.env()]);
     let stderr = String::from_utf8_lossy(&failed.stderr);
     assert!(!failed.status.success(), "the pipeline went through a failed stage:\n{stderr}");
     // (Any of the sweep's parts may be the first to fail.)
@@ -206,6 +228,6 @@ fn the_ray_executor_writes_what_the_local_one_does_through_a_dead_worker_and_a_f
         assert!(out.join(kept).exists(), "a finished stage's {kept} is gone");
     }
     std::fs::remove_file(&blocker).unwrap();
-    succeeded(&pipeline(&out, &on_ray, &[]));
+    succeeded(&pipeline(&out, &on_ray, &[cluster.env()]));
     assert_same(&local, &out, "ray after a failed stage");
 }
