@@ -19,11 +19,14 @@ fn python() -> PathBuf {
     }
 }
 
+/// Ray's variable naming the token file of the cluster a process talks to.
+const TOKEN_PATH_VAR: &str = "RAY_AUTH_TOKEN_PATH";
+
 /// A one-node cluster; `ray stop` at the end, even when the test fails.
 struct Cluster {
     ray: PathBuf,
     address: String,
-    /// The cluster's own token file (`RAY_AUTH_TOKEN_PATH` of everything that talks to it):
+    /// The cluster's own token file ([`TOKEN_PATH_VAR`] of everything that talks to it):
     /// `ray start` in token mode does not create one, and a machine need not have
     /// `~/.ray/auth_token`.
     token: String,
@@ -50,7 +53,7 @@ impl Cluster {
             .arg(temp)
             // The cluster listens on every interface: only holders of the token may use it.
             .env("RAY_AUTH_MODE", "token")
-            .env("RAY_AUTH_TOKEN_PATH", &token)
+            .env(TOKEN_PATH_VAR, &token)
             .output()
             .expect("ray start runs");
         assert!(out.status.success(), "ray start failed:\n{}", String::from_utf8_lossy(&out.stderr));
@@ -59,7 +62,7 @@ impl Cluster {
 
     /// The environment of a pipeline run on this cluster.
     fn env(&self) -> (&'static str, &str) {
-        ("RAY_AUTH_TOKEN_PATH", &self.token)
+        (TOKEN_PATH_VAR, &self.token)
     }
 }
 
@@ -73,7 +76,7 @@ fn random_token() -> String {
 
 impl Drop for Cluster {
     fn drop(&mut self) {
-        let _ = Command::new(&self.ray).args(["stop", "--force"]).env("RAY_AUTH_TOKEN_PATH", &self.token).output();
+        let _ = Command::new(&self.ray).args(["stop", "--force"]).env(TOKEN_PATH_VAR, &self.token).output();
     }
 }
 
