@@ -39,7 +39,7 @@ pub(crate) struct Args {
     /// Gymnasium environment].
     #[arg(long)]
     compact_policy_width: Option<usize>,
-    /// Distillation steps (batches of 1024) [default: 40000; 10000 in a Gymnasium environment].
+    /// Distillation steps (batches of 1024) [default: 320000; 10000 in a Gymnasium environment].
     #[arg(long)]
     distill_steps: Option<usize>,
     /// Episodes per (attack, rate) cell of the data and report rollouts [default: 10; 2 in a

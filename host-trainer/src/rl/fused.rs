@@ -20,8 +20,9 @@
 //! reference and for run directories recorded with it); `sac::tests` holds one update of
 //! each path to the other, parameter by parameter.
 //!
-//! Not here: the safety policy and the baselines' extra critics still run on candle's autograd
-//! (they are not the throughput bottleneck of any run).
+//! Also used by the export's distillation (`shield::export`). Not here: the safety policy's
+//! training and the baselines' extra critics still run on candle's autograd (they are not the
+//! throughput bottleneck of any run).
 
 use std::f32::consts::{LN_2, PI};
 

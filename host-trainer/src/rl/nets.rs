@@ -322,13 +322,18 @@ impl SafetyPolicy {
         self.input.as_ref().map(|n| (n.offset, n.scale))
     }
 
-    /// The deterministic action `tanh(net(obs)) * max_action`, `[B, A]`.
-    pub fn mean(&self, obs: &Tensor, detached: bool) -> Result<Tensor> {
-        let x = match &self.input {
+    /// What [`Self::net`] sees of `obs`: `(obs - offset) * scale` with an input normalisation,
+    /// else `obs`.
+    pub fn net_input(&self, obs: &Tensor) -> Result<Tensor> {
+        Ok(match &self.input {
             Some(n) => obs.broadcast_sub(&n.offset_t)?.broadcast_mul(&n.scale_t)?,
             None => obs.clone(),
-        };
-        Ok(self.net.forward(&x, detached)?.tanh()?.broadcast_mul(&self.max_action)?)
+        })
+    }
+
+    /// The deterministic action `tanh(net(obs)) * max_action`, `[B, A]`.
+    pub fn mean(&self, obs: &Tensor, detached: bool) -> Result<Tensor> {
+        Ok(self.net.forward(&self.net_input(obs)?, detached)?.tanh()?.broadcast_mul(&self.max_action)?)
     }
 
     /// The clamped log-std `[A]`.

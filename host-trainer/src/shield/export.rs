@@ -39,8 +39,10 @@ use sim::{Dynamics, EnvKind, EpisodeRecord};
 use crate::agents::safety::{SafetyAgent, SafetyConfig};
 use crate::experiments::scenario::{AttackKind, Scenario, run_scenario, summarize};
 use crate::rl::adam::{Adam, AdamConfig};
+use crate::rl::cpu_slices::read;
+use crate::rl::fused;
 use crate::rl::nets::{SafetyPolicy, TwinCritic};
-use crate::rl::sac::Sac;
+use crate::rl::sac::{Sac, both};
 use crate::run::dir::write_atomic;
 use crate::shield::{MAX_WIDTH, float_networks, float_networks_of, mlp_layers, spec_for};
 use crate::{Error, Result};
@@ -108,7 +110,7 @@ impl Default for ExportOptions {
             compact_heads: 2,
             compact_policy_width: 32,
             mac_budget: 7_500,
-            distill_steps: 40_000,
+            distill_steps: 320_000,
             episodes: 10,
             safety_episodes: 100,
             seed: 0xe4_7000,
@@ -497,21 +499,21 @@ pub(crate) fn distill_on(
             *a = a.min(*b);
         }
     }
-    let t1 = Tensor::from_vec(t1, (n, 1), &device)?;
-    let t2 = Tensor::from_vec(t2, (n, 1), &device)?;
-    let tp = Tensor::from_vec(tp, (n, 2), &device)?;
-    let w = Tensor::from_vec(weights, (n, 1), &device)?;
+    let targets = DistillTargets { q: [t1, t2], action: tp, weight: weights };
 
     let critic = TwinCritic::new(obs_dim, 2, options.compact_width, options.compact_layers, rng, &device)?;
     let policy = student(rng)?;
-    let max_action = policy.max_action()?;
+    let heads = if single { 1 } else { 2 };
+    // A single head's twin is built (the generator's draws stay those of a twin) but never
+    // trained or exported.
     let mut vars = Vec::new();
-    critic.vars("critic", &mut vars);
+    for (k, head) in critic.heads.iter().take(heads).enumerate() {
+        head.vars(&format!("critic.q{}", k + 1), &mut vars);
+    }
     let mut opt_critic = Adam::new(vars, AdamConfig::with_lr(1e-3));
     let mut pvars = Vec::new();
-    policy.vars("policy", &mut pvars);
+    policy.net.vars("policy.net", &mut pvars);
     let mut opt_policy = Adam::new(pvars, AdamConfig::with_lr(1e-3));
-    let scale = f64::from(max_action[0]).powi(-2);
     let batch = 1024.min(n);
     for step in 0..options.distill_steps {
         // Cosine decay from 1e-3 to 1e-5: the last steps refine the boundary at T.
@@ -519,27 +521,90 @@ pub(crate) fn distill_on(
         let lr = 1e-5 + 0.5 * (1e-3 - 1e-5) * (1.0 + (std::f64::consts::PI * progress).cos());
         opt_critic.set_lr(lr);
         opt_policy.set_lr(lr);
-        let idx: Vec<u32> = (0..batch).map(|_| rng.random_range(0..n as u32)).collect();
-        let idx = Tensor::from_vec(idx, batch, &device)?;
+        let rows: Vec<u32> = (0..batch).map(|_| rng.random_range(0..n as u32)).collect();
+        let idx = Tensor::from_slice(&rows, batch, &device)?;
         let (o, a) = (obs.index_select(&idx, 0)?, act.index_select(&idx, 0)?);
-        let wb = w.index_select(&idx, 0)?;
-        // A single head's twin is built (the generator's draws stay those of a twin) but never run.
-        let x = TwinCritic::input(&o, &a)?;
-        let q1 = critic.heads[0].forward(&x, false)?;
-        let l1 = ((q1 - t1.index_select(&idx, 0)?)?.sqr()? * &wb)?.mean_all()?;
-        let loss = if single {
-            l1
-        } else {
-            let q2 = critic.heads[1].forward(&x, false)?;
-            let l2 = ((q2 - t2.index_select(&idx, 0)?)?.sqr()? * &wb)?.mean_all()?;
-            (l1 + l2)?
-        };
-        opt_critic.step(&loss.backward()?)?;
-        let lp = ((policy.mean(&o, false)? - tp.index_select(&idx, 0)?)?.sqr()?.mean_all()? * scale)?;
-        opt_policy.step(&lp.backward()?)?;
+        let (critic_grads, policy_grads) = distill_gradients(&critic, heads, &policy, &o, &a, &targets, &rows)?;
+        opt_critic.step_grads(&critic_grads, false)?;
+        opt_policy.step_grads(&policy_grads, false)?;
     }
     let second = if single { Vec::new() } else { mlp_layers(&critic.heads[1])? };
     Ok(([mlp_layers(&critic.heads[0])?, second], policy))
+}
+
+/// What the students learn, per distillation row.
+struct DistillTargets {
+    /// The teacher critic's heads (both `min(Q1, Q2)` for a single student head).
+    q: [Vec<f32>; 2],
+    /// The teacher policy's deterministic action, two per row.
+    action: Vec<f32>,
+    /// The critic loss's weight of the row.
+    weight: Vec<f32>,
+}
+
+/// One distillation step's gradients on the batch `rows` (states `obs`, actions `act`): of
+/// `mean(w (q_k - t_k)^2)` summed over the first `heads` critic heads (their parameters in
+/// [`Mlp::vars`](crate::rl::nets::Mlp::vars) order, head after head), and of the policy's
+/// `mean((mean(obs) - t)^2) / max_action_0^2` (its network's parameters). The passes are written
+/// out ([`fused`]), the critic heads beside the policy: on these small networks candle's
+/// autograd spent most of a step around the matmuls (measured at the default shapes on two
+/// cores: 2.7 ms a step on autograd, 0.5 ms written out). `tests::distill_gradients_match_autograd`
+/// holds them to the autograd graph of the same losses.
+fn distill_gradients(
+    critic: &TwinCritic,
+    heads: usize,
+    policy: &SafetyPolicy,
+    obs: &Tensor,
+    act: &Tensor,
+    targets: &DistillTargets,
+    rows: &[u32],
+) -> Result<(Vec<Tensor>, Vec<Tensor>)> {
+    let device = obs.device();
+    let batch = rows.len();
+    let params_only = fused::Wanted { params: true, input: false, two_threads: false, relu_last: false };
+    let x = TwinCritic::input(obs, act)?;
+    let regression = |k: usize| -> Result<Vec<Tensor>> {
+        let trace = fused::forward(&critic.heads[k], &x, false)?;
+        let d_q = read(trace.output(), |q| {
+            q.iter()
+                .zip(rows)
+                .map(|(q, &r)| {
+                    let r = r as usize;
+                    2.0 * targets.weight[r] * (q - targets.q[k][r]) / batch as f32
+                })
+                .collect::<Vec<f32>>()
+        })?;
+        Ok(fused::backward(&critic.heads[k], &trace, Tensor::from_vec(d_q, (batch, 1), device)?, params_only)?.params)
+    };
+    let imitation = || -> Result<Vec<Tensor>> {
+        let max_action = policy.max_action()?;
+        let dims = max_action.len();
+        let scale = max_action[0].powi(-2);
+        let trace = fused::forward(&policy.net, &policy.net_input(obs)?.contiguous()?, false)?;
+        // Through `tanh(y) * m`: d/dy = 2 (tanh(y) m - t) m (1 - tanh(y)^2) * scale / (B A).
+        let d_y = read(trace.output(), |y| {
+            y.iter()
+                .enumerate()
+                .map(|(j, y)| {
+                    let (row, d) = (rows[j / dims] as usize, j % dims);
+                    let (m, th) = (max_action[d], y.tanh());
+                    let target = targets.action[row * dims + d];
+                    2.0 * (th * m - target) * m * (1.0 - th * th) * scale / (batch * dims) as f32
+                })
+                .collect::<Vec<f32>>()
+        })?;
+        Ok(fused::backward(&policy.net, &trace, Tensor::from_vec(d_y, (batch, dims), device)?, params_only)?.params)
+    };
+    both(
+        || {
+            let mut grads = Vec::new();
+            for k in 0..heads {
+                grads.extend(regression(k)?);
+            }
+            Ok(grads)
+        },
+        imitation,
+    )
 }
 
 /// The bounding box of the recorded states, widened by 10% on each side.
@@ -601,4 +666,81 @@ pub(crate) fn write_model_files(
     let json = serde_json::to_string_pretty(report)
         .map_err(|e| Error::Internal(format!("serialising the fidelity report: {e}")))?;
     write_atomic(&path.with_extension("fidelity.json"), json.as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand_distr::{Distribution, StandardNormal};
+
+    /// The written-out distillation passes compute the gradients of candle's autograd graph of
+    /// the same losses, for one and for two critic heads, with and without the policy's input
+    /// normalisation.
+    #[test]
+    fn distill_gradients_match_autograd() {
+        let device = Device::Cpu;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (rows, batch) = (40usize, 24usize);
+        let mut n = || -> f32 { StandardNormal.sample(&mut rng) };
+        let data: Vec<f32> = (0..rows * 4).map(|_| n()).collect();
+        let targets = DistillTargets {
+            q: [(0..rows).map(|_| n()).collect(), (0..rows).map(|_| n()).collect()],
+            action: (0..rows * 2).map(|_| n().tanh() * 0.4).collect(),
+            weight: (0..rows).map(|_| 1.0 + n().abs()).collect(),
+        };
+        let picked: Vec<u32> = (0..batch as u32).map(|k| (k * 7) % rows as u32).collect();
+        let x = Tensor::from_vec(data, (rows, 4), &device).unwrap();
+        let idx = Tensor::from_slice(&picked, batch, &device).unwrap();
+        let (obs, act) = (
+            x.narrow(1, 0, 2).unwrap().contiguous().unwrap().index_select(&idx, 0).unwrap(),
+            x.narrow(1, 2, 2).unwrap().contiguous().unwrap().index_select(&idx, 0).unwrap(),
+        );
+        let column = |v: &[f32]| -> Tensor {
+            let picked: Vec<f32> = picked.iter().map(|&r| v[r as usize]).collect();
+            Tensor::from_vec(picked, (batch, 1), &device).unwrap()
+        };
+        for (heads, normalised) in [(2, true), (1, false)] {
+            let mut rng = ChaCha8Rng::seed_from_u64(9);
+            let critic = TwinCritic::new(2, 2, 12, 2, &mut rng, &device).unwrap();
+            let mut policy = SafetyPolicy::new(2, &[0.5, 0.5], 10, 2, 0.1, &mut rng, &device).unwrap();
+            if normalised {
+                policy = policy.with_input_norm([0.3, -0.2], [1.5, 0.7]).unwrap();
+            }
+            let (critic_grads, policy_grads) =
+                distill_gradients(&critic, heads, &policy, &obs, &act, &targets, &picked).unwrap();
+
+            let input = TwinCritic::input(&obs, &act).unwrap();
+            let mut loss = Tensor::zeros((), candle_core::DType::F32, &device).unwrap();
+            let mut critic_vars = Vec::new();
+            for k in 0..heads {
+                let q = critic.heads[k].forward(&input, false).unwrap();
+                let err = (q - column(&targets.q[k])).unwrap();
+                let head_loss = (err.sqr().unwrap() * column(&targets.weight)).unwrap().mean_all().unwrap();
+                loss = (loss + head_loss).unwrap();
+                critic.heads[k].vars("q", &mut critic_vars);
+            }
+            let wanted_action: Vec<f32> =
+                picked.iter().flat_map(|&r| targets.action[2 * r as usize..2 * r as usize + 2].to_vec()).collect();
+            let wanted_action = Tensor::from_vec(wanted_action, (batch, 2), &device).unwrap();
+            let err = (policy.mean(&obs, false).unwrap() - wanted_action).unwrap();
+            let policy_loss = (err.sqr().unwrap().mean_all().unwrap() * 4.0).unwrap();
+            let mut policy_vars = Vec::new();
+            policy.net.vars("p", &mut policy_vars);
+
+            let check =
+                |grads: &[Tensor], vars: &[(String, candle_core::Var)], store: &candle_core::backprop::GradStore| {
+                    assert_eq!(grads.len(), vars.len());
+                    for (g, (name, var)) in grads.iter().zip(vars) {
+                        let reference =
+                            store.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                        let fused = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                        let scale = reference.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+                        let worst = fused.iter().zip(&reference).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                        assert!(worst < 1e-5 * scale, "{name} ({heads} heads): differs by {worst} of {scale}");
+                    }
+                };
+            check(&critic_grads, &critic_vars, &loss.backward().unwrap());
+            check(&policy_grads, &policy_vars, &policy_loss.backward().unwrap());
+        }
+    }
 }

@@ -129,9 +129,11 @@ impl Budget {
     ///   episodes of contact left and rated the task policy's path as dangerous as the block (any
     ///   threshold safe under attack stopped the task); with 1600 its shield lets the task
     ///   through at the same threshold as the other seeds.
-    /// * The maze's compact shield distils for 80,000 steps on 10 rollout episodes per attack and
-    ///   rate instead of 20,000 on 5: its sharper critic is harder to fit in 2 x 32 heads (seed
-    ///   123456: 94.8% agreement with the paper-size shield with 40,000 on 5, 98.1% with these).
+    /// * The compact shield distils for 160,000 steps instead of 320,000 (about 75 s on two
+    ///   cores). The maze's on 40 rollout episodes per attack and rate instead of 10: its
+    ///   sharper critic generalises from fewer poorly (AMD maze seed 123456, 160,000 steps:
+    ///   99.0% agreement with the paper-size shield on the training rollouts but 97.9% on
+    ///   held-out ones with 10 episodes, 98.6% and 98.3% with 40).
     /// * Safety policies train 100 episodes on Navigation and the maze's default 600 (its
     ///   episodes are short: about a minute).
     pub fn plan(self, env: EnvKind) -> Plan {
@@ -151,12 +153,9 @@ impl Budget {
                     EnvKind::Nav1 | EnvKind::Nav2 => 100,
                 },
                 sweep_episodes: 20,
-                distill_steps: match env {
-                    EnvKind::Maze => 80_000,
-                    EnvKind::Nav1 | EnvKind::Nav2 => 20_000,
-                },
+                distill_steps: 160_000,
                 export_episodes: match env {
-                    EnvKind::Maze => 10,
+                    EnvKind::Maze => 40,
                     EnvKind::Nav1 | EnvKind::Nav2 => 5,
                 },
                 eval_episodes: 50,
