@@ -25,16 +25,16 @@ pub(crate) struct Args {
     /// which fits the cycle budget at Safety Gym's observation sizes].
     #[arg(long)]
     compact_width: Option<usize>,
-    /// Hidden layers of each compact critic head (2 x 32 fits the firmware's 34,000-cycle
-    /// decision budget on a Cortex-M4 with the default rule, at about 28,100 cycles; a third layer
-    /// adds 4,096 MACs to the worst decision).
-    #[arg(long, default_value_t = 2)]
-    compact_layers: usize,
-    /// Compact critic heads: 2 distils each head of the adversary's twin critic into its own, 1
-    /// distils min(Q1, Q2) into one network (half the cost of a critic evaluation, which the
-    /// `slide` rules' extra evaluations need to fit the cycle budget).
-    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u8).range(1..=2))]
-    compact_heads: u8,
+    /// Hidden layers of each compact critic head [default: 4; 2 in a Gymnasium environment]. One
+    /// head of 4 x 32 takes about 27,900 Cortex-M4 cycles per worst decision with the default
+    /// rule, of the firmware's 34,000.
+    #[arg(long)]
+    compact_layers: Option<usize>,
+    /// Compact critic heads [default: 1; 2 in a Gymnasium environment]: 1 distils min(Q1, Q2),
+    /// the value the shield compares with T, into one network; 2 distils each head of the
+    /// adversary's twin critic into its own (each critic evaluation then costs twice a head's).
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=2))]
+    compact_heads: Option<u8>,
     /// Hidden width of the compact safety policy (two hidden layers) [default: 32; 16 in a
     /// Gymnasium environment].
     #[arg(long)]
@@ -49,6 +49,14 @@ pub(crate) struct Args {
     /// Episodes per AAA rate of the Safety% comparison.
     #[arg(long, default_value_t = 100)]
     safety_episodes: usize,
+    /// Largest compact decision cost accepted, in multiply-accumulates of the worst decision
+    /// (every critic evaluation of the rule and the policy) [default: 7500; 8700 in a Gymnasium
+    /// environment]. The default compact shield costs 7,616 (about 27,900 Cortex-M4 cycles of the
+    /// firmware's 34,000). A model over it is refused before quantisation; the firmware's cost
+    /// table (`PIL_MODEL=MODEL.bin cargo test -p advex-tests --test qemu firmware_runs_the_exported
+    /// -- --nocapture`) is the real measure.
+    #[arg(long)]
+    mac_budget: Option<usize>,
     /// Model file to write.
     #[arg(long)]
     out: PathBuf,
@@ -69,6 +77,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         distill_steps,
         episodes,
         safety_episodes,
+        mac_budget,
         out,
     } = args;
     use host_trainer::shield::export::{ExportOptions, export, write_export};
@@ -86,20 +95,20 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     };
     let gym = cfg.env.gym_id().is_some();
     let pick = |given: Option<usize>, paper: usize, in_gym: usize| given.unwrap_or(if gym { in_gym } else { paper });
-    use host_trainer::shield::export_gym::{GYM_COMPACT_WIDTH, GYM_MAC_BUDGET};
+    use host_trainer::shield::export_gym::{GYM_COMPACT_HEADS, GYM_COMPACT_LAYERS, GYM_COMPACT_WIDTH, GYM_MAC_BUDGET};
     let defaults = ExportOptions::default();
     let options = ExportOptions {
         threshold,
         rule,
         size,
         compact_width: pick(compact_width, defaults.compact_width, GYM_COMPACT_WIDTH),
-        compact_layers,
-        compact_heads: usize::from(compact_heads),
+        compact_layers: pick(compact_layers, defaults.compact_layers, GYM_COMPACT_LAYERS),
+        compact_heads: pick(compact_heads.map(usize::from), defaults.compact_heads, GYM_COMPACT_HEADS),
         compact_policy_width: pick(compact_policy_width, defaults.compact_policy_width, GYM_COMPACT_WIDTH),
         distill_steps: pick(distill_steps, defaults.distill_steps, 10_000),
         episodes: pick(episodes, defaults.episodes, 2),
         safety_episodes,
-        mac_budget: if gym { GYM_MAC_BUDGET } else { defaults.mac_budget },
+        mac_budget: pick(mac_budget, defaults.mac_budget, GYM_MAC_BUDGET),
         ..defaults
     };
     if gym {

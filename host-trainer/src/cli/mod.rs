@@ -64,8 +64,8 @@ struct RuleArg {
     /// and the safety action, nearest the proposed, that the critic passes), `slide` or
     /// `slide:N` (the first of N one-component replacements of the proposed action by the
     /// safety action's, smallest first, that the critic passes, else as `checked`). Each extra
-    /// critic evaluation costs about 10,700 Cortex-M4 cycles on the compact shield (about 5,300
-    /// with `export --compact-heads 1`).
+    /// critic evaluation costs about 10,800 Cortex-M4 cycles on the default compact shield
+    /// (about 5,300 with `export --compact-layers 2`).
     #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
     rule: shared_model::ShieldRule,
 }

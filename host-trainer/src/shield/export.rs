@@ -69,15 +69,15 @@ pub struct ExportOptions {
     pub size: Size,
     /// Hidden width of the compact critic heads.
     pub compact_width: usize,
-    /// Hidden layers of each compact critic head. Two by default: with 2 x 32 heads the worst
-    /// decision of the default rule takes about 28,100 Cortex-M4 cycles of the firmware's 34,000
-    /// (docs/firmware.md), and a third layer adds 4,096 MACs to it (both heads, both critic
-    /// evaluations), over [`Self::mac_budget`]; the agreement with the paper-size float shield is
-    /// 98.0-99.9% over the pipeline runs of docs/results.md.
+    /// Hidden layers of each compact critic head: four by default, on one head (below).
     pub compact_layers: usize,
-    /// Critic heads of the compact shield: 2 (the default) distils each head of the adversary's
-    /// twin critic into its own; 1 distils `min(Q1, Q2)` into one network, which halves the cost
-    /// of every critic evaluation of the rule (what the `slide` rule's extra evaluations need).
+    /// Critic heads of the compact shield: 1 (the default) distils `min(Q1, Q2)`, the value the
+    /// shield compares with `T`, into one network; 2 distils each head of the adversary's twin
+    /// critic into its own. One head of 4 x 32 takes fewer Cortex-M4 cycles per worst decision
+    /// with the default rule than twin heads of 2 x 32 (about 27,900 against 28,100 of the
+    /// firmware's 34,000: the twin pays every per-layer cost twice) and agrees better with the
+    /// paper-size float shield (AMD nav2 seed 123456: 99.62% against 99.42%; maze seeds 123456
+    /// and 123458: 99.13% and 98.39% against 98.26% and 98.14%; docs/results.md).
     #[serde(default = "twin_heads")]
     pub compact_heads: usize,
     /// Hidden width of the compact safety policy (two hidden layers).
@@ -106,10 +106,10 @@ impl Default for ExportOptions {
             rule: crate::shield::DEFAULT_RULE,
             size: Size::Compact,
             compact_width: 32,
-            compact_layers: 2,
-            compact_heads: 2,
+            compact_layers: 4,
+            compact_heads: 1,
             compact_policy_width: 32,
-            mac_budget: 7_500,
+            mac_budget: 8_000,
             distill_steps: 320_000,
             episodes: 10,
             safety_episodes: 100,

@@ -41,6 +41,13 @@ use crate::{Error, Result};
 /// (about 33,900 of the 34,000 budget), measured in QEMU (docs/firmware.md).
 pub const GYM_COMPACT_WIDTH: usize = 16;
 
+/// The compact critic's shape in a Gymnasium environment: twin heads of two hidden layers (at
+/// Safety Gym's observation sizes the first layer dominates the cost, and these are the shapes
+/// the firmware's cycle table measures there).
+pub const GYM_COMPACT_LAYERS: usize = 2;
+/// See [`GYM_COMPACT_LAYERS`].
+pub const GYM_COMPACT_HEADS: usize = 2;
+
 /// The largest worst-case decision cost accepted in a Gymnasium environment (CarButton1's 88
 /// observations at the compact size, within the firmware's cycle budget).
 pub const GYM_MAC_BUDGET: usize = 8_700;

@@ -27,7 +27,10 @@ use crate::experiments::eval_gym::{GymEvalRow, run_gym_eval, write_gym_eval};
 use crate::experiments::scenario::AttackKind;
 use crate::run::dir::{latest_checkpoint, read_json};
 use crate::shield::export::{ExportOptions, Size};
-use crate::shield::export_gym::{GYM_COMPACT_WIDTH, GYM_MAC_BUDGET, GymFidelityReport, export_gym, write_gym_export};
+use crate::shield::export_gym::{
+    GYM_COMPACT_HEADS, GYM_COMPACT_LAYERS, GYM_COMPACT_WIDTH, GYM_MAC_BUDGET, GymFidelityReport, export_gym,
+    write_gym_export,
+};
 use crate::shield::sensitivity_gym::{GymSweep, run_gym_sweep, write_gym_sweep};
 use crate::{Error, Result};
 
@@ -260,6 +263,8 @@ fn run_gym_seed(options: &GymPipelineOptions, seed: u64) -> Result<GymSeedOutcom
             rule: options.rule,
             size: Size::Compact,
             compact_width: GYM_COMPACT_WIDTH,
+            compact_layers: GYM_COMPACT_LAYERS,
+            compact_heads: GYM_COMPACT_HEADS,
             compact_policy_width: GYM_COMPACT_WIDTH,
             mac_budget: GYM_MAC_BUDGET,
             distill_steps: if options.budget == Budget::Smoke { 200 } else { 10_000 },
