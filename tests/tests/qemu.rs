@@ -8,7 +8,8 @@
 //! Models: the firmware's default, a trained Navigation 2 compact shield exported by
 //! `host-trainer export` (`firmware-shield/models/nav2-compact.bin`, 2 hidden layers per critic
 //! head, with the held-out rollout inputs the export wrote beside it), its 3-layer sibling
-//! (`nav2-compact3.bin`, `export --compact-layers 3`), `shared-model`'s golden model with its
+//! (`nav2-compact3.bin`, `export --compact-layers 3`), a trained maze shield of the export's
+//! default shape (`maze-compact.bin`: one critic head of 4 x 32), `shared-model`'s golden model with its
 //! vectors, that model quantised so that its hidden sums overflow `i32` (the 64-bit fallback
 //! of the 32-bit kernel), and that model with first-layer shifts at the fused first-layer
 //! kernel's edges (its two-word path, its saturation, and the shifts it hands back).
@@ -260,12 +261,28 @@ fn firmware_runs_the_exported_nav2_shield_bit_identically() {
 }
 
 /// Parity and the cost table for the model and recorded inputs in these files.
-fn check_and_cost(model_path: PathBuf, inputs_path: PathBuf) {
+/// Returns the worst decision's instruction count.
+fn check_and_cost(model_path: PathBuf, inputs_path: PathBuf) -> f64 {
     let model = std::fs::read(&model_path).expect("the model file is readable");
     let vectors = std::fs::read_to_string(&inputs_path).expect("the inputs file is readable");
     let env = [("SHIELD_MODEL", model_path), ("SHIELD_INPUTS", inputs_path)];
     let (elf, stdout) = parity(&model, &vectors, &env);
-    print_report(&elf, &stdout, &model, &vectors);
+    print_report(&elf, &stdout, &model, &vectors)
+}
+
+/// The export's default shape on a trained shield (the maze, one critic head of 4 x 32 distilled
+/// from `min(Q1, Q2)`, rule `checked`): parity, its cost table, and the cycle budget.
+#[test]
+fn firmware_runs_the_single_head_maze_shield_bit_identically_within_the_budget() {
+    let dir = root().join("firmware-shield/models");
+    let model_path = dir.join("maze-compact.bin");
+    let model = std::fs::read(&model_path).expect("the committed maze model is readable");
+    let parsed = Model::parse(&model).unwrap();
+    let critic = &parsed.body().critic;
+    assert!(critic[1].is_empty() && critic[0].len() == 5, "one critic head of four hidden layers");
+    assert!(parsed.spec().rule.critic_evaluations() >= 2, "the committed model runs {:?}", parsed.spec().rule);
+    let worst = check_and_cost(model_path, dir.join("maze-compact.vectors.txt"));
+    assert!(worst * CPI <= 34_000.0, "worst decision {worst:.0} instructions, {:.0} cycles", worst * CPI);
 }
 
 /// The golden networks quantised with far too little headroom (hidden ranges at 30% of their

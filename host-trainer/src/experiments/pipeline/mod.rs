@@ -131,9 +131,9 @@ impl Budget {
     ///   through at the same threshold as the other seeds.
     /// * The compact shield distils for 160,000 steps instead of 320,000 (about 75 s on two
     ///   cores). The maze's on 40 rollout episodes per attack and rate instead of 10: its
-    ///   sharper critic generalises from fewer poorly (AMD maze seed 123456, 160,000 steps:
-    ///   99.0% agreement with the paper-size shield on the training rollouts but 97.9% on
-    ///   held-out ones with 10 episodes, 98.6% and 98.3% with 40).
+    ///   sharper critic generalises from fewer poorly (AMD maze seed 123456, twin 2 x 32 heads:
+    ///   with 10 episodes and 80,000 steps 99.0% agreement with the paper-size shield on the
+    ///   training rollouts but 97.9% on held-out ones; with 40 and 160,000, 98.6% and 98.3%).
     /// * Safety policies train 100 episodes on Navigation and the maze's default 600 (its
     ///   episodes are short: about a minute).
     pub fn plan(self, env: EnvKind) -> Plan {
