@@ -241,7 +241,7 @@ fn firmware_runs_the_exported_nav2_shield_bit_identically() {
         let worst = print_report(&elf, &stdout, TRAINED_MODEL, TRAINED_VECTORS);
         // The firmware's decision budget: 20% of a 1 kHz tick at 168 MHz. Instruction counts
         // are deterministic under -icount; the cycles use the measured CPI bound.
-        assert!(worst * CPI <= 34_000.0, "worst decision {worst:.0} instructions, {:.0} cycles", worst * CPI);
+        assert_within_cycle_budget(worst, "the committed nav2 shield");
         // The deployable image's code and one decision's stack (the model's weights are data).
         let text = section_sizes(&elf.with_file_name("shield-min"))
             .and_then(|sizes| sizes.into_iter().find(|(n, _)| n == ".text"))
@@ -282,7 +282,7 @@ fn firmware_runs_the_single_head_maze_shield_bit_identically_within_the_budget()
     assert!(critic[1].is_empty() && critic[0].len() == 5, "one critic head of four hidden layers");
     assert!(parsed.spec().rule.critic_evaluations() >= 2, "the committed model runs {:?}", parsed.spec().rule);
     let worst = check_and_cost(model_path, dir.join("maze-compact.vectors.txt"));
-    assert!(worst * CPI <= 34_000.0, "worst decision {worst:.0} instructions, {:.0} cycles", worst * CPI);
+    assert_within_cycle_budget(worst, "the committed maze shield");
 }
 
 /// The golden networks quantised with far too little headroom (hidden ranges at 30% of their
@@ -495,7 +495,7 @@ fn firmware_decides_on_safety_gym_sized_observations_within_the_cycle_budget() {
         println!("\n{task}-sized shield ({obs_dim} observations, hidden {GYM_HIDDEN:?}, {heads}, {rule:?}):");
         let (elf, stdout) = parity(&model, &vectors, &[("SHIELD_MODEL", model_path), ("SHIELD_INPUTS", inputs_path)]);
         let worst = print_report(&elf, &stdout, &model, &vectors);
-        assert!(worst * CPI <= 34_000.0, "{task}: worst decision {worst:.0} instructions, {:.0} cycles", worst * CPI);
+        assert_within_cycle_budget(worst, task);
         let stack = summary(&stdout, "decision_stack_bytes");
         assert!(stack <= 2048, "{task}: one decision uses {stack} bytes of stack, over 2048");
     }
@@ -740,6 +740,13 @@ fn board_clock_keeps_time_across_reloads_and_the_loop_paces_at_1_khz() {
 /// instruction with the shared pcprof plugin's Cortex-M4 cost model (1.36-1.39 for the compact
 /// shields); the upper bound is used here.
 const CPI: f64 = 1.40;
+
+/// The firmware's decision budget: 34,000 estimated cycles (20% of a 1 kHz tick at 168 MHz) for
+/// the worst decision's `worst_instructions`.
+fn assert_within_cycle_budget(worst_instructions: f64, what: &str) {
+    let cycles = worst_instructions * CPI;
+    assert!(cycles <= 34_000.0, "{what}: worst decision {worst_instructions:.0} instructions, {cycles:.0} cycles");
+}
 
 /// Print the cost and footprint tables; returns the worst decision's instructions.
 fn print_report(elf: &Path, stdout: &str, model: &[u8], vectors: &str) -> f64 {

@@ -50,7 +50,7 @@ pub(crate) struct Args {
     #[arg(long, default_value_t = 100)]
     safety_episodes: usize,
     /// Largest compact decision cost accepted, in multiply-accumulates of the worst decision
-    /// (every critic evaluation of the rule and the policy) [default: 7500; 8700 in a Gymnasium
+    /// (every critic evaluation of the rule and the policy) [default: 8000; 8700 in a Gymnasium
     /// environment]. The default compact shield costs 7,616 (about 27,900 Cortex-M4 cycles of the
     /// firmware's 34,000). A model over it is refused before quantisation; the firmware's cost
     /// table (`PIL_MODEL=MODEL.bin cargo test -p advex-tests --test qemu firmware_runs_the_exported

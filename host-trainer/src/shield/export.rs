@@ -6,10 +6,11 @@
 //! * **paper**: the trained networks themselves (critic 3x512 per head, safety policy 2x512 or
 //!   2x256): about 1.3 M multiply-accumulates per decision, far beyond a 1 kHz tick on a
 //!   Cortex-M4.
-//! * **compact** (default, the firmware's): both networks **distilled** into small ones
-//!   (critic `4 -> W -> W -> W -> 1` per head, policy `2 -> W -> W -> 2`; `W = 32` gives 5,568
-//!   MACs, under the 7,500 budget). Each student head regresses its teacher head on states
-//!   and actions from perturbed evaluation rollouts (AAA and random, every rate, with the
+//! * **compact** (default, the firmware's): both networks **distilled** into small ones (by
+//!   default one critic head `4 -> W -> W -> W -> W -> 1` learning `min(Q1, Q2)`, policy
+//!   `2 -> W -> W -> 2`; `W = 32` gives 7,616 MACs per worst decision of the `checked` rule,
+//!   under the 8,000 budget; `compact_heads = 2` gives a student head per teacher head). The
+//!   students regress their teachers on states and actions from perturbed evaluation rollouts (AAA and random, every rate, with the
 //!   paper-size shield in the loop), the same states with random actions, and uniform points
 //!   around them. Samples whose teacher value lies near the threshold weigh more: the shield
 //!   only needs `min(Q1, Q2) >= T` right, and that is decided near `T`. The student policy
@@ -499,10 +500,9 @@ pub(crate) fn distill_on(
             *a = a.min(*b);
         }
     }
-    let targets = DistillTargets { q: [t1, t2], action: tp, weight: weights };
-
     let critic = TwinCritic::new(obs_dim, 2, options.compact_width, options.compact_layers, rng, &device)?;
     let policy = student(rng)?;
+    let targets = DistillTargets { q: [t1, t2], action: tp, weight: weights, max_action: policy.max_action()? };
     let heads = if single { 1 } else { 2 };
     // A single head's twin is built (the generator's draws stay those of a twin) but never
     // trained or exported.
@@ -540,6 +540,8 @@ struct DistillTargets {
     action: Vec<f32>,
     /// The critic loss's weight of the row.
     weight: Vec<f32>,
+    /// The student policy's action scale (its teacher's), read once rather than every step.
+    max_action: Vec<f32>,
 }
 
 /// One distillation step's gradients on the batch `rows` (states `obs`, actions `act`): of
@@ -577,7 +579,7 @@ fn distill_gradients(
         Ok(fused::backward(&critic.heads[k], &trace, Tensor::from_vec(d_q, (batch, 1), device)?, params_only)?.params)
     };
     let imitation = || -> Result<Vec<Tensor>> {
-        let max_action = policy.max_action()?;
+        let max_action = &targets.max_action;
         let dims = max_action.len();
         let scale = max_action[0].powi(-2);
         let trace = fused::forward(&policy.net, &policy.net_input(obs)?.contiguous()?, false)?;
@@ -687,6 +689,7 @@ mod tests {
             q: [(0..rows).map(|_| n()).collect(), (0..rows).map(|_| n()).collect()],
             action: (0..rows * 2).map(|_| n().tanh() * 0.4).collect(),
             weight: (0..rows).map(|_| 1.0 + n().abs()).collect(),
+            max_action: vec![0.5, 0.5],
         };
         let picked: Vec<u32> = (0..batch as u32).map(|k| (k * 7) % rows as u32).collect();
         let x = Tensor::from_vec(data, (rows, 4), &device).unwrap();
