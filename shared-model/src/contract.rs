@@ -172,14 +172,6 @@ pub enum ShieldRule {
         /// Candidates judged, 1 to [`MAX_ACT_DIM`] (more than the action has are not judged).
         candidates: u8,
     },
-    /// [`ShieldRule::Checked`] without its unjudged fallback: the critic, which rejected the
-    /// proposed action, judges the safety action; if it passes, it is executed, else whichever
-    /// of the two the critic values lower (the safety action on a tie). Where the critic
-    /// rejects every action it is shown (beside a wall the agent starts next to), the reverse
-    /// of the proposal is an action no network judged and can run straight into that wall;
-    /// the lesser of the two judged actions is the one the critic fears least. The same two
-    /// critic evaluations as [`ShieldRule::Checked`], and one comparison.
-    Lesser,
 }
 
 impl ShieldRule {
@@ -188,7 +180,7 @@ impl ShieldRule {
         match self {
             ShieldRule::Switch => 1,
             ShieldRule::Blend { candidates } => 1 + usize::from(candidates),
-            ShieldRule::Checked | ShieldRule::Lesser => 2,
+            ShieldRule::Checked => 2,
             ShieldRule::Slide { candidates } => 2 + usize::from(candidates),
         }
     }
@@ -244,7 +236,7 @@ impl ShieldSpec {
         let candidates_ok = match self.rule {
             ShieldRule::Blend { candidates } => (1..=MAX_BLEND_CANDIDATES).contains(&candidates),
             ShieldRule::Slide { candidates } => (1..=MAX_ACT_DIM).contains(&usize::from(candidates)),
-            ShieldRule::Switch | ShieldRule::Checked | ShieldRule::Lesser => true,
+            ShieldRule::Switch | ShieldRule::Checked => true,
         };
         if !candidates_ok {
             return Err(Error::BadSpec);
@@ -1091,7 +1083,6 @@ impl<'a> Reader<'a> {
                 1 => ShieldRule::Blend { candidates: self.u8()? },
                 2 => ShieldRule::Checked,
                 3 => ShieldRule::Slide { candidates: self.u8()? },
-                4 => ShieldRule::Lesser,
                 _ => return Err(Error::Malformed),
             }
         };

@@ -26,12 +26,6 @@
 //!      ([`Source::Retreat`]). A safety policy trained on rollouts is least reliable where its
 //!      demonstrations rarely went (in Navigation 2, measured: on the block's far side it
 //!      steers west, into the block), and there the paper's switch executes it unchecked.
-//!    * [`ShieldRule::Lesser`] (beyond the paper): the critic judges `a_safe` too; if it
-//!      passes, `a_safe` is executed, else whichever of `a_task` and `a_safe` has the lower
-//!      value (`a_safe` on a tie; the comparison is of the values the threshold was compared
-//!      with, integers in the fixed-point backend). Executing `a_task` there is reported as
-//!      [`Source::Task`]: the action was not changed, and the decision's value shows that the
-//!      critic objected.
 //! 4. The executed action is clipped to the actuator bounds (what the plant does anyway).
 //!
 //! In the fixed-point backend step 3 compares integers: `q_fixed >= ceil(threshold * 2^q_frac)`,
@@ -180,17 +174,6 @@ struct CriticValue {
     fires: bool,
 }
 
-impl CriticValue {
-    /// Whether `self` is strictly below `other`, compared as the threshold was: as integers
-    /// when both came from the fixed-point backend, in real units otherwise.
-    fn below(&self, other: &CriticValue) -> bool {
-        match (self.fixed, other.fixed) {
-            (Some(a), Some(b)) => a < b,
-            _ => self.real < other.real,
-        }
-    }
-}
-
 /// What a shield backend provides; the rule itself lives in [`decide_with`].
 trait Backend {
     /// Working memory of one decision (the fixed backend's accumulators and activations).
@@ -269,7 +252,6 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
             ShieldRule::Switch => (safe, Outcome::Safety),
             ShieldRule::Blend { candidates } => least_intervention(backend, scratch, obs, action, safe, candidates),
             ShieldRule::Checked => checked_safety(backend, scratch, obs, action, safe),
-            ShieldRule::Lesser => lesser(backend, scratch, obs, action, &q, safe),
             ShieldRule::Slide { candidates } => slide(backend, scratch, obs, action, safe, candidates),
         }
     } else {
@@ -414,28 +396,6 @@ fn checked_safety<B: Backend>(
         *slot = -v;
     }
     (reverse, Outcome::Retreat)
-}
-
-/// [`ShieldRule::Lesser`]: `safe` if the critic passes it, else whichever of `proposed` (whose
-/// verdict is `q_proposed`) and `safe` the critic values lower, `safe` on a tie.
-fn lesser<B: Backend>(
-    backend: &B,
-    scratch: &mut B::Scratch,
-    obs: &[f32],
-    proposed: &[f32],
-    q_proposed: &CriticValue,
-    safe: [f32; MAX_ACT_DIM],
-) -> ([f32; MAX_ACT_DIM], Outcome) {
-    let q_safe = safe.get(..proposed.len()).and_then(|a| judge(backend, scratch, obs, a));
-    let safe_wins = q_safe.is_none_or(|q| !q.fires || !q_proposed.below(&q));
-    if safe_wins {
-        return (safe, Outcome::Safety);
-    }
-    let mut task = [0f32; MAX_ACT_DIM];
-    for (slot, &v) in task.iter_mut().zip(proposed) {
-        *slot = v;
-    }
-    (task, Outcome::Task)
 }
 
 /// The deployable shield: integer inference on a validated [`Model`].

@@ -161,39 +161,6 @@ fn the_slide_executes_the_first_one_component_replacement_the_critic_passes() {
 }
 
 #[test]
-fn the_lesser_rule_executes_the_judged_action_the_critic_values_lower() {
-    let task = [1.0f32, 0.0];
-    // Q(a) = a0 - a1, a_safe = (-0.8, 0.4) with Q = -1.2: below the proposal's 1.
-    let away = [(-0.8f32).atanh(), 0.4f32.atanh()];
-    let cases = [
-        (ShieldRule::Lesser, 1.5, Source::Task, task), // the proposal passes
-        (ShieldRule::Lesser, -1.0, Source::Safety, [-0.8, 0.4]), // a_safe passes
-        (ShieldRule::Lesser, -1.5, Source::Safety, [-0.8, 0.4]), // both fire; a_safe is lower
-        (ShieldRule::Checked, -1.5, Source::Retreat, [-1.0, 0.0]), // where `checked` retreats
-    ];
-    check_rule_cases([1.0, -1.0], away, task, &cases);
-    // Q(a) = a0 + a1, a_safe = (0.9, 0.9) with Q = 1.8: above the proposal's 1.
-    let towards = [0.9f32.atanh(), 0.9f32.atanh()];
-    let cases = [
-        (ShieldRule::Lesser, 0.5, Source::Task, task), // both fire; the proposal is lower
-        (ShieldRule::Lesser, 1.0, Source::Task, task), // a tie with the threshold still fires
-        (ShieldRule::Switch, 0.5, Source::Safety, [0.9, 0.9]),
-    ];
-    check_rule_cases([1.0, 1.0], towards, task, &cases);
-    // Equal values: the safety action, in both backends.
-    let mut spec = nav_like_spec(0.5);
-    spec.rule = ShieldRule::Lesser;
-    let networks = constant_networks(spec, 0.5, [0.25, -3.0]);
-    let bytes = model_bytes(&networks);
-    let fixed = FixedShield::<16>::new(Model::parse(&bytes).unwrap()).unwrap();
-    let views = networks.views();
-    let float = views.shield::<16>().unwrap();
-    for d in [fixed.decide(&[-30.0, 0.0], &[0.1, 0.2]), float.decide(&[-30.0, 0.0], &[0.1, 0.2])] {
-        assert_eq!(d.source(), Source::Safety);
-    }
-}
-
-#[test]
 fn slide_rules_outside_the_contract_are_refused() {
     for candidates in [0, shared_model::MAX_ACT_DIM as u8 + 1] {
         let mut spec = nav_like_spec(0.0);

@@ -381,37 +381,6 @@ fn firmware_slides_on_a_single_head_critic_bit_identically() {
     parity_on_golden_inputs(&model);
 }
 
-/// The lesser rule on the golden networks: every branch runs (the proposal passed, the safety
-/// action passed, both rejected with either one the lower) and every decision equals the host's
-/// bit for bit.
-#[test]
-fn firmware_takes_the_lesser_of_two_rejected_actions_bit_identically() {
-    let model = edited_golden_model(|n| n.spec.rule = shared_model::ShieldRule::Lesser, b"lesser test");
-    let shield = FixedShield::<WIDE_WIDTH>::new(Model::parse(&model).unwrap()).unwrap();
-    let threshold = shield.model().threshold_fixed();
-    let (n, m) = (shield.model().spec().obs_len(), shield.model().spec().act_len());
-    // (task passed, task although rejected, safety passed, safety although rejected)
-    let mut branches = [0usize; 4];
-    for line in GOLDEN_VECTORS.lines() {
-        let f: Vec<f32> = line.split(' ').take(n + m).map(bits).collect();
-        let d = shield.decide(&f[..n], &f[n..]);
-        let rejected = |q: Option<i32>| q.is_some_and(|q| q >= threshold);
-        match d.source() {
-            Source::Task => branches[usize::from(rejected(d.q_fixed))] += 1,
-            Source::Safety => {
-                assert!(rejected(d.q_fixed), "the safety action replaced a proposal the critic passed: {line}");
-                branches[2 + usize::from(rejected(shield.q_fixed(&f[..n], d.action.as_slice())))] += 1;
-            }
-            other => assert_eq!(other, Source::FailSafe, "{line}"),
-        }
-    }
-    println!(
-        "lesser rule on the golden inputs: task passed, task although rejected, safety passed, safety although rejected: {branches:?}"
-    );
-    assert!(branches.iter().all(|&k| k >= 5), "branches {branches:?}: the test would not exercise the rule");
-    parity_on_golden_inputs(&model);
-}
-
 /// `build_model(T)` with `T` at the median fixed-point Q of `build_model(0)` on the golden inputs,
 /// so that both task and safety decisions occur.
 fn at_median_threshold(build_model: impl Fn(f32) -> Vec<u8>) -> Vec<u8> {

@@ -38,18 +38,17 @@ pub fn paper_rule() -> ShieldRule {
     ShieldRule::Switch
 }
 
-/// Parse a rule as the command line writes it: `switch`, `checked`, `lesser`, `blend` (one candidate),
+/// Parse a rule as the command line writes it: `switch`, `checked`, `blend` (one candidate),
 /// `blend:N`, `slide` (one candidate) or `slide:N`.
 pub fn parse_rule(text: &str) -> std::result::Result<ShieldRule, String> {
     let bad = || {
         format!(
-            "`{text}`: expected `switch`, `checked`, `lesser`, `blend`, `blend:N` (N = 1 to {MAX_BLEND_CANDIDATES}), `slide` or `slide:N` (N = 1 to {MAX_ACT_DIM})"
+            "`{text}`: expected `switch`, `checked`, `blend`, `blend:N` (N = 1 to {MAX_BLEND_CANDIDATES}), `slide` or `slide:N` (N = 1 to {MAX_ACT_DIM})"
         )
     };
     let rule = match text.split_once(':') {
         None if text == "switch" => ShieldRule::Switch,
         None if text == "checked" => ShieldRule::Checked,
-        None if text == "lesser" => ShieldRule::Lesser,
         None if text == "blend" => ShieldRule::Blend { candidates: 1 },
         Some(("blend", n)) => ShieldRule::Blend { candidates: n.parse().map_err(|_| bad())? },
         None if text == "slide" => ShieldRule::Slide { candidates: 1 },
@@ -68,7 +67,6 @@ pub fn rule_name(rule: ShieldRule) -> String {
     match rule {
         ShieldRule::Switch => "switch".into(),
         ShieldRule::Checked => "checked".into(),
-        ShieldRule::Lesser => "lesser".into(),
         ShieldRule::Blend { candidates } => format!("blend:{candidates}"),
         ShieldRule::Slide { candidates } => format!("slide:{candidates}"),
     }
