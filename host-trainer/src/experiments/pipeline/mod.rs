@@ -41,6 +41,10 @@ pub mod stages;
 
 pub use stages::Stage;
 
+/// Distillation steps of the maze's compact shield in the quick and paper budgets
+/// ([`Budget::plan`]).
+const MAZE_DISTILL_STEPS: usize = 480_000;
+
 /// How much to train and evaluate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -130,10 +134,13 @@ impl Budget {
     ///   threshold safe under attack stopped the task); with 1600 its shield lets the task
     ///   through at the same threshold as the other seeds.
     /// * The compact shield distils for 160,000 steps instead of 320,000 (about 75 s on two
-    ///   cores). The maze's on 40 rollout episodes per attack and rate instead of 10: its
-    ///   sharper critic generalises from fewer poorly (AMD maze seed 123456, twin 2 x 32 heads:
-    ///   with 10 episodes and 80,000 steps 99.0% agreement with the paper-size shield on the
-    ///   training rollouts but 97.9% on held-out ones; with 40 and 160,000, 98.6% and 98.3%).
+    ///   cores), the maze's for 480,000 in both budgets, on 40 rollout episodes per attack and
+    ///   rate instead of 10: its sharper critic generalises from fewer poorly (AMD maze seed
+    ///   123456, twin 2 x 32 heads: with 10 episodes and 80,000 steps 99.0% agreement with the
+    ///   paper-size shield on the training rollouts but 97.9% on held-out ones; with 40 and
+    ///   160,000, 98.6% and 98.3%), and its single 4 x 32 head needs the longer distillation
+    ///   (AMD maze seed 123458: 98.39% held-out agreement after 160,000 steps, 99.18% after
+    ///   480,000).
     /// * Safety policies train 100 episodes on Navigation and the maze's default 600 (its
     ///   episodes are short: about a minute).
     pub fn plan(self, env: EnvKind) -> Plan {
@@ -153,7 +160,10 @@ impl Budget {
                     EnvKind::Nav1 | EnvKind::Nav2 => 100,
                 },
                 sweep_episodes: 20,
-                distill_steps: 160_000,
+                distill_steps: match env {
+                    EnvKind::Maze => MAZE_DISTILL_STEPS,
+                    EnvKind::Nav1 | EnvKind::Nav2 => 160_000,
+                },
                 export_episodes: match env {
                     EnvKind::Maze => 40,
                     EnvKind::Nav1 | EnvKind::Nav2 => 5,
@@ -179,7 +189,10 @@ impl Budget {
                 adversary_episodes: None,
                 safety_episodes: SafetyConfig::defaults(EnvKind::Nav2).episodes,
                 sweep_episodes: 50,
-                distill_steps: ExportOptions::default().distill_steps,
+                distill_steps: match env {
+                    EnvKind::Maze => MAZE_DISTILL_STEPS,
+                    EnvKind::Nav1 | EnvKind::Nav2 => ExportOptions::default().distill_steps,
+                },
                 export_episodes: ExportOptions::default().episodes,
                 eval_episodes: 100,
                 sac_overrides: &[],
