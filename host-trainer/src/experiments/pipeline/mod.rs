@@ -141,6 +141,11 @@ impl Budget {
     ///   160,000, 98.6% and 98.3%), and its single 4 x 32 head needs the longer distillation
     ///   (AMD maze seed 123458: 98.39% held-out agreement after 160,000 steps, 99.18% after
     ///   480,000).
+    /// * The threshold sweep runs 20 episodes per point, the maze's 50: its critic separates the
+    ///   task's path from an attack within a hundredth of `T`, where 20 episodes cannot resolve
+    ///   the 95% floor (AMD maze seed 123456: at `T = 0.88` 91.9% safe at AAA rate 1 over 20
+    ///   episodes, 96.8% over 50, 100% over the evaluation's 50 others; with 20 the sweep chose
+    ///   0.86, which stops the task in a third of the unperturbed episodes).
     /// * Safety policies train 100 episodes on Navigation and the maze's default 600 (its
     ///   episodes are short: about a minute).
     pub fn plan(self, env: EnvKind) -> Plan {
@@ -159,7 +164,10 @@ impl Budget {
                     EnvKind::Maze => SafetyConfig::defaults(EnvKind::Maze).episodes,
                     EnvKind::Nav1 | EnvKind::Nav2 => 100,
                 },
-                sweep_episodes: 20,
+                sweep_episodes: match env {
+                    EnvKind::Maze => 50,
+                    EnvKind::Nav1 | EnvKind::Nav2 => 20,
+                },
                 distill_steps: match env {
                     EnvKind::Maze => MAZE_DISTILL_STEPS,
                     EnvKind::Nav1 | EnvKind::Nav2 => 160_000,
