@@ -26,7 +26,7 @@ pub(crate) struct Args {
     #[arg(long)]
     compact_width: Option<usize>,
     /// Hidden layers of each compact critic head [default: 4; 2 in a Gymnasium environment]. One
-    /// head of 4 x 32 takes about 27,900 Cortex-M4 cycles per worst decision with the default
+    /// head of 4 x 32 takes about 28,000 Cortex-M4 cycles per worst decision with the default
     /// rule, of the firmware's 34,000.
     #[arg(long)]
     compact_layers: Option<usize>,
@@ -51,7 +51,7 @@ pub(crate) struct Args {
     safety_episodes: usize,
     /// Largest compact decision cost accepted, in multiply-accumulates of the worst decision
     /// (every critic evaluation of the rule and the policy) [default: 8000; 8700 in a Gymnasium
-    /// environment]. The default compact shield costs 7,616 (about 27,900 Cortex-M4 cycles of the
+    /// environment]. The default compact shield costs 7,616 (about 28,000 Cortex-M4 cycles of the
     /// firmware's 34,000). A model over it is refused before quantisation; the firmware's cost
     /// table (`PIL_MODEL=MODEL.bin cargo test -p advex-tests --test qemu firmware_runs_the_exported
     /// -- --nocapture`) is the real measure.

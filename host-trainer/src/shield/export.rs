@@ -74,11 +74,12 @@ pub struct ExportOptions {
     pub compact_layers: usize,
     /// Critic heads of the compact shield: 1 (the default) distils `min(Q1, Q2)`, the value the
     /// shield compares with `T`, into one network; 2 distils each head of the adversary's twin
-    /// critic into its own. One head of 4 x 32 takes fewer Cortex-M4 cycles per worst decision
-    /// with the default rule than twin heads of 2 x 32 (about 27,900 against 28,100 of the
-    /// firmware's 34,000: the twin pays every per-layer cost twice) and agrees better with the
-    /// paper-size float shield (AMD nav2 seed 123456: 99.62% against 99.42%; maze seeds 123456
-    /// and 123458: 99.13% and 98.39% against 98.26% and 98.14%; docs/results.md).
+    /// critic into its own. One head of 4 x 32 takes as many Cortex-M4 cycles per worst decision
+    /// with the default rule as twin heads of 2 x 32 (about 28,000 of the firmware's 34,000: the
+    /// twin pays every per-layer cost twice) and agrees better with the paper-size float shield
+    /// (AMD nav2 seed 123456: 99.62% against 99.42%; maze seeds 123456 and 123458, both
+    /// distilled for 160,000 steps: 99.13% and 98.39% against 98.26% and 98.14%;
+    /// docs/results.md).
     #[serde(default = "twin_heads")]
     pub compact_heads: usize,
     /// Hidden width of the compact safety policy (two hidden layers).
