@@ -94,21 +94,19 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         None => chosen_threshold(&safety)?,
     };
     let gym = cfg.env.gym_id().is_some();
-    let pick = |given: Option<usize>, paper: usize, in_gym: usize| given.unwrap_or(if gym { in_gym } else { paper });
-    use host_trainer::shield::export_gym::{GYM_COMPACT_HEADS, GYM_COMPACT_LAYERS, GYM_COMPACT_WIDTH, GYM_MAC_BUDGET};
-    let defaults = ExportOptions::default();
+    let defaults = if gym { host_trainer::shield::export_gym::gym_export_defaults() } else { ExportOptions::default() };
     let options = ExportOptions {
         threshold,
         rule,
         size,
-        compact_width: pick(compact_width, defaults.compact_width, GYM_COMPACT_WIDTH),
-        compact_layers: pick(compact_layers, defaults.compact_layers, GYM_COMPACT_LAYERS),
-        compact_heads: pick(compact_heads.map(usize::from), defaults.compact_heads, GYM_COMPACT_HEADS),
-        compact_policy_width: pick(compact_policy_width, defaults.compact_policy_width, GYM_COMPACT_WIDTH),
-        distill_steps: pick(distill_steps, defaults.distill_steps, 10_000),
-        episodes: pick(episodes, defaults.episodes, 2),
+        compact_width: compact_width.unwrap_or(defaults.compact_width),
+        compact_layers: compact_layers.unwrap_or(defaults.compact_layers),
+        compact_heads: compact_heads.map_or(defaults.compact_heads, usize::from),
+        compact_policy_width: compact_policy_width.unwrap_or(defaults.compact_policy_width),
+        distill_steps: distill_steps.unwrap_or(defaults.distill_steps),
+        episodes: episodes.unwrap_or(defaults.episodes),
         safety_episodes,
-        mac_budget: pick(mac_budget, defaults.mac_budget, GYM_MAC_BUDGET),
+        mac_budget: mac_budget.unwrap_or(defaults.mac_budget),
         ..defaults
     };
     if gym {

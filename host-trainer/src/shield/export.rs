@@ -10,9 +10,9 @@
 //!   default one critic head `4 -> W -> W -> W -> W -> 1` learning `min(Q1, Q2)`, policy
 //!   `2 -> W -> W -> 2`; `W = 32` gives 7,616 MACs per worst decision of the `checked` rule,
 //!   under the 8,000 budget; `compact_heads = 2` gives a student head per teacher head). The
-//!   students regress their teachers on states and actions from perturbed evaluation rollouts (AAA and random, every rate, with the
-//!   paper-size shield in the loop), the same states with random actions, and uniform points
-//!   around them. Samples whose teacher value lies near the threshold weigh more: the shield
+//!   students regress their teachers on states and actions from perturbed evaluation rollouts
+//!   (AAA and random, every rate, with the paper-size shield in the loop), the same states with
+//!   random actions, and uniform points around them. Samples whose teacher value lies near the threshold weigh more: the shield
 //!   only needs `min(Q1, Q2) >= T` right, and that is decided near `T`. The student policy
 //!   regresses the teacher's deterministic action.
 //!

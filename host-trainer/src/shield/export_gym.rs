@@ -35,22 +35,29 @@ use crate::rl::nets::SafetyPolicy;
 use crate::rl::sac::Sac;
 use crate::{Error, Result};
 
-/// The compact size in a Gymnasium environment: critic heads `obs+2 -> 16 -> 16 -> 1`, policy
-/// `obs -> 16 -> 16 -> 2`. With the checked rule its worst decision costs 7,392 MACs at
-/// CarGoal1's 72 observations (about 30,300 Cortex-M4 cycles) and 8,672 at CarButton1's 88
-/// (about 33,900 of the 34,000 budget), measured in QEMU (docs/firmware.md).
-pub const GYM_COMPACT_WIDTH: usize = 16;
-
-/// The compact critic's shape in a Gymnasium environment: twin heads of two hidden layers (at
-/// Safety Gym's observation sizes the first layer dominates the cost, and these are the shapes
-/// the firmware's cycle table measures there).
-pub const GYM_COMPACT_LAYERS: usize = 2;
-/// See [`GYM_COMPACT_LAYERS`].
-pub const GYM_COMPACT_HEADS: usize = 2;
-
-/// The largest worst-case decision cost accepted in a Gymnasium environment (CarButton1's 88
-/// observations at the compact size, within the firmware's cycle budget).
-pub const GYM_MAC_BUDGET: usize = 8_700;
+/// The export's defaults in a Gymnasium environment, which `export` and the Gymnasium pipeline
+/// share:
+/// * the compact size: twin critic heads `obs+2 -> 16 -> 16 -> 1`, policy `obs -> 16 -> 16 -> 2`
+///   (at Safety Gym's observation sizes the first layer dominates the cost, and these are the
+///   shapes the firmware's cycle table measures there). With the checked rule its worst
+///   decision costs 7,392 MACs at CarGoal1's 72 observations (about 30,300 Cortex-M4 cycles)
+///   and 8,672 at CarButton1's 88 (about 33,900 of the 34,000 budget), measured in QEMU
+///   (docs/firmware.md);
+/// * a MAC budget of 8,700 (CarButton1's 88 observations at that size);
+/// * 10,000 distillation steps on 2 rollout episodes per cell (a Safety Gym episode is 1,000
+///   steps).
+pub fn gym_export_defaults() -> ExportOptions {
+    ExportOptions {
+        compact_width: 16,
+        compact_layers: 2,
+        compact_heads: 2,
+        compact_policy_width: 16,
+        mac_budget: 8_700,
+        distill_steps: 10_000,
+        episodes: 2,
+        ..ExportOptions::default()
+    }
+}
 
 /// The export report in a Gymnasium environment.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

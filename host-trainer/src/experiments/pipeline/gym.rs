@@ -27,10 +27,7 @@ use crate::experiments::eval_gym::{GymEvalRow, run_gym_eval, write_gym_eval};
 use crate::experiments::scenario::AttackKind;
 use crate::run::dir::{latest_checkpoint, read_json};
 use crate::shield::export::{ExportOptions, Size};
-use crate::shield::export_gym::{
-    GYM_COMPACT_HEADS, GYM_COMPACT_LAYERS, GYM_COMPACT_WIDTH, GYM_MAC_BUDGET, GymFidelityReport, export_gym,
-    write_gym_export,
-};
+use crate::shield::export_gym::{GymFidelityReport, export_gym, gym_export_defaults, write_gym_export};
 use crate::shield::sensitivity_gym::{GymSweep, run_gym_sweep, write_gym_sweep};
 use crate::{Error, Result};
 
@@ -258,18 +255,14 @@ fn run_gym_seed(options: &GymPipelineOptions, seed: u64) -> Result<GymSeedOutcom
         read_json(&report_path)?
     } else {
         label("export");
+        let defaults = gym_export_defaults();
         let export_options = ExportOptions {
             threshold: sweep.chosen,
             rule: options.rule,
             size: Size::Compact,
-            compact_width: GYM_COMPACT_WIDTH,
-            compact_layers: GYM_COMPACT_LAYERS,
-            compact_heads: GYM_COMPACT_HEADS,
-            compact_policy_width: GYM_COMPACT_WIDTH,
-            mac_budget: GYM_MAC_BUDGET,
-            distill_steps: if options.budget == Budget::Smoke { 200 } else { 10_000 },
+            distill_steps: if options.budget == Budget::Smoke { 200 } else { defaults.distill_steps },
             episodes: plan.export_episodes,
-            ..ExportOptions::default()
+            ..defaults
         };
         let (bytes, report, vectors) =
             export_gym(&config, &agent, &frozen.task, &frozen.adversary, &mut env, &export_options)?;
