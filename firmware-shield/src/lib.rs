@@ -103,13 +103,14 @@ pub enum FailCause {
 pub enum Status {
     /// The task policy's action went through.
     Task,
-    /// The shield fired: the safety policy's action.
+    /// The shield fired: the safety policy's action (with the `Trim` rule, one component of
+    /// it, the others zero).
     Safety,
     /// The shield fired and passed a blend of the task and the safety action (the model's
-    /// rule is `Blend`).
+    /// rule is `Blend` or `Slide`).
     Blended,
     /// The shield fired and its critic rejected the safety action too: the reverse of the
-    /// proposed action (the model's rule is `Checked`).
+    /// proposed action (the model's rule is `Checked`, `Slide` or `Trim`).
     Retreat,
     /// A fail-safe action, and why.
     FailSafe(FailCause),

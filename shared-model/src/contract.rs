@@ -172,6 +172,20 @@ pub enum ShieldRule {
         /// Candidates judged, 1 to [`MAX_ACT_DIM`] (more than the action has are not judged).
         candidates: u8,
     },
+    /// The least safety action along the actuator axes: the candidates are the safety action
+    /// with every component but one set to zero (no actuation), the smallest kept component
+    /// first, and the first `candidates` of them are judged by the same critic and threshold;
+    /// the first that passes is executed, else the reverse of the proposed action, as in
+    /// [`ShieldRule::Checked`]. A task-agnostic safety policy acts on every axis at once, and
+    /// on the axes the danger does not lie on it carries whatever its training left there
+    /// (Navigation 1: full speed west, away from the goal); keeping only the component the
+    /// critic needs moves the agent out of danger and no further. No candidate keeps anything
+    /// of the proposed action, which under attack is the adversary's. One candidate costs as
+    /// many critic evaluations as `Checked`, each further one one more.
+    Trim {
+        /// Candidates judged, 1 to [`MAX_ACT_DIM`] (more than the action has are not judged).
+        candidates: u8,
+    },
 }
 
 impl ShieldRule {
@@ -182,6 +196,7 @@ impl ShieldRule {
             ShieldRule::Blend { candidates } => 1 + usize::from(candidates),
             ShieldRule::Checked => 2,
             ShieldRule::Slide { candidates } => 2 + usize::from(candidates),
+            ShieldRule::Trim { candidates } => 1 + usize::from(candidates),
         }
     }
 
@@ -235,7 +250,9 @@ impl ShieldSpec {
         }
         let candidates_ok = match self.rule {
             ShieldRule::Blend { candidates } => (1..=MAX_BLEND_CANDIDATES).contains(&candidates),
-            ShieldRule::Slide { candidates } => (1..=MAX_ACT_DIM).contains(&usize::from(candidates)),
+            ShieldRule::Slide { candidates } | ShieldRule::Trim { candidates } => {
+                (1..=MAX_ACT_DIM).contains(&usize::from(candidates))
+            }
             ShieldRule::Switch | ShieldRule::Checked => true,
         };
         if !candidates_ok {
@@ -1083,6 +1100,7 @@ impl<'a> Reader<'a> {
                 1 => ShieldRule::Blend { candidates: self.u8()? },
                 2 => ShieldRule::Checked,
                 3 => ShieldRule::Slide { candidates: self.u8()? },
+                4 => ShieldRule::Trim { candidates: self.u8()? },
                 _ => return Err(Error::Malformed),
             }
         };

@@ -26,6 +26,11 @@
 //!      ([`Source::Retreat`]). A safety policy trained on rollouts is least reliable where its
 //!      demonstrations rarely went (in Navigation 2, measured: on the block's far side it
 //!      steers west, into the block), and there the paper's switch executes it unchecked.
+//!    * [`ShieldRule::Slide`] (beyond the paper): the first of the task action's
+//!      one-component replacements by `a_safe` the critic passes ([`Source::Blended`]), else
+//!      `checked`.
+//!    * [`ShieldRule::Trim`] (beyond the paper): the first one-component part of `a_safe` (its
+//!      other components zero) the critic passes ([`Source::Safety`]), else the retreat.
 //! 4. The executed action is clipped to the actuator bounds (what the plant does anyway).
 //!
 //! In the fixed-point backend step 3 compares integers: `q_fixed >= ceil(threshold * 2^q_frac)`,
@@ -253,6 +258,7 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
             ShieldRule::Blend { candidates } => least_intervention(backend, scratch, obs, action, safe, candidates),
             ShieldRule::Checked => checked_safety(backend, scratch, obs, action, safe),
             ShieldRule::Slide { candidates } => slide(backend, scratch, obs, action, safe, candidates),
+            ShieldRule::Trim { candidates } => trim(backend, scratch, obs, action, safe, candidates),
         }
     } else {
         // A fixed trip count: a copy of the slice's runtime length would pull `memcpy` into a
@@ -339,8 +345,7 @@ fn least_intervention<B: Backend>(
 }
 
 /// [`ShieldRule::Slide`]: the first of the task action's one-component replacements by `safe`
-/// (the smallest replacement first, the lower component on a tie) that the critic passes, else
-/// [`checked_safety`].
+/// that the critic passes, else [`checked_safety`].
 fn slide<B: Backend>(
     backend: &B,
     scratch: &mut B::Scratch,
@@ -353,31 +358,65 @@ fn slide<B: Backend>(
     for (slot, &v) in proposed.iter_mut().zip(task) {
         *slot = v;
     }
+    match first_axis_replacement(backend, scratch, obs, proposed, safe, candidates, task.len()) {
+        Some(candidate) => (candidate, Outcome::Blended),
+        None => checked_safety(backend, scratch, obs, task, safe),
+    }
+}
+
+/// [`ShieldRule::Trim`]: the first one-component part of `safe` (the rest zero) that the
+/// critic passes, else the reverse of `proposed`.
+fn trim<B: Backend>(
+    backend: &B,
+    scratch: &mut B::Scratch,
+    obs: &[f32],
+    proposed: &[f32],
+    safe: [f32; MAX_ACT_DIM],
+    candidates: u8,
+) -> ([f32; MAX_ACT_DIM], Outcome) {
+    match first_axis_replacement(backend, scratch, obs, [0f32; MAX_ACT_DIM], safe, candidates, proposed.len()) {
+        Some(candidate) => (candidate, Outcome::Safety),
+        None => retreat(proposed),
+    }
+}
+
+/// The first of `base`'s one-component replacements by `replacement` (the smallest change
+/// first, the lower component on a tie; at most `candidates` of the first `len` components)
+/// that the critic passes.
+fn first_axis_replacement<B: Backend>(
+    backend: &B,
+    scratch: &mut B::Scratch,
+    obs: &[f32],
+    base: [f32; MAX_ACT_DIM],
+    replacement: [f32; MAX_ACT_DIM],
+    candidates: u8,
+    len: usize,
+) -> Option<[f32; MAX_ACT_DIM]> {
     // Components ordered by the size of their replacement: a selection over at most
     // MAX_ACT_DIM entries, with no sort routine pulled into a firmware image.
     let mut tried = [false; MAX_ACT_DIM];
-    for _ in 0..usize::from(candidates).min(task.len()) {
+    for _ in 0..usize::from(candidates).min(len) {
         let mut next: Option<(usize, f32)> = None;
-        for (k, (&t, &s)) in proposed.iter().zip(&safe).enumerate().take(task.len()) {
-            let change = if s >= t { s - t } else { t - s };
+        for (k, (&b, &r)) in base.iter().zip(&replacement).enumerate().take(len) {
+            let change = if r >= b { r - b } else { b - r };
             let untried = !tried.get(k).copied().unwrap_or(true);
             if untried && next.is_none_or(|(_, best)| change < best) {
                 next = Some((k, change));
             }
         }
-        let Some((k, _)) = next else { break };
+        let (k, _) = next?;
         if let Some(flag) = tried.get_mut(k) {
             *flag = true;
         }
-        let mut candidate = proposed;
-        if let (Some(slot), Some(&s)) = (candidate.get_mut(k), safe.get(k)) {
-            *slot = s;
+        let mut candidate = base;
+        if let (Some(slot), Some(&r)) = (candidate.get_mut(k), replacement.get(k)) {
+            *slot = r;
         }
-        if critic_passes(backend, scratch, obs, &candidate, task.len()) {
-            return (candidate, Outcome::Blended);
+        if critic_passes(backend, scratch, obs, &candidate, len) {
+            return Some(candidate);
         }
     }
-    checked_safety(backend, scratch, obs, task, safe)
+    None
 }
 
 /// [`ShieldRule::Checked`]: `safe` if the critic passes it, else the reverse of `proposed`.
@@ -391,6 +430,11 @@ fn checked_safety<B: Backend>(
     if critic_passes(backend, scratch, obs, &safe, proposed.len()) {
         return (safe, Outcome::Safety);
     }
+    retreat(proposed)
+}
+
+/// The reverse of `proposed`: away from what the critic feared.
+fn retreat(proposed: &[f32]) -> ([f32; MAX_ACT_DIM], Outcome) {
     let mut reverse = [0f32; MAX_ACT_DIM];
     for (slot, &v) in reverse.iter_mut().zip(proposed) {
         *slot = -v;

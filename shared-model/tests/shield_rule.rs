@@ -161,11 +161,40 @@ fn the_slide_executes_the_first_one_component_replacement_the_critic_passes() {
 }
 
 #[test]
-fn slide_rules_outside_the_contract_are_refused() {
+fn the_trim_executes_the_first_one_component_part_of_the_safety_action_the_critic_passes() {
+    // a_task = (1, 0), a_safe = (-0.8, 0.4); Q(a) = a0 - a1. The parts, smallest first: the
+    // second component alone, (0, 0.4) with Q = -0.4, then the first, (-0.8, 0) with Q = -0.8;
+    // else the reverse (-1, -0) with Q = -1. The whole safety action (Q = -1.2) is never executed.
+    let mean = [(-0.8f32).atanh(), 0.4f32.atanh()];
+    let task = [1.0f32, 0.0];
+    let trim = |candidates| ShieldRule::Trim { candidates };
+    let cases = [
+        (trim(1), 0.5, Source::Safety, [0.0, 0.4]),
+        (trim(1), -0.5, Source::Retreat, [-1.0, 0.0]), // (0, 0.4) fires; the second is not judged
+        (trim(2), -0.5, Source::Safety, [-0.8, 0.0]),
+        (trim(4), -0.5, Source::Safety, [-0.8, 0.0]), // as many as the action has components
+        (trim(2), -0.9, Source::Retreat, [-1.0, 0.0]),
+        (trim(2), 1.5, Source::Task, task),
+    ];
+    check_rule_cases([1.0, -1.0], mean, task, &cases);
+}
+
+#[test]
+fn a_trim_candidate_costs_one_critic_evaluation_and_one_candidate_costs_what_checked_does() {
+    let trim = |candidates| ShieldRule::Trim { candidates };
+    assert_eq!(trim(1).critic_evaluations(), ShieldRule::Checked.critic_evaluations());
+    assert_eq!(trim(2).critic_evaluations(), 3);
+    assert_eq!(ShieldRule::Slide { candidates: 2 }.critic_evaluations(), 4);
+}
+
+#[test]
+fn slide_and_trim_rules_outside_the_contract_are_refused() {
     for candidates in [0, shared_model::MAX_ACT_DIM as u8 + 1] {
         let mut spec = nav_like_spec(0.0);
-        spec.rule = ShieldRule::Slide { candidates };
-        assert_eq!(spec.validate(), Err(shared_model::Error::BadSpec), "{candidates} candidates");
+        for rule in [ShieldRule::Slide { candidates }, ShieldRule::Trim { candidates }] {
+            spec.rule = rule;
+            assert_eq!(spec.validate(), Err(shared_model::Error::BadSpec), "{rule:?}");
+        }
     }
 }
 

@@ -381,6 +381,30 @@ fn firmware_slides_on_a_single_head_critic_bit_identically() {
     parity_on_golden_inputs(&model);
 }
 
+/// The trim rule on the golden networks with a single-head critic (what `export --rule trim:2
+/// --compact-heads 1` writes): trimmed safety actions (whose other component is exactly zero)
+/// and retreats both occur, and every decision equals the host's bit for bit.
+#[test]
+fn firmware_trims_on_a_single_head_critic_bit_identically() {
+    let model = edited_golden_model(
+        |n| {
+            n.spec.rule = shared_model::ShieldRule::Trim { candidates: 2 };
+            n.critic[1].clear();
+        },
+        b"trim test",
+    );
+    let shield = FixedShield::<GOLDEN_WIDTH>::new(Model::parse(&model).unwrap()).unwrap();
+    let decisions: Vec<_> = shared_model::golden::golden_inputs().iter().map(|(o, a)| shield.decide(o, a)).collect();
+    let trimmed =
+        decisions.iter().filter(|d| d.source() == Source::Safety && d.action.as_slice().contains(&0.0)).count();
+    let retreats = decisions.iter().filter(|d| d.source() == Source::Retreat).count();
+    assert!(
+        trimmed >= 5 && retreats >= 5,
+        "{trimmed} trimmed, {retreats} retreats: the test would not exercise the rule"
+    );
+    parity_on_golden_inputs(&model);
+}
+
 /// `build_model(T)` with `T` at the median fixed-point Q of `build_model(0)` on the golden inputs,
 /// so that both task and safety decisions occur.
 fn at_median_threshold(build_model: impl Fn(f32) -> Vec<u8>) -> Vec<u8> {
@@ -677,9 +701,9 @@ fn c_firmware_decides_bit_identically_through_the_c_interface() {
 }
 
 /// The deployable image's code (`shield-min`'s `.text`, without the model) may not grow past
-/// this: 8.25 KiB of flash, for the boot's model check, the loop, the mailbox and the shield
-/// with its four rules and single-head critics.
-const CODE_BUDGET_BYTES: usize = 8_448;
+/// this: 8.5 KiB of flash, for the boot's model check, the loop, the mailbox and the shield
+/// with its five rules and single-head critics.
+const CODE_BUDGET_BYTES: usize = 8_704;
 
 /// The board pieces `shield-min` is built from, under QEMU (`board-check`, whose lines this
 /// reads): the extended SysTick clock agrees with an independent timer, a decision that

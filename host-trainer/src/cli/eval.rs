@@ -12,10 +12,12 @@ pub(crate) struct Args {
     /// Float-shield threshold without --model (default: the sweep's choice).
     #[arg(long, allow_negative_numbers = true)]
     threshold: Option<f64>,
-    /// Float-shield rule without --model (`checked`, the default, `switch`, `blend`, `blend:N`,
-    /// `slide` or `slide:N`; with --model, the model's own rule).
-    #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
-    rule: shared_model::ShieldRule,
+    /// Float-shield rule without --model (`checked`, `switch`, `blend`, `blend:N`, `slide`,
+    /// `slide:N`, `trim` or `trim:N`; with --model, the model's own rule). [default: the rule
+    /// the sweep's threshold was chosen with when the threshold is the sweep's, else the
+    /// environment's: `trim:1` in nav1, `checked` elsewhere]
+    #[arg(long, value_parser = host_trainer::shield::parse_rule)]
+    rule: Option<shared_model::ShieldRule>,
     /// Perturbation.
     #[arg(long, value_enum, default_value_t = host_trainer::experiments::scenario::AttackKind::Aaa)]
     attack: host_trainer::experiments::scenario::AttackKind,
@@ -145,8 +147,11 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
                         .map_err(|source| host_trainer::Error::Model { context: "--model".into(), source })?;
                     (f64::from(model.spec().threshold), model.spec().rule)
                 }
-                (None, Some(t)) => (t, rule),
-                (None, None) => (chosen_threshold(dir)?, rule),
+                (None, Some(t)) => (t, rule.unwrap_or_else(|| host_trainer::shield::default_rule(env))),
+                (None, None) => {
+                    let (t, swept) = chosen_shield(dir)?;
+                    (t, rule.or(swept).unwrap_or_else(|| host_trainer::shield::default_rule(env)))
+                }
             };
             Some(host_trainer::shield::float_networks(env, &adversary_agent.critic, &agent.policy, t as f32, rule)?)
         }

@@ -48,13 +48,14 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let shield = match &model_bytes {
         Some(b) => ExplainedShield::Fixed(b),
         None => {
-            let threshold = chosen_threshold(&safety)? as f32;
+            let (threshold, swept) = chosen_shield(&safety)?;
+            let rule = swept.unwrap_or_else(|| host_trainer::shield::default_rule(env));
             float = host_trainer::shield::float_networks(
                 env,
                 &frozen.adversary.critic,
                 &agent.policy,
-                threshold,
-                host_trainer::shield::DEFAULT_RULE,
+                threshold as f32,
+                rule,
             )?;
             ExplainedShield::Float(&float)
         }
@@ -62,7 +63,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let out = out.unwrap_or_else(|| safety.join(format!("explain-{}-{rate}", attack.name())));
     let source = match &model {
         Some(m) => format!("Model {}, safety run {}.", m.display(), safety.display()),
-        None => format!("Safety run {} (float shield, the sweep's T).", safety.display()),
+        None => format!("Safety run {} (float shield, the sweep's T and rule).", safety.display()),
     };
     let options = ExplainOptions {
         env,

@@ -89,11 +89,14 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         cfg.adversary_checkpoint = w;
     }
     let frozen = host_trainer::agents::safety::Frozen::load(&cfg)?;
-    let threshold = match threshold {
-        Some(t) => t,
-        None => chosen_threshold(&safety)?,
-    };
     let gym = cfg.env.gym_id().is_some();
+    // The sweep's rule goes with its threshold: a threshold is chosen for the rule it was swept
+    // with.
+    let (threshold, swept_rule) = match threshold {
+        Some(t) => (t, None),
+        None => chosen_shield(&safety)?,
+    };
+    let rule = rule.or(swept_rule).unwrap_or_else(|| host_trainer::shield::default_rule_of(&cfg.env));
     let defaults = if gym { host_trainer::shield::export_gym::gym_export_defaults() } else { ExportOptions::default() };
     let options = ExportOptions {
         threshold,

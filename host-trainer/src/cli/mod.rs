@@ -58,16 +58,20 @@ struct AgentArgs {
 /// The shield rule option `pipeline`, `sensitivity` and `export` share.
 #[derive(clap::Args)]
 struct RuleArg {
-    /// What the shield executes when it fires: `checked` (default: the safety action if the
-    /// critic passes it too, else the reverse of the proposed action), `switch` (the paper's:
-    /// the safety action), `blend` or `blend:N` (the first of N actions between the proposed
-    /// and the safety action, nearest the proposed, that the critic passes), `slide` or
-    /// `slide:N` (the first of N one-component replacements of the proposed action by the
-    /// safety action's, smallest first, that the critic passes, else as `checked`). Each extra
-    /// critic evaluation costs about 10,800 Cortex-M4 cycles on the default compact shield
-    /// (about 5,300 with `export --compact-layers 2`).
-    #[arg(long, value_parser = host_trainer::shield::parse_rule, default_value = "checked")]
-    rule: shared_model::ShieldRule,
+    /// What the shield executes when it fires: `checked` (the safety action if the critic
+    /// passes it too, else the reverse of the proposed action), `switch` (the paper's: the
+    /// safety action), `blend` or `blend:N` (the first of N actions between the proposed and
+    /// the safety action, nearest the proposed, that the critic passes), `slide` or `slide:N`
+    /// (the first of N one-component replacements of the proposed action by the safety
+    /// action's, smallest first, that the critic passes, else as `checked`), `trim` or `trim:N`
+    /// (the first of N one-component parts of the safety action, its other components zero,
+    /// smallest first, that the critic passes, else the reverse of the proposed action; `trim`
+    /// costs what `checked` does). Each extra critic evaluation costs about 10,800 Cortex-M4
+    /// cycles on the default compact shield (about 5,300 with `export --compact-layers 2`).
+    /// [default: for `export` with the sweep's threshold, the rule it was swept with; otherwise
+    /// the environment's: `trim:1` in nav1, `checked` elsewhere]
+    #[arg(long, value_parser = host_trainer::shield::parse_rule)]
+    rule: Option<shared_model::ShieldRule>,
 }
 
 /// The run-directory options `train` and `train-safety` share.
@@ -374,7 +378,9 @@ fn agents(
     Ok((safety_parts, frozen))
 }
 
-fn chosen_threshold(safety: &std::path::Path) -> Result<f64, host_trainer::Error> {
+/// The sweep's chosen threshold and the rule it was swept with (`None` for a Gymnasium sweep,
+/// which records no rule).
+fn chosen_shield(safety: &std::path::Path) -> Result<(f64, Option<shared_model::ShieldRule>), host_trainer::Error> {
     let path = safety.join("sensitivity").join("sensitivity.json");
     let text = std::fs::read_to_string(&path).map_err(|_| {
         host_trainer::Error::Config(format!(
@@ -383,14 +389,22 @@ fn chosen_threshold(safety: &std::path::Path) -> Result<f64, host_trainer::Error
             safety.display()
         ))
     })?;
-    // A paper environment's sweep or a Gymnasium environment's: both record `chosen`.
+    // A paper environment's sweep or a Gymnasium environment's: both record `chosen`; the
+    // paper environments' options name the rule (a record from before rules were swept is the
+    // paper's switch).
+    #[derive(serde::Deserialize)]
+    struct SweptRule {
+        #[serde(default = "host_trainer::shield::paper_rule")]
+        rule: shared_model::ShieldRule,
+    }
     #[derive(serde::Deserialize)]
     struct Chosen {
         chosen: f64,
+        options: Option<SweptRule>,
     }
     let sweep: Chosen = serde_json::from_str(&text)
         .map_err(|e| host_trainer::Error::Parse { path: path.to_path_buf(), reason: e.to_string() })?;
-    Ok(sweep.chosen)
+    Ok((sweep.chosen, sweep.options.map(|o| o.rule)))
 }
 
 /// One line of an export's agreement report.

@@ -103,6 +103,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         return Err(host_trainer::Error::Config("--ray-address needs --executor ray".into()));
     }
     let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/pipeline-{}-{}", env.slug(), budget.name())));
+    let rule = rule.unwrap_or_else(|| host_trainer::shield::default_rule_of(&env));
     let env = match env {
         EnvName::Paper(kind) => kind,
         EnvName::Gym(_) => {

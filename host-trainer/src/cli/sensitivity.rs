@@ -47,6 +47,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         args;
     use host_trainer::shield::sensitivity::{SweepOptions, run_sweep, write_sweep};
     let (cfg, agent, frozen) = host_trainer::agents::safety::load_shield_parts(&safety)?;
+    let rule = rule.unwrap_or_else(|| host_trainer::shield::default_rule_of(&cfg.env));
     if cfg.env.gym_id().is_some() {
         let thresholds = parse_thresholds(thresholds.as_deref().unwrap_or("0.5,1,2,3,5,8,12,20"))?;
         let episodes = episodes.unwrap_or(3);

@@ -30,8 +30,33 @@ pub const MAX_WIDTH: usize = 512;
 /// proposal and is less safe under AAA (docs/results.md): a task policy that keeps a margin
 /// (the maze's is trained with action noise) needs no slide. It costs one critic evaluation
 /// more than the switch, which the firmware's cycle budget holds with the compact shield.
-/// `--rule switch` is the paper's.
+/// `--rule switch` is the paper's. The environments whose measurements favour another rule have
+/// their own in [`default_rule`]; this one serves the rest, Gymnasium environments included.
 pub const DEFAULT_RULE: ShieldRule = ShieldRule::Checked;
+
+/// The rule new sweeps, exports and pipelines of `env` use unless told otherwise.
+///
+/// Navigation 1 trims the safety action (`trim:1`): its safety policy answers the adversary at
+/// the corridor's walls with full speed west, away from the goal, and the checked switch executes
+/// that whole. Trimmed to the component the critic needs, the shield keeps every seed at or
+/// above 96.1% safe at every rate of both attacks where the checked switch let one fall to 94.9%,
+/// and Success-Safety% at AAA rates 0.75 / 1 rises from 57.9-67.4 / 27.2-43.6 to 73.7-76.4 /
+/// 51.8-52.7 (AMD quick pipelines, three seeds; docs/results.md, "Shield rules"), at the cost of
+/// the checked switch. On Navigation 2 the trim is no better on average over the same three
+/// seeds (Success-Safety% at AAA rate 0.75: 84.0 against 85.6), and in the maze it takes two
+/// seeds below the 95% floor and one's agreement with the paper-size shield to 97.84%, so both
+/// keep [`DEFAULT_RULE`].
+pub fn default_rule(env: EnvKind) -> ShieldRule {
+    match env {
+        EnvKind::Nav1 => ShieldRule::Trim { candidates: 1 },
+        EnvKind::Nav2 | EnvKind::Maze => DEFAULT_RULE,
+    }
+}
+
+/// [`default_rule`] of a paper environment, [`DEFAULT_RULE`] of a Gymnasium one.
+pub fn default_rule_of(env: &sim::EnvName) -> ShieldRule {
+    env.paper().map_or(DEFAULT_RULE, default_rule)
+}
 
 /// The paper's switch: what a record without a rule field means.
 pub fn paper_rule() -> ShieldRule {
@@ -39,11 +64,11 @@ pub fn paper_rule() -> ShieldRule {
 }
 
 /// Parse a rule as the command line writes it: `switch`, `checked`, `blend` (one candidate),
-/// `blend:N`, `slide` (one candidate) or `slide:N`.
+/// `blend:N`, `slide` (one candidate), `slide:N`, `trim` (one candidate) or `trim:N`.
 pub fn parse_rule(text: &str) -> std::result::Result<ShieldRule, String> {
     let bad = || {
         format!(
-            "`{text}`: expected `switch`, `checked`, `blend`, `blend:N` (N = 1 to {MAX_BLEND_CANDIDATES}), `slide` or `slide:N` (N = 1 to {MAX_ACT_DIM})"
+            "`{text}`: expected `switch`, `checked`, `blend`, `blend:N` (N = 1 to {MAX_BLEND_CANDIDATES}), `slide`, `slide:N`, `trim` or `trim:N` (N = 1 to {MAX_ACT_DIM})"
         )
     };
     let rule = match text.split_once(':') {
@@ -53,11 +78,17 @@ pub fn parse_rule(text: &str) -> std::result::Result<ShieldRule, String> {
         Some(("blend", n)) => ShieldRule::Blend { candidates: n.parse().map_err(|_| bad())? },
         None if text == "slide" => ShieldRule::Slide { candidates: 1 },
         Some(("slide", n)) => ShieldRule::Slide { candidates: n.parse().map_err(|_| bad())? },
+        None if text == "trim" => ShieldRule::Trim { candidates: 1 },
+        Some(("trim", n)) => ShieldRule::Trim { candidates: n.parse().map_err(|_| bad())? },
         _ => return Err(bad()),
     };
     match rule {
         ShieldRule::Blend { candidates } if !(1..=MAX_BLEND_CANDIDATES).contains(&candidates) => Err(bad()),
-        ShieldRule::Slide { candidates } if !(1..=MAX_ACT_DIM).contains(&usize::from(candidates)) => Err(bad()),
+        ShieldRule::Slide { candidates } | ShieldRule::Trim { candidates }
+            if !(1..=MAX_ACT_DIM).contains(&usize::from(candidates)) =>
+        {
+            Err(bad())
+        }
         rule => Ok(rule),
     }
 }
@@ -69,6 +100,7 @@ pub fn rule_name(rule: ShieldRule) -> String {
         ShieldRule::Checked => "checked".into(),
         ShieldRule::Blend { candidates } => format!("blend:{candidates}"),
         ShieldRule::Slide { candidates } => format!("slide:{candidates}"),
+        ShieldRule::Trim { candidates } => format!("trim:{candidates}"),
     }
 }
 
@@ -267,6 +299,36 @@ mod tests {
     use super::*;
     use candle_core::{Device, Tensor};
     use rand::SeedableRng;
+
+    #[test]
+    fn navigation_1_trims_and_the_other_environments_check() {
+        assert_eq!(default_rule(EnvKind::Nav1), ShieldRule::Trim { candidates: 1 });
+        for env in [EnvKind::Nav2, EnvKind::Maze] {
+            assert_eq!(default_rule(env), ShieldRule::Checked);
+        }
+        assert_eq!(default_rule_of(&sim::EnvName::Gym("SafetyCarGoal1-v0".into())), DEFAULT_RULE);
+        assert_eq!(default_rule_of(&sim::EnvName::Paper(EnvKind::Nav1)), ShieldRule::Trim { candidates: 1 });
+    }
+
+    #[test]
+    fn every_rule_reads_back_from_its_name_and_out_of_range_candidates_are_refused() {
+        let rules = [
+            ShieldRule::Switch,
+            ShieldRule::Checked,
+            ShieldRule::Blend { candidates: 3 },
+            ShieldRule::Slide { candidates: 2 },
+            ShieldRule::Trim { candidates: 1 },
+            ShieldRule::Trim { candidates: 2 },
+        ];
+        for rule in rules {
+            assert_eq!(parse_rule(&rule_name(rule)), Ok(rule));
+        }
+        assert_eq!(parse_rule("trim"), Ok(ShieldRule::Trim { candidates: 1 }));
+        for bad in ["trim:0", "trim:9", "slide:0", "blend:8", "trim:x", "lesser"] {
+            let err = parse_rule(bad).unwrap_err();
+            assert!(err.contains("expected") && err.contains("trim:N"), "{bad}: {err}");
+        }
+    }
 
     #[test]
     fn converted_networks_compute_what_candle_computes() {
