@@ -23,8 +23,9 @@
 //!   safety action, that the critic passes; the slide rule the first of the task action's
 //!   one-component replacements by the safety action's that the critic passes, else the checked
 //!   rule's; the trim rule the first one-component part of the safety action (the others zero)
-//!   that the critic passes, else the reverse of the proposed action. A critic with an empty second head is a single head (`Q` = the first). Invalid
-//!   inputs produce the model's fail-safe action.
+//!   that the critic passes, else the reverse of the proposed action. A critic with an empty
+//!   second head is a single head (`Q` = the first). Invalid inputs produce the model's
+//!   fail-safe action.
 //! * **The deadlock window** ([`deadlock`]), a fixed-capacity detector usable on the firmware.
 //! * With the `std` feature only: the quantiser ([`quantize`]) that turns float networks into a
 //!   model file, and the golden-vector generator ([`golden`]).

@@ -261,17 +261,22 @@ fn decide_with<B: Backend>(backend: &B, scratch: &mut B::Scratch, obs: &[f32], a
             ShieldRule::Trim { candidates } => trim(backend, scratch, obs, action, safe, candidates),
         }
     } else {
-        // A fixed trip count: a copy of the slice's runtime length would pull `memcpy` into a
-        // firmware image.
-        let mut task = [0f32; MAX_ACT_DIM];
-        for (k, slot) in task.iter_mut().enumerate() {
-            if let Some(&v) = action.get(k) {
-                *slot = v;
-            }
-        }
-        (task, Outcome::Task)
+        (padded(action), Outcome::Task)
     };
     Decision { action: clipped(spec, values), outcome: source, q_value: Some(q.real), q_fixed: q.fixed }
+}
+
+/// `action` in a full-capacity array, zero beyond its length.
+fn padded(action: &[f32]) -> [f32; MAX_ACT_DIM] {
+    // A fixed trip count: a copy of the slice's runtime length would pull `memcpy` into a
+    // firmware image.
+    let mut out = [0f32; MAX_ACT_DIM];
+    for (k, slot) in out.iter_mut().enumerate() {
+        if let Some(&v) = action.get(k) {
+            *slot = v;
+        }
+    }
+    out
 }
 
 /// Whether the critic passes the first `len` components of `action` (a shape mismatch, which
@@ -354,11 +359,7 @@ fn slide<B: Backend>(
     safe: [f32; MAX_ACT_DIM],
     candidates: u8,
 ) -> ([f32; MAX_ACT_DIM], Outcome) {
-    let mut proposed = [0f32; MAX_ACT_DIM];
-    for (slot, &v) in proposed.iter_mut().zip(task) {
-        *slot = v;
-    }
-    match first_axis_replacement(backend, scratch, obs, proposed, safe, candidates, task.len()) {
+    match first_axis_replacement(backend, scratch, obs, padded(task), safe, candidates, task.len()) {
         Some(candidate) => (candidate, Outcome::Blended),
         None => checked_safety(backend, scratch, obs, task, safe),
     }

@@ -12,9 +12,9 @@
 //!   under the 8,000 budget; `compact_heads = 2` gives a student head per teacher head). The
 //!   students regress their teachers on states and actions from perturbed evaluation rollouts
 //!   (AAA and random, every rate, with the paper-size shield in the loop), the same states with
-//!   random actions, and uniform points around them. Samples whose teacher value lies near the threshold weigh more: the shield
-//!   only needs `min(Q1, Q2) >= T` right, and that is decided near `T`. The student policy
-//!   regresses the teacher's deterministic action.
+//!   random actions, and uniform points around them. Samples whose teacher value lies near the
+//!   threshold weigh more: the shield only needs `min(Q1, Q2) >= T` right, and that is decided
+//!   near `T`. The student policy regresses the teacher's deterministic action.
 //!
 //! ## The report (`MODEL.fidelity.json` beside the model)
 //!
