@@ -104,17 +104,20 @@ fn safety_training_is_deterministic_resumable_and_exports_a_loadable_shield() {
     assert!(sweep_opts.thresholds.contains(&sweep.chosen));
     // A threshold above every value never fires: the shielded runs are the task policy's.
     let never = sweep.rows.iter().find(|r| r.threshold == 5.0).unwrap();
-    for (shielded, alone) in never.shielded.iter().zip(&sweep.task_only) {
+    // Under both attacks: the random attack at every attacked rate, on the same episodes.
+    let attacked = sweep_opts.rates.iter().filter(|&&r| r > 0.0).count();
+    assert_eq!((never.random.len(), sweep.task_only_random.len()), (attacked, attacked));
+    let all = never.shielded.iter().chain(&never.random).zip(sweep.task_only.iter().chain(&sweep.task_only_random));
+    for (shielded, alone) in all {
         assert_eq!(shielded.safety_share_pct.mean, 0.0);
         assert_eq!(shielded.safety_pct.mean, alone.safety_pct.mean);
     }
     let out = tmp.path().join("sweep");
     write_sweep(&sweep, &out).unwrap();
-    // A header and one line per (threshold, rate).
-    assert_eq!(
-        fs::read_to_string(out.join("sensitivity.csv")).unwrap().lines().count(),
-        1 + 3 * sweep_opts.rates.len()
-    );
+    // A header and one line per (threshold, attack, rate).
+    let csv = fs::read_to_string(out.join("sensitivity.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 3 * (sweep_opts.rates.len() + attacked));
+    assert_eq!(csv.lines().filter(|l| l.split(',').nth(1) == Some("random")).count(), 3 * attacked);
     assert!(fs::read_to_string(out.join("sensitivity.svg")).unwrap().contains("chosen T"));
 
     // Export: a compact model within budget that shared-model loads, and its report.

@@ -191,14 +191,16 @@ enum Command {
         after_long_help = "Example:\n  host-trainer train-safety --task runs/nav2-task-seed123456 \\\n      --adversary runs/nav2-adversary-seed123456 --out runs/nav2-safety"
     )]
     TrainSafety(train_safety::Args),
-    /// Sweep the shield threshold T under an AAA attack and choose T (spec section 5).
+    /// Sweep the shield threshold T under the AAA and the random attack and choose T (spec
+    /// section 5).
     ///
     /// Runs the task policy behind the float shield (the adversary critic and safety policy of
     /// a train-safety run) for every T, beside the unshielded task policy on the same seeded
     /// episodes. Writes sensitivity.csv, sensitivity.json and sensitivity.svg into --out and
-    /// prints the table. The chosen T keeps --min-safety Safety% at every attacked rate and,
-    /// among those, lets the unperturbed agent reach the goal most often; then the larger
-    /// safety margin (up to 99%), the larger Success-Safety% under attack, the larger T.
+    /// prints the table. The chosen T keeps --min-safety Safety% at every attacked rate of both
+    /// attacks (of AAA where no T keeps it under both) and, among those, lets the unperturbed
+    /// agent reach the goal most often; then the larger safety margin (up to 99%), the larger
+    /// Success-Safety% under attack, the larger T.
     #[command(
         after_long_help = "Example:\n  host-trainer sensitivity --safety runs/nav2-safety --thresholds=-1:1.9:0.1 --episodes 20"
     )]

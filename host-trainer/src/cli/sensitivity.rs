@@ -1,4 +1,5 @@
-//! `host-trainer sensitivity`: Sweep the shield threshold T under an AAA attack and choose T (spec section 5).
+//! `host-trainer sensitivity`: Sweep the shield threshold T under the AAA and the random attack and
+//! choose T (spec section 5).
 
 use super::*;
 
@@ -12,9 +13,15 @@ pub(crate) struct Args {
     /// 0.5,1,2,3,5,8,12,20; negative values as they are, e.g. `--thresholds -1:1.9:0.1`).
     #[arg(long, allow_hyphen_values = true)]
     thresholds: Option<String>,
-    /// AAA attack rates (the reference sweeps at 0.5 only; rate 0 measures the task).
+    /// Attack rates (the reference sweeps AAA at 0.5 only; rate 0 measures the task; the
+    /// random attack runs at those above 0).
     #[arg(long, value_delimiter = ',', default_value = "0,0.25,0.5,0.75,1")]
     rates: Vec<f64>,
+    /// Sweep under AAA only, as the reference does (by default the random attack is swept too
+    /// and its Safety% counts in the choice; not in a Gymnasium environment, whose sweep is
+    /// AAA only).
+    #[arg(long)]
+    aaa_only: bool,
     /// Episodes per threshold (default 50; 3 in a Gymnasium environment).
     #[arg(long)]
     episodes: Option<usize>,
@@ -43,8 +50,19 @@ pub(crate) struct Args {
 }
 
 pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
-    let Args { safety, thresholds, rates, episodes, min_safety, tolerance, refine, seed, out, rule: RuleArg { rule } } =
-        args;
+    let Args {
+        safety,
+        thresholds,
+        rates,
+        aaa_only,
+        episodes,
+        min_safety,
+        tolerance,
+        refine,
+        seed,
+        out,
+        rule: RuleArg { rule },
+    } = args;
     use host_trainer::shield::sensitivity::{SweepOptions, run_sweep, write_sweep};
     let (cfg, agent, frozen) = host_trainer::agents::safety::load_shield_parts(&safety)?;
     let rule = rule.unwrap_or_else(|| host_trainer::shield::default_rule_of(&cfg.env));
@@ -91,18 +109,41 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let episodes = episodes.unwrap_or(50);
     let env = cfg.paper_env("sensitivity")?;
     let nets = host_trainer::shield::float_networks(env, &frozen.adversary.critic, &agent.policy, 0.0, rule)?;
-    let options =
-        SweepOptions { thresholds, rates: rates.clone(), episodes, seed, min_safety, tolerance, rule, refine };
+    let options = SweepOptions {
+        thresholds,
+        rates: rates.clone(),
+        episodes,
+        seed,
+        min_safety,
+        tolerance,
+        rule,
+        refine,
+        random_attack: !aaa_only,
+    };
     let started = std::time::Instant::now();
     let sweep = run_sweep(env, &nets, &frozen.task, &frozen.adversary, &options)?;
     let out = out.unwrap_or_else(|| safety.join("sensitivity"));
     write_sweep(&sweep, &out)?;
-    println!("{} threshold sweep under AAA, {episodes} episodes per T and rate (seeds {seed}+k)", cfg.env);
+    let random_rates = host_trainer::shield::sensitivity::random_rates(&options);
+    let under = if random_rates.is_empty() { "AAA" } else { "AAA (and the random attack's worst rate)" };
+    println!("{} threshold sweep under {under}, {episodes} episodes per T and rate (seeds {seed}+k)", cfg.env);
     let mut header = format!("{:>6}", "T");
     for r in &rates {
         header.push_str(&format!(" | rate {r:<4} Safety%  s.e.    SS% shield%  goal%"));
     }
+    if !random_rates.is_empty() {
+        header.push_str(" | random: worst Safety% (rate)");
+    }
     println!("{header}");
+    // The random attack's worst rate: its Safety% and the rate, for the table's last column.
+    let worst = |summaries: &[sim::Summary]| {
+        summaries
+            .iter()
+            .zip(&random_rates)
+            .min_by(|a, b| a.0.safety_pct.mean.total_cmp(&b.0.safety_pct.mean))
+            .map(|(s, r)| format!(" | {:>21.2} ({r})", s.safety_pct.mean))
+            .unwrap_or_default()
+    };
     for row in &sweep.rows {
         let mut line = format!("{:>6.2}", row.threshold);
         for s in &row.shielded {
@@ -115,6 +156,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
                 s.success_pct.mean
             ));
         }
+        line.push_str(&worst(&row.random));
         if row.threshold == sweep.chosen {
             line.push_str("  <- chosen");
         }
@@ -127,6 +169,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
             s.safety_pct.mean, s.safety_pct.std_err, s.success_safety_pct.mean, "-", s.success_pct.mean
         ));
     }
+    line.push_str(&worst(&sweep.task_only_random));
     println!("{line}");
     println!(
         "chosen T = {:.2}; wrote {} ({:.1} s)",

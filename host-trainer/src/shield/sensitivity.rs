@@ -1,8 +1,9 @@
 //! `host-trainer sensitivity`: the shield-threshold sweep (spec §5). For each threshold `T` and
 //! each AAA attack rate the shielded task policy runs on the same seeded episodes (50 per `T`
-//! in the reference), beside the unshielded task policy on those episodes. Output:
-//! `sensitivity.csv`, `sensitivity.json` and `sensitivity.svg` (Safety% and Success-Safety%
-//! against `T`, one line per rate, the chosen `T` marked).
+//! in the reference), beside the unshielded task policy on those episodes; by default the
+//! random attack's rates are swept too. Output: `sensitivity.csv`, `sensitivity.json` and
+//! `sensitivity.svg` (Safety% and Success-Safety% against `T`, one line per rate, the chosen `T`
+//! marked).
 //!
 //! **Rates.** The reference sweeps at rate 0.5 only; the default here sweeps every rate the
 //! evaluation reports (0.25, 0.5, 0.75, 1.0). At 0.5 the Navigation 1 shield is 100% safe for
@@ -13,11 +14,24 @@
 //! **Rate 0.** The default also runs every `T` unperturbed, where the shield's only effect is on
 //! the task: how often the shielded agent still reaches the goal.
 //!
+//! **The random attack** (beyond the reference, which sweeps under AAA only). The paper's
+//! headline is Safety% under both attacks, and a threshold safe against the adversary need not
+//! be safe against random pushes: the adversary's pushes are the ones its critic knows best,
+//! while a random push can take the agent where neither the adversary nor its critic went (AMD
+//! maze seed 123456's float shield: `T = 0.90`, the AAA sweep's choice, is at least 99.2% safe at
+//! every AAA rate and 90.6% under the random attack at rate 0.75; `T = 0.86` 100% and 96.5%). So by default every attacked
+//! rate is also swept under the random attack, on the same episode seeds, and "under attack"
+//! below means at every attacked rate of both attacks. `random_attack = false` sweeps under AAA
+//! only, as the reference does (and as a sweep file without the key did).
+//!
 //! **Choice of T** (the reference only plots), safety first, then the task:
 //!
 //! 1. The eligible thresholds are those whose shielded Safety% under attack (every rate
-//!    `> 0`, the worst of them) is at least `min_safety`; if none is, those within `tolerance`
-//!    points of the best Safety% averaged over the attacked rates.
+//!    `> 0` of every swept attack, the worst of them) is at least `min_safety`; if none is,
+//!    those that keep it under AAA (the attack the shield is built against: where no
+//!    threshold keeps the floor against random pushes, the adversary's floor still holds);
+//!    if none does, those within `tolerance` points of the best Safety% averaged over the
+//!    attacked rates of both attacks.
 //! 2. Among them, the one whose unperturbed agent (rate 0) reaches the goal most often;
 //! 3. then the one with the larger worst-rate Safety%, counted up to [`SAFETY_MARGIN_CAP`]
 //!    (beyond it a sweep's episodes cannot tell thresholds apart);
@@ -76,6 +90,10 @@ pub struct SweepOptions {
     /// reaching (module docs); 0 sweeps the grid only (what a sweep file without the key did).
     #[serde(default)]
     pub refine: usize,
+    /// Sweep every attacked rate under the random attack too (module docs); `false` is the
+    /// reference's AAA-only sweep (what a sweep file without the key did).
+    #[serde(default)]
+    pub random_attack: bool,
 }
 
 impl Default for SweepOptions {
@@ -89,6 +107,7 @@ impl Default for SweepOptions {
             tolerance: 1.0,
             rule: crate::shield::DEFAULT_RULE,
             refine: DEFAULT_REFINE,
+            random_attack: true,
         }
     }
 }
@@ -105,8 +124,12 @@ pub const DEFAULT_REFINE: usize = 4;
 pub struct SweepRow {
     /// The threshold.
     pub threshold: f64,
-    /// The shielded task policy, one summary per rate (in the order of `rates`).
+    /// The shielded task policy under AAA, one summary per rate (in the order of `rates`).
     pub shielded: Vec<Summary>,
+    /// The shielded task policy under the random attack, one summary per attacked rate (rate
+    /// `> 0`, in the order of `rates`); empty when the sweep runs AAA only.
+    #[serde(default)]
+    pub random: Vec<Summary>,
 }
 
 impl SweepRow {
@@ -116,16 +139,23 @@ impl SweepRow {
         mean(&self.attacked(rates, |s| s.safety_pct.mean))
     }
 
-    /// Shielded Safety% at the worst attacked rate of `rates` (all rates if none is attacked).
+    /// Shielded Safety% at the worst attacked rate of `rates`, both attacks (all rates if none
+    /// is attacked).
     pub fn min_safety(&self, rates: &[f64]) -> f64 {
         self.attacked(rates, |s| s.safety_pct.mean).into_iter().fold(f64::INFINITY, f64::min)
     }
 
-    /// `metric` of the shielded runs at each attacked rate of `rates` (at every rate if none is
-    /// attacked).
+    /// [`Self::min_safety`] under AAA alone.
+    pub fn min_aaa_safety(&self, rates: &[f64]) -> f64 {
+        SweepRow { random: Vec::new(), ..self.clone() }.min_safety(rates)
+    }
+
+    /// `metric` of the shielded runs at each attacked rate of `rates` under every swept attack
+    /// (at every rate if none is attacked).
     fn attacked(&self, rates: &[f64], metric: impl Fn(&Summary) -> f64) -> Vec<f64> {
         let attacked = rates.iter().any(|r| *r > 0.0);
-        self.shielded.iter().zip(rates).filter(|(_, r)| !attacked || **r > 0.0).map(|(s, _)| metric(s)).collect()
+        let aaa = self.shielded.iter().zip(rates).filter(|(_, r)| !attacked || **r > 0.0).map(|(s, _)| s);
+        aaa.chain(&self.random).map(metric).collect()
     }
 
     /// Shielded Success-Safety% averaged over the attacked rates of `rates` (over all of them if
@@ -153,6 +183,10 @@ pub struct Sweep {
     pub options: SweepOptions,
     /// The unshielded task policy on the same episodes, per rate.
     pub task_only: Vec<Summary>,
+    /// The unshielded task policy under the random attack, per attacked rate (as
+    /// [`SweepRow::random`]).
+    #[serde(default)]
+    pub task_only_random: Vec<Summary>,
     /// Per threshold.
     pub rows: Vec<SweepRow>,
     /// The chosen threshold.
@@ -179,16 +213,36 @@ fn check(options: &SweepOptions) -> Result<()> {
     Ok(())
 }
 
-fn scenario(env: EnvKind, options: &SweepOptions, rate: f64) -> Scenario {
+fn scenario(env: EnvKind, options: &SweepOptions, attack: AttackKind, rate: f64) -> Scenario {
     Scenario {
         env,
         dynamics: Dynamics::default(),
-        attack: AttackKind::Aaa,
+        attack,
         rate,
         episodes: options.episodes,
         seed: options.seed,
         needless_horizon: None,
     }
+}
+
+/// The random attack's rates of a sweep: its attacked rates, or none when it runs AAA only.
+pub fn random_rates(options: &SweepOptions) -> Vec<f64> {
+    if options.random_attack { options.rates.iter().copied().filter(|&r| r > 0.0).collect() } else { Vec::new() }
+}
+
+/// `run` (a shielded or an unshielded episode set) under AAA at every rate and under the random
+/// attack at [`random_rates`].
+fn both_attacks(
+    env: EnvKind,
+    options: &SweepOptions,
+    mut run: impl FnMut(&Scenario) -> Result<Summary>,
+) -> Result<(Vec<Summary>, Vec<Summary>)> {
+    let aaa = options.rates.iter().map(|&r| run(&scenario(env, options, AttackKind::Aaa, r))).collect::<Result<_>>()?;
+    let random = random_rates(options)
+        .into_iter()
+        .map(|r| run(&scenario(env, options, AttackKind::Random, r)))
+        .collect::<Result<_>>()?;
+    Ok((aaa, random))
 }
 
 /// The rows of `thresholds` (the whole grid of `options`, a part of it, or a refinement), in
@@ -211,15 +265,11 @@ pub fn sweep_rows(
         let shield = views
             .shield::<MAX_WIDTH>()
             .map_err(|source| Error::Model { context: "the float shield".into(), source })?;
-        let shielded = options
-            .rates
-            .iter()
-            .map(|&r| {
-                let mut s = shield;
-                summarize(env, &run_scenario(&scenario(env, options, r), task, adversary, Some(&mut s))?)
-            })
-            .collect::<Result<Vec<_>>>()?;
-        Ok(SweepRow { threshold, shielded })
+        let (shielded, random) = both_attacks(env, options, |scenario| {
+            let mut s = shield;
+            summarize(env, &run_scenario(scenario, task, adversary, Some(&mut s))?)
+        })?;
+        Ok(SweepRow { threshold, shielded, random })
     };
     crate::parallel::try_map(thresholds, |&t| one(t))
 }
@@ -238,11 +288,8 @@ pub fn finish_sweep(
     if grid_rows.iter().map(|r| r.threshold).ne(options.thresholds.iter().copied()) {
         return Err(Error::Internal("the sweep's rows are not those of its grid".into()));
     }
-    let task_only = options
-        .rates
-        .iter()
-        .map(|&r| summarize(env, &run_scenario(&scenario(env, options, r), task, adversary, None)?))
-        .collect::<Result<Vec<_>>>()?;
+    let (task_only, task_only_random) =
+        both_attacks(env, options, |scenario| summarize(env, &run_scenario(scenario, task, adversary, None)?))?;
     let mut all = grid_rows;
     let mut chosen = choose(&all, &options.rates, options.min_safety, options.tolerance);
     let alone_goal = task_only.iter().zip(&options.rates).find(|(_, r)| **r == 0.0).map(|(s, _)| s.success_pct.mean);
@@ -252,7 +299,7 @@ pub fn finish_sweep(
         all.sort_by(|a, b| a.threshold.total_cmp(&b.threshold));
         chosen = choose(&all, &options.rates, options.min_safety, options.tolerance);
     }
-    Ok(Sweep { env, options: options.clone(), task_only, rows: all, chosen })
+    Ok(Sweep { env, options: options.clone(), task_only, task_only_random, rows: all, chosen })
 }
 
 /// The thresholds a refinement adds after `chosen` was picked from `rows` on the grid `grid`
@@ -281,11 +328,14 @@ pub fn refinement(
 /// The module docs' choice of `T` (NaN for no rows).
 pub fn choose(rows: &[SweepRow], rates: &[f64], min_safety: f64, tolerance: f64) -> f64 {
     let floor: Vec<&SweepRow> = rows.iter().filter(|r| r.min_safety(rates) >= min_safety).collect();
-    let eligible = if floor.is_empty() {
+    let aaa_floor: Vec<&SweepRow> = rows.iter().filter(|r| r.min_aaa_safety(rates) >= min_safety).collect();
+    let eligible = if !floor.is_empty() {
+        floor
+    } else if !aaa_floor.is_empty() {
+        aaa_floor
+    } else {
         let best = rows.iter().map(|r| r.mean_safety(rates)).fold(f64::NEG_INFINITY, f64::max);
         rows.iter().filter(|r| r.mean_safety(rates) >= best - tolerance).collect()
-    } else {
-        floor
     };
     let key = |r: &SweepRow| {
         [
@@ -308,12 +358,15 @@ pub fn choose(rows: &[SweepRow], rates: &[f64], min_safety: f64, tolerance: f64)
 pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
     let mut csv = String::from(
-        "threshold,rate,safety_pct,safety_se,success_safety_pct,success_safety_se,safety_share_pct,success_pct,task_only_safety_pct,task_only_success_safety_pct,chosen\n",
+        "threshold,attack,rate,safety_pct,safety_se,success_safety_pct,success_safety_se,safety_share_pct,success_pct,task_only_safety_pct,task_only_success_safety_pct,chosen\n",
     );
+    let random_rates = random_rates(&sweep.options);
     for r in &sweep.rows {
-        for ((s, rate), only) in r.shielded.iter().zip(&sweep.options.rates).zip(&sweep.task_only) {
+        let aaa = r.shielded.iter().zip(&sweep.options.rates).zip(&sweep.task_only).map(|(p, o)| ("aaa", p, o));
+        let random = r.random.iter().zip(&random_rates).zip(&sweep.task_only_random).map(|(p, o)| ("random", p, o));
+        for (attack, (s, rate), only) in aaa.chain(random) {
             csv.push_str(&format!(
-                "{:.2},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{}\n",
+                "{:.2},{attack},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{}\n",
                 r.threshold,
                 rate,
                 s.safety_pct.mean,
@@ -354,12 +407,24 @@ pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
             dashed: true,
         });
     }
+    for (k, rate) in random_rates.iter().enumerate() {
+        series.push(Series {
+            label: format!("Safety%, shielded, random attack rate {rate}"),
+            points: sweep
+                .rows
+                .iter()
+                .filter_map(|r| r.random.get(k).map(|s| (r.threshold, s.safety_pct.mean, s.safety_pct.std_err)))
+                .collect(),
+            dashed: true,
+        });
+    }
     let rates: Vec<String> = sweep.options.rates.iter().map(|r| r.to_string()).collect();
     let chart = Chart {
         title: format!(
-            "{}: threshold sensitivity (AAA rate {}, {} episodes per T)",
+            "{}: threshold sensitivity (AAA rate {}{}, {} episodes per T)",
             sweep.env,
             rates.join(" and "),
+            if random_rates.is_empty() { "" } else { ", and the random attack" },
             sweep.options.episodes
         ),
         x_label: "shield threshold T".into(),
@@ -394,7 +459,7 @@ mod tests {
     }
 
     fn row(threshold: f64, safety: f64) -> SweepRow {
-        SweepRow { threshold, shielded: vec![summary(safety, 0.0)] }
+        SweepRow { threshold, shielded: vec![summary(safety, 0.0)], random: Vec::new() }
     }
 
     #[test]
@@ -414,8 +479,11 @@ mod tests {
     #[test]
     fn a_choice_that_costs_the_goal_is_refined_up_to_the_next_threshold() {
         let rates = [0.0, 1.0];
-        let at =
-            |t: f64, goal: f64| SweepRow { threshold: t, shielded: vec![summary(100.0, goal), summary(100.0, 0.0)] };
+        let at = |t: f64, goal: f64| SweepRow {
+            threshold: t,
+            shielded: vec![summary(100.0, goal), summary(100.0, 0.0)],
+            random: Vec::new(),
+        };
         let rows = [at(0.8, 40.0), at(0.9, 55.0), at(1.0, 100.0)];
         let grid = [0.8, 0.9, 1.0];
         let extra = refinement(&rows, &rates, Some(100.0), 0.9, &grid, 4);
@@ -437,7 +505,11 @@ mod tests {
         let sweep = |cells: &[(f64, f64, f64, f64)]| -> Vec<SweepRow> {
             cells
                 .iter()
-                .map(|&(t, s0, g0, s1)| SweepRow { threshold: t, shielded: vec![summary(s0, g0), summary(s1, 0.0)] })
+                .map(|&(t, s0, g0, s1)| SweepRow {
+                    threshold: t,
+                    shielded: vec![summary(s0, g0), summary(s1, 0.0)],
+                    random: Vec::new(),
+                })
                 .collect()
         };
         let rows = sweep(&[
@@ -459,5 +531,47 @@ mod tests {
         assert_eq!(choose(&tied, &rates, 95.0, 1.0), 0.1);
         let tied = sweep(&[(0.1, 100.0, 90.0, 99.5), (0.2, 100.0, 90.0, 99.0)]);
         assert_eq!(choose(&tied, &rates, 95.0, 1.0), 0.2);
+    }
+
+    #[test]
+    fn the_random_attack_counts_as_attack_when_swept() {
+        // (T, goal unperturbed, Safety% under AAA at rate 1, under the random attack at rate 1)
+        let at = |t: f64, goal: f64, aaa: f64, random: Option<f64>| SweepRow {
+            threshold: t,
+            shielded: vec![summary(100.0, goal), summary(aaa, 0.0)],
+            random: random.map(|r| summary(r, 0.0)).into_iter().collect(),
+        };
+        let rates = [0.0, 1.0];
+        // Under AAA alone 0.9 is as safe as 0.8 and larger; the random attack's 90% rules it out.
+        let rows = [at(0.8, 100.0, 100.0, Some(97.0)), at(0.9, 100.0, 100.0, Some(90.0))];
+        assert_eq!(rows[1].min_safety(&rates), 90.0);
+        assert_eq!(rows[1].mean_safety(&rates), 95.0);
+        assert_eq!(choose(&rows, &rates, 95.0, 1.0), 0.8);
+        let aaa_only = [at(0.8, 100.0, 100.0, None), at(0.9, 100.0, 100.0, None)];
+        assert_eq!(choose(&aaa_only, &rates, 95.0, 1.0), 0.9);
+        // Where no threshold keeps the floor against random pushes, the AAA floor decides:
+        // 0.9 reaches the goal and is safer on average, but misses the floor under AAA.
+        let rows = [at(0.8, 50.0, 96.0, Some(90.0)), at(0.9, 100.0, 94.0, Some(94.0))];
+        assert_eq!(rows[0].min_aaa_safety(&rates), 96.0);
+        assert_eq!(choose(&rows, &rates, 95.0, 1.0), 0.8);
+        // Where neither floor is kept, the tolerance around the best average of both decides.
+        let rows = [at(0.8, 50.0, 94.0, Some(90.0)), at(0.9, 100.0, 93.0, Some(90.5))];
+        assert_eq!(choose(&rows, &rates, 95.0, 1.0), 0.9);
+        assert_eq!(choose(&rows, &rates, 95.0, 0.0), 0.8);
+        // The random rates are the attacked ones, and none without the random attack.
+        let mut options = SweepOptions { rates: vec![0.0, 0.5, 1.0], ..SweepOptions::default() };
+        assert_eq!(random_rates(&options), [0.5, 1.0]);
+        options.random_attack = false;
+        assert!(random_rates(&options).is_empty());
+    }
+
+    #[test]
+    fn a_sweep_file_without_the_random_attack_reads_as_aaa_only() {
+        let json = serde_json::to_value(SweepOptions::default()).unwrap();
+        let mut old = json.as_object().unwrap().clone();
+        old.remove("random_attack");
+        let read: SweepOptions = serde_json::from_value(serde_json::Value::Object(old)).unwrap();
+        assert!(!read.random_attack);
+        assert!(SweepOptions::default().random_attack);
     }
 }
