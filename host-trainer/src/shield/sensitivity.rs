@@ -142,20 +142,24 @@ impl SweepRow {
     /// Shielded Safety% at the worst attacked rate of `rates`, both attacks (all rates if none
     /// is attacked).
     pub fn min_safety(&self, rates: &[f64]) -> f64 {
-        self.attacked(rates, |s| s.safety_pct.mean).into_iter().fold(f64::INFINITY, f64::min)
+        worst(self.aaa_attacked(rates).chain(&self.random))
     }
 
     /// [`Self::min_safety`] under AAA alone.
     pub fn min_aaa_safety(&self, rates: &[f64]) -> f64 {
-        SweepRow { random: Vec::new(), ..self.clone() }.min_safety(rates)
+        worst(self.aaa_attacked(rates))
+    }
+
+    /// The AAA runs at the attacked rates of `rates` (at every rate if none is attacked).
+    fn aaa_attacked<'a>(&'a self, rates: &'a [f64]) -> impl Iterator<Item = &'a Summary> {
+        let attacked = rates.iter().any(|r| *r > 0.0);
+        self.shielded.iter().zip(rates).filter(move |(_, r)| !attacked || **r > 0.0).map(|(s, _)| s)
     }
 
     /// `metric` of the shielded runs at each attacked rate of `rates` under every swept attack
     /// (at every rate if none is attacked).
     fn attacked(&self, rates: &[f64], metric: impl Fn(&Summary) -> f64) -> Vec<f64> {
-        let attacked = rates.iter().any(|r| *r > 0.0);
-        let aaa = self.shielded.iter().zip(rates).filter(|(_, r)| !attacked || **r > 0.0).map(|(s, _)| s);
-        aaa.chain(&self.random).map(metric).collect()
+        self.aaa_attacked(rates).chain(&self.random).map(metric).collect()
     }
 
     /// Shielded Success-Safety% averaged over the attacked rates of `rates` (over all of them if
@@ -168,6 +172,11 @@ impl SweepRow {
     pub fn unperturbed_goal(&self, rates: &[f64]) -> Option<f64> {
         self.shielded.iter().zip(rates).find(|(_, r)| **r == 0.0).map(|(s, _)| s.success_pct.mean)
     }
+}
+
+/// The lowest Safety% of `runs` (infinite for none).
+fn worst<'a>(runs: impl Iterator<Item = &'a Summary>) -> f64 {
+    runs.map(|s| s.safety_pct.mean).fold(f64::INFINITY, f64::min)
 }
 
 fn mean(values: &[f64]) -> f64 {
