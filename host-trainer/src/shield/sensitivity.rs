@@ -336,16 +336,17 @@ pub fn refinement(
 
 /// The module docs' choice of `T` (NaN for no rows).
 pub fn choose(rows: &[SweepRow], rates: &[f64], min_safety: f64, tolerance: f64) -> f64 {
-    let floor: Vec<&SweepRow> = rows.iter().filter(|r| r.min_safety(rates) >= min_safety).collect();
-    let aaa_floor: Vec<&SweepRow> = rows.iter().filter(|r| r.min_aaa_safety(rates) >= min_safety).collect();
-    let eligible = if !floor.is_empty() {
-        floor
-    } else if !aaa_floor.is_empty() {
-        aaa_floor
-    } else {
-        let best = rows.iter().map(|r| r.mean_safety(rates)).fold(f64::NEG_INFINITY, f64::max);
-        rows.iter().filter(|r| r.mean_safety(rates) >= best - tolerance).collect()
+    let keeping = |safety: fn(&SweepRow, &[f64]) -> f64| -> Vec<&SweepRow> {
+        rows.iter().filter(|r| safety(r, rates) >= min_safety).collect()
     };
+    let mut eligible = keeping(SweepRow::min_safety);
+    if eligible.is_empty() {
+        eligible = keeping(SweepRow::min_aaa_safety);
+    }
+    if eligible.is_empty() {
+        let best = rows.iter().map(|r| r.mean_safety(rates)).fold(f64::NEG_INFINITY, f64::max);
+        eligible = rows.iter().filter(|r| r.mean_safety(rates) >= best - tolerance).collect();
+    }
     let key = |r: &SweepRow| {
         [
             r.unperturbed_goal(rates).unwrap_or(0.0),
@@ -422,7 +423,12 @@ pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
             points: sweep
                 .rows
                 .iter()
-                .filter_map(|r| r.random.get(k).map(|s| (r.threshold, s.safety_pct.mean, s.safety_pct.std_err)))
+                .filter_map(|r| {
+                    r.random.get(k).map(|s| {
+                        let (m, se) = safety(s);
+                        (r.threshold, m, se)
+                    })
+                })
                 .collect(),
             dashed: true,
         });
