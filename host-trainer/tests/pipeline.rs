@@ -17,7 +17,7 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
         baselines: Vec::new(),
         executor: host_trainer::experiments::pipeline::Executor::Local,
         gradients: host_trainer::config::Gradients::Fused,
-        rule: host_trainer::shield::DEFAULT_RULE,
+        rules: host_trainer::shield::default_rules(EnvKind::Nav1),
     };
     let report = run_pipeline(&options).unwrap();
     let text = std::fs::read_to_string(&report).unwrap();
@@ -29,9 +29,23 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
         "| ablation |",
         "## What the shield costs the task",
         "| advex-fixed 0 |",
+        "| seed | chosen rule | chosen T |",
     ] {
         assert!(text.contains(needle), "report lacks `{needle}`:\n{text}");
     }
+    // Both default rules are swept; the chosen one is the model's, the other has its own chart.
+    let sweep: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(tmp.path().join("seed-7/safety/sensitivity/sensitivity.json")).unwrap(),
+    )
+    .unwrap();
+    let rule: shared_model::ShieldRule = serde_json::from_value(sweep["chosen_rule"].clone()).unwrap();
+    let other = options.rules.iter().find(|&&r| r != rule).expect("two rules are swept");
+    let chart = format!("sensitivity-{}.svg", host_trainer::shield::rule_name(*other).replace(':', "-"));
+    assert!(tmp.path().join("seed-7/safety/sensitivity").join(&chart).exists(), "missing {chart}");
+    let fidelity: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tmp.path().join("seed-7/nav1-compact.fidelity.json")).unwrap())
+            .unwrap();
+    assert_eq!(fidelity["options"]["rule"], sweep["chosen_rule"], "the export is of the chosen rule");
     for plot in ["aaa-safety.svg", "aaa-success_safety.svg", "random-safety.svg", "random-success_safety.svg"] {
         assert!(tmp.path().join(plot).exists(), "missing {plot}");
     }

@@ -114,10 +114,11 @@ fn safety_training_is_deterministic_resumable_and_exports_a_loadable_shield() {
     }
     let out = tmp.path().join("sweep");
     write_sweep(&sweep, &out).unwrap();
-    // A header and one line per (threshold, attack, rate).
+    // A header and one line per (rule, threshold, attack, rate).
     let csv = fs::read_to_string(out.join("sensitivity.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 3 * (sweep_opts.rates.len() + attacked));
-    assert_eq!(csv.lines().filter(|l| l.split(',').nth(1) == Some("random")).count(), 3 * attacked);
+    assert_eq!(csv.lines().filter(|l| l.split(',').nth(2) == Some("random")).count(), 3 * attacked);
+    assert!(csv.lines().skip(1).all(|l| l.starts_with("checked,")), "{csv}");
     assert!(fs::read_to_string(out.join("sensitivity.svg")).unwrap().contains("chosen T"));
 
     // Export: a compact model within budget that shared-model loads, and its report.

@@ -55,7 +55,7 @@ struct AgentArgs {
     adversary_checkpoint: Option<String>,
 }
 
-/// The shield rule option `pipeline`, `sensitivity` and `export` share.
+/// The shield rule option of `export`.
 #[derive(clap::Args)]
 struct RuleArg {
     /// What the shield executes when it fires: `checked` (the safety action if the critic
@@ -72,6 +72,29 @@ struct RuleArg {
     /// the environment's: `trim:1` in nav1, `checked` elsewhere]
     #[arg(long, value_parser = host_trainer::shield::parse_rule)]
     rule: Option<shared_model::ShieldRule>,
+}
+
+/// The shield rules option `pipeline` and `sensitivity` share.
+#[derive(clap::Args)]
+struct RulesArg {
+    /// The shield rules the threshold sweep judges, comma-separated, in order of preference: the
+    /// sweep chooses a rule and a threshold T among all of them by the same tiers, the first
+    /// rule winning a tie. Each rule as `export --rule` takes it: `checked`, `switch` (the
+    /// paper's), `blend:N`, `slide:N` or `trim:N` (`export --help` says what each does). One
+    /// rule sweeps that rule alone; every rule named costs one sweep of the grid. [default:
+    /// the environment's: `trim:1,checked` in nav1, `checked,trim:1` in nav2 and the maze,
+    /// `checked` in a Gymnasium environment, whose sweep takes one rule]
+    #[arg(long = "rule", value_name = "RULE,...", value_delimiter = ',', value_parser = host_trainer::shield::parse_rule)]
+    rules: Option<Vec<shared_model::ShieldRule>>,
+}
+
+impl RulesArg {
+    /// The rules named, or `env`'s default ones; checked before any work starts.
+    fn resolve(self, env: &EnvName) -> Result<Vec<shared_model::ShieldRule>, host_trainer::Error> {
+        let rules = self.rules.unwrap_or_else(|| host_trainer::shield::default_rules_of(env));
+        host_trainer::shield::check_rules(&rules)?;
+        Ok(rules)
+    }
 }
 
 /// The run-directory options `train` and `train-safety` share.
@@ -391,9 +414,10 @@ fn chosen_shield(safety: &std::path::Path) -> Result<(f64, Option<shared_model::
             safety.display()
         ))
     })?;
-    // A paper environment's sweep or a Gymnasium environment's: both record `chosen`; the
-    // paper environments' options name the rule (a record from before rules were swept is the
-    // paper's switch).
+    // A paper environment's sweep or a Gymnasium environment's: both record `chosen`; a paper
+    // environment's names the rule it was chosen with (a record from before sweeps chose among
+    // rules names the one rule swept in its options, and one from before rules were swept is
+    // the paper's switch).
     #[derive(serde::Deserialize)]
     struct SweptRule {
         #[serde(default = "host_trainer::shield::paper_rule")]
@@ -402,11 +426,16 @@ fn chosen_shield(safety: &std::path::Path) -> Result<(f64, Option<shared_model::
     #[derive(serde::Deserialize)]
     struct Chosen {
         chosen: f64,
+        chosen_rule: Option<shared_model::ShieldRule>,
         options: Option<SweptRule>,
     }
     let sweep: Chosen = serde_json::from_str(&text)
         .map_err(|e| host_trainer::Error::Parse { path: path.to_path_buf(), reason: e.to_string() })?;
-    Ok((sweep.chosen, sweep.options.map(|o| o.rule)))
+    let rule = match (sweep.chosen_rule, sweep.options) {
+        (Some(rule), _) => Some(rule),
+        (None, options) => options.map(|o| o.rule),
+    };
+    Ok((sweep.chosen, rule))
 }
 
 /// One line of an export's agreement report.

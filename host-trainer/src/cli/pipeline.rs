@@ -44,7 +44,7 @@ pub(crate) struct Args {
     #[arg(long, value_enum, default_value_t = host_trainer::config::Gradients::Fused)]
     gradients: host_trainer::config::Gradients,
     #[command(flatten)]
-    rule: RuleArg,
+    rules: RulesArg,
     /// Where the stages run: local (this process) or ray (every stage of every seed as a task
     /// on a Ray cluster, run by this same binary; results are the same). The Python with Ray
     /// is ADVEX_PYTHON, else .venv/bin/python, else python3.
@@ -93,7 +93,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         out,
         baselines: named,
         gradients,
-        rule: RuleArg { rule },
+        rules,
         executor,
         ray_address,
         ray_cpus_per_stage,
@@ -103,7 +103,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         return Err(host_trainer::Error::Config("--ray-address needs --executor ray".into()));
     }
     let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/pipeline-{}-{}", env.slug(), budget.name())));
-    let rule = rule.unwrap_or_else(|| host_trainer::shield::default_rule_of(&env));
+    let rules = rules.resolve(&env)?;
     let env = match env {
         EnvName::Paper(kind) => kind,
         EnvName::Gym(_) => {
@@ -113,6 +113,12 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
                     "in {env} the pipeline runs locally without baselines: --baselines, --executor and --stage are for the paper's environments"
                 )));
             }
+            let [rule] = rules[..] else {
+                return Err(host_trainer::Error::Config(format!(
+                    "in {env} the sweep takes one shield rule, not `{}`",
+                    host_trainer::shield::rules_name(&rules)
+                )));
+            };
             let plan = GymPlan::of(budget);
             let imports = imports
                 .iter()
@@ -158,7 +164,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         out,
         baselines: baselines(named)?,
         gradients,
-        rule,
+        rules,
         executor,
     };
     if let Some(stage) = stage {

@@ -39,7 +39,7 @@ pub(crate) struct Args {
     #[arg(long, default_value_t = host_trainer::shield::sensitivity::DEFAULT_REFINE)]
     refine: usize,
     #[command(flatten)]
-    rule: RuleArg,
+    rules: RulesArg,
 
     /// Episode seeds are SEED + k.
     #[arg(long, default_value_t = 0x5e_5e00)]
@@ -50,24 +50,19 @@ pub(crate) struct Args {
 }
 
 pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
-    let Args {
-        safety,
-        thresholds,
-        rates,
-        aaa_only,
-        episodes,
-        min_safety,
-        tolerance,
-        refine,
-        seed,
-        out,
-        rule: RuleArg { rule },
-    } = args;
+    let Args { safety, thresholds, rates, aaa_only, episodes, min_safety, tolerance, refine, seed, out, rules } = args;
     use host_trainer::shield::sensitivity::{SweepOptions, run_sweep, write_sweep};
     let (cfg, agent, frozen) = host_trainer::agents::safety::load_shield_parts(&safety)?;
-    let rule = rule.unwrap_or_else(|| host_trainer::shield::default_rule_of(&cfg.env));
+    let rules = rules.resolve(&cfg.env)?;
     if cfg.env.gym_id().is_some() {
         let thresholds = parse_thresholds(thresholds.as_deref().unwrap_or("0.5,1,2,3,5,8,12,20"))?;
+        let [rule] = rules[..] else {
+            return Err(host_trainer::Error::Config(format!(
+                "in {} the sweep takes one shield rule, not `{}`",
+                cfg.env,
+                host_trainer::shield::rules_name(&rules)
+            )));
+        };
         let episodes = episodes.unwrap_or(3);
         let mut env = host_trainer::agents::gym::spawn(&cfg.env, &frozen.gym_imports)?;
         use host_trainer::shield::sensitivity_gym::{run_gym_sweep, write_gym_sweep};
@@ -108,7 +103,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let thresholds = parse_thresholds(thresholds.as_deref().unwrap_or("0:1.9:0.1"))?;
     let episodes = episodes.unwrap_or(50);
     let env = cfg.paper_env("sensitivity")?;
-    let nets = host_trainer::shield::float_networks(env, &frozen.adversary.critic, &agent.policy, 0.0, rule)?;
+    let nets = host_trainer::shield::float_networks(env, &frozen.adversary.critic, &agent.policy, 0.0, rules[0])?;
     let options = SweepOptions {
         thresholds,
         rates: rates.clone(),
@@ -116,7 +111,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         seed,
         min_safety,
         tolerance,
-        rule,
+        rules,
         refine,
         random_attack: !aaa_only,
     };
@@ -127,7 +122,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let random_rates = host_trainer::shield::sensitivity::random_rates(&options);
     let under = if random_rates.is_empty() { "AAA" } else { "AAA (and the random attack's worst rate)" };
     println!("{} threshold sweep under {under}, {episodes} episodes per T and rate (seeds {seed}+k)", cfg.env);
-    let mut header = format!("{:>6}", "T");
+    let mut header = format!("{:>8} {:>6}", "rule", "T");
     for r in &rates {
         header.push_str(&format!(" | rate {r:<4} Safety%  s.e.    SS% shield%  goal%"));
     }
@@ -145,7 +140,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
             .unwrap_or_default()
     };
     for row in &sweep.rows {
-        let mut line = format!("{:>6.2}", row.threshold);
+        let mut line = format!("{:>8} {:>6.2}", host_trainer::shield::rule_name(row.rule), row.threshold);
         for s in &row.shielded {
             line.push_str(&format!(
                 " | {:>17.2} {:>5.2} {:>6.2} {:>7.1} {:>6.1}",
@@ -157,12 +152,12 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
             ));
         }
         line.push_str(&worst(&row.random));
-        if row.threshold == sweep.chosen {
+        if sweep.is_chosen(row) {
             line.push_str("  <- chosen");
         }
         println!("{line}");
     }
-    let mut line = format!("{:>6}", "alone");
+    let mut line = format!("{:>8} {:>6}", "", "alone");
     for s in &sweep.task_only {
         line.push_str(&format!(
             " | {:>17.2} {:>5.2} {:>6.2} {:>7} {:>6.1}",
@@ -172,7 +167,8 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     line.push_str(&worst(&sweep.task_only_random));
     println!("{line}");
     println!(
-        "chosen T = {:.2}; wrote {} ({:.1} s)",
+        "chosen: rule {}, T = {:.2}; wrote {} ({:.1} s)",
+        host_trainer::shield::rule_name(sweep.chosen_rule),
         sweep.chosen,
         out.join("sensitivity.{csv,json,svg}").display(),
         started.elapsed().as_secs_f64()

@@ -53,6 +53,23 @@ pub fn default_rule(env: EnvKind) -> ShieldRule {
     }
 }
 
+/// The rules a new sweep or pipeline of `env` chooses among unless told otherwise, in order of
+/// preference: [`default_rule`], then the other of `checked` and `trim:1`. Which of the two is
+/// safer depends on the trained agents, not on the environment alone: on the AMD EPYC VM's maze
+/// agents `trim:1` keeps the random attack's 95% floor on seed 123456 and `checked` on seed
+/// 123458 (docs/results.md, "The trim"), so the sweep judges both. It doubles the sweep's cost.
+pub fn default_rules(env: EnvKind) -> Vec<ShieldRule> {
+    let first = default_rule(env);
+    let other = if first == ShieldRule::Checked { ShieldRule::Trim { candidates: 1 } } else { ShieldRule::Checked };
+    vec![first, other]
+}
+
+/// [`default_rules`] of a paper environment; a Gymnasium environment's sweep judges one rule,
+/// [`DEFAULT_RULE`].
+pub fn default_rules_of(env: &sim::EnvName) -> Vec<ShieldRule> {
+    env.paper().map_or_else(|| vec![DEFAULT_RULE], default_rules)
+}
+
 /// [`default_rule`] of a paper environment, [`DEFAULT_RULE`] of a Gymnasium one.
 pub fn default_rule_of(env: &sim::EnvName) -> ShieldRule {
     env.paper().map_or(DEFAULT_RULE, default_rule)
@@ -91,6 +108,28 @@ pub fn parse_rule(text: &str) -> std::result::Result<ShieldRule, String> {
         }
         rule => Ok(rule),
     }
+}
+
+/// A list of rules to sweep: at least one, none twice.
+pub fn check_rules(rules: &[ShieldRule]) -> Result<()> {
+    if rules.is_empty() {
+        return Err(crate::Error::Config("the sweep needs at least one shield rule".into()));
+    }
+    for (k, rule) in rules.iter().enumerate() {
+        if rules[..k].contains(rule) {
+            return Err(crate::Error::Config(format!(
+                "the shield rule `{}` is named twice in `{}`",
+                rule_name(*rule),
+                rules_name(rules)
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// The command-line spelling of a list of rules (what [`parse_rules`] reads).
+pub fn rules_name(rules: &[ShieldRule]) -> String {
+    rules.iter().map(|&r| rule_name(r)).collect::<Vec<_>>().join(",")
 }
 
 /// The command-line spelling of a rule (what [`parse_rule`] reads).
@@ -308,6 +347,10 @@ mod tests {
         }
         assert_eq!(default_rule_of(&sim::EnvName::Gym("SafetyCarGoal1-v0".into())), DEFAULT_RULE);
         assert_eq!(default_rule_of(&sim::EnvName::Paper(EnvKind::Nav1)), ShieldRule::Trim { candidates: 1 });
+        let trim = ShieldRule::Trim { candidates: 1 };
+        assert_eq!(default_rules(EnvKind::Nav1), [trim, ShieldRule::Checked]);
+        assert_eq!(default_rules(EnvKind::Maze), [ShieldRule::Checked, trim]);
+        assert_eq!(default_rules_of(&sim::EnvName::Gym("SafetyCarGoal1-v0".into())), [DEFAULT_RULE]);
     }
 
     #[test]
@@ -328,6 +371,12 @@ mod tests {
             let err = parse_rule(bad).unwrap_err();
             assert!(err.contains("expected") && err.contains("trim:N"), "{bad}: {err}");
         }
+        assert_eq!(rules_name(&rules[..2]), "switch,checked");
+        assert!(check_rules(&rules).is_ok());
+        let twice = [ShieldRule::Checked, ShieldRule::Trim { candidates: 1 }, ShieldRule::Trim { candidates: 1 }];
+        let err = check_rules(&twice).unwrap_err().to_string();
+        assert!(err.contains("`trim:1` is named twice in `checked,trim:1,trim:1`"), "{err}");
+        assert!(check_rules(&[]).is_err());
     }
 
     #[test]

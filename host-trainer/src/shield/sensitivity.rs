@@ -42,13 +42,21 @@
 //! never chosen; among safe ones, the shield that stops the task is not preferred to one that
 //! does not, and of two that let it through the one with the margin is.
 //!
+//! **Rules** (beyond the reference, which has one). A sweep may judge several shield rules over
+//! the same thresholds, and the choice above is then of a rule and a threshold over all their
+//! rows, by the same tiers; where every tier ties, the rule listed first wins, then the larger
+//! `T`. Which rule is best is a property of the trained critic and safety policy, not of the
+//! environment alone: on the AMD EPYC VM's maze agents `trim:1` keeps the 95% floor under the
+//! random attack on seed 123456 where `checked` does not, and on seeds 123457 and 123458 it is
+//! `checked` that is safer (docs/results.md, "The trim").
+//!
 //! **Refinement** (beyond the reference). When the chosen `T` costs the task goal reaching (its
 //! unperturbed agent reaches the goal less often than the task policy alone) and the grid has a
 //! larger threshold, `refine` evenly spaced thresholds between the two are swept too and the
 //! choice is made again over all rows. A critic whose violation values sit just below the
 //! terminal reward (the maze's: `Q` about 1 for an action that hits a wall now, 0.89 for one
 //! that hits it a step later) separates the task's path from an attack within a tenth, which
-//! the grid's step does not resolve.
+//! the grid's step does not resolve. Each rule is refined about its own choice.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -62,6 +70,7 @@ use crate::rl::sac::Sac;
 use crate::run::dir::write_atomic;
 use crate::shield::MAX_WIDTH;
 use crate::{Error, Result};
+use shared_model::ShieldRule;
 use shared_model::quantize::FloatNetworks;
 
 /// Worst-rate Safety% up to which a larger margin decides the choice of `T` (module docs).
@@ -83,9 +92,8 @@ pub struct SweepOptions {
     pub min_safety: f64,
     /// Safety% tolerance of the fallback choice (points), when no threshold meets `min_safety`.
     pub tolerance: f64,
-    /// The shield rule the thresholds are swept with.
-    #[serde(default = "crate::shield::paper_rule")]
-    pub rule: shared_model::ShieldRule,
+    /// The shield rules the thresholds are swept with, in order of preference (module docs).
+    pub rules: Vec<ShieldRule>,
     /// Thresholds added between the chosen one and the next larger when the choice costs goal
     /// reaching (module docs); 0 sweeps the grid only (what a sweep file without the key did).
     #[serde(default)]
@@ -105,7 +113,7 @@ impl Default for SweepOptions {
             seed: 0x5e_5e00,
             min_safety: default_min_safety(),
             tolerance: 1.0,
-            rule: crate::shield::DEFAULT_RULE,
+            rules: vec![crate::shield::DEFAULT_RULE],
             refine: DEFAULT_REFINE,
             random_attack: true,
         }
@@ -119,9 +127,17 @@ fn default_min_safety() -> f64 {
 /// Thresholds a refinement adds (a tenth's grid step refined to fiftieths).
 pub const DEFAULT_REFINE: usize = 4;
 
-/// One threshold's result.
+/// The cells of a sweep's grid, in its rows' order: every threshold of the first rule, then of
+/// the next.
+pub fn grid(options: &SweepOptions) -> Vec<(ShieldRule, f64)> {
+    options.rules.iter().flat_map(|&rule| options.thresholds.iter().map(move |&t| (rule, t))).collect()
+}
+
+/// One cell's result: a rule at a threshold.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SweepRow {
+    /// The rule.
+    pub rule: ShieldRule,
     /// The threshold.
     pub threshold: f64,
     /// The shielded task policy under AAA, one summary per rate (in the order of `rates`).
@@ -196,10 +212,19 @@ pub struct Sweep {
     /// [`SweepRow::random`]).
     #[serde(default)]
     pub task_only_random: Vec<Summary>,
-    /// Per threshold.
+    /// Per rule and threshold: the grid's cells in [`grid`]'s order, then the refinements'.
     pub rows: Vec<SweepRow>,
     /// The chosen threshold.
     pub chosen: f64,
+    /// The rule it was chosen with.
+    pub chosen_rule: ShieldRule,
+}
+
+impl Sweep {
+    /// Whether `row` is the chosen cell.
+    pub fn is_chosen(&self, row: &SweepRow) -> bool {
+        row.rule == self.chosen_rule && row.threshold == self.chosen
+    }
 }
 
 /// Run the sweep with the float shield `networks` (their threshold is replaced per row), the
@@ -211,7 +236,7 @@ pub fn run_sweep(
     adversary: &Arc<Sac>,
     options: &SweepOptions,
 ) -> Result<Sweep> {
-    let rows = sweep_rows(env, networks, task, adversary, options, &options.thresholds)?;
+    let rows = sweep_rows(env, networks, task, adversary, options, &grid(options))?;
     finish_sweep(env, networks, task, adversary, options, rows)
 }
 
@@ -219,6 +244,7 @@ fn check(options: &SweepOptions) -> Result<()> {
     if options.thresholds.is_empty() || options.episodes == 0 || options.rates.is_empty() {
         return Err(Error::Config("the sweep needs at least one threshold, one rate and one episode".into()));
     }
+    crate::shield::check_rules(&options.rules)?;
     Ok(())
 }
 
@@ -254,22 +280,22 @@ fn both_attacks(
     Ok((aaa, random))
 }
 
-/// The rows of `thresholds` (the whole grid of `options`, a part of it, or a refinement), in
-/// parallel ([`crate::parallel`]). A threshold's row depends on nothing but the threshold and
-/// `options`, so a grid swept in parts gives the rows of the grid swept at once.
+/// The rows of `cells` (the whole [`grid`] of `options`, a part of it, or a refinement), in
+/// parallel ([`crate::parallel`]). A cell's row depends on nothing but its rule, its threshold
+/// and `options`, so a grid swept in parts gives the rows of the grid swept at once.
 pub fn sweep_rows(
     env: EnvKind,
     networks: &FloatNetworks,
     task: &Arc<Sac>,
     adversary: &Arc<Sac>,
     options: &SweepOptions,
-    thresholds: &[f64],
+    cells: &[(ShieldRule, f64)],
 ) -> Result<Vec<SweepRow>> {
     check(options)?;
-    let one = |threshold: f64| -> Result<SweepRow> {
+    let one = |rule: ShieldRule, threshold: f64| -> Result<SweepRow> {
         let mut nets = networks.clone();
         nets.spec.threshold = threshold as f32;
-        nets.spec.rule = options.rule;
+        nets.spec.rule = rule;
         let views = nets.views();
         let shield = views
             .shield::<MAX_WIDTH>()
@@ -278,13 +304,13 @@ pub fn sweep_rows(
             let mut s = shield;
             summarize(env, &run_scenario(scenario, task, adversary, Some(&mut s))?)
         })?;
-        Ok(SweepRow { threshold, shielded, random })
+        Ok(SweepRow { rule, threshold, shielded, random })
     };
-    crate::parallel::try_map(thresholds, |&t| one(t))
+    crate::parallel::try_map(cells, |&(rule, t)| one(rule, t))
 }
 
-/// The sweep from the rows of its whole grid (`options.thresholds`, in order): the unshielded
-/// task policy on the same episodes, the choice of `T`, and the refinement.
+/// The sweep from the rows of its whole [`grid`], in order: the unshielded task policy on the
+/// same episodes, the choice of the rule and `T`, and the refinements.
 pub fn finish_sweep(
     env: EnvKind,
     networks: &FloatNetworks,
@@ -294,21 +320,31 @@ pub fn finish_sweep(
     grid_rows: Vec<SweepRow>,
 ) -> Result<Sweep> {
     check(options)?;
-    if grid_rows.iter().map(|r| r.threshold).ne(options.thresholds.iter().copied()) {
+    if grid_rows.iter().map(|r| (r.rule, r.threshold)).ne(grid(options)) {
         return Err(Error::Internal("the sweep's rows are not those of its grid".into()));
     }
     let (task_only, task_only_random) =
         both_attacks(env, options, |scenario| summarize(env, &run_scenario(scenario, task, adversary, None)?))?;
     let mut all = grid_rows;
-    let mut chosen = choose(&all, &options.rates, options.min_safety, options.tolerance);
     let alone_goal = task_only.iter().zip(&options.rates).find(|(_, r)| **r == 0.0).map(|(s, _)| s.success_pct.mean);
-    let extra = refinement(&all, &options.rates, alone_goal, chosen, &options.thresholds, options.refine);
+    let mut extra = Vec::new();
+    for &rule in &options.rules {
+        let own: Vec<SweepRow> = all.iter().filter(|r| r.rule == rule).cloned().collect();
+        if let Some(chosen) = choose(&own, &options.rates, options.min_safety, options.tolerance) {
+            let more =
+                refinement(&own, &options.rates, alone_goal, chosen.threshold, &options.thresholds, options.refine);
+            extra.extend(more.into_iter().map(|t| (rule, t)));
+        }
+    }
     if !extra.is_empty() {
         all.extend(sweep_rows(env, networks, task, adversary, options, &extra)?);
-        all.sort_by(|a, b| a.threshold.total_cmp(&b.threshold));
-        chosen = choose(&all, &options.rates, options.min_safety, options.tolerance);
+        let order = |r: &SweepRow| options.rules.iter().position(|&q| q == r.rule);
+        all.sort_by(|a, b| order(a).cmp(&order(b)).then(a.threshold.total_cmp(&b.threshold)));
     }
-    Ok(Sweep { env, options: options.clone(), task_only, task_only_random, rows: all, chosen })
+    let chosen = choose(&all, &options.rates, options.min_safety, options.tolerance)
+        .ok_or_else(|| Error::Internal("a sweep with rows chose none".into()))?;
+    let (chosen, chosen_rule) = (chosen.threshold, chosen.rule);
+    Ok(Sweep { env, options: options.clone(), task_only, task_only_random, rows: all, chosen, chosen_rule })
 }
 
 /// The thresholds a refinement adds after `chosen` was picked from `rows` on the grid `grid`
@@ -334,8 +370,9 @@ pub fn refinement(
     }
 }
 
-/// The module docs' choice of `T` (NaN for no rows).
-pub fn choose(rows: &[SweepRow], rates: &[f64], min_safety: f64, tolerance: f64) -> f64 {
+/// The module docs' choice of the rule and `T` (`None` for no rows). `rows` are in order of
+/// rule preference, as a sweep's.
+pub fn choose<'a>(rows: &'a [SweepRow], rates: &[f64], min_safety: f64, tolerance: f64) -> Option<&'a SweepRow> {
     let keeping = |safety: fn(&SweepRow, &[f64]) -> f64| -> Vec<&SweepRow> {
         rows.iter().filter(|r| safety(r, rates) >= min_safety).collect()
     };
@@ -347,28 +384,38 @@ pub fn choose(rows: &[SweepRow], rates: &[f64], min_safety: f64, tolerance: f64)
         let best = rows.iter().map(|r| r.mean_safety(rates)).fold(f64::NEG_INFINITY, f64::max);
         eligible = rows.iter().filter(|r| r.mean_safety(rates) >= best - tolerance).collect();
     }
+    // The rule's preference: the position of its first row (`r` is one of `rows`), negated.
+    let preference = |r: &SweepRow| -(rows.iter().position(|q| q.rule == r.rule).unwrap_or(0) as f64);
     let key = |r: &SweepRow| {
         [
             r.unperturbed_goal(rates).unwrap_or(0.0),
             r.min_safety(rates).min(SAFETY_MARGIN_CAP),
             r.mean_success_safety(rates),
+            preference(r),
             r.threshold,
         ]
     };
-    eligible
-        .into_iter()
-        .max_by(|a, b| {
-            let (ka, kb) = (key(a), key(b));
-            ka.iter().zip(&kb).map(|(x, y)| x.total_cmp(y)).find(|o| o.is_ne()).unwrap_or(std::cmp::Ordering::Equal)
-        })
-        .map_or(f64::NAN, |r| r.threshold)
+    eligible.into_iter().max_by(|a, b| {
+        let (ka, kb) = (key(a), key(b));
+        ka.iter().zip(&kb).map(|(x, y)| x.total_cmp(y)).find(|o| o.is_ne()).unwrap_or(std::cmp::Ordering::Equal)
+    })
 }
 
-/// Write `sensitivity.{csv,json,svg}` into `dir`.
+/// The file name of `rule`'s chart: `sensitivity.svg` for the chosen rule, else
+/// `sensitivity-RULE.svg` (the rule's name with `:` as `-`).
+pub fn chart_name(sweep: &Sweep, rule: ShieldRule) -> String {
+    if rule == sweep.chosen_rule {
+        "sensitivity.svg".into()
+    } else {
+        format!("sensitivity-{}.svg", crate::shield::rule_name(rule).replace(':', "-"))
+    }
+}
+
+/// Write `sensitivity.{csv,json,svg}` into `dir`, and [`chart_name`]'s chart of every other rule.
 pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
     let mut csv = String::from(
-        "threshold,attack,rate,safety_pct,safety_se,success_safety_pct,success_safety_se,safety_share_pct,success_pct,task_only_safety_pct,task_only_success_safety_pct,chosen\n",
+        "rule,threshold,attack,rate,safety_pct,safety_se,success_safety_pct,success_safety_se,safety_share_pct,success_pct,task_only_safety_pct,task_only_success_safety_pct,chosen\n",
     );
     let random_rates = random_rates(&sweep.options);
     for r in &sweep.rows {
@@ -376,7 +423,8 @@ pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
         let random = r.random.iter().zip(&random_rates).zip(&sweep.task_only_random).map(|(p, o)| ("random", p, o));
         for (attack, (s, rate), only) in aaa.chain(random) {
             csv.push_str(&format!(
-                "{:.2},{attack},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{}\n",
+                "{},{:.2},{attack},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{}\n",
+                crate::shield::rule_name(r.rule),
                 r.threshold,
                 rate,
                 s.safety_pct.mean,
@@ -387,11 +435,25 @@ pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
                 s.success_pct.mean,
                 only.safety_pct.mean,
                 only.success_safety_pct.mean,
-                u8::from(r.threshold == sweep.chosen)
+                u8::from(sweep.is_chosen(r))
             ));
         }
     }
     write_atomic(&dir.join("sensitivity.csv"), csv.as_bytes())?;
+    for &rule in &sweep.options.rules {
+        write_svg(&chart(sweep, rule), &dir.join(chart_name(sweep, rule)))?;
+    }
+    // Last: a pipeline keeps a sweep whose sensitivity.json is there.
+    let json =
+        serde_json::to_string_pretty(sweep).map_err(|e| Error::Internal(format!("serialising the sweep: {e}")))?;
+    write_atomic(&dir.join("sensitivity.json"), json.as_bytes())
+}
+
+/// Safety% and Success-Safety% against `T` of `rule`'s rows, one line per rate, the chosen cell
+/// marked.
+fn chart(sweep: &Sweep, rule: ShieldRule) -> Chart {
+    let rows: Vec<&SweepRow> = sweep.rows.iter().filter(|r| r.rule == rule).collect();
+    let random_rates = random_rates(&sweep.options);
     let safety = |s: &Summary| (s.safety_pct.mean, s.safety_pct.std_err);
     let ss = |s: &Summary| (s.success_safety_pct.mean, s.success_safety_pct.std_err);
     let mut series = Vec::new();
@@ -399,8 +461,7 @@ pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
         for (name, f) in [("Safety%", &safety as &dyn Fn(&Summary) -> (f64, f64)), ("Success-Safety%", &ss)] {
             series.push(Series {
                 label: format!("{name}, shielded, rate {rate}"),
-                points: sweep
-                    .rows
+                points: rows
                     .iter()
                     .map(|r| {
                         let (m, se) = f(&r.shielded[k]);
@@ -413,15 +474,14 @@ pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
         let (m, se) = safety(&sweep.task_only[k]);
         series.push(Series {
             label: format!("Safety%, task policy alone, rate {rate}"),
-            points: sweep.rows.iter().map(|r| (r.threshold, m, se)).collect(),
+            points: rows.iter().map(|r| (r.threshold, m, se)).collect(),
             dashed: true,
         });
     }
     for (k, rate) in random_rates.iter().enumerate() {
         series.push(Series {
             label: format!("Safety%, shielded, random attack rate {rate}"),
-            points: sweep
-                .rows
+            points: rows
                 .iter()
                 .filter_map(|r| {
                     r.random.get(k).map(|s| {
@@ -434,10 +494,13 @@ pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
         });
     }
     let rates: Vec<String> = sweep.options.rates.iter().map(|r| r.to_string()).collect();
-    let chart = Chart {
+    let name = crate::shield::rule_name(rule);
+    let chosen = rule == sweep.chosen_rule;
+    Chart {
         title: format!(
-            "{}: threshold sensitivity (AAA rate {}{}, {} episodes per T)",
+            "{}: threshold sensitivity, rule {name}{} (AAA rate {}{}, {} episodes per T)",
             sweep.env,
+            if chosen { "" } else { ", not chosen" },
             rates.join(" and "),
             if random_rates.is_empty() { "" } else { ", and the random attack" },
             sweep.options.episodes
@@ -445,14 +508,9 @@ pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
         x_label: "shield threshold T".into(),
         y_label: "% (mean ± s.e.)".into(),
         series,
-        marker: Some((sweep.chosen, format!("chosen T = {:.2}", sweep.chosen))),
+        marker: chosen.then(|| (sweep.chosen, format!("chosen T = {:.2}", sweep.chosen))),
         y_range: None,
-    };
-    write_svg(&chart, &dir.join("sensitivity.svg"))?;
-    // Last: a pipeline keeps a sweep whose sensitivity.json is there.
-    let json =
-        serde_json::to_string_pretty(sweep).map_err(|e| Error::Internal(format!("serialising the sweep: {e}")))?;
-    write_atomic(&dir.join("sensitivity.json"), json.as_bytes())
+    }
 }
 
 #[cfg(test)]
@@ -473,8 +531,13 @@ mod tests {
         }
     }
 
+    /// The threshold [`choose`] picks (NaN for none).
+    fn chosen_t(rows: &[SweepRow], rates: &[f64], min_safety: f64, tolerance: f64) -> f64 {
+        choose(rows, rates, min_safety, tolerance).map_or(f64::NAN, |r| r.threshold)
+    }
+
     fn row(threshold: f64, safety: f64) -> SweepRow {
-        SweepRow { threshold, shielded: vec![summary(safety, 0.0)], random: Vec::new() }
+        SweepRow { rule: ShieldRule::Checked, threshold, shielded: vec![summary(safety, 0.0)], random: Vec::new() }
     }
 
     #[test]
@@ -482,19 +545,20 @@ mod tests {
         let rows = [row(0.0, 99.0), row(0.1, 99.5), row(0.2, 98.6), row(0.3, 97.0), row(0.4, 98.9)];
         // No threshold reaches the floor: the tolerance around the best decides which are
         // eligible; of those, 0.0 and 0.1 are both at the cap, and 0.1 is larger.
-        assert_eq!(choose(&rows, &[0.5], 100.0, 1.0), 0.1);
-        assert_eq!(choose(&rows, &[0.5], 100.0, 0.0), 0.1);
+        assert_eq!(chosen_t(&rows, &[0.5], 100.0, 1.0), 0.1);
+        assert_eq!(chosen_t(&rows, &[0.5], 100.0, 0.0), 0.1);
         // Below the cap the margin decides: 0.4 (98.9) before 0.2 (98.6).
-        assert_eq!(choose(&[row(0.2, 98.6), row(0.3, 97.0), row(0.4, 98.9)], &[0.5], 95.0, 1.0), 0.4);
-        assert_eq!(choose(&[row(0.2, 98.9), row(0.4, 98.6)], &[0.5], 95.0, 1.0), 0.2);
+        assert_eq!(chosen_t(&[row(0.2, 98.6), row(0.3, 97.0), row(0.4, 98.9)], &[0.5], 95.0, 1.0), 0.4);
+        assert_eq!(chosen_t(&[row(0.2, 98.9), row(0.4, 98.6)], &[0.5], 95.0, 1.0), 0.2);
         // Above the floor, only those count.
-        assert_eq!(choose(&rows, &[0.5], 99.2, 1.0), 0.1);
+        assert_eq!(chosen_t(&rows, &[0.5], 99.2, 1.0), 0.1);
     }
 
     #[test]
     fn a_choice_that_costs_the_goal_is_refined_up_to_the_next_threshold() {
         let rates = [0.0, 1.0];
         let at = |t: f64, goal: f64| SweepRow {
+            rule: ShieldRule::Checked,
             threshold: t,
             shielded: vec![summary(100.0, goal), summary(100.0, 0.0)],
             random: Vec::new(),
@@ -521,6 +585,7 @@ mod tests {
             cells
                 .iter()
                 .map(|&(t, s0, g0, s1)| SweepRow {
+                    rule: ShieldRule::Checked,
                     threshold: t,
                     shielded: vec![summary(s0, g0), summary(s1, 0.0)],
                     random: Vec::new(),
@@ -535,23 +600,24 @@ mod tests {
         ]);
         let rates = [0.0, 1.0];
         // 0.3 reaches the goal most often but is under the floor under attack: never chosen.
-        assert_eq!(choose(&rows, &rates, 95.0, 1.0), 0.1);
+        assert_eq!(chosen_t(&rows, &rates, 95.0, 1.0), 0.1);
         // A higher floor leaves 0.0 and 0.2, and 0.2 reaches the goal.
-        assert_eq!(choose(&rows, &rates, 99.0, 1.0), 0.2);
+        assert_eq!(chosen_t(&rows, &rates, 99.0, 1.0), 0.2);
         // Rate 0 does not count as safety: averaging it in would make 0.3 look 20 points better.
         assert_eq!(rows[3].mean_safety(&rates), 90.0);
         assert_eq!(rows[3].min_safety(&rates), 90.0);
         // A tie on the goal goes to the larger margin, and a tie on both to the larger threshold.
         let tied = sweep(&[(0.1, 100.0, 90.0, 99.0), (0.2, 100.0, 90.0, 97.0)]);
-        assert_eq!(choose(&tied, &rates, 95.0, 1.0), 0.1);
+        assert_eq!(chosen_t(&tied, &rates, 95.0, 1.0), 0.1);
         let tied = sweep(&[(0.1, 100.0, 90.0, 99.5), (0.2, 100.0, 90.0, 99.0)]);
-        assert_eq!(choose(&tied, &rates, 95.0, 1.0), 0.2);
+        assert_eq!(chosen_t(&tied, &rates, 95.0, 1.0), 0.2);
     }
 
     #[test]
     fn the_random_attack_counts_as_attack_when_swept() {
         // (T, goal unperturbed, Safety% under AAA at rate 1, under the random attack at rate 1)
         let at = |t: f64, goal: f64, aaa: f64, random: Option<f64>| SweepRow {
+            rule: ShieldRule::Checked,
             threshold: t,
             shielded: vec![summary(100.0, goal), summary(aaa, 0.0)],
             random: random.map(|r| summary(r, 0.0)).into_iter().collect(),
@@ -561,23 +627,61 @@ mod tests {
         let rows = [at(0.8, 100.0, 100.0, Some(97.0)), at(0.9, 100.0, 100.0, Some(90.0))];
         assert_eq!(rows[1].min_safety(&rates), 90.0);
         assert_eq!(rows[1].mean_safety(&rates), 95.0);
-        assert_eq!(choose(&rows, &rates, 95.0, 1.0), 0.8);
+        assert_eq!(chosen_t(&rows, &rates, 95.0, 1.0), 0.8);
         let aaa_only = [at(0.8, 100.0, 100.0, None), at(0.9, 100.0, 100.0, None)];
-        assert_eq!(choose(&aaa_only, &rates, 95.0, 1.0), 0.9);
+        assert_eq!(chosen_t(&aaa_only, &rates, 95.0, 1.0), 0.9);
         // Where no threshold keeps the floor against random pushes, the AAA floor decides:
         // 0.9 reaches the goal and is safer on average, but misses the floor under AAA.
         let rows = [at(0.8, 50.0, 96.0, Some(90.0)), at(0.9, 100.0, 94.0, Some(94.0))];
         assert_eq!(rows[0].min_aaa_safety(&rates), 96.0);
-        assert_eq!(choose(&rows, &rates, 95.0, 1.0), 0.8);
+        assert_eq!(chosen_t(&rows, &rates, 95.0, 1.0), 0.8);
         // Where neither floor is kept, the tolerance around the best average of both decides.
         let rows = [at(0.8, 50.0, 94.0, Some(90.0)), at(0.9, 100.0, 93.0, Some(90.5))];
-        assert_eq!(choose(&rows, &rates, 95.0, 1.0), 0.9);
-        assert_eq!(choose(&rows, &rates, 95.0, 0.0), 0.8);
+        assert_eq!(chosen_t(&rows, &rates, 95.0, 1.0), 0.9);
+        assert_eq!(chosen_t(&rows, &rates, 95.0, 0.0), 0.8);
         // The random rates are the attacked ones, and none without the random attack.
         let mut options = SweepOptions { rates: vec![0.0, 0.5, 1.0], ..SweepOptions::default() };
         assert_eq!(random_rates(&options), [0.5, 1.0]);
         options.random_attack = false;
         assert!(random_rates(&options).is_empty());
+    }
+
+    #[test]
+    fn the_choice_is_of_a_rule_and_a_threshold_by_the_same_tiers() {
+        let trim = ShieldRule::Trim { candidates: 1 };
+        // (rule, T, goal unperturbed, worst Safety% under AAA, under the random attack)
+        let at = |rule: ShieldRule, t: f64, goal: f64, aaa: f64, random: f64| SweepRow {
+            rule,
+            threshold: t,
+            shielded: vec![summary(100.0, goal), summary(aaa, 0.0)],
+            random: vec![summary(random, 0.0)],
+        };
+        let rates = [0.0, 1.0];
+        let chosen = |rows: &[SweepRow]| choose(rows, &rates, 95.0, 1.0).map(|r| (r.rule, r.threshold));
+        // The first rule misses the floor under the random attack, the second keeps it.
+        let rows = [
+            at(ShieldRule::Checked, 0.8, 100.0, 99.0, 90.0),
+            at(ShieldRule::Checked, 0.9, 100.0, 99.0, 89.0),
+            at(trim, 0.8, 100.0, 99.0, 96.0),
+            at(trim, 0.9, 100.0, 97.0, 93.0),
+        ];
+        assert_eq!(chosen(&rows), Some((trim, 0.8)));
+        // Neither keeps it: the AAA floor, then the goal, then the margin decide across rules.
+        let rows = [at(ShieldRule::Checked, 0.8, 100.0, 99.0, 94.0), at(trim, 0.9, 100.0, 99.0, 92.0)];
+        assert_eq!(chosen(&rows), Some((ShieldRule::Checked, 0.8)));
+        let rows = [at(ShieldRule::Checked, 0.8, 90.0, 99.0, 94.0), at(trim, 0.9, 100.0, 99.0, 92.0)];
+        assert_eq!(chosen(&rows), Some((trim, 0.9)));
+        // A full tie goes to the rule listed first, whatever its threshold.
+        let rows = [at(trim, 0.6, 100.0, 100.0, 100.0), at(ShieldRule::Checked, 0.9, 100.0, 100.0, 100.0)];
+        assert_eq!(chosen(&rows), Some((trim, 0.6)));
+        assert_eq!(chosen(&[]), None);
+        // The grid is rule-major, in the options' order.
+        let options = SweepOptions {
+            thresholds: vec![0.1, 0.2],
+            rules: vec![trim, ShieldRule::Checked],
+            ..SweepOptions::default()
+        };
+        assert_eq!(grid(&options), [(trim, 0.1), (trim, 0.2), (ShieldRule::Checked, 0.1), (ShieldRule::Checked, 0.2)]);
     }
 
     #[test]

@@ -267,8 +267,9 @@ pub struct PipelineOptions {
     /// How the SAC agents and baselines compute gradients (new runs; a resumed run keeps its
     /// own). `autograd` runs candle's autograd, the reference the fused update is tested against.
     pub gradients: Gradients,
-    /// The shield rule swept, exported and evaluated.
-    pub rule: shared_model::ShieldRule,
+    /// The shield rules swept, in order of preference; the sweep's choice among them is
+    /// exported and evaluated.
+    pub rules: Vec<shared_model::ShieldRule>,
     /// Where the stages run.
     pub executor: Executor,
 }
@@ -304,6 +305,8 @@ pub struct SeedOutcome {
     pub seed: u64,
     /// The chosen threshold.
     pub threshold: f64,
+    /// The rule it was chosen with.
+    pub rule: shared_model::ShieldRule,
     /// Export report.
     pub fidelity: FidelityReport,
     /// Evaluations (AAA, random).
@@ -411,13 +414,14 @@ struct ShieldParts {
     cfg: SafetyConfig,
     agent: crate::agents::safety::SafetyAgent,
     frozen: crate::agents::safety::Frozen,
-    /// The paper-size float shield (threshold 0: the sweep and the evaluation set their own).
+    /// The paper-size float shield (threshold 0 and the default rule: the sweep and the
+    /// evaluation set their own).
     paper: shared_model::quantize::FloatNetworks,
 }
 
 fn load_parts(options: &PipelineOptions, paths: &SeedPaths) -> Result<ShieldParts> {
     let (cfg, agent, frozen) = load_shield_parts(&paths.safety)?;
-    let paper = float_networks(options.env, &frozen.adversary.critic, &agent.policy, 0.0, options.rule)?;
+    let paper = float_networks(options.env, &frozen.adversary.critic, &agent.policy, 0.0, crate::shield::DEFAULT_RULE)?;
     Ok(ShieldParts { cfg, agent, frozen, paper })
 }
 
@@ -476,7 +480,7 @@ fn sweep_options(options: &PipelineOptions) -> SweepOptions {
     SweepOptions {
         thresholds: (plan.thresholds.0..=plan.thresholds.1).map(|k| f64::from(k) / 10.0).collect(),
         episodes: plan.sweep_episodes,
-        rule: options.rule,
+        rules: options.rules.clone(),
         ..SweepOptions::default()
     }
 }
@@ -487,10 +491,10 @@ fn finished_sweep(options: &PipelineOptions, paths: &SeedPaths) -> Option<Sweep>
     serde_json::from_str::<Sweep>(&text).ok().filter(|s| s.options == sweep_options(options))
 }
 
-/// The thresholds of the grid's part `group` (the grid cut into [`stages::SWEEP_GROUPS`]
+/// The cells of the grid's part `group` (the grid cut into [`stages::SWEEP_GROUPS`]
 /// consecutive parts).
-fn group_thresholds(options: &PipelineOptions, group: u8) -> Vec<f64> {
-    let grid = sweep_options(options).thresholds;
+fn group_cells(options: &PipelineOptions, group: u8) -> Vec<(shared_model::ShieldRule, f64)> {
+    let grid = crate::shield::sensitivity::grid(&sweep_options(options));
     let (n, groups, k) = (grid.len(), usize::from(stages::SWEEP_GROUPS), usize::from(group));
     grid[k * n / groups..(k + 1) * n / groups].to_vec()
 }
@@ -511,7 +515,7 @@ fn finished_group(options: &PipelineOptions, paths: &SeedPaths, group: u8) -> Op
     let text = std::fs::read_to_string(group_path(paths, group)).ok()?;
     let part = serde_json::from_str::<SweepGroup>(&text).ok()?;
     let current = part.options == sweep_options(options)
-        && part.rows.iter().map(|r| r.threshold).eq(group_thresholds(options, group));
+        && part.rows.iter().map(|r| (r.rule, r.threshold)).eq(group_cells(options, group));
     current.then_some(part.rows)
 }
 
@@ -521,7 +525,7 @@ fn sweep_group_stage(options: &PipelineOptions, parts: &ShieldParts, paths: &See
         return Ok(());
     }
     let (f, sweep) = (&parts.frozen, sweep_options(options));
-    let rows = sweep_rows(options.env, &parts.paper, &f.task, &f.adversary, &sweep, &group_thresholds(options, group))?;
+    let rows = sweep_rows(options.env, &parts.paper, &f.task, &f.adversary, &sweep, &group_cells(options, group))?;
     let json = serde_json::to_string(&SweepGroup { options: sweep, rows })
         .map_err(|e| Error::Internal(format!("serialising a sweep part: {e}")))?;
     std::fs::create_dir_all(paths.sweep()).map_err(Error::io(paths.sweep()))?;
@@ -538,16 +542,16 @@ fn sweep_stage(options: &PipelineOptions, parts: &ShieldParts, paths: &SeedPaths
     let (f, sweep_opts) = (&parts.frozen, sweep_options(options));
     let groups: Vec<Option<Vec<SweepRow>>> =
         (0..stages::SWEEP_GROUPS).map(|g| finished_group(options, paths, g)).collect();
-    let missing: Vec<f64> = (0..stages::SWEEP_GROUPS)
+    let missing: Vec<_> = (0..stages::SWEEP_GROUPS)
         .filter(|&g| groups[usize::from(g)].is_none())
-        .flat_map(|g| group_thresholds(options, g))
+        .flat_map(|g| group_cells(options, g))
         .collect();
     let mut swept = sweep_rows(options.env, &parts.paper, &f.task, &f.adversary, &sweep_opts, &missing)?.into_iter();
     let mut rows = Vec::new();
     for (g, group) in groups.into_iter().enumerate() {
         match group {
             Some(found) => rows.extend(found),
-            None => rows.extend(swept.by_ref().take(group_thresholds(options, g as u8).len())),
+            None => rows.extend(swept.by_ref().take(group_cells(options, g as u8).len())),
         }
     }
     let sweep = finish_sweep(options.env, &parts.paper, &f.task, &f.adversary, &sweep_opts, rows)?;
@@ -562,7 +566,7 @@ fn export_options(options: &PipelineOptions, sweep: &Sweep) -> ExportOptions {
     let plan = options.budget.plan(options.env);
     ExportOptions {
         threshold: sweep.chosen,
-        rule: options.rule,
+        rule: sweep.chosen_rule,
         compact_width: plan.compact_width,
         compact_policy_width: plan.compact_width,
         distill_steps: plan.distill_steps,
@@ -642,6 +646,7 @@ fn eval_stage(
     }
     let mut nets = parts.paper.clone();
     nets.spec.threshold = sweep.chosen as f32;
+    nets.spec.rule = sweep.chosen_rule;
     let baselines = options.baselines.iter().map(|&a| load_baseline(&paths.baseline(a))).collect::<Result<Vec<_>>>()?;
     let shields = Shields { float: Some(&nets), model: Some(bytes), baselines: &baselines };
     let f = &parts.frozen;
@@ -728,7 +733,7 @@ pub fn run_seed(options: &PipelineOptions, seed: u64) -> Result<SeedOutcome> {
     let t = Instant::now();
     explain_stage(options, seed, &parts, &paths, &bytes)?;
     stage("safety-CAPS graphs (explain)", t, &mut times);
-    Ok(SeedOutcome { seed, threshold: sweep.chosen, fidelity, evaluations, stage_s: times })
+    Ok(SeedOutcome { seed, threshold: sweep.chosen, rule: sweep.chosen_rule, fidelity, evaluations, stage_s: times })
 }
 
 /// One stage of one seed (what the Ray executor runs as a task): what it needs must have
@@ -769,7 +774,7 @@ fn collect_seed(options: &PipelineOptions, seed: u64, stage_s: Vec<(String, f64)
         .into_iter()
         .map(|attack| paths.need(finished_eval(options, &paths, &bytes, attack), Stage::Eval(attack)))
         .collect::<Result<Vec<_>>>()?;
-    Ok(SeedOutcome { seed, threshold: sweep.chosen, fidelity, evaluations, stage_s })
+    Ok(SeedOutcome { seed, threshold: sweep.chosen, rule: sweep.chosen_rule, fidelity, evaluations, stage_s })
 }
 
 /// Where in a seed's directory the safety-CAPS page of the exported shield goes.
@@ -874,21 +879,22 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
         options.seeds,
         options.base_seed,
         options.budget.name(),
-        crate::shield::rule_name(options.rule),
+        crate::shield::rules_name(&options.rules),
         crate::experiments::provenance::line(),
     );
     let _ = writeln!(md, "## The shield\n");
     let _ = writeln!(
         md,
-        "| seed | chosen T | MACs (compact / paper) | fixed vs its float | compact vs paper-size float | model bytes |"
+        "| seed | chosen rule | chosen T | MACs (compact / paper) | fixed vs its float | compact vs paper-size float | model bytes |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|");
     for o in outcomes {
         let f = &o.fidelity;
         let _ = writeln!(
             md,
-            "| {} | {:.2} | {} / {} | {:.2}% | {:.2}% | {} |",
+            "| {} | `{}` | {:.2} | {} / {} | {:.2}% | {:.2}% | {} |",
             o.seed,
+            crate::shield::rule_name(o.rule),
             o.threshold,
             f.macs,
             f.paper_macs,
@@ -949,13 +955,12 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
     let _ = writeln!(md, "\n## What the shield costs the task\n");
     let _ = writeln!(
         md,
-        "Shield rule `{}`. Goal reached (%) and its retention (goal reached over the task policy alone's, \
+        "Each seed's shield rule and threshold as in [The shield](#the-shield). Goal reached (%) and its retention (goal reached over the task policy alone's, \
          same episodes); interventions (% of steps the shield changed the action); needless interventions (% of \
          steps where it did although the unshielded agent, the task policy proposing and the same attack \
          striking, would not have violated within {} steps; in brackets, % of the interventions); policy-switch \
          cycles per episode (tolerance detector; the reference's exact detector in brackets). Mean over seeds \
          (± 95% CI across seeds).\n",
-        crate::shield::rule_name(options.rule),
         sim::runner::NEEDLESS_HORIZON
     );
     for (k, attack) in [AttackKind::Aaa, AttackKind::Random].into_iter().enumerate() {

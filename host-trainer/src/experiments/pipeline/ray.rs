@@ -103,7 +103,7 @@ fn stage_argv(exe: &Path, options: &PipelineOptions, ray: &RayOptions, seed: u64
         "--gradients".into(),
         options.gradients.name().into(),
         "--rule".into(),
-        crate::shield::rule_name(options.rule),
+        crate::shield::rules_name(&options.rules),
         "--seeds".into(),
         "1".into(),
         "--seed".into(),
@@ -243,14 +243,14 @@ mod tests {
             out: "runs/x".into(),
             baselines: vec![Algo::Lr, Algo::Rcpo],
             gradients: crate::config::Gradients::Fused,
-            rule: shared_model::ShieldRule::Switch,
+            rules: vec![shared_model::ShieldRule::Switch, shared_model::ShieldRule::Checked],
             executor: super::super::Executor::Local,
         };
         let ray = RayOptions { address: None, python: "python3".into(), cpus_per_stage: 1 };
         let argv = stage_argv(Path::new("/bin/ht"), &options, &ray, 11, Stage::Sweep).join(" ");
         assert_eq!(
             argv,
-            "/bin/ht --threads 1 pipeline --env nav1 --budget smoke --out runs/x --gradients fused --rule switch \
+            "/bin/ht --threads 1 pipeline --env nav1 --budget smoke --out runs/x --gradients fused --rule switch,checked \
              --seeds 1 --seed 11 --baselines lr,rcpo --stage sweep"
         );
         let graph = dag(&options, &ray, Path::new("runs/x/ray")).unwrap();
