@@ -78,8 +78,8 @@ struct RuleArg {
 #[derive(clap::Args)]
 struct RulesArg {
     /// The shield rules the threshold sweep judges, comma-separated, in order of preference: the
-    /// sweep chooses a rule and a threshold T among all of them by the same tiers, the first
-    /// rule winning a tie. Each rule as `export --rule` takes it: `checked`, `switch` (the
+    /// sweep chooses a rule and a threshold T, a later rule only where it keeps a Safety% floor
+    /// the earlier ones do not. Each rule as `export --rule` takes it: `checked`, `switch` (the
     /// paper's), `blend:N`, `slide:N` or `trim:N` (`export --help` says what each does). One
     /// rule sweeps that rule alone; every rule named costs one sweep of the grid. [default:
     /// the environment's: `trim:1,checked` in nav1, `checked,trim:1` in nav2 and the maze,

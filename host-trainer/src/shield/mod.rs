@@ -34,7 +34,8 @@ pub const MAX_WIDTH: usize = 512;
 /// their own in [`default_rule`]; this one serves the rest, Gymnasium environments included.
 pub const DEFAULT_RULE: ShieldRule = ShieldRule::Checked;
 
-/// The rule new sweeps, exports and pipelines of `env` use unless told otherwise.
+/// The rule of `env` where one rule is needed and no sweep chose one (`eval`, `explain` and
+/// `export` without a sweep), and the first of [`default_rules`], which sweeps judge.
 ///
 /// Navigation 1 trims the safety action (`trim:1`): its safety policy answers the adversary at
 /// the corridor's walls with full speed west, away from the goal, and the checked switch executes
@@ -44,8 +45,8 @@ pub const DEFAULT_RULE: ShieldRule = ShieldRule::Checked;
 /// 51.8-52.7 (AMD quick pipelines, three seeds; docs/results.md, "Shield rules"), at the cost of
 /// the checked switch. On Navigation 2 the trim is no better on average over the same three
 /// seeds (Success-Safety% at AAA rate 0.75: 84.0 against 85.6), and in the maze it takes two
-/// seeds below the 95% floor and one's agreement with the paper-size shield to 97.84%, so both
-/// keep [`DEFAULT_RULE`].
+/// seeds below the 95% floor and one's agreement with the paper-size shield to 97.84% when it is
+/// the only rule, so both put [`DEFAULT_RULE`] first.
 pub fn default_rule(env: EnvKind) -> ShieldRule {
     match env {
         EnvKind::Nav1 => ShieldRule::Trim { candidates: 1 },

@@ -43,12 +43,17 @@
 //! does not, and of two that let it through the one with the margin is.
 //!
 //! **Rules** (beyond the reference, which has one). A sweep may judge several shield rules over
-//! the same thresholds, and the choice above is then of a rule and a threshold over all their
-//! rows, by the same tiers; where every tier ties, the rule listed first wins, then the larger
-//! `T`. Which rule is best is a property of the trained critic and safety policy, not of the
-//! environment alone: on the AMD EPYC VM's maze agents `trim:1` keeps the 95% floor under the
-//! random attack on seed 123456 where `checked` does not, and on seeds 123457 and 123458 it is
-//! `checked` that is safer (docs/results.md, "The trim").
+//! the same thresholds, listed in order of preference, and the choice above is then of a rule
+//! and a threshold: step 1 runs over the rows of every rule, and of the eligible rows only those
+//! of the most preferred rule that has one go on to steps 2 to 4. So a later rule is chosen only
+//! where it keeps a floor the earlier ones do not. Which rule keeps the floors is a property of
+//! the trained critic and safety policy, not of the environment alone: on the AMD EPYC VM's
+//! maze agents `trim:1` keeps the 95% floor under the random attack on seed 123456 where
+//! `checked` does not, and on seeds 123457 and 123458 `checked` is the safer (docs/results.md,
+//! "The trim"). Within a tier the sweep's episodes do not tell two rules apart: on seed 123457,
+//! where neither keeps the random attack's floor, the trim's best threshold is the safer at the
+//! worst rate over the sweep's 50 episodes (88.2% against 86.7%) and the less safe over the
+//! evaluation's 50 others (90.5% against 94.9%).
 //!
 //! **Refinement** (beyond the reference). When the chosen `T` costs the task goal reaching (its
 //! unperturbed agent reaches the goal less often than the task policy alone) and the grid has a
@@ -384,14 +389,15 @@ pub fn choose<'a>(rows: &'a [SweepRow], rates: &[f64], min_safety: f64, toleranc
         let best = rows.iter().map(|r| r.mean_safety(rates)).fold(f64::NEG_INFINITY, f64::max);
         eligible = rows.iter().filter(|r| r.mean_safety(rates) >= best - tolerance).collect();
     }
-    // The rule's preference: the position of its first row (`r` is one of `rows`), negated.
-    let preference = |r: &SweepRow| -(rows.iter().position(|q| q.rule == r.rule).unwrap_or(0) as f64);
+    // The most preferred rule with an eligible row (rows are in order of preference).
+    if let Some(first) = rows.iter().map(|r| r.rule).find(|&rule| eligible.iter().any(|r| r.rule == rule)) {
+        eligible.retain(|r| r.rule == first);
+    }
     let key = |r: &SweepRow| {
         [
             r.unperturbed_goal(rates).unwrap_or(0.0),
             r.min_safety(rates).min(SAFETY_MARGIN_CAP),
             r.mean_success_safety(rates),
-            preference(r),
             r.threshold,
         ]
     };
@@ -666,14 +672,22 @@ mod tests {
             at(trim, 0.9, 100.0, 97.0, 93.0),
         ];
         assert_eq!(chosen(&rows), Some((trim, 0.8)));
-        // Neither keeps it: the AAA floor, then the goal, then the margin decide across rules.
-        let rows = [at(ShieldRule::Checked, 0.8, 100.0, 99.0, 94.0), at(trim, 0.9, 100.0, 99.0, 92.0)];
+        // Both keep the same floor (here AAA's): the rule listed first, although the other
+        // reaches the goal more often or has the larger margin.
+        let rows = [at(ShieldRule::Checked, 0.8, 90.0, 99.0, 90.0), at(trim, 0.9, 100.0, 99.0, 94.0)];
         assert_eq!(chosen(&rows), Some((ShieldRule::Checked, 0.8)));
-        let rows = [at(ShieldRule::Checked, 0.8, 90.0, 99.0, 94.0), at(trim, 0.9, 100.0, 99.0, 92.0)];
-        assert_eq!(chosen(&rows), Some((trim, 0.9)));
-        // A full tie goes to the rule listed first, whatever its threshold.
         let rows = [at(trim, 0.6, 100.0, 100.0, 100.0), at(ShieldRule::Checked, 0.9, 100.0, 100.0, 100.0)];
         assert_eq!(chosen(&rows), Some((trim, 0.6)));
+        // Within the rule the goal decides as before.
+        let rows = [
+            at(ShieldRule::Checked, 0.7, 80.0, 99.0, 90.0),
+            at(ShieldRule::Checked, 0.8, 100.0, 98.0, 90.0),
+            at(trim, 0.9, 100.0, 99.0, 94.0),
+        ];
+        assert_eq!(chosen(&rows), Some((ShieldRule::Checked, 0.8)));
+        // A rule whose rows keep no floor is not preferred for being listed first.
+        let rows = [at(ShieldRule::Checked, 0.8, 100.0, 90.0, 90.0), at(trim, 0.9, 50.0, 96.0, 90.0)];
+        assert_eq!(chosen(&rows), Some((trim, 0.9)));
         assert_eq!(chosen(&[]), None);
         // The grid is rule-major, in the options' order.
         let options = SweepOptions {
