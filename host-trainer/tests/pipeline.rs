@@ -33,15 +33,18 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
     ] {
         assert!(text.contains(needle), "report lacks `{needle}`:\n{text}");
     }
-    // Both default rules are swept; the chosen one is the model's, the other has its own chart.
+    // The chosen rule is the model's; a rule swept beside it has its own chart.
     let sweep: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(tmp.path().join("seed-7/safety/sensitivity/sensitivity.json")).unwrap(),
     )
     .unwrap();
     let rule: shared_model::ShieldRule = serde_json::from_value(sweep["chosen_rule"].clone()).unwrap();
-    let other = options.rules.iter().find(|&&r| r != rule).expect("two rules are swept");
-    let chart = format!("sensitivity-{}.svg", host_trainer::shield::rule_name(*other).replace(':', "-"));
-    assert!(tmp.path().join("seed-7/safety/sensitivity").join(&chart).exists(), "missing {chart}");
+    assert!(options.rules.contains(&rule));
+    for other in options.rules.iter().filter(|&&r| r != rule) {
+        let swept = sweep["rows"].as_array().unwrap().iter().any(|row| row["rule"] == serde_json::json!(other));
+        let chart = format!("sensitivity-{}.svg", host_trainer::shield::rule_name(*other).replace(':', "-"));
+        assert_eq!(tmp.path().join("seed-7/safety/sensitivity").join(&chart).exists(), swept, "{chart}");
+    }
     let fidelity: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tmp.path().join("seed-7/nav1-compact.fidelity.json")).unwrap())
             .unwrap();

@@ -10,7 +10,7 @@ use host_trainer::agents::train_run;
 use host_trainer::config::{Role, TrainConfig};
 use host_trainer::shield::export::{ExportOptions, Size, export, write_export};
 use host_trainer::shield::float_networks;
-use host_trainer::shield::sensitivity::{SweepOptions, run_sweep, write_sweep};
+use host_trainer::shield::sensitivity::{Sweep, SweepOptions, run_sweep, write_sweep};
 use sim::EnvKind;
 
 mod common;
@@ -120,6 +120,28 @@ fn safety_training_is_deterministic_resumable_and_exports_a_loadable_shield() {
     assert_eq!(csv.lines().filter(|l| l.split(',').nth(2) == Some("random")).count(), 3 * attacked);
     assert!(csv.lines().skip(1).all(|l| l.starts_with("checked,")), "{csv}");
     assert!(fs::read_to_string(out.join("sensitivity.svg")).unwrap().contains("chosen T"));
+
+    // A later rule is swept only where no threshold of the earlier keeps the floor: above 100%
+    // none can, so both rules are; at 0% the first does, so it alone is, and its rows are the
+    // single-rule sweep's.
+    let trim = shared_model::ShieldRule::Trim { candidates: 1 };
+    let two = |min_safety: f64| SweepOptions {
+        rules: vec![shared_model::ShieldRule::Checked, trim],
+        min_safety,
+        refine: 0,
+        ..sweep_opts.clone()
+    };
+    let env = cfg.env.paper().unwrap();
+    let both = run_sweep(env, &nets, &frozen.task, &frozen.adversary, &two(101.0)).unwrap();
+    assert_eq!(both.rows.iter().filter(|r| r.rule == trim).count(), 3);
+    let first = run_sweep(env, &nets, &frozen.task, &frozen.adversary, &two(0.0)).unwrap();
+    assert!(first.rows.iter().all(|r| r.rule == shared_model::ShieldRule::Checked));
+    assert_eq!(first.chosen_rule, shared_model::ShieldRule::Checked);
+    let safety = |s: &Sweep| s.rows.iter().map(|r| r.min_safety(&s.options.rates)).collect::<Vec<_>>();
+    let single =
+        run_sweep(env, &nets, &frozen.task, &frozen.adversary, &SweepOptions { refine: 0, ..sweep_opts.clone() })
+            .unwrap();
+    assert_eq!(safety(&first), safety(&single));
 
     // Export: a compact model within budget that shared-model loads, and its report.
     let options = ExportOptions {

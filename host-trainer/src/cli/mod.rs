@@ -81,7 +81,8 @@ struct RulesArg {
     /// sweep chooses a rule and a threshold T, a later rule only where it keeps a Safety% floor
     /// the earlier ones do not. Each rule as `export --rule` takes it: `checked`, `switch` (the
     /// paper's), `blend:N`, `slide:N` or `trim:N` (`export --help` says what each does). One
-    /// rule sweeps that rule alone; every rule named costs one sweep of the grid. [default:
+    /// rule sweeps that rule alone; a later rule is swept only where no threshold of the
+    /// earlier ones keeps the floor under every attack. [default:
     /// the environment's: `trim:1,checked` in nav1, `checked,trim:1` in nav2 and the maze,
     /// `checked` in a Gymnasium environment, whose sweep takes one rule]
     #[arg(long = "rule", value_name = "RULE,...", value_delimiter = ',', value_parser = host_trainer::shield::parse_rule)]

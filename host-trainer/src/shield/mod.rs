@@ -58,7 +58,9 @@ pub fn default_rule(env: EnvKind) -> ShieldRule {
 /// preference: [`default_rule`], then the other of `checked` and `trim:1`. Which of the two is
 /// safer depends on the trained agents, not on the environment alone: on the AMD EPYC VM's maze
 /// agents `trim:1` keeps the random attack's 95% floor on seed 123456 and `checked` on seed
-/// 123458 (docs/results.md, "The trim"), so the sweep judges both. It doubles the sweep's cost.
+/// 123458 (docs/results.md, "The trim"), so the sweep judges both; the second only where no
+/// threshold of the first keeps the floor under every attack
+/// ([`sensitivity`]'s module docs).
 pub fn default_rules(env: EnvKind) -> Vec<ShieldRule> {
     let first = default_rule(env);
     let other = if first == ShieldRule::Checked { ShieldRule::Trim { candidates: 1 } } else { ShieldRule::Checked };
@@ -128,7 +130,7 @@ pub fn check_rules(rules: &[ShieldRule]) -> Result<()> {
     Ok(())
 }
 
-/// The command-line spelling of a list of rules (what [`parse_rules`] reads).
+/// The command-line spelling of a list of rules (as `pipeline --rule` and `sensitivity --rule` read it).
 pub fn rules_name(rules: &[ShieldRule]) -> String {
     rules.iter().map(|&r| rule_name(r)).collect::<Vec<_>>().join(",")
 }

@@ -46,7 +46,10 @@
 //! the same thresholds, listed in order of preference, and the choice above is then of a rule
 //! and a threshold: step 1 runs over the rows of every rule, and of the eligible rows only those
 //! of the most preferred rule that has one go on to steps 2 to 4. So a later rule is chosen only
-//! where it keeps a floor the earlier ones do not. Which rule keeps the floors is a property of
+//! where it keeps a floor the earlier ones do not. So a later rule is swept only when no
+//! threshold of the earlier ones keeps the floor under every attack, as it could not be chosen
+//! otherwise: the choice is that of a sweep of every rule, at the cost of one rule's sweep
+//! wherever the first keeps the floor (Navigation on every AMD EPYC seed). Which rule keeps the floors is a property of
 //! the trained critic and safety policy, not of the environment alone: on the AMD EPYC VM's
 //! maze agents `trim:1` keeps the 95% floor under the random attack on seed 123456 where
 //! `checked` does not, and on seeds 123457 and 123458 `checked` is the safer (docs/results.md,
@@ -132,10 +135,16 @@ fn default_min_safety() -> f64 {
 /// Thresholds a refinement adds (a tenth's grid step refined to fiftieths).
 pub const DEFAULT_REFINE: usize = 4;
 
-/// The cells of a sweep's grid, in its rows' order: every threshold of the first rule, then of
-/// the next.
-pub fn grid(options: &SweepOptions) -> Vec<(ShieldRule, f64)> {
-    options.rules.iter().flat_map(|&rule| options.thresholds.iter().map(move |&t| (rule, t))).collect()
+/// The cells of `rule`'s grid: every threshold of the sweep, with `rule`.
+pub fn grid(options: &SweepOptions, rule: ShieldRule) -> Vec<(ShieldRule, f64)> {
+    options.thresholds.iter().map(|&t| (rule, t)).collect()
+}
+
+/// The rule whose grid a sweep starts with, the most preferred (checked first: at least one,
+/// none twice).
+pub fn first_rule(options: &SweepOptions) -> Result<ShieldRule> {
+    crate::shield::check_rules(&options.rules)?;
+    Ok(options.rules[0])
 }
 
 /// One cell's result: a rule at a threshold.
@@ -217,7 +226,8 @@ pub struct Sweep {
     /// [`SweepRow::random`]).
     #[serde(default)]
     pub task_only_random: Vec<Summary>,
-    /// Per rule and threshold: the grid's cells in [`grid`]'s order, then the refinements'.
+    /// Per rule and threshold, rule by rule in the options' order, thresholds ascending; a rule
+    /// that could not be chosen is not swept and has none (module docs).
     pub rows: Vec<SweepRow>,
     /// The chosen threshold.
     pub chosen: f64,
@@ -241,7 +251,7 @@ pub fn run_sweep(
     adversary: &Arc<Sac>,
     options: &SweepOptions,
 ) -> Result<Sweep> {
-    let rows = sweep_rows(env, networks, task, adversary, options, &grid(options))?;
+    let rows = sweep_rows(env, networks, task, adversary, options, &grid(options, first_rule(options)?))?;
     finish_sweep(env, networks, task, adversary, options, rows)
 }
 
@@ -314,37 +324,45 @@ pub fn sweep_rows(
     crate::parallel::try_map(cells, |&(rule, t)| one(rule, t))
 }
 
-/// The sweep from the rows of its whole [`grid`], in order: the unshielded task policy on the
-/// same episodes, the choice of the rule and `T`, and the refinements.
+/// The sweep from the rows of its first rule's [`grid`], in order: the unshielded task policy on
+/// the same episodes, the refinement, the later rules' grids and refinements for as long as no
+/// rule swept keeps the floor under every attack (module docs), and the choice of the rule and `T`.
 pub fn finish_sweep(
     env: EnvKind,
     networks: &FloatNetworks,
     task: &Arc<Sac>,
     adversary: &Arc<Sac>,
     options: &SweepOptions,
-    grid_rows: Vec<SweepRow>,
+    first_rows: Vec<SweepRow>,
 ) -> Result<Sweep> {
     check(options)?;
-    if grid_rows.iter().map(|r| (r.rule, r.threshold)).ne(grid(options)) {
-        return Err(Error::Internal("the sweep's rows are not those of its grid".into()));
+    if first_rows.iter().map(|r| (r.rule, r.threshold)).ne(grid(options, first_rule(options)?)) {
+        return Err(Error::Internal("the sweep's rows are not those of its first rule's grid".into()));
     }
     let (task_only, task_only_random) =
         both_attacks(env, options, |scenario| summarize(env, &run_scenario(scenario, task, adversary, None)?))?;
-    let mut all = grid_rows;
     let alone_goal = task_only.iter().zip(&options.rates).find(|(_, r)| **r == 0.0).map(|(s, _)| s.success_pct.mean);
-    let mut extra = Vec::new();
+    let mut all = Vec::new();
+    let mut first = Some(first_rows);
     for &rule in &options.rules {
-        let own: Vec<SweepRow> = all.iter().filter(|r| r.rule == rule).cloned().collect();
+        let mut own = match first.take() {
+            Some(rows) => rows,
+            None => sweep_rows(env, networks, task, adversary, options, &grid(options, rule))?,
+        };
         if let Some(chosen) = choose(&own, &options.rates, options.min_safety, options.tolerance) {
             let more =
                 refinement(&own, &options.rates, alone_goal, chosen.threshold, &options.thresholds, options.refine);
-            extra.extend(more.into_iter().map(|t| (rule, t)));
+            if !more.is_empty() {
+                let cells: Vec<_> = more.into_iter().map(|t| (rule, t)).collect();
+                own.extend(sweep_rows(env, networks, task, adversary, options, &cells)?);
+                own.sort_by(|a, b| a.threshold.total_cmp(&b.threshold));
+            }
         }
-    }
-    if !extra.is_empty() {
-        all.extend(sweep_rows(env, networks, task, adversary, options, &extra)?);
-        let order = |r: &SweepRow| options.rules.iter().position(|&q| q == r.rule);
-        all.sort_by(|a, b| order(a).cmp(&order(b)).then(a.threshold.total_cmp(&b.threshold)));
+        let keeps_the_floor = own.iter().any(|r| r.min_safety(&options.rates) >= options.min_safety);
+        all.extend(own);
+        if keeps_the_floor {
+            break;
+        }
     }
     let chosen = choose(&all, &options.rates, options.min_safety, options.tolerance)
         .ok_or_else(|| Error::Internal("a sweep with rows chose none".into()))?;
@@ -417,7 +435,8 @@ pub fn chart_name(sweep: &Sweep, rule: ShieldRule) -> String {
     }
 }
 
-/// Write `sensitivity.{csv,json,svg}` into `dir`, and [`chart_name`]'s chart of every other rule.
+/// Write `sensitivity.{csv,json,svg}` into `dir`, and [`chart_name`]'s chart of every other rule
+/// swept.
 pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
     let mut csv = String::from(
@@ -447,7 +466,9 @@ pub fn write_sweep(sweep: &Sweep, dir: &Path) -> Result<()> {
     }
     write_atomic(&dir.join("sensitivity.csv"), csv.as_bytes())?;
     for &rule in &sweep.options.rules {
-        write_svg(&chart(sweep, rule), &dir.join(chart_name(sweep, rule)))?;
+        if sweep.rows.iter().any(|r| r.rule == rule) {
+            write_svg(&chart(sweep, rule), &dir.join(chart_name(sweep, rule)))?;
+        }
     }
     // Last: a pipeline keeps a sweep whose sensitivity.json is there.
     let json =
@@ -689,13 +710,15 @@ mod tests {
         let rows = [at(ShieldRule::Checked, 0.8, 100.0, 90.0, 90.0), at(trim, 0.9, 50.0, 96.0, 90.0)];
         assert_eq!(chosen(&rows), Some((trim, 0.9)));
         assert_eq!(chosen(&[]), None);
-        // The grid is rule-major, in the options' order.
+        // A sweep starts with the first rule's grid.
         let options = SweepOptions {
             thresholds: vec![0.1, 0.2],
             rules: vec![trim, ShieldRule::Checked],
             ..SweepOptions::default()
         };
-        assert_eq!(grid(&options), [(trim, 0.1), (trim, 0.2), (ShieldRule::Checked, 0.1), (ShieldRule::Checked, 0.2)]);
+        assert_eq!(first_rule(&options).unwrap(), trim);
+        assert_eq!(grid(&options, trim), [(trim, 0.1), (trim, 0.2)]);
+        assert!(first_rule(&SweepOptions { rules: Vec::new(), ..options }).is_err());
     }
 
     #[test]

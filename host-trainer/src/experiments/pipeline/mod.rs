@@ -491,10 +491,13 @@ fn finished_sweep(options: &PipelineOptions, paths: &SeedPaths) -> Option<Sweep>
     serde_json::from_str::<Sweep>(&text).ok().filter(|s| s.options == sweep_options(options))
 }
 
-/// The cells of the grid's part `group` (the grid cut into [`stages::SWEEP_GROUPS`]
-/// consecutive parts).
+/// The cells of the first rule's grid's part `group` (the grid cut into
+/// [`stages::SWEEP_GROUPS`] consecutive parts; the sweep stage sweeps the later rules that it
+/// needs itself).
 fn group_cells(options: &PipelineOptions, group: u8) -> Vec<(shared_model::ShieldRule, f64)> {
-    let grid = crate::shield::sensitivity::grid(&sweep_options(options));
+    let sweep = sweep_options(options);
+    // Without a rule there is no cell, and the sweep refuses the options before it runs one.
+    let grid = sweep.rules.first().map_or_else(Vec::new, |&rule| crate::shield::sensitivity::grid(&sweep, rule));
     let (n, groups, k) = (grid.len(), usize::from(stages::SWEEP_GROUPS), usize::from(group));
     grid[k * n / groups..(k + 1) * n / groups].to_vec()
 }
