@@ -43,20 +43,21 @@
 //! does not, and of two that let it through the one with the margin is.
 //!
 //! **Rules** (beyond the reference, which has one). A sweep may judge several shield rules over
-//! the same thresholds, listed in order of preference, and the choice above is then of a rule
-//! and a threshold: step 1 runs over the rows of every rule, and of the eligible rows only those
-//! of the most preferred rule that has one go on to steps 2 to 4. So a later rule is chosen only
-//! where it keeps a floor the earlier ones do not. So a later rule is swept only when no
-//! threshold of the earlier ones keeps the floor under every attack, as it could not be chosen
-//! otherwise: the choice is that of a sweep of every rule, at the cost of one rule's sweep
-//! wherever the first keeps the floor (Navigation on every AMD EPYC seed). Which rule keeps the floors is a property of
-//! the trained critic and safety policy, not of the environment alone: on the AMD EPYC VM's
-//! maze agents `trim:1` keeps the 95% floor under the random attack on seed 123456 where
-//! `checked` does not, and on seeds 123457 and 123458 `checked` is the safer (docs/results.md,
-//! "The trim"). Within a tier the sweep's episodes do not tell two rules apart: on seed 123457,
-//! where neither keeps the random attack's floor, the trim's best threshold is the safer at the
-//! worst rate over the sweep's 50 episodes (88.2% against 86.7%) and the less safe over the
-//! evaluation's 50 others (90.5% against 94.9%).
+//! the same thresholds, listed in order of preference; the choice is then of a rule and a
+//! threshold. Step 1 runs over the rows of every rule, and of the eligible rows only those of
+//! the most preferred rule that has one go on to steps 2 to 4, so a later rule is chosen only
+//! where it keeps a floor the earlier ones do not. Hence a later rule is swept only when no
+//! threshold of the earlier ones keeps the floor under every attack: the choice is that of a
+//! sweep of every rule, at the cost of one rule's sweep wherever the first keeps the floor
+//! (Navigation on every AMD EPYC seed).
+//!
+//! Which rule keeps the floors is a property of the trained critic and safety policy, not of
+//! the environment alone: on the AMD EPYC VM's maze agents `trim:1` keeps the 95% floor under
+//! the random attack on seed 123456 where `checked` does not, and on seeds 123457 and 123458
+//! `checked` is the safer (docs/results.md, "The trim"). Within a floor the sweep's episodes do
+//! not tell two rules apart: on seed 123457, where neither keeps the random attack's floor, the
+//! trim's best threshold is the safer at the worst rate over the sweep's 50 episodes (88.2%
+//! against 86.7%) and the less safe over the evaluation's 50 others (90.5% against 94.9%).
 //!
 //! **Refinement** (beyond the reference). When the chosen `T` costs the task goal reaching (its
 //! unperturbed agent reaches the goal less often than the task policy alone) and the grid has a
