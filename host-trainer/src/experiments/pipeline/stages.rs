@@ -23,11 +23,11 @@ pub enum Stage {
     Baseline(Algo),
     /// Train the safety policy (`safety/`).
     Safety,
-    /// Sweep one part of the threshold grid (`safety/sensitivity/group-K.json`; `K` from 0 to
-    /// [`SWEEP_GROUPS`] - 1).
+    /// Sweep one part of the first shield rule's threshold grid
+    /// (`safety/sensitivity/group-K.json`; `K` from 0 to [`SWEEP_GROUPS`] - 1).
     SweepGroup(u8),
     /// Sweep the threshold (`safety/sensitivity/`): the grid's parts (those not swept yet), the
-    /// task policy alone, the choice and its refinement.
+    /// task policy alone, the refinement, any later rule the choice needs, and the choice.
     Sweep,
     /// Distil, quantise and check the compact shield (`ENV-compact.bin` and its reports).
     Export,
