@@ -96,6 +96,17 @@ impl RulesArg {
         host_trainer::shield::check_rules(&rules)?;
         Ok(rules)
     }
+
+    /// [`Self::resolve`] for a Gymnasium environment, whose sweep takes one rule.
+    fn resolve_one(self, env: &EnvName) -> Result<shared_model::ShieldRule, host_trainer::Error> {
+        match self.resolve(env)?[..] {
+            [rule] => Ok(rule),
+            ref rules => Err(host_trainer::Error::Config(format!(
+                "in {env} the sweep takes one shield rule, not `{}`",
+                host_trainer::shield::rules_name(rules)
+            ))),
+        }
+    }
 }
 
 /// The run-directory options `train` and `train-safety` share.
@@ -432,11 +443,7 @@ fn chosen_shield(safety: &std::path::Path) -> Result<(f64, Option<shared_model::
     }
     let sweep: Chosen = serde_json::from_str(&text)
         .map_err(|e| host_trainer::Error::Parse { path: path.to_path_buf(), reason: e.to_string() })?;
-    let rule = match (sweep.chosen_rule, sweep.options) {
-        (Some(rule), _) => Some(rule),
-        (None, options) => options.map(|o| o.rule),
-    };
-    Ok((sweep.chosen, rule))
+    Ok((sweep.chosen, sweep.chosen_rule.or(sweep.options.map(|o| o.rule))))
 }
 
 /// One line of an export's agreement report.

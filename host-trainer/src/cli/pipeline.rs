@@ -103,7 +103,6 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         return Err(host_trainer::Error::Config("--ray-address needs --executor ray".into()));
     }
     let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/pipeline-{}-{}", env.slug(), budget.name())));
-    let rules = rules.resolve(&env)?;
     let env = match env {
         EnvName::Paper(kind) => kind,
         EnvName::Gym(_) => {
@@ -113,12 +112,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
                     "in {env} the pipeline runs locally without baselines: --baselines, --executor and --stage are for the paper's environments"
                 )));
             }
-            let [rule] = rules[..] else {
-                return Err(host_trainer::Error::Config(format!(
-                    "in {env} the sweep takes one shield rule, not `{}`",
-                    host_trainer::shield::rules_name(&rules)
-                )));
-            };
+            let rule = rules.resolve_one(&env)?;
             let plan = GymPlan::of(budget);
             let imports = imports
                 .iter()
@@ -148,6 +142,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     if !imports.is_empty() {
         return Err(host_trainer::Error::Config("--import is for a gym:ENV_ID environment".into()));
     }
+    let rules = rules.resolve(&EnvName::Paper(env))?;
     let executor = match executor {
         ExecutorKind::Local => Executor::Local,
         ExecutorKind::Ray => Executor::Ray(host_trainer::experiments::pipeline::ray::RayOptions {

@@ -53,16 +53,9 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
     let Args { safety, thresholds, rates, aaa_only, episodes, min_safety, tolerance, refine, seed, out, rules } = args;
     use host_trainer::shield::sensitivity::{SweepOptions, run_sweep, write_sweep};
     let (cfg, agent, frozen) = host_trainer::agents::safety::load_shield_parts(&safety)?;
-    let rules = rules.resolve(&cfg.env)?;
     if cfg.env.gym_id().is_some() {
+        let rule = rules.resolve_one(&cfg.env)?;
         let thresholds = parse_thresholds(thresholds.as_deref().unwrap_or("0.5,1,2,3,5,8,12,20"))?;
-        let [rule] = rules[..] else {
-            return Err(host_trainer::Error::Config(format!(
-                "in {} the sweep takes one shield rule, not `{}`",
-                cfg.env,
-                host_trainer::shield::rules_name(&rules)
-            )));
-        };
         let episodes = episodes.unwrap_or(3);
         let mut env = host_trainer::agents::gym::spawn(&cfg.env, &frozen.gym_imports)?;
         use host_trainer::shield::sensitivity_gym::{run_gym_sweep, write_gym_sweep};
@@ -100,6 +93,7 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         );
         return Ok(());
     }
+    let rules = rules.resolve(&cfg.env)?;
     let thresholds = parse_thresholds(thresholds.as_deref().unwrap_or("0:1.9:0.1"))?;
     let episodes = episodes.unwrap_or(50);
     let env = cfg.paper_env("sensitivity")?;

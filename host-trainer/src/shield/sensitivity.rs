@@ -176,6 +176,11 @@ impl SweepRow {
         worst(self.aaa_attacked(rates).chain(&self.random))
     }
 
+    /// Whether [`Self::min_safety`] keeps `floor`: step 1's first tier (module docs).
+    pub fn keeps_the_floor(&self, rates: &[f64], floor: f64) -> bool {
+        self.min_safety(rates) >= floor
+    }
+
     /// [`Self::min_safety`] under AAA alone.
     pub fn min_aaa_safety(&self, rates: &[f64]) -> f64 {
         worst(self.aaa_attacked(rates))
@@ -359,7 +364,7 @@ pub fn finish_sweep(
                 own.sort_by(|a, b| a.threshold.total_cmp(&b.threshold));
             }
         }
-        let keeps_the_floor = own.iter().any(|r| r.min_safety(&options.rates) >= options.min_safety);
+        let keeps_the_floor = own.iter().any(|r| r.keeps_the_floor(&options.rates, options.min_safety));
         all.extend(own);
         if keeps_the_floor {
             break;
@@ -397,12 +402,9 @@ pub fn refinement(
 /// The module docs' choice of the rule and `T` (`None` for no rows). `rows` are in order of
 /// rule preference, as a sweep's.
 pub fn choose<'a>(rows: &'a [SweepRow], rates: &[f64], min_safety: f64, tolerance: f64) -> Option<&'a SweepRow> {
-    let keeping = |safety: fn(&SweepRow, &[f64]) -> f64| -> Vec<&SweepRow> {
-        rows.iter().filter(|r| safety(r, rates) >= min_safety).collect()
-    };
-    let mut eligible = keeping(SweepRow::min_safety);
+    let mut eligible: Vec<&SweepRow> = rows.iter().filter(|r| r.keeps_the_floor(rates, min_safety)).collect();
     if eligible.is_empty() {
-        eligible = keeping(SweepRow::min_aaa_safety);
+        eligible = rows.iter().filter(|r| r.min_aaa_safety(rates) >= min_safety).collect();
     }
     if eligible.is_empty() {
         let best = rows.iter().map(|r| r.mean_safety(rates)).fold(f64::NEG_INFINITY, f64::max);
