@@ -169,6 +169,7 @@ fn generate() -> String {
     row(&mut md, "task policy", &|k| list(plans[k].task_episodes, plans[k].task_overrides));
     row(&mut md, "adversary", &|k| list(plans[k].adversary_episodes, plans[k].adversary_overrides));
     row(&mut md, "safety policy", &|k| list(Some(plans[k].safety_episodes), plans[k].safety_overrides));
+    row(&mut md, "baselines (`--baselines`)", &|k| list(plans[k].task_episodes, &plans[k].baseline_settings()));
     row(&mut md, "sweep / evaluation episodes per point", &|k| {
         format!("{} / {}", plans[k].sweep_episodes, plans[k].eval_episodes)
     });

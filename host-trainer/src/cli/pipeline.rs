@@ -34,9 +34,9 @@ pub(crate) struct Args {
     /// Output directory (default runs/pipeline-ENV-BUDGET).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Also train the paper's constrained baselines per seed, with the task policy's budget,
-    /// and put them in the evaluation and report: all six (lr, sqrl, rspo, rcpo, rp, rrl-mf)
-    /// without a value, or those named (`--baselines lr,rcpo`).
+    /// Also train the paper's constrained baselines per seed, with the task policy's budget and
+    /// settings, and put them in the evaluation and report: all six (lr, sqrl, rspo, rcpo, rp,
+    /// rrl-mf) without a value, or those named (`--baselines lr,rcpo`).
     #[arg(long, value_enum, num_args = 0.., value_delimiter = ',', value_name = "ALGO,...")]
     baselines: Option<Vec<Algo>>,
     /// How new SAC runs compute gradients: fused (default) or autograd (candle's autograd,

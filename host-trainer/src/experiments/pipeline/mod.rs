@@ -84,12 +84,22 @@ pub struct Plan {
     pub adversary_overrides: &'static [&'static str],
     /// Extra settings of the safety run.
     pub safety_overrides: &'static [&'static str],
-    /// Extra settings of the baseline runs (on top of `sac_overrides`).
+    /// Extra settings of the baseline runs (on top of `sac_overrides` and `task_overrides`).
     pub baseline_overrides: &'static [&'static str],
     /// Sweep thresholds: first and last, in tenths (step 0.1).
     pub thresholds: (i32, i32),
     /// Compact shield width.
     pub compact_width: usize,
+}
+
+impl Plan {
+    /// The baseline runs' settings (on top of `sac_overrides`): the task policy's, then
+    /// `baseline_overrides`. A baseline is a task policy with a safety mechanism, so it learns
+    /// with the task policy's settings (nav2's width, learning rate and exploration noise, without
+    /// which SAC does not reach the goal there) and the comparison is of the safety mechanisms.
+    pub fn baseline_settings(&self) -> Vec<&'static str> {
+        [self.task_overrides, self.baseline_overrides].concat()
+    }
 }
 
 impl Budget {
@@ -442,7 +452,7 @@ fn train_stage(options: &PipelineOptions, seed: u64, paths: &SeedPaths, stage: S
             &paths.baseline(algo),
             seed,
             plan.task_episodes,
-            plan.baseline_overrides,
+            &plan.baseline_settings(),
             &plan,
             gradients,
             |overrides| TrainConfig::resolve_baseline(env, algo, None, overrides),
