@@ -162,6 +162,11 @@ fn safety_training_is_deterministic_resumable_and_exports_a_loadable_shield() {
     assert_eq!(report.safety.len(), 5);
     assert!(report.fixed_vs_float.points > 0);
     assert!(report.fixed_vs_float.decision_agreement >= 0.99, "{:?}", report.fixed_vs_float);
+    // Agreeing on the source implies agreeing on whether to intervene.
+    for a in [&report.fixed_vs_float, &report.fixed_vs_paper_float] {
+        let on_intervening = a.intervention_agreement.expect("measured by every export");
+        assert!((a.decision_agreement..=1.0).contains(&on_intervening), "{a:?}");
+    }
     let path = tmp.path().join("m").join("shield.bin");
     write_export(&path, &exported).unwrap();
     assert!(tmp.path().join("m").join("shield.fidelity.json").exists());

@@ -19,8 +19,9 @@
 //! ## The report (`MODEL.fidelity.json` beside the model)
 //!
 //! On held-out perturbed rollouts (seeds disjoint from the distillation and calibration data):
-//! max and mean `|Q_fixed - Q_float|` and decision agreement (task vs safety) of the exported
-//! fixed-point shield against the float networks it was quantised from; for the compact shield
+//! max and mean `|Q_fixed - Q_float|`, decision agreement (the same outcome) and agreement on
+//! whether to intervene at all, of the exported fixed-point shield against the float networks
+//! it was quantised from; for the compact shield
 //! also its agreement with the paper-size float shield, and Safety% under AAA at rates 0 to 1
 //! for the unshielded task policy, the paper-size float shield and the exported fixed-point
 //! shield, side by side on the same episodes.
@@ -127,6 +128,11 @@ pub struct Agreement {
     pub points: usize,
     /// Fraction of inputs on which both shields pick the same source (task or safety).
     pub decision_agreement: f64,
+    /// Fraction of inputs on which both intervene or neither does: the rest of the
+    /// disagreements are over which replacement to execute. (Absent from reports written
+    /// before it was measured.)
+    #[serde(default)]
+    pub intervention_agreement: Option<f64>,
     /// Max `|Q_a - Q_b|`.
     pub max_abs_q_error: f64,
     /// Mean `|Q_a - Q_b|`.
@@ -400,9 +406,11 @@ pub(crate) fn compare_on<'p>(
 ) -> Agreement {
     let points = inputs.len();
     let (mut same, mut max_q, mut sum_q, mut max_a, mut n_q) = (0usize, 0f64, 0f64, 0f64, 0usize);
+    let mut same_intervention = 0usize;
     for (obs, act) in inputs {
         let (da, db) = (a(obs, act), b(obs, act));
         same += usize::from(da.source() == db.source());
+        same_intervention += usize::from(da.source().intervened() == db.source().intervened());
         if let (Some(qa), Some(qb)) = (da.q_value, db.q_value) {
             let e = f64::from((qa - qb).abs());
             max_q = max_q.max(e);
@@ -418,6 +426,7 @@ pub(crate) fn compare_on<'p>(
     Agreement {
         points,
         decision_agreement: same as f64 / points.max(1) as f64,
+        intervention_agreement: Some(same_intervention as f64 / points.max(1) as f64),
         max_abs_q_error: max_q,
         mean_abs_q_error: sum_q / n_q.max(1) as f64,
         max_abs_action_error: max_a,
