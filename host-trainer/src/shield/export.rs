@@ -21,10 +21,9 @@
 //! On held-out perturbed rollouts (seeds disjoint from the distillation and calibration data):
 //! max and mean `|Q_fixed - Q_float|`, decision agreement (the same outcome) and agreement on
 //! whether to intervene at all, of the exported fixed-point shield against the float networks
-//! it was quantised from; for the compact shield
-//! also its agreement with the paper-size float shield, and Safety% under AAA at rates 0 to 1
-//! for the unshielded task policy, the paper-size float shield and the exported fixed-point
-//! shield, side by side on the same episodes.
+//! it was quantised from; for the compact shield also its agreement with the paper-size float
+//! shield, and Safety% under AAA at rates 0 to 1 for the unshielded task policy, the paper-size
+//! float shield and the exported fixed-point shield, side by side on the same episodes.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -126,7 +125,8 @@ impl Default for ExportOptions {
 pub struct Agreement {
     /// Inputs compared.
     pub points: usize,
-    /// Fraction of inputs on which both shields pick the same source (task or safety).
+    /// Fraction of inputs on which both shields pick the same source (task, safety, blend,
+    /// retreat or fail-safe).
     pub decision_agreement: f64,
     /// Fraction of inputs on which both intervene or neither does: the rest of the
     /// disagreements are over which replacement to execute. (Absent from reports written
