@@ -29,7 +29,8 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
         "| ablation |",
         "## What the shield costs the task",
         "| advex-fixed 0 |",
-        "| seed | chosen rule | chosen T |",
+        "| seed | chosen rule | chosen T | student (critic x policy width) |",
+        " | 8x8 | ",
     ] {
         assert!(text.contains(needle), "report lacks `{needle}`:\n{text}");
     }
