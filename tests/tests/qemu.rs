@@ -271,18 +271,24 @@ fn check_and_cost(model_path: PathBuf, inputs_path: PathBuf) -> f64 {
 }
 
 /// The export's default shape on a trained shield (the maze, one critic head of 4 x 32 distilled
-/// from `min(Q1, Q2)`, rule `checked`): parity, its cost table, and the cycle budget.
+/// from `min(Q1, Q2)`, rule `checked`), and the maze pipeline's wider alternative (one head of
+/// 4 x 36, policy 2 x 16, rule `trim:1`): parity, their cost tables, and the cycle budget.
 #[test]
-fn firmware_runs_the_single_head_maze_shield_bit_identically_within_the_budget() {
+fn firmware_runs_the_single_head_maze_shields_bit_identically_within_the_budget() {
     let dir = root().join("firmware-shield/models");
-    let model_path = dir.join("maze-compact.bin");
-    let model = std::fs::read(&model_path).expect("the committed maze model is readable");
-    let parsed = Model::parse(&model).unwrap();
-    let critic = &parsed.body().critic;
-    assert!(critic[1].is_empty() && critic[0].len() == 5, "one critic head of four hidden layers");
-    assert!(parsed.spec().rule.critic_evaluations() >= 2, "the committed model runs {:?}", parsed.spec().rule);
-    let worst = check_and_cost(model_path, dir.join("maze-compact.vectors.txt"));
-    assert_within_cycle_budget(worst, "the committed maze shield");
+    for (name, critic_width, policy_width) in [("maze-compact", 32, 32), ("maze-compact-36x16", 36, 16)] {
+        let model_path = dir.join(format!("{name}.bin"));
+        let model = std::fs::read(&model_path).expect("the committed maze model is readable");
+        let parsed = Model::parse(&model).unwrap();
+        let body = parsed.body();
+        let critic = &body.critic;
+        assert!(critic[1].is_empty() && critic[0].len() == 5, "{name}: one critic head of four hidden layers");
+        assert_eq!(usize::from(critic[0][0].out_dim), critic_width, "{name}: critic width");
+        assert_eq!(usize::from(body.policy[0].out_dim), policy_width, "{name}: policy width");
+        assert!(parsed.spec().rule.critic_evaluations() >= 2, "{name} runs {:?}", parsed.spec().rule);
+        let worst = check_and_cost(model_path, dir.join(format!("{name}.vectors.txt")));
+        assert_within_cycle_budget(worst, name);
+    }
 }
 
 /// The golden networks quantised with far too little headroom (hidden ranges at 30% of their
