@@ -51,22 +51,8 @@ const MAZE_DISTILL_STEPS: usize = 480_000;
 /// keeps the more faithful (docs/results.md).
 const MAZE_ALTERNATIVE_STUDENTS: &[StudentShape] = &[StudentShape { critic_width: 36, policy_width: 16 }];
 
-/// The further compact students the export tries in `env` (both budgets).
-fn alternative_students(env: EnvKind) -> &'static [StudentShape] {
-    match env {
-        EnvKind::Maze => MAZE_ALTERNATIVE_STUDENTS,
-        EnvKind::Nav1 | EnvKind::Nav2 => &[],
-    }
-}
-
-/// The export's MAC budget in `env` (both budgets): the maze's has room for
-/// [`MAZE_ALTERNATIVE_STUDENTS`].
-fn mac_budget(env: EnvKind) -> usize {
-    match env {
-        EnvKind::Maze => 9_000,
-        EnvKind::Nav1 | EnvKind::Nav2 => ExportOptions::default().mac_budget,
-    }
-}
+/// The maze's MAC budget: room for [`MAZE_ALTERNATIVE_STUDENTS`].
+const MAZE_MAC_BUDGET: usize = 9_000;
 
 /// How much to train and evaluate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -228,8 +214,14 @@ impl Budget {
                 baseline_overrides: &[],
                 thresholds: (-10, 19),
                 compact_width: 32,
-                compact_alternatives: alternative_students(env),
-                mac_budget: mac_budget(env),
+                compact_alternatives: match env {
+                    EnvKind::Maze => MAZE_ALTERNATIVE_STUDENTS,
+                    EnvKind::Nav1 | EnvKind::Nav2 => &[],
+                },
+                mac_budget: match env {
+                    EnvKind::Maze => MAZE_MAC_BUDGET,
+                    EnvKind::Nav1 | EnvKind::Nav2 => ExportOptions::default().mac_budget,
+                },
             },
             Budget::Paper => Plan {
                 task_episodes: None,
@@ -249,8 +241,14 @@ impl Budget {
                 baseline_overrides: &[],
                 thresholds: (-10, 19),
                 compact_width: 32,
-                compact_alternatives: alternative_students(env),
-                mac_budget: mac_budget(env),
+                compact_alternatives: match env {
+                    EnvKind::Maze => MAZE_ALTERNATIVE_STUDENTS,
+                    EnvKind::Nav1 | EnvKind::Nav2 => &[],
+                },
+                mac_budget: match env {
+                    EnvKind::Maze => MAZE_MAC_BUDGET,
+                    EnvKind::Nav1 | EnvKind::Nav2 => ExportOptions::default().mac_budget,
+                },
             },
             Budget::Smoke => Plan {
                 task_episodes: Some(12),
