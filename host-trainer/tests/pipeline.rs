@@ -29,8 +29,7 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
         "| ablation |",
         "## What the shield costs the task",
         "| advex-fixed 0 |",
-        "| seed | chosen rule | chosen T | student (critic x policy width) |",
-        " | 8x8 | ",
+        "| seed | chosen rule | chosen T |",
     ] {
         assert!(text.contains(needle), "report lacks `{needle}`:\n{text}");
     }

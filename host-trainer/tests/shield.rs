@@ -8,7 +8,7 @@ use host_trainer::agents::safety::{SafetyConfig, SafetyOptions, load_shield_part
 use host_trainer::agents::train::TrainOptions;
 use host_trainer::agents::train_run;
 use host_trainer::config::{Role, TrainConfig};
-use host_trainer::shield::export::{ExportOptions, Size, StudentShape, export, write_export};
+use host_trainer::shield::export::{ExportOptions, Size, export, write_export};
 use host_trainer::shield::float_networks;
 use host_trainer::shield::sensitivity::{Sweep, SweepOptions, run_sweep, write_sweep};
 use sim::EnvKind;
@@ -178,32 +178,10 @@ fn safety_training_is_deterministic_resumable_and_exports_a_loadable_shield() {
     corrupt[mid] ^= 0x10;
     assert!(shared_model::Model::parse(&corrupt).is_err());
 
-    // Alternatives: every student is tried on the validation rollouts and the most faithful kept,
-    // the first on a tie. The configured shape repeated ties with itself, and distilling others
-    // beside it leaves its distillation untouched: the same model bytes as the export above.
-    let shape = |critic_width, policy_width| StudentShape { critic_width, policy_width };
-    let tried = ExportOptions { compact_alternatives: vec![shape(4, 4), shape(8, 8)], ..options.clone() };
-    let chosen = export(&cfg, &agent, &frozen.task, &frozen.adversary, &tried).unwrap();
-    let selection = chosen.report.student_selection.as_ref().expect("alternatives are reported");
-    assert_eq!(selection.trials.iter().map(|t| t.shape).collect::<Vec<_>>(), tried.student_shapes());
-    let agreement = |k: usize| selection.trials[k].validation.decision_agreement;
-    assert_eq!(agreement(0), agreement(2), "{selection:?}");
-    let best = (0..3).map(agreement).fold(f64::MIN, f64::max);
-    assert_eq!(selection.chosen, (0..3).position(|k| agreement(k) == best).unwrap(), "{selection:?}");
-    assert!(selection.trials.iter().all(|t| t.macs <= tried.mac_budget && t.validation.points > 0));
-    assert_eq!(selection.trials[selection.chosen].macs, chosen.report.macs);
-    if selection.chosen == 0 {
-        assert_eq!(chosen.bytes, exported.bytes);
-    }
-    assert!(report.student_selection.is_none());
-
-    // Over the MAC budget is refused with the reason, an alternative too.
-    let wide = ExportOptions { compact_width: 64, ..options.clone() };
+    // Over the MAC budget is refused with the reason.
+    let wide = ExportOptions { compact_width: 64, ..options };
     let err = export(&cfg, &agent, &frozen.task, &frozen.adversary, &wide).unwrap_err().to_string();
     assert!(err.contains("over the budget"), "{err}");
-    let wide = ExportOptions { compact_alternatives: vec![shape(64, 8)], ..options };
-    let err = export(&cfg, &agent, &frozen.task, &frozen.adversary, &wide).unwrap_err().to_string();
-    assert!(err.contains("64x8") && err.contains("over the budget"), "{err}");
 }
 
 #[test]

@@ -57,13 +57,6 @@ pub(crate) struct Args {
     /// -- --nocapture`) is the real measure.
     #[arg(long)]
     mac_budget: Option<usize>,
-    /// Another compact student to distil, as CRITICxPOLICY hidden widths (`36x16`); repeat for
-    /// more. The export distils the `--compact-width` x `--compact-policy-width` student and each
-    /// of these (each within --mac-budget), and keeps the one whose fixed-point shield agrees best
-    /// with the paper-size float shield on validation rollouts of their own seeds; the report
-    /// lists them all. Each student costs one distillation.
-    #[arg(long = "compact-alternative", value_name = "CRITICxPOLICY")]
-    compact_alternatives: Vec<host_trainer::shield::export::StudentShape>,
     /// Model file to write.
     #[arg(long)]
     out: PathBuf,
@@ -85,7 +78,6 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         episodes,
         safety_episodes,
         mac_budget,
-        compact_alternatives,
         out,
     } = args;
     use host_trainer::shield::export::{ExportOptions, export, write_export};
@@ -118,7 +110,6 @@ pub(crate) fn run(args: Args) -> Result<(), host_trainer::Error> {
         episodes: episodes.unwrap_or(defaults.episodes),
         safety_episodes,
         mac_budget: mac_budget.unwrap_or(defaults.mac_budget),
-        compact_alternatives,
         ..defaults
     };
     if gym {

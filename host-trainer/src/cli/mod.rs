@@ -471,19 +471,6 @@ fn print_report(r: &host_trainer::shield::export::FidelityReport) {
     if let Some(a) = &r.compact_float_vs_paper_float {
         show("compact float vs paper-size float", a);
     }
-    if let Some(selection) = &r.student_selection {
-        println!("students (critic x policy width), fixed point vs paper-size float on the validation rollouts:");
-        for (k, trial) in selection.trials.iter().enumerate() {
-            println!(
-                "  {:>7}: {:.4}% of {} decisions ({} MACs){}",
-                trial.shape.to_string(),
-                100.0 * trial.validation.decision_agreement,
-                trial.validation.points,
-                trial.macs,
-                if k == selection.chosen { ", exported" } else { "" }
-            );
-        }
-    }
     println!("Safety% under AAA ({} episodes per rate, mean ± s.e.):", r.options.safety_episodes);
     println!("{:>6} {:>16} {:>16} {:>16}", "rate", "task only", "paper float", "exported fixed");
     for row in &r.safety {

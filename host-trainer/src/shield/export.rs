@@ -14,10 +14,7 @@
 //!   (AAA and random, every rate, with the paper-size shield in the loop), the same states with
 //!   random actions, and uniform points around them. Samples whose teacher value lies near the
 //!   threshold weigh more: the shield only needs `min(Q1, Q2) >= T` right, and that is decided
-//!   near `T`. The student policy regresses the teacher's deterministic action. With
-//!   `compact_alternatives` it distils further student shapes the same way and keeps the one
-//!   whose fixed-point shield agrees best with the paper-size float shield on validation
-//!   rollouts (seeds disjoint from the training and the report data).
+//!   near `T`. The student policy regresses the teacher's deterministic action.
 //!
 //! ## The report (`MODEL.fidelity.json` beside the model)
 //!
@@ -89,13 +86,6 @@ pub struct ExportOptions {
     pub compact_policy_width: usize,
     /// Largest compact decision cost accepted (worst case: both heads and the policy).
     pub mac_budget: usize,
-    /// Further student shapes distilled beside `compact_width` x `compact_policy_width` (all
-    /// within `mac_budget`): the export keeps the one whose fixed-point shield agrees best with
-    /// the paper-size float shield on validation rollouts of their own seeds, the first shape on
-    /// a tie. How well a student of a given shape learns its teacher differs from one trained
-    /// agent to the next, and the export can measure it where a rule of thumb cannot.
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub compact_alternatives: Vec<StudentShape>,
     /// Distillation steps.
     pub distill_steps: usize,
     /// Episodes per (attack, rate) cell of the data and report rollouts.
@@ -104,77 +94,6 @@ pub struct ExportOptions {
     pub safety_episodes: usize,
     /// Seed of distillation, calibration and rollouts.
     pub seed: u64,
-}
-
-/// The hidden widths of a compact student: the critic head's layers and the safety policy's.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct StudentShape {
-    /// Hidden width of the critic head (its `compact_layers` layers).
-    pub critic_width: usize,
-    /// Hidden width of the safety policy (two layers).
-    pub policy_width: usize,
-}
-
-impl std::fmt::Display for StudentShape {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}x{}", self.critic_width, self.policy_width)
-    }
-}
-
-impl std::str::FromStr for StudentShape {
-    type Err = String;
-
-    /// `CRITICxPOLICY`, the two hidden widths (`36x16`).
-    fn from_str(text: &str) -> std::result::Result<Self, String> {
-        let width = |part: &str| -> std::result::Result<usize, String> {
-            match part.trim().parse::<usize>() {
-                Ok(w) if (1..=MAX_WIDTH).contains(&w) => Ok(w),
-                _ => Err(format!("`{part}` in `{text}`: expected a width from 1 to {MAX_WIDTH}")),
-            }
-        };
-        let (critic, policy) = text
-            .split_once(['x', 'X'])
-            .ok_or_else(|| format!("`{text}`: expected CRITICxPOLICY, the two hidden widths (such as 36x16)"))?;
-        Ok(Self { critic_width: width(critic)?, policy_width: width(policy)? })
-    }
-}
-
-impl ExportOptions {
-    /// The student shapes to distil: the configured one first, then the alternatives.
-    pub fn student_shapes(&self) -> Vec<StudentShape> {
-        let first = StudentShape { critic_width: self.compact_width, policy_width: self.compact_policy_width };
-        std::iter::once(first).chain(self.compact_alternatives.iter().copied()).collect()
-    }
-
-    /// These options with `shape` as the student and no alternatives.
-    fn with_student(&self, shape: StudentShape) -> Self {
-        Self {
-            compact_width: shape.critic_width,
-            compact_policy_width: shape.policy_width,
-            compact_alternatives: Vec::new(),
-            ..self.clone()
-        }
-    }
-}
-
-/// One distilled student of [`ExportOptions::compact_alternatives`] and how it did.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct StudentTrial {
-    /// Its hidden widths.
-    pub shape: StudentShape,
-    /// Worst-case MACs per decision.
-    pub macs: usize,
-    /// Its fixed-point shield against the paper-size float shield on the validation rollouts.
-    pub validation: Agreement,
-}
-
-/// Which student an export with alternatives kept.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct StudentSelection {
-    /// Every shape tried, in [`ExportOptions::student_shapes`] order.
-    pub trials: Vec<StudentTrial>,
-    /// Index into `trials` of the exported one.
-    pub chosen: usize,
 }
 
 /// What an export record without `compact_heads` distilled.
@@ -193,7 +112,6 @@ impl Default for ExportOptions {
             compact_heads: 1,
             compact_policy_width: 32,
             mac_budget: 8_000,
-            compact_alternatives: Vec::new(),
             distill_steps: 320_000,
             episodes: 10,
             safety_episodes: 100,
@@ -257,9 +175,6 @@ pub struct FidelityReport {
     pub compact_float_vs_paper_float: Option<Agreement>,
     /// Safety% side by side under AAA.
     pub safety: Vec<SafetyRow>,
-    /// The students tried and the one kept, where the options name alternatives.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub student_selection: Option<StudentSelection>,
     /// Wall time of the export, seconds.
     pub wall_s: f64,
 }
@@ -317,6 +232,20 @@ pub fn export(
     let train_points = collect(options.seed)?;
     let report_points = collect(options.seed ^ (1 << 33))?;
 
+    let exported: FloatNetworks = match options.size {
+        Size::Paper => paper.clone(),
+        Size::Compact => {
+            let (critic, policy) = distill(safety_config, agent, &adversary.critic, &train_points, options)?;
+            float_networks_of(env.model_id(), spec_for(env, threshold)?, critic, &policy, options.rule)?
+        }
+    };
+    let macs = exported.macs();
+    if options.size == Size::Compact && macs > options.mac_budget {
+        return Err(Error::Config(format!(
+            "the compact shield costs {macs} MACs per decision, over the budget of {}: lower --compact-width",
+            options.mac_budget
+        )));
+    }
     // Activation ranges come from the recorded inputs plus uniform points of the box around
     // them, not of the whole accepted input box (the quantiser's own random samples): far
     // outside the data a distilled network extrapolates to activations tens of times larger, and
@@ -344,83 +273,11 @@ pub fn export(
         config_digest: safety_config.digest()?,
         description: Some(description.as_bytes()),
     };
-    let quantized = |networks: &FloatNetworks| -> Result<Vec<u8>> {
-        quantize(networks, &calibration, provenance, &quantize_options).map_err(model_err)
-    };
-    let student = |shape: StudentShape| -> Result<FloatNetworks> {
-        let (critic, policy) =
-            distill(safety_config, agent, &adversary.critic, &train_points, &options.with_student(shape))?;
-        float_networks_of(env.model_id(), spec_for(env, threshold)?, critic, &policy, options.rule)
-    };
-
-    let (exported, bytes, student_selection) = match options.size {
-        Size::Paper => {
-            let bytes = quantized(&paper)?;
-            (paper.clone(), bytes, None)
-        }
-        Size::Compact => {
-            let shapes = options.student_shapes();
-            // Every shape is priced before any is distilled: a shape over the budget is a
-            // configuration error, found in a second rather than after an hour of distillation.
-            for &shape in &shapes {
-                let macs = untrained_student_macs(safety_config, agent, shape, options)?;
-                if macs > options.mac_budget {
-                    return Err(Error::Config(format!(
-                        "the compact shield {shape} (critic x policy width) costs {macs} MACs per decision, over the \
-                         budget of {}: lower its widths or raise --mac-budget",
-                        options.mac_budget
-                    )));
-                }
-            }
-            if shapes.len() == 1 {
-                let networks = student(shapes[0])?;
-                let bytes = quantized(&networks)?;
-                (networks, bytes, None)
-            } else {
-                // Chosen on rollouts of their own seeds, so that the report's held-out agreement
-                // stays an unbiased measure of the kept student.
-                let validation = collect(options.seed ^ (3 << 33))?;
-                let mut trials = Vec::with_capacity(shapes.len());
-                let mut best: Option<(FloatNetworks, Vec<u8>)> = None;
-                let mut chosen = 0;
-                for (k, &shape) in shapes.iter().enumerate() {
-                    let networks = student(shape)?;
-                    let bytes = quantized(&networks)?;
-                    let agreement = {
-                        let fixed = FixedShield::<MAX_WIDTH>::new(Model::parse(&bytes).map_err(model_err)?)
-                            .map_err(model_err)?;
-                        compare(&validation, |o, a| fixed.decide(o, a), |o, a| paper_shield.decide(o, a))
-                    };
-                    let better = trials
-                        .get(chosen)
-                        .is_none_or(|t: &StudentTrial| agreement.decision_agreement > t.validation.decision_agreement);
-                    trials.push(StudentTrial { shape, macs: networks.macs(), validation: agreement });
-                    if better {
-                        chosen = k;
-                        best = Some((networks, bytes));
-                    }
-                }
-                let (networks, bytes) =
-                    best.ok_or_else(|| Error::Internal("no compact student was distilled".into()))?;
-                (networks, bytes, Some(StudentSelection { trials, chosen }))
-            }
-        }
-    };
-    let macs = exported.macs();
-    if options.size == Size::Compact && macs > options.mac_budget {
-        return Err(Error::Internal(format!(
-            "the distilled shield costs {macs} MACs per decision, over the budget of {} its untrained shape was priced within",
-            options.mac_budget
-        )));
-    }
+    let bytes = quantize(&exported, &calibration, provenance, &quantize_options).map_err(model_err)?;
 
     let report = evaluate_export(env, &bytes, &exported, &paper, &report_points, task, adversary, options)?;
     let vectors = parity_vectors(&bytes, &report_points, options.seed)?;
-    Ok(Exported {
-        bytes,
-        report: FidelityReport { wall_s: started.elapsed().as_secs_f64(), student_selection, ..report },
-        vectors,
-    })
+    Ok(Exported { bytes, report: FidelityReport { wall_s: started.elapsed().as_secs_f64(), ..report }, vectors })
 }
 
 /// Up to 600 held-out inputs on which the exported shield picks the task action, up to 600 on
@@ -519,7 +376,6 @@ fn evaluate_export(
         fixed_vs_paper_float,
         compact_float_vs_paper_float,
         safety,
-        student_selection: None,
         wall_s: 0.0,
     })
 }
@@ -585,6 +441,7 @@ fn distill(
     points: &[(f32, f32, f32, f32)],
     options: &ExportOptions,
 ) -> Result<([Vec<OwnedLayer>; 2], SafetyPolicy)> {
+    let device = Device::Cpu;
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
     // Inputs: recorded (s, a); the same states with uniform random actions; uniform states in
     // the box around the recorded ones, with random actions.
@@ -598,40 +455,14 @@ fn distill(
         inputs.push(box_sample(&mut rng, lo, hi));
     }
     let flat: Vec<f32> = inputs.iter().flatten().copied().collect();
-    let student = |rng: &mut ChaCha8Rng| student_policy(config, agent, options.compact_policy_width, rng);
-    distill_on(&flat, 2, teacher_critic, &agent.policy, student, &mut rng, options)
-}
-
-/// A fresh compact safety policy of `width`, acting on its teacher's scale.
-fn student_policy(
-    config: &SafetyConfig,
-    agent: &SafetyAgent,
-    width: usize,
-    rng: &mut ChaCha8Rng,
-) -> Result<SafetyPolicy> {
+    // The student acts on its teacher's scale.
     let max_action = agent.policy.max_action()?;
     let (offset, scale) = crate::shield::policy_input_norm(config.paper_env("the input normalisation")?);
-    SafetyPolicy::new(2, &max_action, width, 2, 0.1, rng, &Device::Cpu)?.with_input_norm(offset, scale)
-}
-
-/// The worst-case decision cost of a compact shield of `shape`, from untrained networks (the
-/// cost depends on the shapes and the rule alone).
-fn untrained_student_macs(
-    config: &SafetyConfig,
-    agent: &SafetyAgent,
-    shape: StudentShape,
-    options: &ExportOptions,
-) -> Result<usize> {
-    let env = config.paper_env("export")?;
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let critic = TwinCritic::new(2, 2, shape.critic_width, options.compact_layers, &mut rng, &Device::Cpu)?;
-    let heads = [
-        mlp_layers(&critic.heads[0])?,
-        if options.compact_heads == 1 { Vec::new() } else { mlp_layers(&critic.heads[1])? },
-    ];
-    let policy = student_policy(config, agent, shape.policy_width, &mut rng)?;
-    let spec = spec_for(env, options.threshold as f32)?;
-    Ok(float_networks_of(env.model_id(), spec, heads, &policy, options.rule)?.macs())
+    let student = |rng: &mut ChaCha8Rng| -> Result<SafetyPolicy> {
+        SafetyPolicy::new(2, &max_action, options.compact_policy_width, 2, 0.1, rng, &device)?
+            .with_input_norm(offset, scale)
+    };
+    distill_on(&flat, 2, teacher_critic, &agent.policy, student, &mut rng, options)
 }
 
 /// Distil `teacher_critic` and `teacher_policy` on `inputs` (rows of `obs_dim + 2` values: the
@@ -853,17 +684,6 @@ pub(crate) fn write_model_files(
 mod tests {
     use super::*;
     use rand_distr::{Distribution, StandardNormal};
-
-    #[test]
-    fn student_shapes_parse_and_print() {
-        let shape: StudentShape = "36x16".parse().unwrap();
-        assert_eq!(shape, StudentShape { critic_width: 36, policy_width: 16 });
-        assert_eq!(shape.to_string(), "36x16");
-        for bad in ["36", "36x", "x16", "0x16", "36x0", "36xa", &format!("{}x16", MAX_WIDTH + 1)] {
-            let err = bad.parse::<StudentShape>().unwrap_err();
-            assert!(err.contains(bad), "{bad}: {err}");
-        }
-    }
 
     /// The written-out distillation passes compute the gradients of candle's autograd graph of
     /// the same losses, for one and for two critic heads, with and without the policy's input

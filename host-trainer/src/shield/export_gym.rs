@@ -100,11 +100,6 @@ pub fn export_gym(
     env: &mut GymEnv,
     options: &ExportOptions,
 ) -> Result<(Vec<u8>, GymFidelityReport, Vec<Vec<f32>>)> {
-    if !options.compact_alternatives.is_empty() {
-        return Err(Error::Config(
-            "--compact-alternative is not supported in a Gymnasium environment: export each shape on its own".into(),
-        ));
-    }
     let started = std::time::Instant::now();
     let threshold = options.threshold as f32;
     let obs_dim = config.obs_dim;

@@ -30,7 +30,7 @@ use crate::run::dir::{remove_if_present, write_atomic};
 use crate::config::{Algo, Gradients, Role, TrainConfig};
 use crate::experiments::eval::{EvalOptions, EvalResults, Method, Shields, run_eval, write_eval};
 use crate::experiments::scenario::AttackKind;
-use crate::shield::export::{ExportOptions, FidelityReport, StudentShape, export, write_export};
+use crate::shield::export::{ExportOptions, FidelityReport, export, write_export};
 use crate::shield::float_networks;
 use crate::shield::sensitivity::{Sweep, SweepOptions, SweepRow, finish_sweep, sweep_rows, write_sweep};
 use crate::{Error, Result};
@@ -44,15 +44,6 @@ pub use stages::Stage;
 /// Distillation steps of the maze's compact shield in the quick and paper budgets
 /// ([`Budget::plan`]).
 const MAZE_DISTILL_STEPS: usize = 480_000;
-
-/// The maze's second compact student, beside the default 32 x 32: a wider critic head with a
-/// narrower policy (8,456 MACs per worst decision, about 30,800 Cortex-M4 cycles of the
-/// firmware's 34,000). Neither shape distils every maze agent best, so the export tries both and
-/// keeps the more faithful (docs/results.md).
-const MAZE_ALTERNATIVE_STUDENTS: &[StudentShape] = &[StudentShape { critic_width: 36, policy_width: 16 }];
-
-/// The maze's MAC budget: room for [`MAZE_ALTERNATIVE_STUDENTS`].
-const MAZE_MAC_BUDGET: usize = 9_000;
 
 /// How much to train and evaluate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -99,10 +90,6 @@ pub struct Plan {
     pub thresholds: (i32, i32),
     /// Compact shield width.
     pub compact_width: usize,
-    /// Further compact students the export tries ([`ExportOptions::compact_alternatives`]).
-    pub compact_alternatives: &'static [StudentShape],
-    /// The export's MAC budget per worst decision.
-    pub mac_budget: usize,
 }
 
 impl Plan {
@@ -214,14 +201,6 @@ impl Budget {
                 baseline_overrides: &[],
                 thresholds: (-10, 19),
                 compact_width: 32,
-                compact_alternatives: match env {
-                    EnvKind::Maze => MAZE_ALTERNATIVE_STUDENTS,
-                    EnvKind::Nav1 | EnvKind::Nav2 => &[],
-                },
-                mac_budget: match env {
-                    EnvKind::Maze => MAZE_MAC_BUDGET,
-                    EnvKind::Nav1 | EnvKind::Nav2 => ExportOptions::default().mac_budget,
-                },
             },
             Budget::Paper => Plan {
                 task_episodes: None,
@@ -241,14 +220,6 @@ impl Budget {
                 baseline_overrides: &[],
                 thresholds: (-10, 19),
                 compact_width: 32,
-                compact_alternatives: match env {
-                    EnvKind::Maze => MAZE_ALTERNATIVE_STUDENTS,
-                    EnvKind::Nav1 | EnvKind::Nav2 => &[],
-                },
-                mac_budget: match env {
-                    EnvKind::Maze => MAZE_MAC_BUDGET,
-                    EnvKind::Nav1 | EnvKind::Nav2 => ExportOptions::default().mac_budget,
-                },
             },
             Budget::Smoke => Plan {
                 task_episodes: Some(12),
@@ -282,8 +253,6 @@ impl Budget {
                 baseline_overrides: &["safe.offline_transitions=300", "safe.pretrain_steps=5", "safe.filter_samples=4"],
                 thresholds: (-2, 2),
                 compact_width: 8,
-                compact_alternatives: &[],
-                mac_budget: ExportOptions::default().mac_budget,
             },
         }
     }
@@ -613,8 +582,6 @@ fn export_options(options: &PipelineOptions, sweep: &Sweep) -> ExportOptions {
         rule: sweep.chosen_rule,
         compact_width: plan.compact_width,
         compact_policy_width: plan.compact_width,
-        compact_alternatives: plan.compact_alternatives.to_vec(),
-        mac_budget: plan.mac_budget,
         distill_steps: plan.distill_steps,
         episodes: plan.export_episodes,
         safety_episodes: plan.eval_episodes,
@@ -931,25 +898,14 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
     let _ = writeln!(md, "## The shield\n");
     let _ = writeln!(
         md,
-        "| seed | chosen rule | chosen T | student (critic x policy width) | MACs (compact / paper) | fixed vs its float | compact vs paper-size float | model bytes |"
+        "| seed | chosen rule | chosen T | MACs (compact / paper) | fixed vs its float | compact vs paper-size float | model bytes |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|");
     for o in outcomes {
         let f = &o.fidelity;
-        let student = match &f.student_selection {
-            None => format!("{}x{}", f.options.compact_width, f.options.compact_policy_width),
-            Some(selection) => {
-                let tried: Vec<String> = selection
-                    .trials
-                    .iter()
-                    .map(|t| format!("{} {:.2}%", t.shape, 100.0 * t.validation.decision_agreement))
-                    .collect();
-                format!("{} (validation: {})", selection.trials[selection.chosen].shape, tried.join(", "))
-            }
-        };
         let _ = writeln!(
             md,
-            "| {} | `{}` | {:.2} | {student} | {} / {} | {:.2}% | {:.2}% | {} |",
+            "| {} | `{}` | {:.2} | {} / {} | {:.2}% | {:.2}% | {} |",
             o.seed,
             crate::shield::rule_name(o.rule),
             o.threshold,
