@@ -271,8 +271,8 @@ fn check_and_cost(model_path: PathBuf, inputs_path: PathBuf) -> f64 {
 }
 
 /// The export's default shape on a trained shield (the maze, one critic head of 4 x 32 distilled
-/// from `min(Q1, Q2)`, rule `checked`), and the maze pipeline's wider alternative (one head of
-/// 4 x 36, policy 2 x 16, rule `trim:1`): parity, their cost tables, and the cycle budget.
+/// from `min(Q1, Q2)`, rule `checked`), and a wider student with the trim (one head of 4 x 36,
+/// policy 2 x 16, rule `trim:1`): parity, their cost tables, and the cycle budget.
 #[test]
 fn firmware_runs_the_single_head_maze_shields_bit_identically_within_the_budget() {
     let dir = root().join("firmware-shield/models");
