@@ -166,6 +166,8 @@ fn safety_training_is_deterministic_resumable_and_exports_a_loadable_shield() {
     for a in [&report.fixed_vs_float, &report.fixed_vs_paper_float] {
         let on_intervening = a.intervention_agreement.expect("measured by every export");
         assert!((a.decision_agreement..=1.0).contains(&on_intervening), "{a:?}");
+        let se = a.decision_agreement_se.expect("the held-out rollouts have several episodes");
+        assert!(se.is_finite() && se >= 0.0, "{a:?}");
     }
     let path = tmp.path().join("m").join("shield.bin");
     write_export(&path, &exported).unwrap();

@@ -19,8 +19,8 @@
 //! ## The report (`MODEL.fidelity.json` beside the model)
 //!
 //! On held-out perturbed rollouts (seeds disjoint from the distillation and calibration data):
-//! max and mean `|Q_fixed - Q_float|`, decision agreement (the same outcome) and agreement on
-//! whether to intervene at all, of the exported fixed-point shield against the float networks
+//! max and mean `|Q_fixed - Q_float|`, decision agreement (the same outcome, with its standard
+//! error over episodes) and agreement on whether to intervene at all, of the exported fixed-point shield against the float networks
 //! it was quantised from; for the compact shield also its agreement with the paper-size float
 //! shield, and Safety% under AAA at rates 0 to 1 for the unshielded task policy, the paper-size
 //! float shield and the exported fixed-point shield, side by side on the same episodes.
@@ -128,6 +128,12 @@ pub struct Agreement {
     /// Fraction of inputs on which both shields pick the same source (task, safety, blend,
     /// retreat or fail-safe).
     pub decision_agreement: f64,
+    /// Standard error of `decision_agreement` with the inputs clustered by the episode they
+    /// came from (a ratio estimator over episodes): the decisions of one episode are not
+    /// independent, so the points alone overstate the precision. (Absent from reports written
+    /// before it was measured.)
+    #[serde(default)]
+    pub decision_agreement_se: Option<f64>,
     /// Fraction of inputs on which both intervene or neither does: the rest of the
     /// disagreements are over which replacement to execute. (Absent from reports written
     /// before it was measured.)
@@ -139,6 +145,15 @@ pub struct Agreement {
     pub mean_abs_q_error: f64,
     /// Max difference of the executed actions.
     pub max_abs_action_error: f64,
+}
+
+impl Agreement {
+    /// The decision agreement in percent with two decimals, and its episode-clustered standard
+    /// error where measured: `98.91% ± 0.21`.
+    pub fn percent(&self) -> String {
+        let value = format!("{:.2}%", 100.0 * self.decision_agreement);
+        self.decision_agreement_se.map_or(value.clone(), |se| format!("{value} ± {:.2}", 100.0 * se))
+    }
 }
 
 /// Safety% of three agents at one AAA rate.
@@ -209,8 +224,8 @@ pub fn export(
 
     // Rollouts with the paper shield in the loop: training data (distillation, calibration) and
     // held-out report data, from disjoint seeds.
-    let collect = |seed: u64| -> Result<Vec<(f32, f32, f32, f32)>> {
-        let mut points = Vec::new();
+    let collect = |seed: u64| -> Result<Rollouts> {
+        let (mut points, mut episodes) = (Vec::new(), Vec::new());
         for attack in [AttackKind::Aaa, AttackKind::Random] {
             for rate in [0.0, 0.25, 0.5, 0.75, 1.0] {
                 let scenario = Scenario {
@@ -224,13 +239,17 @@ pub fn export(
                 };
                 let mut shield = paper_shield;
                 let records = run_scenario(&scenario, task, adversary, Some(&mut shield))?;
-                points.extend(records.iter().flat_map(step_points));
+                for record in &records {
+                    let episode = episodes.last().map_or(0, |e| e + 1);
+                    points.extend(step_points(record));
+                    episodes.resize(points.len(), episode);
+                }
             }
         }
-        Ok(points)
+        Ok((points, episodes))
     };
-    let train_points = collect(options.seed)?;
-    let report_points = collect(options.seed ^ (1 << 33))?;
+    let (train_points, _) = collect(options.seed)?;
+    let (report_points, report_episodes) = collect(options.seed ^ (1 << 33))?;
 
     let exported: FloatNetworks = match options.size {
         Size::Paper => paper.clone(),
@@ -275,7 +294,8 @@ pub fn export(
     };
     let bytes = quantize(&exported, &calibration, provenance, &quantize_options).map_err(model_err)?;
 
-    let report = evaluate_export(env, &bytes, &exported, &paper, &report_points, task, adversary, options)?;
+    let held_out = HeldOut { points: &report_points, episodes: &report_episodes };
+    let report = evaluate_export(env, &bytes, &exported, &paper, held_out, task, adversary, options)?;
     let vectors = parity_vectors(&bytes, &report_points, options.seed)?;
     Ok(Exported { bytes, report: FidelityReport { wall_s: started.elapsed().as_secs_f64(), ..report }, vectors })
 }
@@ -330,7 +350,7 @@ fn evaluate_export(
     bytes: &[u8],
     exported: &FloatNetworks,
     paper: &FloatNetworks,
-    report_points: &[(f32, f32, f32, f32)],
+    report_points: HeldOut<'_>,
     task: &Arc<Sac>,
     adversary: &Arc<Sac>,
     options: &ExportOptions,
@@ -384,32 +404,55 @@ fn model_err(source: shared_model::Error) -> Error {
     Error::Model { context: "the exported shield".into(), source }
 }
 
+/// Recorded shield inputs (state, proposed action) and the episode number of each.
+type Rollouts = (Vec<(f32, f32, f32, f32)>, Vec<u32>);
+
+/// Held-out shield inputs and the episode each came from.
+#[derive(Clone, Copy)]
+struct HeldOut<'a> {
+    points: &'a [(f32, f32, f32, f32)],
+    episodes: &'a [u32],
+}
+
 /// Every step's state and the (perturbed) proposed action the shield judged.
 fn step_points(record: &EpisodeRecord) -> impl Iterator<Item = (f32, f32, f32, f32)> + '_ {
     record.steps.iter().map(|s| (s.state[0] as f32, s.state[1] as f32, s.perturbed[0] as f32, s.perturbed[1] as f32))
 }
 
 fn compare(
-    points: &[(f32, f32, f32, f32)],
+    held_out: HeldOut<'_>,
     a: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
     b: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
 ) -> Agreement {
-    let rows: Vec<[f32; 4]> = points.iter().map(|p| [p.0, p.1, p.2, p.3]).collect();
-    compare_on(rows.iter().map(|r| (&r[..2], &r[2..])), a, b)
+    let rows: Vec<[f32; 4]> = held_out.points.iter().map(|p| [p.0, p.1, p.2, p.3]).collect();
+    compare_on(rows.iter().map(|r| (&r[..2], &r[2..])), held_out.episodes, a, b)
 }
 
-/// The agreement of shields `a` and `b` on `inputs` (observation, proposed action).
+/// The agreement of shields `a` and `b` on `inputs` (observation, proposed action), from the
+/// episodes `episodes` names per input (consecutive inputs of one episode share its number).
 pub(crate) fn compare_on<'p>(
     inputs: impl ExactSizeIterator<Item = (&'p [f32], &'p [f32])>,
+    episodes: &[u32],
     a: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
     b: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
 ) -> Agreement {
     let points = inputs.len();
+    debug_assert_eq!(episodes.len(), points, "one episode number per input");
     let (mut same, mut max_q, mut sum_q, mut max_a, mut n_q) = (0usize, 0f64, 0f64, 0f64, 0usize);
     let mut same_intervention = 0usize;
-    for (obs, act) in inputs {
+    // (inputs, same decisions) per episode, in order of appearance.
+    let mut per_episode: Vec<(u32, usize, usize)> = Vec::new();
+    for ((obs, act), &episode) in inputs.zip(episodes) {
         let (da, db) = (a(obs, act), b(obs, act));
-        same += usize::from(da.source() == db.source());
+        let agreed = da.source() == db.source();
+        same += usize::from(agreed);
+        match per_episode.last_mut() {
+            Some((e, n, s)) if *e == episode => {
+                *n += 1;
+                *s += usize::from(agreed);
+            }
+            _ => per_episode.push((episode, 1, usize::from(agreed))),
+        }
         same_intervention += usize::from(da.source().intervened() == db.source().intervened());
         if let (Some(qa), Some(qb)) = (da.q_value, db.q_value) {
             let e = f64::from((qa - qb).abs());
@@ -423,14 +466,29 @@ pub(crate) fn compare_on<'p>(
             }
         }
     }
+    let decision_agreement = same as f64 / points.max(1) as f64;
     Agreement {
         points,
-        decision_agreement: same as f64 / points.max(1) as f64,
+        decision_agreement,
+        decision_agreement_se: clustered_se(decision_agreement, &per_episode),
         intervention_agreement: Some(same_intervention as f64 / points.max(1) as f64),
         max_abs_q_error: max_q,
         mean_abs_q_error: sum_q / n_q.max(1) as f64,
         max_abs_action_error: max_a,
     }
+}
+
+/// The standard error of the ratio `ratio = sum(same) / sum(n)` over `clusters` of `(id, n,
+/// same)`: `sqrt(sum((same_c - ratio n_c)^2) / (C (C - 1))) / mean(n_c)`. `None` with fewer
+/// than two clusters.
+fn clustered_se(ratio: f64, clusters: &[(u32, usize, usize)]) -> Option<f64> {
+    let count = clusters.len();
+    if count < 2 {
+        return None;
+    }
+    let mean_n = clusters.iter().map(|c| c.1 as f64).sum::<f64>() / count as f64;
+    let spread: f64 = clusters.iter().map(|&(_, n, same)| (same as f64 - ratio * n as f64).powi(2)).sum();
+    Some((spread / (count * (count - 1)) as f64).sqrt() / mean_n)
 }
 
 /// Distil the adversary critic and the safety policy into networks of `compact_width`.
@@ -688,6 +746,27 @@ mod tests {
     /// The written-out distillation passes compute the gradients of candle's autograd graph of
     /// the same losses, for one and for two critic heads, with and without the policy's input
     /// normalisation.
+    /// The clustered standard error against a hand computation: clusters (n, same) of (4, 4),
+    /// (4, 2), (2, 2) give the ratio 0.8, residuals 0.8, -1.2, 0.4, whose squares sum to 2.24;
+    /// sqrt(2.24 / 6) / (10 / 3).
+    #[test]
+    fn clustered_standard_error_is_the_ratio_estimators() {
+        let clusters = [(0, 4, 4), (1, 4, 2), (2, 2, 2)];
+        let se = clustered_se(0.8, &clusters).unwrap();
+        assert!((se - (2.24f64 / 6.0).sqrt() / (10.0 / 3.0)).abs() < 1e-12, "{se}");
+        assert_eq!(clustered_se(1.0, &[(0, 5, 5), (1, 3, 3)]), Some(0.0));
+        assert_eq!(clustered_se(0.5, &[(0, 4, 2)]), None);
+        // compare_on clusters by the episode numbers it is given.
+        let rows = [[0.0f32; 4]; 10];
+        let episodes = [0, 0, 0, 0, 1, 1, 1, 1, 2, 2];
+        let inputs = || rows.iter().map(|r| (&r[..2], &r[2..]));
+        let shield = shared_model::golden::golden_networks(0.5);
+        let views = shield.views();
+        let fixed = views.shield::<MAX_WIDTH>().unwrap();
+        let same = compare_on(inputs(), &episodes, |o, a| fixed.decide(o, a), |o, a| fixed.decide(o, a));
+        assert_eq!((same.decision_agreement, same.decision_agreement_se), (1.0, Some(0.0)));
+    }
+
     #[test]
     fn distill_gradients_match_autograd() {
         let device = Device::Cpu;

@@ -108,8 +108,8 @@ pub fn export_gym(
     let paper_views = paper.views();
     let paper_shield = paper_views.shield::<MAX_WIDTH>().map_err(model_err)?;
 
-    let mut collect = |seed: u64| -> Result<Vec<Point>> {
-        let mut points = Vec::new();
+    let mut collect = |seed: u64| -> Result<(Vec<Point>, Vec<u32>)> {
+        let (mut points, mut episodes) = (Vec::new(), Vec::new());
         for aaa in [true, false] {
             for rate in [0.0, 0.25, 0.5, 0.75, 1.0] {
                 let attack = if aaa {
@@ -130,16 +130,18 @@ pub fn export_gym(
                         episode_seed(run_seed, 0),
                         run_seed,
                     )?;
+                    let episode = episodes.last().map_or(0, |e| e + 1);
                     points.extend(record.steps.iter().map(|s| {
                         (s.obs.iter().map(|&v| v as f32).collect(), [s.perturbed[0] as f32, s.perturbed[1] as f32])
                     }));
+                    episodes.resize(points.len(), episode);
                 }
             }
         }
-        Ok(points)
+        Ok((points, episodes))
     };
-    let train_points = collect(options.seed)?;
-    let report_points = collect(options.seed ^ (1 << 33))?;
+    let (train_points, _) = collect(options.seed)?;
+    let (report_points, report_episodes) = collect(options.seed ^ (1 << 33))?;
     let (obs_low, obs_high) = data_bounds(&train_points, obs_dim);
 
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
@@ -200,16 +202,23 @@ pub fn export_gym(
         points: (train_points.len(), report_points.len()),
         fixed_vs_float: super::export::compare_on(
             held_out(),
+            &report_episodes,
             |o, a| fixed.decide(o, a),
             |o, a| exported_float.decide(o, a),
         ),
         fixed_vs_paper_float: super::export::compare_on(
             held_out(),
+            &report_episodes,
             |o, a| fixed.decide(o, a),
             |o, a| paper_shield.decide(o, a),
         ),
         compact_float_vs_paper_float: (options.size == Size::Compact).then(|| {
-            super::export::compare_on(held_out(), |o, a| exported_float.decide(o, a), |o, a| paper_shield.decide(o, a))
+            super::export::compare_on(
+                held_out(),
+                &report_episodes,
+                |o, a| exported_float.decide(o, a),
+                |o, a| paper_shield.decide(o, a),
+            )
         }),
         obs_low,
         obs_high,

@@ -341,13 +341,14 @@ fn render_gym_report(options: &GymPipelineOptions, outcomes: &[GymSeedOutcome], 
         let _ = writeln!(
             md,
             "## Seed {}\n\nT = {} (the sweep's choice), compact shield {} MACs per decision, {} bytes; fixed point vs \
-             its float networks {:.2}%, vs the paper-size float shield {:.2}% of {} held-out decisions.\n",
+             its float networks {}, vs the paper-size float shield {} of {} held-out decisions (± the \
+             episode-clustered standard error).\n",
             o.seed,
             o.threshold,
             e.macs,
             e.model_bytes,
-            100.0 * e.fixed_vs_float.decision_agreement,
-            100.0 * e.fixed_vs_paper_float.decision_agreement,
+            e.fixed_vs_float.percent(),
+            e.fixed_vs_paper_float.percent(),
             e.fixed_vs_float.points
         );
         for attack in [AttackKind::Aaa, AttackKind::Random] {

@@ -898,21 +898,21 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
     let _ = writeln!(md, "## The shield\n");
     let _ = writeln!(
         md,
-        "| seed | chosen rule | chosen T | MACs (compact / paper) | fixed vs its float | compact vs paper-size float | model bytes |"
+        "| seed | chosen rule | chosen T | MACs (compact / paper) | fixed vs its float | compact vs paper-size float (± s.e. over episodes) | model bytes |"
     );
     let _ = writeln!(md, "|---|---|---|---|---|---|---|");
     for o in outcomes {
         let f = &o.fidelity;
         let _ = writeln!(
             md,
-            "| {} | `{}` | {:.2} | {} / {} | {:.2}% | {:.2}% | {} |",
+            "| {} | `{}` | {:.2} | {} / {} | {} | {} | {} |",
             o.seed,
             crate::shield::rule_name(o.rule),
             o.threshold,
             f.macs,
             f.paper_macs,
-            100.0 * f.fixed_vs_float.decision_agreement,
-            100.0 * f.fixed_vs_paper_float.decision_agreement,
+            f.fixed_vs_float.percent(),
+            f.fixed_vs_paper_float.percent(),
             f.model_bytes
         );
     }
