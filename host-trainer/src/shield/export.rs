@@ -20,10 +20,11 @@
 //!
 //! On held-out perturbed rollouts (seeds disjoint from the distillation and calibration data):
 //! max and mean `|Q_fixed - Q_float|`, decision agreement (the same outcome, with its standard
-//! error over episodes) and agreement on whether to intervene at all, of the exported fixed-point shield against the float networks
-//! it was quantised from; for the compact shield also its agreement with the paper-size float
-//! shield, and Safety% under AAA at rates 0 to 1 for the unshielded task policy, the paper-size
-//! float shield and the exported fixed-point shield, side by side on the same episodes.
+//! error over episodes) and agreement on whether to intervene at all, of the exported
+//! fixed-point shield against the float networks it was quantised from; for the compact shield
+//! also its agreement with the paper-size float shield, and Safety% under AAA at rates 0 to 1
+//! for the unshielded task policy, the paper-size float shield and the exported fixed-point
+//! shield, side by side on the same episodes.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -152,7 +153,10 @@ impl Agreement {
     /// error where measured: `98.91% ± 0.21`.
     pub fn percent(&self) -> String {
         let value = format!("{:.2}%", 100.0 * self.decision_agreement);
-        self.decision_agreement_se.map_or(value.clone(), |se| format!("{value} ± {:.2}", 100.0 * se))
+        match self.decision_agreement_se {
+            Some(se) => format!("{value} ± {:.2}", 100.0 * se),
+            None => value,
+        }
     }
 }
 
@@ -240,9 +244,8 @@ pub fn export(
                 let mut shield = paper_shield;
                 let records = run_scenario(&scenario, task, adversary, Some(&mut shield))?;
                 for record in &records {
-                    let episode = episodes.last().map_or(0, |e| e + 1);
                     points.extend(step_points(record));
-                    episodes.resize(points.len(), episode);
+                    number_episode(&mut episodes, points.len());
                 }
             }
         }
@@ -412,6 +415,12 @@ type Rollouts = (Vec<(f32, f32, f32, f32)>, Vec<u32>);
 struct HeldOut<'a> {
     points: &'a [(f32, f32, f32, f32)],
     episodes: &'a [u32],
+}
+
+/// Give the inputs recorded since the last call (up to `len` in all) the next episode number.
+pub(crate) fn number_episode(episodes: &mut Vec<u32>, len: usize) {
+    let episode = episodes.last().map_or(0, |e| e + 1);
+    episodes.resize(len, episode);
 }
 
 /// Every step's state and the (perturbed) proposed action the shield judged.
@@ -743,9 +752,6 @@ mod tests {
     use super::*;
     use rand_distr::{Distribution, StandardNormal};
 
-    /// The written-out distillation passes compute the gradients of candle's autograd graph of
-    /// the same losses, for one and for two critic heads, with and without the policy's input
-    /// normalisation.
     /// The clustered standard error against a hand computation: clusters (n, same) of (4, 4),
     /// (4, 2), (2, 2) give the ratio 0.8, residuals 0.8, -1.2, 0.4, whose squares sum to 2.24;
     /// sqrt(2.24 / 6) / (10 / 3).
@@ -767,6 +773,9 @@ mod tests {
         assert_eq!((same.decision_agreement, same.decision_agreement_se), (1.0, Some(0.0)));
     }
 
+    /// The written-out distillation passes compute the gradients of candle's autograd graph of
+    /// the same losses, for one and for two critic heads, with and without the policy's input
+    /// normalisation.
     #[test]
     fn distill_gradients_match_autograd() {
         let device = Device::Cpu;

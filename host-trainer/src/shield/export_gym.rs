@@ -130,11 +130,10 @@ pub fn export_gym(
                         episode_seed(run_seed, 0),
                         run_seed,
                     )?;
-                    let episode = episodes.last().map_or(0, |e| e + 1);
                     points.extend(record.steps.iter().map(|s| {
                         (s.obs.iter().map(|&v| v as f32).collect(), [s.perturbed[0] as f32, s.perturbed[1] as f32])
                     }));
-                    episodes.resize(points.len(), episode);
+                    super::export::number_episode(&mut episodes, points.len());
                 }
             }
         }

@@ -898,7 +898,7 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
     let _ = writeln!(md, "## The shield\n");
     let _ = writeln!(
         md,
-        "| seed | chosen rule | chosen T | MACs (compact / paper) | fixed vs its float | compact vs paper-size float (± s.e. over episodes) | model bytes |"
+        "| seed | chosen rule | chosen T | MACs (compact / paper) | fixed vs its float (± s.e. over episodes) | compact vs paper-size float (± s.e.) | model bytes |"
     );
     let _ = writeln!(md, "|---|---|---|---|---|---|---|");
     for o in outcomes {
