@@ -168,6 +168,8 @@ fn safety_training_is_deterministic_resumable_and_exports_a_loadable_shield() {
         assert!((a.decision_agreement..=1.0).contains(&on_intervening), "{a:?}");
         let se = a.decision_agreement_se.expect("the held-out rollouts have several episodes");
         assert!(se.is_finite() && se >= 0.0, "{a:?}");
+        let clear = a.clear_of_threshold.expect("measured by every export");
+        assert!((0.0..=1.0).contains(&clear.share) && (0.0..=1.0).contains(&clear.agreement), "{a:?}");
     }
     let path = tmp.path().join("m").join("shield.bin");
     write_export(&path, &exported).unwrap();

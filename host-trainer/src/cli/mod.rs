@@ -451,8 +451,11 @@ fn show_agreement(name: &str, a: &host_trainer::shield::export::Agreement) {
     let on_intervening =
         a.intervention_agreement.map_or_else(String::new, |v| format!(" (whether to intervene {:.4}%)", 100.0 * v));
     let se = a.decision_agreement_se.map_or_else(String::new, |se| format!(" ± {:.2}", 100.0 * se));
+    let clear = a.clear_of_threshold.map_or_else(String::new, |c| {
+        format!(" ({:.4}% on the {:.1}% clear of T by {:.2})", 100.0 * c.agreement, 100.0 * c.share, c.margin)
+    });
     println!(
-        "{name:<34} {:>7} pts  agreement {:>8.4}%{se}{on_intervening}  max|dQ| {:.3e}  mean|dQ| {:.3e}  max|da| {:.3e}",
+        "{name:<34} {:>7} pts  agreement {:>8.4}%{se}{on_intervening}{clear}  max|dQ| {:.3e}  mean|dQ| {:.3e}  max|da| {:.3e}",
         a.points,
         100.0 * a.decision_agreement,
         a.max_abs_q_error,

@@ -20,7 +20,8 @@
 //!
 //! On held-out perturbed rollouts (seeds disjoint from the distillation and calibration data):
 //! max and mean `|Q_fixed - Q_float|`, decision agreement (the same outcome, with its standard
-//! error over episodes) and agreement on whether to intervene at all, of the exported
+//! error over episodes), agreement on whether to intervene at all and agreement where the
+//! reference's critic value lies clear of the threshold ([`CLEAR_MARGIN`]), of the exported
 //! fixed-point shield against the float networks it was quantised from; for the compact shield
 //! also its agreement with the paper-size float shield, and Safety% under AAA at rates 0 to 1
 //! for the unshielded task policy, the paper-size float shield and the exported fixed-point
@@ -140,12 +141,37 @@ pub struct Agreement {
     /// before it was measured.)
     #[serde(default)]
     pub intervention_agreement: Option<f64>,
+    /// The agreement on the inputs whose proposed action the second (reference) shield's critic
+    /// values at least [`CLEAR_MARGIN`] from the threshold. Shielded rollouts ride the critic's
+    /// level set `min(Q1, Q2) = T` (that is where the shield holds an agent), so many inputs lie
+    /// within a hair of `T`, where no surrogate decides as its reference; this separates those
+    /// from disagreements where the reference's verdict is clear. (Absent from reports written
+    /// before it was measured.)
+    #[serde(default)]
+    pub clear_of_threshold: Option<ClearOfThreshold>,
     /// Max `|Q_a - Q_b|`.
     pub max_abs_q_error: f64,
     /// Mean `|Q_a - Q_b|`.
     pub mean_abs_q_error: f64,
     /// Max difference of the executed actions.
     pub max_abs_action_error: f64,
+}
+
+/// How far from the threshold the reference's critic value must lie for
+/// [`Agreement::clear_of_threshold`]: a hundredth, half the threshold sweeps' finest step (a
+/// fiftieth) and above the compact critic's mean error against its teacher (0.0068 on the maze's
+/// quick export of seed 123456).
+pub const CLEAR_MARGIN: f64 = 0.01;
+
+/// The agreement of two shields on the inputs the reference's critic judges clearly.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ClearOfThreshold {
+    /// The margin ([`CLEAR_MARGIN`]).
+    pub margin: f64,
+    /// Fraction of the inputs at least `margin` from the threshold.
+    pub share: f64,
+    /// Decision agreement on them.
+    pub agreement: f64,
 }
 
 impl Agreement {
@@ -157,6 +183,13 @@ impl Agreement {
             Some(se) => format!("{value} ± {:.2}", 100.0 * se),
             None => value,
         }
+    }
+
+    /// The agreement on the inputs clear of the threshold and their share, in percent:
+    /// `99.95% of 97.1%`; `-` where not measured.
+    pub fn clear_percent(&self) -> String {
+        self.clear_of_threshold
+            .map_or_else(|| "-".into(), |c| format!("{:.2}% of {:.1}%", 100.0 * c.agreement, 100.0 * c.share))
     }
 }
 
@@ -365,10 +398,11 @@ fn evaluate_export(
     let fixed = FixedShield::<MAX_WIDTH>::new(model).map_err(model_err)?;
     let exported_views = exported.views();
     let exported_float = exported_views.shield::<MAX_WIDTH>().map_err(model_err)?;
-    let fixed_vs_float = compare(report_points, |o, a| fixed.decide(o, a), |o, a| exported_float.decide(o, a));
-    let fixed_vs_paper_float = compare(report_points, |o, a| fixed.decide(o, a), |o, a| paper_shield.decide(o, a));
+    let t = options.threshold as f32;
+    let fixed_vs_float = compare(report_points, t, |o, a| fixed.decide(o, a), |o, a| exported_float.decide(o, a));
+    let fixed_vs_paper_float = compare(report_points, t, |o, a| fixed.decide(o, a), |o, a| paper_shield.decide(o, a));
     let compact_float_vs_paper_float = (options.size == Size::Compact)
-        .then(|| compare(report_points, |o, a| exported_float.decide(o, a), |o, a| paper_shield.decide(o, a)));
+        .then(|| compare(report_points, t, |o, a| exported_float.decide(o, a), |o, a| paper_shield.decide(o, a)));
 
     let mut safety = Vec::new();
     for rate in [0.0, 0.25, 0.5, 0.75, 1.0] {
@@ -430,18 +464,21 @@ fn step_points(record: &EpisodeRecord) -> impl Iterator<Item = (f32, f32, f32, f
 
 fn compare(
     held_out: HeldOut<'_>,
+    threshold: f32,
     a: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
     b: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
 ) -> Agreement {
     let rows: Vec<[f32; 4]> = held_out.points.iter().map(|p| [p.0, p.1, p.2, p.3]).collect();
-    compare_on(rows.iter().map(|r| (&r[..2], &r[2..])), held_out.episodes, a, b)
+    compare_on(rows.iter().map(|r| (&r[..2], &r[2..])), held_out.episodes, threshold, a, b)
 }
 
-/// The agreement of shields `a` and `b` on `inputs` (observation, proposed action), from the
-/// episodes `episodes` names per input (consecutive inputs of one episode share its number).
+/// The agreement of shields `a` and `b` (the reference) on `inputs` (observation, proposed
+/// action), from the episodes `episodes` names per input (consecutive inputs of one episode
+/// share its number); both compare with `threshold`.
 pub(crate) fn compare_on<'p>(
     inputs: impl ExactSizeIterator<Item = (&'p [f32], &'p [f32])>,
     episodes: &[u32],
+    threshold: f32,
     a: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
     b: impl Fn(&[f32], &[f32]) -> shared_model::Decision,
 ) -> Agreement {
@@ -449,6 +486,7 @@ pub(crate) fn compare_on<'p>(
     debug_assert_eq!(episodes.len(), points, "one episode number per input");
     let (mut same, mut max_q, mut sum_q, mut max_a, mut n_q) = (0usize, 0f64, 0f64, 0f64, 0usize);
     let mut same_intervention = 0usize;
+    let (mut clear, mut same_clear) = (0usize, 0usize);
     // (inputs, same decisions) per episode, in order of appearance.
     let mut per_episode: Vec<(u32, usize, usize)> = Vec::new();
     for ((obs, act), &episode) in inputs.zip(episodes) {
@@ -463,6 +501,10 @@ pub(crate) fn compare_on<'p>(
             _ => per_episode.push((episode, 1, usize::from(agreed))),
         }
         same_intervention += usize::from(da.source().intervened() == db.source().intervened());
+        if db.q_value.is_some_and(|q| (f64::from(q) - f64::from(threshold)).abs() >= CLEAR_MARGIN) {
+            clear += 1;
+            same_clear += usize::from(agreed);
+        }
         if let (Some(qa), Some(qb)) = (da.q_value, db.q_value) {
             let e = f64::from((qa - qb).abs());
             max_q = max_q.max(e);
@@ -481,6 +523,11 @@ pub(crate) fn compare_on<'p>(
         decision_agreement,
         decision_agreement_se: clustered_se(decision_agreement, &per_episode),
         intervention_agreement: Some(same_intervention as f64 / points.max(1) as f64),
+        clear_of_threshold: Some(ClearOfThreshold {
+            margin: CLEAR_MARGIN,
+            share: clear as f64 / points.max(1) as f64,
+            agreement: same_clear as f64 / clear.max(1) as f64,
+        }),
         max_abs_q_error: max_q,
         mean_abs_q_error: sum_q / n_q.max(1) as f64,
         max_abs_action_error: max_a,
@@ -769,8 +816,35 @@ mod tests {
         let shield = shared_model::golden::golden_networks(0.5);
         let views = shield.views();
         let fixed = views.shield::<MAX_WIDTH>().unwrap();
-        let same = compare_on(inputs(), &episodes, |o, a| fixed.decide(o, a), |o, a| fixed.decide(o, a));
+        let same = compare_on(inputs(), &episodes, 0.5, |o, a| fixed.decide(o, a), |o, a| fixed.decide(o, a));
         assert_eq!((same.decision_agreement, same.decision_agreement_se), (1.0, Some(0.0)));
+    }
+
+    /// Two shields whose thresholds differ by less than the margin disagree only on inputs
+    /// within the margin of the reference's threshold: the agreement clear of it is complete,
+    /// the whole agreement is not.
+    #[test]
+    fn disagreements_within_the_margin_of_the_threshold_are_told_apart() {
+        let inputs = shared_model::golden::golden_inputs();
+        let reference_networks = shared_model::golden::golden_networks(0.0);
+        let views = reference_networks.views();
+        let probe = views.shield::<MAX_WIDTH>().unwrap();
+        // A threshold at the median critic value of the inputs, so some lie within the band.
+        let mut qs: Vec<f32> = inputs.iter().filter_map(|(o, a)| probe.decide(o, a).q_value).collect();
+        qs.sort_by(f32::total_cmp);
+        let t = qs[qs.len() / 2];
+        let (lower, reference) =
+            (shared_model::golden::golden_networks(t - 0.005), shared_model::golden::golden_networks(t));
+        let (lower_views, reference_views) = (lower.views(), reference.views());
+        let (a, b) = (lower_views.shield::<MAX_WIDTH>().unwrap(), reference_views.shield::<MAX_WIDTH>().unwrap());
+        let episodes: Vec<u32> = (0..inputs.len() as u32).map(|k| k / 10).collect();
+        let rows = || inputs.iter().map(|(o, a)| (&o[..], &a[..]));
+        let agreement = compare_on(rows(), &episodes, t, |o, x| a.decide(o, x), |o, x| b.decide(o, x));
+        let clear = agreement.clear_of_threshold.unwrap();
+        assert!(agreement.decision_agreement < 1.0, "{agreement:?}");
+        assert_eq!(clear.agreement, 1.0, "{agreement:?}");
+        assert!(clear.share > 0.5 && clear.share < 1.0, "{agreement:?}");
+        assert_eq!(clear.margin, CLEAR_MARGIN);
     }
 
     /// The written-out distillation passes compute the gradients of candle's autograd graph of

@@ -202,12 +202,14 @@ pub fn export_gym(
         fixed_vs_float: super::export::compare_on(
             held_out(),
             &report_episodes,
+            threshold,
             |o, a| fixed.decide(o, a),
             |o, a| exported_float.decide(o, a),
         ),
         fixed_vs_paper_float: super::export::compare_on(
             held_out(),
             &report_episodes,
+            threshold,
             |o, a| fixed.decide(o, a),
             |o, a| paper_shield.decide(o, a),
         ),
@@ -215,6 +217,7 @@ pub fn export_gym(
             super::export::compare_on(
                 held_out(),
                 &report_episodes,
+                threshold,
                 |o, a| exported_float.decide(o, a),
                 |o, a| paper_shield.decide(o, a),
             )

@@ -898,14 +898,15 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
     let _ = writeln!(md, "## The shield\n");
     let _ = writeln!(
         md,
-        "| seed | chosen rule | chosen T | MACs (compact / paper) | fixed vs its float (± s.e. over episodes) | compact vs paper-size float (± s.e.) | model bytes |"
+        "| seed | chosen rule | chosen T | MACs (compact / paper) | fixed vs its float (± s.e. over episodes) | compact vs paper-size float (± s.e.) | the same where the paper-size critic is {} or more from T (of the inputs) | model bytes |",
+        crate::shield::export::CLEAR_MARGIN
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|---|");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|");
     for o in outcomes {
         let f = &o.fidelity;
         let _ = writeln!(
             md,
-            "| {} | `{}` | {:.2} | {} / {} | {} | {} | {} |",
+            "| {} | `{}` | {:.2} | {} / {} | {} | {} | {} | {} |",
             o.seed,
             crate::shield::rule_name(o.rule),
             o.threshold,
@@ -913,6 +914,7 @@ fn render_report(options: &PipelineOptions, outcomes: &[SeedOutcome], wall_s: f6
             f.paper_macs,
             f.fixed_vs_float.percent(),
             f.fixed_vs_paper_float.percent(),
+            f.fixed_vs_paper_float.clear_percent(),
             f.model_bytes
         );
     }
