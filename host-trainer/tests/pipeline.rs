@@ -33,6 +33,9 @@ fn the_pipeline_writes_a_report_and_continues_where_it_stopped() {
     ] {
         assert!(text.contains(needle), "report lacks `{needle}`:\n{text}");
     }
+    // The shield's row has the agreement clear of the threshold, measured by this export.
+    let shield_row = text.lines().find(|l| l.starts_with("| 7 | `")).expect("the seed's shield row");
+    assert!(shield_row.contains("% of "), "no agreement clear of T in `{shield_row}`");
     // The chosen rule is the model's; a rule swept beside it has its own chart.
     let sweep: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(tmp.path().join("seed-7/safety/sensitivity/sensitivity.json")).unwrap(),
